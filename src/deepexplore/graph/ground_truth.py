@@ -1,0 +1,56 @@
+"""The ground-truth graph the privileged critic reads (paper §IV-C)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepexplore.config import SimConfig
+from deepexplore.graph.informative import InformativeGraph
+from deepexplore.graph.lattice import LatticeGraph
+from deepexplore.sensing.belief import ground_truth_belief
+
+
+class GroundTruthGraph:
+    """The informative graph's lattice laid over the whole reachable free space.
+
+    Its structure is fixed per map; only the node features change as the robot explores:
+    utility is the informative graph's where the node is explored, -1 where it is not, and an
+    explored flag. Node keys match the informative graph's, so every informative node (every
+    action) has a counterpart here.
+    """
+
+    def __init__(self, reachable: np.ndarray, start: tuple[int, int], config: SimConfig):
+        self.config = config
+        self.graph = LatticeGraph(reachable.shape, start, config)
+        self.graph.rebuild(ground_truth_belief(reachable))
+        self.neighbors, self.neighbor_mask = self.graph.neighbour_arrays()
+        n = self.graph.n
+        self.xy = (self.graph.coords[:n] / config.coord_scale).astype(np.float32)
+
+    @property
+    def n(self) -> int:
+        return self.graph.n
+
+    def observation(self, informative: InformativeGraph, current: int, inf_neighbors: np.ndarray,
+                    inf_mask: np.ndarray) -> dict[str, np.ndarray]:
+        """Critic observation for the robot at informative node ``current``."""
+        g = self.graph
+        n = g.n
+        ni = informative.n
+        inf_keys = informative.keys[:ni]
+        gt_index = g.index_of_key[inf_keys]
+        utility = np.full(n, -1.0, dtype=np.float32)
+        explored = np.zeros(n, dtype=np.float32)
+        utility[gt_index] = informative.utility[:ni] / self.config.utility_scale
+        explored[gt_index] = 1.0
+        feats = np.concatenate([self.xy, utility[:, None], explored[:, None]], axis=1)
+        slots = inf_neighbors[current]
+        return {
+            "node_features": feats,
+            "node_mask": np.ones(n, dtype=np.bool_),
+            "neighbors": self.neighbors,
+            "neighbor_mask": self.neighbor_mask,
+            "current": np.int64(gt_index[current]),
+            "action_nodes": np.where(inf_mask[current], gt_index[slots], 0).astype(np.int64),
+            "action_mask": inf_mask[current].copy(),
+        }

@@ -1,0 +1,80 @@
+"""The informative graph (paper §IV-B): the collision-free graph plus utility and guidepost."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepexplore.config import SimConfig
+from deepexplore.graph import kernels
+from deepexplore.graph.lattice import Box, LatticeGraph
+from deepexplore.sensing.frontiers import FrontierMap
+
+
+class InformativeGraph(LatticeGraph):
+    """``LatticeGraph`` over the belief, with per-node utility and a visited flag (guidepost).
+
+    Utility is a pure function of the belief and the frontiers, so the incremental update only
+    recomputes nodes within utility range of the changed box -- the only ones whose frontier
+    set or line of sight can have changed.
+    """
+
+    def __init__(self, shape: tuple[int, int], start: tuple[int, int], config: SimConfig):
+        super().__init__(shape, start, config)
+        self.config = config
+        self.utility = np.zeros(self.coords.shape[0], dtype=np.int64)
+        self.visible_frontiers = np.zeros(self.coords.shape[0], dtype=np.int64)
+        self.visited_keys = np.zeros(self.num_lattice + 1, dtype=np.bool_)
+        self.visited_keys[self.extra_key] = True
+
+    def _grow(self, need: int) -> None:
+        super()._grow(need)
+        for name in ("utility", "visible_frontiers"):
+            old = getattr(self, name, None)
+            if old is not None and old.shape[0] < self.coords.shape[0]:
+                arr = np.zeros(self.coords.shape[0], dtype=np.int64)
+                arr[: len(old)] = old
+                setattr(self, name, arr)
+
+    def update_all(self, belief: np.ndarray, frontiers: FrontierMap, box: Box) -> np.ndarray:
+        """Incremental update of nodes, edges and utility after a scan changed ``box``."""
+        new = self.update(belief, box)
+        self._grow(self.n)
+        margin = int(np.ceil(self.config.utility_range)) + 2 * frontiers.block + 1
+        x0, x1, y0, y1 = box
+        c = self.coords[: self.n]
+        dirty = np.nonzero((c[:, 0] >= x0 - margin) & (c[:, 0] <= x1 + margin)
+                           & (c[:, 1] >= y0 - margin) & (c[:, 1] <= y1 + margin))[0]
+        self._compute_utility(belief, frontiers, dirty)
+        return new
+
+    def rebuild_all(self, belief: np.ndarray, frontiers: FrontierMap) -> None:
+        """Recompute the whole graph and every utility from scratch."""
+        self.rebuild(belief)
+        self._grow(self.n)
+        self._compute_utility(belief, frontiers, np.arange(self.n))
+
+    def _compute_utility(self, belief, frontiers: FrontierMap, rows: np.ndarray) -> None:
+        kernels.node_utility(belief, frontiers.frontier, frontiers.block, self.coords, self.keys,
+                             self.visited_keys, rows,
+                             float(self.config.utility_range), int(self.config.utility_threshold),
+                             self.utility, self.visible_frontiers)
+
+    def mark_visited(self, index: int) -> None:
+        """Set the guidepost of node ``index``; its utility drops to zero."""
+        self.visited_keys[self.keys[index]] = True
+        self.utility[index] = 0
+        self.visible_frontiers[index] = 0
+
+    @property
+    def visited(self) -> np.ndarray:
+        return self.visited_keys[self.keys[: self.n]]
+
+    def state_by_key(self) -> dict:
+        """A canonical, order-free view (for comparing an incremental graph with a rebuild)."""
+        n = self.n
+        return {
+            "nodes": dict(zip(self.keys[:n].tolist(), map(tuple, self.coords[:n].tolist()))),
+            "edges": self.edge_set_by_key(),
+            "utility": dict(zip(self.keys[:n].tolist(), self.utility[:n].tolist())),
+            "visible": dict(zip(self.keys[:n].tolist(), self.visible_frontiers[:n].tolist())),
+        }

@@ -1,0 +1,222 @@
+"""A k-nearest-neighbour collision-free graph on a node lattice over known free space.
+
+Nodes are the lattice points lying in known free cells plus one extra node (the robot's start).
+Each node keeps its k nearest nodes (ties broken by node key, so the graph does not depend on
+the order in which nodes were discovered) and a flag per slot saying whether the straight
+segment to that neighbour crosses only known free cells. Edges are therefore directed, as in
+the paper's code, and the node itself is its own nearest neighbour (a self-loop means "stay").
+
+``update`` is incremental but provably equal to ``rebuild``: known cells never change, so a
+clear segment stays clear; a blocked segment can only open if it crosses the changed box; and
+a node's k-NN set can only change if a new node is at least as close as its current k-th.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from deepexplore.config import SimConfig
+from deepexplore.graph import kernels
+from deepexplore.sensing.belief import FREE
+
+Box = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
+
+
+def lattice_axes(shape: tuple[int, int], config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Lattice x and y coordinates: ``node_spacing`` cells apart, else ``node_grid`` points."""
+    h, w = shape
+    if config.node_spacing is not None:
+        if config.node_spacing <= 0:
+            raise ValueError(f"node_spacing must be > 0 cells, got {config.node_spacing}")
+        s = float(config.node_spacing)
+        xs = np.round(np.arange(s / 2, w, s)).astype(np.int64)
+        ys = np.round(np.arange(s / 2, h, s)).astype(np.int64)
+    else:
+        nx, ny = config.node_grid
+        if nx < 2 or ny < 2:
+            raise ValueError(f"node_grid needs at least 2 x 2 points, got {config.node_grid}")
+        # The paper's lattice: np.linspace over the whole map, rounded.
+        xs = np.linspace(0, w - 1, nx).round().astype(np.int64)
+        ys = np.linspace(0, h - 1, ny).round().astype(np.int64)
+    return np.unique(xs), np.unique(ys)
+
+
+class LatticeGraph:
+    """Nodes, k-NN slots and collision flags; see the module docstring for the invariants."""
+
+    def __init__(self, shape: tuple[int, int], extra_node: tuple[int, int], config: SimConfig):
+        self.shape = shape
+        self.k = int(config.k_neighbors)
+        if self.k < 1:
+            raise ValueError(f"k_neighbors must be >= 1, got {self.k}")
+        self.xs, self.ys = lattice_axes(shape, config)
+        nx, ny = len(self.xs), len(self.ys)
+        # Lookup from a cell to its lattice key, -1 where no lattice point is.
+        self._col_of_x = np.full(shape[1], -1, dtype=np.int64)
+        self._col_of_x[self.xs] = np.arange(nx)
+        self._row_of_y = np.full(shape[0], -1, dtype=np.int64)
+        self._row_of_y[self.ys] = np.arange(ny)
+        self.num_lattice = nx * ny
+        ex, ey = int(extra_node[0]), int(extra_node[1])
+        self.extra_key = self.key_of(ex, ey)
+        if self.extra_key < 0:
+            self.extra_key = self.num_lattice  # off-lattice start gets its own key
+        self.index_of_key = np.full(self.num_lattice + 1, -1, dtype=np.int64)
+
+        cap = 64
+        self.n = 0
+        self.coords = np.zeros((cap, 2), dtype=np.int64)
+        self.keys = np.zeros(cap, dtype=np.int64)
+        self.knn = np.zeros((cap, self.k), dtype=np.int64)
+        self.knn_count = np.zeros(cap, dtype=np.int64)
+        self.edge_ok = np.zeros((cap, self.k), dtype=np.bool_)
+        self._add_nodes(np.array([[ex, ey]], dtype=np.int64), np.array([self.extra_key]))
+        self._tree: cKDTree | None = None
+
+    # ------------------------------------------------------------------ nodes
+    def key_of(self, x: int, y: int) -> int:
+        if not (0 <= x < self.shape[1] and 0 <= y < self.shape[0]):
+            return -1
+        c, r = self._col_of_x[x], self._row_of_y[y]
+        return int(r * len(self.xs) + c) if c >= 0 and r >= 0 else -1
+
+    def _grow(self, need: int) -> None:
+        cap = self.coords.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        for name in ("coords", "keys", "knn", "knn_count", "edge_ok"):
+            old = getattr(self, name)
+            arr = np.zeros((new,) + old.shape[1:], dtype=old.dtype)
+            arr[: self.n] = old[: self.n]
+            setattr(self, name, arr)
+
+    def _add_nodes(self, coords: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        fresh = self.index_of_key[keys] < 0
+        coords, keys = coords[fresh], keys[fresh]
+        m = len(keys)
+        self._grow(self.n + m)
+        idx = np.arange(self.n, self.n + m)
+        self.coords[idx] = coords
+        self.keys[idx] = keys
+        self.index_of_key[keys] = idx
+        self.n += m
+        return idx
+
+    def _free_lattice_in(self, belief: np.ndarray, box: Box) -> tuple[np.ndarray, np.ndarray]:
+        x0, x1, y0, y1 = box
+        cols = np.nonzero((self.xs >= x0) & (self.xs <= x1))[0]
+        rows = np.nonzero((self.ys >= y0) & (self.ys <= y1))[0]
+        if len(cols) == 0 or len(rows) == 0:
+            return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+        sub = belief[np.ix_(self.ys[rows], self.xs[cols])] == FREE
+        r, c = np.nonzero(sub)  # row-major, so keys come out sorted
+        rr, cc = rows[r], cols[c]
+        coords = np.stack([self.xs[cc], self.ys[rr]], axis=1)
+        return coords, rr * len(self.xs) + cc
+
+    # ------------------------------------------------------------------ k-NN
+    def _knn_rows(self, rows: np.ndarray) -> None:
+        n = self.n
+        if len(rows) == 0:
+            return
+        coords = self.coords[:n]
+        keys = self.keys[:n]
+        tree = self._tree
+        k = min(self.k, n)
+        q = min(n, self.k + 8)
+        pending = rows
+        while len(pending):
+            _, idx = tree.query(coords[pending], k=q)
+            idx = idx.reshape(len(pending), q)
+            diff = coords[idx] - coords[pending][:, None, :]
+            d2 = (diff * diff).sum(-1)
+            order = np.argsort(d2 * (self.num_lattice + 2) + keys[idx], axis=1, kind="stable")
+            d2s = np.take_along_axis(d2, order, 1)
+            chosen = np.take_along_axis(idx, order, 1)[:, :k]
+            # Ties at the k-th distance may extend past the q returned; ask for more then.
+            ambiguous = (q < n) & (d2s[:, k - 1] >= d2.max(axis=1))
+            done = pending[~ambiguous]
+            self.knn[done, :k] = chosen[~ambiguous]
+            self.knn[done, k:] = 0
+            self.knn_count[done] = k
+            pending = pending[ambiguous]
+            q = min(n, 2 * q)
+
+    # ------------------------------------------------------------------ update
+    def update(self, belief: np.ndarray, box: Box) -> np.ndarray:
+        """Bring the graph up to date after the cells in ``box`` changed; return new node indices."""
+        n_old = self.n
+        coords, keys = self._free_lattice_in(belief, box)
+        new = self._add_nodes(coords, keys)
+        n = self.n
+        self._tree = cKDTree(self.coords[:n])
+        if n_old == 0 or len(new) == n:
+            redo = np.arange(n)
+        else:
+            # Old nodes whose k-NN set may change: a new node within their k-th distance.
+            old = np.arange(n_old)
+            full = self.knn_count[old] >= self.k
+            kth = self.knn[old, np.maximum(self.knn_count[old] - 1, 0)]
+            dk2 = ((self.coords[old] - self.coords[kth]) ** 2).sum(-1)
+            if len(new):
+                dnew, _ = cKDTree(self.coords[new]).query(self.coords[old], k=1)
+                # Integer squared distances, so a half-cell margin is exact; "<=" keeps ties,
+                # which a smaller key may win.
+                touched = ~full | (dnew * dnew <= dk2 + 0.5)
+            else:
+                touched = ~full
+            redo = np.concatenate([old[touched], new])
+        self._knn_rows(redo)
+        kernels.check_rows(belief, self.coords, self.knn, self.knn_count, redo, self.edge_ok)
+        # Rows just redone are exact already; re-checking their blocked slots is harmless.
+        x0, x1, y0, y1 = box
+        kernels.recheck_blocked(belief, self.coords, self.knn, self.knn_count, self.edge_ok,
+                                n, x0, x1, y0, y1)
+        return new
+
+    def rebuild(self, belief: np.ndarray) -> None:
+        """Recompute every node, k-NN set and edge from ``belief`` (the reference for ``update``)."""
+        h, w = self.shape
+        self.update(belief, (0, w - 1, 0, h - 1))
+        every = np.arange(self.n)
+        self._knn_rows(every)
+        kernels.check_rows(belief, self.coords, self.knn, self.knn_count, every, self.edge_ok)
+
+    # ------------------------------------------------------------------ queries
+    def neighbour_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, K) neighbour indices (collision-free slots first, distance order) and mask."""
+        n = self.n
+        out = np.zeros((n, self.k), dtype=np.int64)
+        mask = np.zeros((n, self.k), dtype=np.bool_)
+        kernels.compact_neighbours(self.knn, self.knn_count, self.edge_ok, n, out, mask)
+        return out, mask
+
+    def edges(self) -> np.ndarray:
+        """(E, 2) array of directed edges (i, j), self-loops excluded."""
+        rows, slots = np.nonzero(self.edge_ok[: self.n])
+        j = self.knn[rows, slots]
+        keep = rows != j
+        return np.stack([rows[keep], j[keep]], axis=1)
+
+    def edge_set_by_key(self) -> set[tuple[int, int]]:
+        e = self.edges()
+        return set(zip(self.keys[e[:, 0]].tolist(), self.keys[e[:, 1]].tolist()))
+
+    def adjacency(self) -> csr_matrix:
+        """Sparse matrix of Euclidean edge lengths, for shortest paths."""
+        e = self.edges()
+        d = np.linalg.norm((self.coords[e[:, 0]] - self.coords[e[:, 1]]).astype(float), axis=1)
+        return csr_matrix((d, (e[:, 0], e[:, 1])), shape=(self.n, self.n))
+
+    def shortest_paths(self, source: int) -> tuple[np.ndarray, np.ndarray]:
+        """Graph distances and predecessors from ``source`` (Dijkstra, directed edges)."""
+        dist, pred = dijkstra(self.adjacency(), directed=True, indices=source, return_predecessors=True)
+        return dist, pred
+
+    def is_neighbour(self, i: int, j: int) -> bool:
+        s = np.nonzero(self.knn[i, : self.knn_count[i]] == j)[0]
+        return bool(len(s) and self.edge_ok[i, s[0]])

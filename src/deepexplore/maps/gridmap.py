@@ -1,0 +1,59 @@
+"""The ground-truth map type shared by every module."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class MapError(ValueError):
+    """A map file or map specification that cannot be used; the message names the fix."""
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """A 2-D ground-truth occupancy grid.
+
+    ``free[y, x]`` is True where the robot may be and the lidar sees through. Cells are indexed
+    ``[row, column]``; every public coordinate in deepexplore is ``(x, y) = (column, row)`` in
+    cells. ``resolution`` (metres per cell) and ``origin`` (world position of the lower-left
+    corner, as in ROS map_server) matter only for reporting metres and for saving maps.
+    """
+
+    free: np.ndarray
+    start: tuple[int, int]
+    resolution: float = 1.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    name: str = ""
+    meta: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        free = np.ascontiguousarray(self.free, dtype=bool)
+        if free.ndim != 2:
+            raise MapError(f"map {self.name!r}: occupancy must be a 2-D array, got shape {free.shape}")
+        object.__setattr__(self, "free", free)
+        x, y = int(self.start[0]), int(self.start[1])
+        object.__setattr__(self, "start", (x, y))
+        h, w = free.shape
+        if not (0 <= x < w and 0 <= y < h):
+            raise MapError(
+                f"map {self.name!r}: start {self.start} lies outside the {w} x {h} map; "
+                "give a start (x, y) with 0 <= x < width and 0 <= y < height"
+            )
+        if not free[y, x]:
+            raise MapError(
+                f"map {self.name!r}: start {self.start} is in a wall; choose a free cell as start"
+            )
+
+    @property
+    def height(self) -> int:
+        return int(self.free.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.free.shape[1])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape  # type: ignore[return-value]

@@ -1,0 +1,104 @@
+"""The planner interface and the episode loop every planner runs in."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from deepexplore.sim.explorer import Explorer
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """Observation in, next waypoint out.
+
+    ``plan`` reads the simulator's current observation (belief, frontiers, informative graph;
+    only the oracle also reads the ground truth) and returns the index of the next waypoint, a
+    collision-free neighbour of ``sim.current``, or None when it sees nothing left to explore.
+    """
+
+    name: str
+
+    def reset(self, sim: Explorer) -> None: ...
+
+    def plan(self, sim: Explorer) -> int | None: ...
+
+
+@dataclass
+class EpisodeResult:
+    map: str
+    planner: str
+    distance: float
+    steps: int
+    explored: float
+    success: bool
+    planning_ms: list[float] = field(repr=False, default_factory=list)
+    trajectory: list[tuple[int, int]] = field(repr=False, default_factory=list)
+    end_reason: str = ""
+
+    @property
+    def planning_ms_median(self) -> float:
+        return float(np.median(self.planning_ms)) if self.planning_ms else 0.0
+
+    @property
+    def planning_ms_p95(self) -> float:
+        return float(np.percentile(self.planning_ms, 95)) if self.planning_ms else 0.0
+
+    def record(self) -> dict:
+        return {
+            "map": self.map,
+            "planner": self.planner,
+            "distance": round(self.distance, 2),
+            "steps": self.steps,
+            "explored": round(self.explored, 5),
+            "success": self.success,
+            "planning_ms_median": round(self.planning_ms_median, 4),
+        }
+
+
+def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
+                on_step=None) -> EpisodeResult:
+    """Explore until done, until the planner gives up, or for ``max_steps`` decisions.
+
+    Planning time covers the planner's decision and the simulator's graph/frontier update
+    that the decision needs (the scan-and-update on arrival), i.e. the cost of one decision.
+    """
+    max_steps = sim.config.max_steps if max_steps is None else max_steps
+    sim.reset()
+    planner.reset(sim)
+    times: list[float] = []
+    reason = "done"
+    update_s = 0.0
+    while not sim.done:
+        if sim.steps >= max_steps:
+            reason = "max_steps"
+            break
+        t0 = time.perf_counter()
+        target = planner.plan(sim)
+        times.append((time.perf_counter() - t0 + update_s) * 1e3)
+        if target is None:
+            reason = "no_target"
+            break
+        t1 = time.perf_counter()
+        sim.move_to(int(target))
+        update_s = time.perf_counter() - t1
+        if on_step is not None:
+            on_step(sim)
+    return EpisodeResult(
+        map=sim.map.name, planner=planner.name, distance=sim.travel_distance, steps=sim.steps,
+        explored=sim.explored_ratio, success=sim.done, planning_ms=times,
+        trajectory=list(sim.trajectory), end_reason=reason,
+    )
+
+
+def first_step_towards(pred: np.ndarray, source: int, target: int) -> int:
+    """The first node after ``source`` on the shortest-path tree path to ``target``."""
+    node = target
+    while pred[node] != source:
+        node = pred[node]
+        if node < 0:
+            raise ValueError(f"node {target} is not reachable from {source}")
+    return int(node)

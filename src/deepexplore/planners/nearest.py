@@ -1,0 +1,47 @@
+"""Nearest frontier (Yamauchi 1997) on the informative graph."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepexplore.planners.base import first_step_towards
+from deepexplore.sim.explorer import Explorer
+
+
+def frontier_candidates(sim: Explorer) -> np.ndarray:
+    """Nodes worth going to: utility > 0, else (to finish off) any node still seeing a frontier.
+
+    The fallback matters only at the very end, when the last few unknown pockets are seen by
+    fewer frontier blocks than the utility threshold but the done criterion is not yet met.
+    """
+    g = sim.graph
+    cand = g.utility[: g.n] > 0
+    cand[sim.current] = False
+    if not cand.any():
+        cand = g.visible_frontiers[: g.n] > 0
+        cand[sim.current] = False
+    return np.nonzero(cand)[0]
+
+
+class NearestFrontierPlanner:
+    """Go to the candidate node with the shortest graph path, one edge at a time.
+
+    Re-deciding at every node (rather than committing to a target) is the policy of the
+    paper's "Nearest" baseline and of the fidelity reference in ``shared/reference``.
+    """
+
+    name = "nearest"
+
+    def reset(self, sim: Explorer) -> None:
+        pass
+
+    def plan(self, sim: Explorer) -> int | None:
+        cand = frontier_candidates(sim)
+        if len(cand) == 0:
+            return None
+        dist, pred = sim.graph.shortest_paths(sim.current)
+        cand = cand[np.isfinite(dist[cand])]
+        if len(cand) == 0:
+            return None
+        target = cand[np.argmin(dist[cand])]
+        return first_step_towards(pred, sim.current, int(target))

@@ -1,0 +1,60 @@
+"""Cost-utility frontier planner in the manner of explore_lite (Hörner 2016)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.nearest import frontier_candidates
+from deepexplore.sim.explorer import Explorer
+
+
+class UtilityFrontierPlanner:
+    """Minimise ``potential_scale * path_length - gain_scale * frontier_length`` over nodes.
+
+    As in explore_lite both terms are lengths: the graph path in cells and the visible
+    frontier as (frontier blocks x block size) cells. A goal is blacklisted when it is
+    unreachable or when ``patience`` decisions in a row bring the robot no closer to it
+    (explore_lite's progress timeout), so the planner cannot stall on one goal.
+    """
+
+    name = "utility"
+
+    def __init__(self, potential_scale: float = 3.0, gain_scale: float = 1.0, patience: int = 5):
+        self.potential_scale = potential_scale
+        self.gain_scale = gain_scale
+        self.patience = patience
+
+    def reset(self, sim: Explorer) -> None:
+        self.blacklist: set[int] = set()
+        self.goal_key: int | None = None
+        self.best_dist = np.inf
+        self.stalled = 0
+
+    def plan(self, sim: Explorer) -> int | None:
+        g = sim.graph
+        cand = frontier_candidates(sim)
+        if len(cand) == 0:
+            return None
+        dist, pred = g.shortest_paths(sim.current)
+        keys = g.keys[cand]
+        ok = np.isfinite(dist[cand]) & ~np.isin(keys, list(self.blacklist))
+        self.blacklist.update(keys[~np.isfinite(dist[cand])].tolist())
+        cand = cand[ok]
+        if len(cand) == 0:
+            return None
+        gain = np.where(g.utility[cand] > 0, g.utility[cand], g.visible_frontiers[cand])
+        cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
+        target = int(cand[np.argmin(cost)])
+        key = int(g.keys[target])
+        if key != self.goal_key:
+            self.goal_key, self.best_dist, self.stalled = key, dist[target], 0
+        elif dist[target] < self.best_dist - 1e-9:
+            self.best_dist, self.stalled = dist[target], 0
+        else:
+            self.stalled += 1
+            if self.stalled >= self.patience:
+                self.blacklist.add(key)
+                self.goal_key = None
+                return self.plan(sim)
+        return first_step_towards(pred, sim.current, target)

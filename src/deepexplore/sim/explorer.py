@@ -1,0 +1,168 @@
+"""The exploration simulator: a robot, its lidar, its belief, frontiers and informative graph.
+
+The robot lives on graph nodes. ``move_to`` drives it along one straight collision-free edge,
+scans on arrival and brings frontiers and the graph up to date incrementally -- the paper's
+training semantics (decide on arrival at the previous waypoint).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from deepexplore.config import SMALL, SimConfig
+from deepexplore.graph.ground_truth import GroundTruthGraph
+from deepexplore.graph.informative import InformativeGraph
+from deepexplore.maps.gridmap import GridMap
+from deepexplore.sensing.belief import FREE, new_belief
+from deepexplore.sensing.frontiers import FrontierMap
+from deepexplore.sensing.lidar import scan, scan_bounds
+
+
+class InvalidMoveError(ValueError):
+    """A waypoint that is not a collision-free neighbour of the robot's node."""
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    distance: float
+    observed_frontiers: int
+    newly_free: int
+    done: bool
+
+
+def reachable_free(gridmap: GridMap) -> np.ndarray:
+    """Free cells 8-connected to the start: what the robot can ever reach and must map."""
+    labels, _ = ndimage.label(gridmap.free, structure=np.ones((3, 3), dtype=bool))
+    return labels == labels[gridmap.start[1], gridmap.start[0]]
+
+
+class Explorer:
+    """One exploration episode on one map. Call ``reset`` to start (again)."""
+
+    def __init__(self, gridmap: GridMap, config: SimConfig = SMALL) -> None:
+        self.map = gridmap
+        self.config = config
+        self.reachable = reachable_free(gridmap)
+        self.num_reachable = int(self.reachable.sum())
+        self._gt_graph: GroundTruthGraph | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ episode
+    def reset(self) -> None:
+        cfg = self.config
+        self.belief = new_belief(self.map.shape)
+        self.position = self.map.start
+        self.known_reachable = 0
+        self.travel_distance = 0.0
+        self.steps = 0
+        self.trajectory: list[tuple[int, int]] = [self.position]
+        self.graph = InformativeGraph(self.map.shape, self.position, cfg)
+        self.current = 0
+        self.frontiers: FrontierMap | None = None
+        self._sense()
+
+    def _sense(self) -> int:
+        """Scan at the robot's position and update frontiers and graph; return frontiers observed."""
+        cfg = self.config
+        self.known_reachable += scan(self.belief, self.map.free, self.reachable, self.position,
+                                     cfg.sensor_range, cfg.num_rays, cfg.max_wall_cells)
+        box = scan_bounds(self.position, cfg.sensor_range, self.map.shape)
+        if self.frontiers is None:
+            self.frontiers = FrontierMap(self.belief, cfg.frontier_block)
+            observed = 0
+        else:
+            b = self.frontiers.block
+            # Frontier flags can change one block beyond the changed cells.
+            bx0, bx1 = max(0, box[0] // b - 1), box[1] // b + 2
+            by0, by1 = max(0, box[2] // b - 1), box[3] // b + 2
+            before = self.frontiers.frontier[by0:by1, bx0:bx1].copy()
+            self.frontiers.update(self.belief, box)
+            observed = int((before & ~self.frontiers.frontier[by0:by1, bx0:bx1]).sum())
+        self.graph.update_all(self.belief, self.frontiers, box)
+        self.current = int(self.graph.index_of_key[self.graph.key_of(*self.position)]
+                           if self.graph.key_of(*self.position) >= 0 else 0)
+        return observed
+
+    def move_to(self, node: int) -> MoveResult:
+        """Drive to neighbour ``node`` of the current node, scan, update; return what happened."""
+        g = self.graph
+        if not (0 <= node < g.n) or not g.is_neighbour(self.current, node):
+            raise InvalidMoveError(
+                f"node {node} is not a collision-free neighbour of the robot's node {self.current}; "
+                f"valid waypoints: {self.neighbour_nodes().tolist()}"
+            )
+        target = (int(g.coords[node, 0]), int(g.coords[node, 1]))
+        distance = float(np.hypot(target[0] - self.position[0], target[1] - self.position[1]))
+        self.position = target
+        self.travel_distance += distance
+        self.steps += 1
+        self.trajectory.append(target)
+        known_before = self.known_reachable
+        observed = self._sense()
+        self.current = node
+        g.mark_visited(node)
+        return MoveResult(distance, observed, self.known_reachable - known_before, self.done)
+
+    # ------------------------------------------------------------------ status
+    @property
+    def unknown_reachable(self) -> int:
+        return self.num_reachable - self.known_reachable
+
+    @property
+    def explored_ratio(self) -> float:
+        return self.known_reachable / max(1, self.num_reachable)
+
+    @property
+    def done(self) -> bool:
+        """The coverage criterion: few enough reachable free cells left unknown."""
+        if self.config.done_explored_ratio is not None:
+            return self.explored_ratio >= self.config.done_explored_ratio
+        return self.unknown_reachable <= self.config.done_unknown_cells
+
+    @property
+    def exhausted(self) -> bool:
+        """No node has utility left: nothing more can be learned by moving on the graph."""
+        return not bool(self.graph.utility[: self.graph.n].any())
+
+    def neighbour_nodes(self) -> np.ndarray:
+        """Node indices of the collision-free neighbours of the robot's node (itself included)."""
+        g = self.graph
+        i = self.current
+        slots = g.edge_ok[i, : g.knn_count[i]]
+        return g.knn[i, : g.knn_count[i]][slots]
+
+    # ------------------------------------------------------------------ observations
+    def observation(self) -> dict[str, np.ndarray]:
+        """The informative graph as compact arrays (N = number of nodes, no padding)."""
+        g = self.graph
+        n = g.n
+        cfg = self.config
+        neighbors, mask = g.neighbour_arrays()
+        feats = np.empty((n, 4), dtype=np.float32)
+        feats[:, :2] = g.coords[:n] / cfg.coord_scale
+        feats[:, 2] = g.utility[:n] / cfg.utility_scale
+        feats[:, 3] = g.visited
+        return {
+            "node_features": feats,
+            "node_mask": np.ones(n, dtype=np.bool_),
+            "neighbors": neighbors,
+            "neighbor_mask": mask,
+            "current": np.int64(self.current),
+        }
+
+    @property
+    def ground_truth_graph(self) -> GroundTruthGraph:
+        if self._gt_graph is None:
+            self._gt_graph = GroundTruthGraph(self.reachable, self.map.start, self.config)
+        return self._gt_graph
+
+    def critic_observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The ground-truth graph observation matching informative observation ``obs``."""
+        return self.ground_truth_graph.observation(self.graph, int(obs["current"]), obs["neighbors"],
+                                                   obs["neighbor_mask"])
+
+    def known_free(self) -> np.ndarray:
+        return self.belief == FREE
