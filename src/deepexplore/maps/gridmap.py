@@ -11,7 +11,7 @@ class MapError(ValueError):
     """A map file or map specification that cannot be used; the message names the fix."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GridMap:
     """A 2-D ground-truth occupancy grid.
 
@@ -45,6 +45,15 @@ class GridMap:
             raise MapError(
                 f"map {self.name!r}: start {self.start} is in a wall; choose a free cell as start"
             )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, GridMap):
+            return NotImplemented
+        return (self.start == other.start and self.resolution == other.resolution
+                and tuple(self.origin) == tuple(other.origin) and self.free.shape == other.free.shape
+                and bool(np.array_equal(self.free, other.free)))
+
+    __hash__ = None  # mutable numpy payload: not hashable
 
     @property
     def height(self) -> int:

@@ -5,12 +5,16 @@ from __future__ import annotations
 from typing import Callable
 
 from deepexplore.planners.base import EpisodeResult, Planner, run_episode
+from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.planners.oracle import OraclePlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
 
 PLANNERS: dict[str, Callable[..., Planner]] = {
     "nearest": NearestFrontierPlanner,
+    "oracle": OraclePlanner,
     "utility": UtilityFrontierPlanner,
+    "drl": DRLPlanner,
 }
 
 
@@ -23,5 +27,5 @@ def make_planner(name: str, **kwargs) -> Planner:
     return factory(**kwargs)
 
 
-__all__ = ["PLANNERS", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
+__all__ = ["DRLPlanner", "PLANNERS", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
            "make_planner", "run_episode"]

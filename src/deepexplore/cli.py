@@ -1,0 +1,164 @@
+"""``deepexplore explore | benchmark | train``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deepexplore.config import PROFILES
+
+
+def _parse_start(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        x, y = (int(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"error: --start must be X,Y in cells (e.g. --start 320,240), got {text!r}") from None
+    return x, y
+
+
+def _planner_kwargs(args) -> dict[str, dict]:
+    kwargs: dict[str, dict] = {}
+    if getattr(args, "checkpoint", None):
+        kwargs["drl"] = {"checkpoint": args.checkpoint}
+    return kwargs
+
+
+def _default_planner() -> str:
+    from deepexplore.rl.checkpoint import default_policy_path
+    return "drl" if default_policy_path().is_file() else "nearest"
+
+
+def cmd_explore(args) -> int:
+    from deepexplore.maps import MapError, load_map
+    from deepexplore.planners import make_planner, run_episode
+    from deepexplore.sim import Explorer
+    from deepexplore.viz import render_frame, save_gif, save_png
+
+    config = PROFILES[args.profile]
+    try:
+        gridmap = load_map(args.map, start=_parse_start(args.start))
+    except MapError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    planner_name = args.planner or _default_planner()
+    try:
+        planner = make_planner(planner_name, **_planner_kwargs(args).get(planner_name, {}))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    sim = Explorer(gridmap, config)
+    frames: list[np.ndarray] = []
+    on_step = (lambda s: frames.append(render_frame(s))) if args.gif else None
+    if args.gif:
+        frames.append(render_frame(sim))
+    result = run_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
+    print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
+    print(f"planner       {planner.name}")
+    metres = f" ({result.distance * gridmap.resolution:.1f} m)" if gridmap.resolution != 1.0 else ""
+    print(f"path length   {result.distance:.1f} cells{metres}")
+    print(f"steps         {result.steps}")
+    print(f"explored      {100 * result.explored:.2f} % of reachable free space "
+          f"({'done' if result.success else 'NOT done: ' + result.end_reason})")
+    print(f"planning ms   median {result.planning_ms_median:.2f}, p95 {result.planning_ms_p95:.2f}")
+    if args.png:
+        save_png(render_frame(sim), args.png)
+        print(f"wrote {args.png}")
+    if args.gif:
+        save_gif(frames, args.gif)
+        print(f"wrote {args.gif} ({len(frames)} frames)")
+    return 0 if result.success else 1
+
+
+def cmd_benchmark(args) -> int:
+    from deepexplore.bench import format_table, plot, run_benchmark, summarize, write_csv, write_json
+    from deepexplore.maps import MapError, list_map_specs
+
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    try:
+        specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
+    except MapError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    try:
+        records = run_benchmark(planners, specs, workers=args.workers, config=PROFILES[args.profile],
+                                planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = summarize(records, baseline="nearest" if "nearest" in planners else None)
+    print(format_table(rows, baseline="nearest" if "nearest" in planners else None))
+    print(f"{len(specs)} maps x {len(planners)} planners in {time.time() - t0:.1f} s with {args.workers} worker(s)")
+    if args.csv:
+        write_csv(records, args.csv)
+        print(f"wrote {args.csv}")
+    if args.json:
+        write_json(records, rows, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot(records, args.plot, title=f"{args.maps}: {len(specs)} maps")
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from deepexplore.rl.train import main as train_main
+    return train_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="deepexplore", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("explore", help="explore one map with one planner and report the metrics")
+    e.add_argument("--planner", default=None, help="nearest | utility | oracle | drl (default: drl if a model is available)")
+    e.add_argument("--map", default="generated:0",
+                   help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
+    e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
+    e.add_argument("--profile", default="small", choices=sorted(PROFILES))
+    e.add_argument("--max-steps", type=int, default=None, help="decision cap (default: the profile's)")
+    e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
+    e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
+    e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")
+    e.set_defaults(func=cmd_explore)
+
+    b = sub.add_parser("benchmark", help="run several planners on the same maps and print a table")
+    b.add_argument("--planners", default="nearest,utility", help="comma-separated planner names")
+    b.add_argument("--maps", default="generated",
+                   help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'")
+    b.add_argument("--n", type=int, default=100, help="number of maps (first N after --offset)")
+    b.add_argument("--offset", type=int, default=0, help="skip this many maps of the set first (held-out slices)")
+    b.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    b.add_argument("--profile", default="small", choices=sorted(PROFILES))
+    b.add_argument("--max-steps", type=int, default=None)
+    b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
+    b.add_argument("--csv", default=None, help="per-episode records as CSV")
+    b.add_argument("--json", default=None, help="summary and per-episode records as JSON")
+    b.add_argument("--plot", default=None, help="box plot of path lengths (PNG)")
+    b.set_defaults(func=cmd_benchmark)
+
+    try:
+        from deepexplore.rl.train import add_train_arguments
+    except ImportError:
+        add_train_arguments = None
+    t = sub.add_parser("train", help="train the attention policy with SAC (see docs/training.md)")
+    if add_train_arguments is not None:
+        add_train_arguments(t)
+    t.set_defaults(func=cmd_train)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

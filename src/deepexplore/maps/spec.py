@@ -1,0 +1,222 @@
+"""Map specifications: one string names a map (file or generator seed) or a set of maps.
+
+Command lines and configs pass strings, so every way to get a map goes through here:
+
+- ``generated:SEED`` / ``generated:SEED:key=value,...`` — :func:`generate_dungeon` with knobs
+- ``path/to/map.png`` — a Dungeon PNG; ``path/to/map.yaml`` (``.yml``) — a ROS map_server map
+
+Sets (:func:`list_map_specs`): ``generated`` (needs n), ``generated:A-B`` (inclusive range),
+a directory of maps. Further generators register in :data:`GENERATORS` under their prefix.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+
+from deepexplore.maps.generator import generate_dungeon
+from deepexplore.maps.gridmap import GridMap, MapError
+from deepexplore.maps.loaders import load_dungeon_png, load_ros_map
+
+# Spec prefix -> generator. A generator is called as ``fn(seed, **knobs)`` and must return a
+# GridMap that depends only on its arguments. Later modules add e.g. "office", "forest":
+#     GENERATORS["office"] = generate_office
+GENERATORS: dict[str, Callable[..., GridMap]] = {"generated": generate_dungeon}
+
+MAP_SUFFIXES = (".png", ".yaml", ".yml")
+_RANGE = re.compile(r"^(\d+)-(\d+)$")
+_NUM = re.compile(r"^[+-]?\d+$")
+_FLOAT = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_NUM_RANGE = re.compile(r"^(\d+\.?\d*|\.\d+)-(\d+\.?\d*|\.\d+)$")
+
+
+def _accepted_forms() -> str:
+    gens = ", ".join(f"{p}:SEED[:key=value,...]" for p in GENERATORS)
+    return f"{gens}, a .png Dungeon map, or a .yaml/.yml ROS map_server map"
+
+
+def _parse_value(text: str) -> Any:
+    """Knob values: ints, floats, true/false, and ``A-B`` for an inclusive (A, B) range."""
+    t = text.strip()
+    low = t.lower()
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    if _NUM.match(t):
+        return int(t)
+    if _FLOAT.match(t):
+        return float(t)
+    m = _NUM_RANGE.match(t)
+    if m:
+        a, b = (_parse_value(g) for g in m.groups())
+        return (a, b)
+    return t
+
+
+def _parse_knobs(text: str, spec: str, fn: Callable[..., GridMap]) -> dict[str, Any]:
+    knobs: dict[str, Any] = {}
+    if not text:
+        return knobs
+    try:
+        params = inspect.signature(fn).parameters
+        allowed = [n for n, p in list(params.items())[1:]
+                   if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        has_var_kw = any(p.kind == p.VAR_KEYWORD for p in params.values())
+    except (TypeError, ValueError):
+        allowed, has_var_kw = [], True
+    for item in text.split(","):
+        if not item.strip():
+            continue
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise MapError(f"map spec {spec!r}: knob {item!r} is not key=value")
+        if key not in allowed and not has_var_kw:
+            raise MapError(
+                f"map spec {spec!r}: unknown knob {key!r}; known knobs: {', '.join(allowed)}"
+            )
+        knobs[key] = _parse_value(value)
+    return knobs
+
+
+def _split_generator_spec(spec: str) -> tuple[str, str, str] | None:
+    """(prefix, seed part, knob part) for a registered generator prefix, else None."""
+    prefix, sep, rest = spec.partition(":")
+    if not sep or prefix not in GENERATORS:
+        return None
+    seed, _, knobs = rest.partition(":")
+    return prefix, seed.strip(), knobs.strip()
+
+
+def _with_start(m: GridMap, start: tuple[int, int] | None) -> GridMap:
+    if start is None:
+        return m
+    return GridMap(free=m.free, start=start, resolution=m.resolution, origin=m.origin,
+                   name=m.name, meta={**m.meta, "generated_start": m.start})
+
+
+def load_map(spec: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:
+    """Turn one map spec into a GridMap; ``start`` (x, y) overrides the map's own start."""
+    s = os.fspath(spec)
+    gen = _split_generator_spec(s) if isinstance(s, str) else None
+    if gen is not None:
+        prefix, seed_text, knob_text = gen
+        if not _NUM.match(seed_text):
+            raise MapError(
+                f"map spec {s!r}: seed {seed_text!r} is not an integer; write {prefix}:SEED "
+                f"(e.g. {prefix}:42) or {prefix}:SEED:key=value,..."
+            )
+        fn = GENERATORS[prefix]
+        knobs = _parse_knobs(knob_text, s, fn)
+        try:
+            m = fn(int(seed_text), **knobs)
+        except MapError as exc:
+            raise MapError(f"map spec {s!r}: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise MapError(f"map spec {s!r}: bad knob value ({exc})") from None
+        if knob_text:
+            m = GridMap(free=m.free, start=m.start, resolution=m.resolution, origin=m.origin,
+                        name=s, meta=m.meta)
+        return _with_start(m, start)
+
+    path = Path(s)
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        return load_dungeon_png(path, start)
+    if suffix in (".yaml", ".yml"):
+        return load_ros_map(path, start)
+    if path.is_dir():
+        raise MapError(
+            f"map spec {s!r} is a directory; give one map file (a set of maps is "
+            f"listed with list_map_specs / --maps DIR). Accepted: {_accepted_forms()}"
+        )
+    raise MapError(f"map spec {s!r} is not a map; accepted forms: {_accepted_forms()}")
+
+
+def _natural_key(name: str) -> tuple:
+    """1.png < 2.png < 10.png: digit runs compare as numbers (then the raw name breaks ties)."""
+    parts = re.split(r"(\d+)", name)
+    key = tuple((0, int(p), "") if p.isdigit() else (1, 0, p.lower()) for p in parts if p)
+    return (key, name)
+
+
+def _yaml_images(yaml_files: list[Path]) -> set[str]:
+    """Images referenced by ROS YAMLs, so a directory's map.png is not listed twice."""
+    used: set[str] = set()
+    for f in yaml_files:
+        try:
+            data = yaml.safe_load(f.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            continue  # load_map reports the broken file when it is used
+        if isinstance(data, dict) and isinstance(data.get("image"), str):
+            img = Path(data["image"])
+            if not img.is_absolute():
+                img = f.parent / img
+            used.add(os.path.normpath(str(img)))
+    return used
+
+
+def list_map_specs(maps: str | os.PathLike, n: int | None = None) -> list[str]:
+    """Expand a map-set spec into individual map specs (first ``n`` when given).
+
+    ``generated`` -> ``generated:0`` ... ``generated:n-1`` (n required);
+    ``generated:A-B[:knobs]`` -> seeds A..B inclusive; ``generated:S[:knobs]`` -> that one;
+    a directory -> its .png/.yaml/.yml files in natural order (PNGs used as the image of a YAML
+    in the directory are left out); a single map file -> itself.
+    """
+    if n is not None and (isinstance(n, bool) or int(n) < 1):
+        raise MapError(f"number of maps n={n!r} must be a positive integer (or None for all)")
+    s = os.fspath(maps)
+    prefix, sep, rest = s.partition(":")
+    if prefix in GENERATORS:
+        if not sep or not rest.strip():
+            if n is None:
+                raise MapError(
+                    f"map set {s!r} is unbounded; give a number of maps (e.g. --num-maps 100) "
+                    f"or a seed range {prefix}:A-B (e.g. {prefix}:10000-10099)"
+                )
+            return [f"{prefix}:{i}" for i in range(int(n))]
+        seed_text, _, knob_text = rest.partition(":")
+        seed_text = seed_text.strip()
+        tail = f":{knob_text}" if knob_text else ""
+        m = _RANGE.match(seed_text)
+        if m:
+            a, b = int(m.group(1)), int(m.group(2))
+            if a > b:
+                raise MapError(f"map set {s!r}: range {a}-{b} is empty; write {prefix}:LOW-HIGH")
+            stop = b + 1 if n is None else min(b + 1, a + int(n))
+            return [f"{prefix}:{i}{tail}" for i in range(a, stop)]
+        if _NUM.match(seed_text):
+            return [f"{prefix}:{seed_text}{tail}"]
+        raise MapError(
+            f"map set {s!r}: {seed_text!r} is not a seed or a range; write {prefix}, "
+            f"{prefix}:SEED or {prefix}:A-B (e.g. {prefix}:10000-10099)"
+        )
+
+    path = Path(s)
+    if path.is_dir():
+        files = [p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MAP_SUFFIXES]
+        used = _yaml_images([p for p in files if p.suffix.lower() in (".yaml", ".yml")])
+        files = [p for p in files if os.path.normpath(str(p)) not in used]
+        if not files:
+            raise MapError(
+                f"map directory {s!r} holds no .png/.yaml/.yml map; point --maps at a directory "
+                f"of maps or use {', '.join(f'{p}:A-B' for p in GENERATORS)}"
+            )
+        files.sort(key=lambda p: _natural_key(p.name))
+        if n is not None:
+            files = files[: int(n)]
+        return [str(p) for p in files]
+    if path.is_file() and path.suffix.lower() in MAP_SUFFIXES:
+        return [str(path)]
+    raise MapError(
+        f"map set {s!r} is neither a directory of maps nor a map spec; accepted: "
+        f"{', '.join(GENERATORS)} (with n), {', '.join(f'{p}:A-B' for p in GENERATORS)}, "
+        f"a directory, or one map ({_accepted_forms()})"
+    )

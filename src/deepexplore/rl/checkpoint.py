@@ -1,0 +1,63 @@
+"""Checkpoints: written atomically, read with ``weights_only=True``, with errors that say what to do."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+POLICY_FORMAT = "deepexplore-policy-v1"
+RUN_FORMAT = "deepexplore-run-v1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (missing, corrupted, of the wrong kind)."""
+
+
+def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, then rename over it.
+
+    A crash mid-write leaves the previous checkpoint intact instead of a truncated file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, expected_format: str | None = None) -> dict:
+    """Load a checkpoint safely (``weights_only=True``) and check its format tag."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist; pass the path of a .pt file written by "
+                              "`deepexplore train` (runs/NAME/checkpoint.pt or runs/NAME/policy.pt)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for truncated / foreign files
+        raise CheckpointError(
+            f"checkpoint {path} could not be read ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+            "the file is corrupted or not a deepexplore checkpoint: re-download it or resume from an "
+            "earlier checkpoint of the run") from e
+    if not isinstance(obj, dict) or "format" not in obj:
+        raise CheckpointError(f"checkpoint {path} is not a deepexplore checkpoint (no format tag)")
+    if expected_format is not None and obj["format"] != expected_format:
+        raise CheckpointError(f"checkpoint {path} has format {obj['format']!r}, expected {expected_format!r}")
+    return obj
+
+
+def default_policy_path() -> Path:
+    """The model shipped inside the package."""
+    return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"

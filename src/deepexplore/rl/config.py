@@ -1,0 +1,78 @@
+"""Every hyper-parameter of a training run, named once, saved with the run, logged."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+
+@dataclass
+class TrainConfig:
+    # --- run ---
+    run_dir: str = "runs/drl"
+    seed: int = 0
+    maps: str = "generated"          # "generated" or a directory of maps
+    holdout: int = 200               # last maps of a directory kept out of training (validation + test)
+    profile: str = "small"
+    workers: int = 2                 # Ray rollout actors; 0 = everything in this process
+    address: str | None = None       # an existing Ray cluster ("auto" or host:port); None = local
+    learner_threads: int = 1
+    precision: str = "auto"          # bf16 matmuls where the CPU has AMX, else fp32
+    max_hours: float = 1.0           # wall-clock budget of this invocation (resume to continue)
+    checkpoint_minutes: float = 5.0
+    eval_minutes: float = 10.0
+    eval_maps: int = 20              # validation maps (held out) for the greedy evaluation
+    # --- warm start by imitation (DAgger); 0 iterations = SAC only ---
+    dagger_iterations: int = 0
+    teacher: str = "oracle"
+    dagger_episodes: int = 8         # episodes collected per iteration
+    dagger_updates: int = 100        # actor updates per iteration
+    dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
+    dagger_beta_decay: float = 0.7   # ... multiplied by this every iteration
+    dagger_dataset: int = 40_000     # FIFO capacity, samples
+    bc_lr: float = 1e-4
+    bc_batch: int = 64
+    dagger_max_steps: int = 200
+    # --- SAC (paper §IV-C) ---
+    sac_episodes: int = 0            # SAC episodes to run after the warm start (0 = none)
+    critic: str = "ground_truth"     # "ground_truth" (privileged) or "belief" (ARiADNE ablation)
+    batch_size: int = 64
+    buffer_size: int = 2500
+    learning_starts: int = 1000
+    actor_lr: float = 1e-5
+    critic_lr: float = 1e-5
+    alpha_lr: float = 1e-4
+    gamma: float = 1.0
+    episode_steps: int = 128
+    updates_per_episode: int = 8
+    target_update_every: int = 64
+    target_entropy_scale: float = 0.01   # target entropy = scale * log(K)
+    critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
+    grad_clip: float = 10.0
+    reward_distance_scale: float = 1 / 64
+    reward_frontier_scale: float = 1 / 50
+    reward_finish: float = 20.0
+    net: dict = field(default_factory=dict)  # NetConfig overrides (embed_dim, n_layers, ...)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(asdict(self), indent=1))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        data = json.loads(Path(path).read_text())
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"config {path} has unknown keys {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**data)
+
+    def validate(self) -> None:
+        if self.critic not in ("ground_truth", "belief"):
+            raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
+        if self.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+        if self.dagger_iterations > 0 and not self.teacher:
+            raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch size {self.batch_size} exceeds the buffer size {self.buffer_size}")

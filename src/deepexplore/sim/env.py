@@ -1,0 +1,165 @@
+"""Gymnasium environment: exploration as sequential decisions on the informative graph."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from deepexplore.config import SMALL, SimConfig
+from deepexplore.maps.gridmap import GridMap
+from deepexplore.sim.explorer import Explorer
+
+
+class InvalidActionError(ValueError):
+    """An action that is not a valid neighbour slot of the robot's node."""
+
+
+def pad_observation(obs: dict[str, np.ndarray], max_nodes: int) -> dict[str, np.ndarray]:
+    """Pad a compact graph observation to ``max_nodes`` rows (real nodes first)."""
+    n = obs["node_features"].shape[0]
+    if n > max_nodes:
+        raise ValueError(f"graph has {n} nodes, more than the observation space's {max_nodes}")
+    out = {}
+    for key in ("node_features", "node_mask", "neighbors", "neighbor_mask"):
+        a = obs[key]
+        padded = np.zeros((max_nodes,) + a.shape[1:], dtype=a.dtype)
+        padded[:n] = a
+        out[key] = padded
+    out["current"] = np.int64(obs["current"])
+    return out
+
+
+class ExplorationEnv(gym.Env):
+    """Explore one map per episode; the action picks a neighbour of the robot's node.
+
+    Observation: the informative graph as fixed-size padded arrays (see ``observation_space``).
+    Action: ``Discrete(K)``, an index into ``neighbors[current]``; slots with
+    ``neighbor_mask[current] == False`` are invalid and raise ``InvalidActionError``.
+    Reward (paper §IV-C): ``-distance * a + observed_frontiers * b``, plus ``r_f`` when
+    exploration finishes. ``info["critic_observation"]`` is the ground-truth graph for the
+    privileged critic (set ``critic_info=False`` to skip building it).
+
+    Maps: ``map_sampler(rng) -> GridMap`` draws a map per episode, or ``gridmap`` fixes one;
+    by default generated Dungeon maps with seeds drawn from the env's RNG.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        gridmap: GridMap | None = None,
+        map_sampler: Callable[[np.random.Generator], GridMap] | None = None,
+        config: SimConfig = SMALL,
+        render_mode: str | None = None,
+        max_steps: int = 128,
+        reward_distance_scale: float = 1 / 64,
+        reward_frontier_scale: float = 1 / 50,
+        reward_finish: float = 20.0,
+        critic_info: bool = True,
+        map_shape: tuple[int, int] = (480, 640),
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if gridmap is not None and map_sampler is not None:
+            raise ValueError("give either gridmap or map_sampler, not both")
+        self.config = config
+        self.render_mode = render_mode
+        self.max_steps = int(max_steps)
+        self.reward_distance_scale = reward_distance_scale
+        self.reward_frontier_scale = reward_frontier_scale
+        self.reward_finish = reward_finish
+        self.critic_info = critic_info
+        self._fixed_map = gridmap
+        self._map_sampler = map_sampler
+        if gridmap is None and map_sampler is None:
+            self._map_sampler = _generated_sampler
+        # The observation space is sized for one map shape: the fixed map's, or the
+        # generator's default 640 x 480 (override with map_shape for other samplers).
+        shape = gridmap.shape if gridmap is not None else tuple(map_shape)
+        self._space_shape = shape
+        self.sim: Explorer | None = None
+        k = config.k_neighbors
+        # Upper bound on nodes: the whole lattice plus the start node.
+        from deepexplore.graph.lattice import lattice_axes
+        xs, ys = lattice_axes(shape, config)
+        self.max_nodes = len(xs) * len(ys) + 1
+        n = self.max_nodes
+        # Utility can count at most every frontier block in the utility disc.
+        max_util = np.pi * (config.utility_range / config.frontier_block + 1) ** 2 / config.utility_scale
+        high = np.array([shape[1] / config.coord_scale, shape[0] / config.coord_scale, max_util, 1.0],
+                        dtype=np.float32)
+        self.observation_space = spaces.Dict({
+            "node_features": spaces.Box(np.zeros((n, 4), np.float32), np.tile(high, (n, 1)), dtype=np.float32),
+            "node_mask": spaces.MultiBinary(n),
+            "neighbors": spaces.Box(0, n - 1, shape=(n, k), dtype=np.int64),
+            "neighbor_mask": spaces.MultiBinary([n, k]),
+            "current": spaces.Discrete(n),
+        })
+        self.action_space = spaces.Discrete(k)
+
+    def _observe(self) -> tuple[dict, dict]:
+        sim = self.sim
+        compact = sim.observation()
+        info: dict[str, Any] = {
+            "distance": sim.travel_distance,
+            "explored": sim.explored_ratio,
+            "steps": sim.steps,
+            "done": sim.done,
+            "action_mask": compact["neighbor_mask"][sim.current].copy(),
+            "compact_observation": compact,
+        }
+        if self.critic_info:
+            info["critic_observation"] = sim.critic_observation(compact)
+        obs = pad_observation(compact, self.max_nodes)
+        obs["node_mask"] = obs["node_mask"].astype(np.int8)
+        obs["neighbor_mask"] = obs["neighbor_mask"].astype(np.int8)
+        return obs, info
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        gridmap = options.get("gridmap") or self._fixed_map
+        if gridmap is None:
+            gridmap = self._map_sampler(self.np_random)
+        if self.sim is not None and self.sim.map is gridmap:
+            self.sim.reset()
+        else:
+            if gridmap.shape != self._space_shape:
+                h, w = self._space_shape
+                raise ValueError(
+                    f"map {gridmap.name!r} is {gridmap.width} x {gridmap.height} cells, but this env's "
+                    f"observation space was sized for {w} x {h}; pass map_shape=(height, width)")
+            self.sim = Explorer(gridmap, self.config)
+        return self._observe()
+
+    def step(self, action):
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        sim = self.sim
+        a = int(action)
+        neighbors, mask = sim.graph.neighbour_arrays()
+        if not (0 <= a < mask.shape[1]) or not mask[sim.current, a]:
+            valid = np.nonzero(mask[sim.current])[0].tolist()
+            raise InvalidActionError(f"action {a} is not a valid neighbour slot of node {sim.current}; valid: {valid}")
+        result = sim.move_to(int(neighbors[sim.current, a]))
+        terminated = sim.done or sim.exhausted
+        reward = -result.distance * self.reward_distance_scale + result.observed_frontiers * self.reward_frontier_scale
+        if terminated:
+            reward += self.reward_finish
+        truncated = not terminated and sim.steps >= self.max_steps
+        obs, info = self._observe()
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self.sim is None:
+            return None
+        from deepexplore.viz import render_frame
+        return render_frame(self.sim)
+
+
+def _generated_sampler(rng: np.random.Generator) -> GridMap:
+    from deepexplore.maps import generate_dungeon
+    return generate_dungeon(int(rng.integers(0, 2**31 - 1)))

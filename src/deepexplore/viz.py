@@ -1,0 +1,74 @@
+"""Pictures: one frame of an exploration (belief, graph by utility, trajectory) and GIFs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from deepexplore.sensing.belief import FREE, OCCUPIED
+from deepexplore.sim.explorer import Explorer
+
+_UNKNOWN_RGB = (128, 128, 128)
+_FREE_RGB = (255, 255, 255)
+_OCC_RGB = (30, 30, 30)
+
+
+def _viridis(values: np.ndarray) -> np.ndarray:
+    from matplotlib import colormaps
+    return (colormaps["viridis"](values)[:, :3] * 255).astype(np.uint8)
+
+
+def render_frame(sim: Explorer, scale: int = 1, draw_edges: bool = True) -> np.ndarray:
+    """An RGB image of the robot's belief, frontiers, informative graph and trajectory.
+
+    Nodes are coloured by utility (dark purple = none, yellow = most), visited nodes are
+    drawn hollow, the trajectory is blue and the robot is a red disc.
+    """
+    b = sim.belief
+    img = np.empty(b.shape + (3,), dtype=np.uint8)
+    img[:] = _UNKNOWN_RGB
+    img[b == FREE] = _FREE_RGB
+    img[b == OCCUPIED] = _OCC_RGB
+    pil = Image.fromarray(img)
+    if scale != 1:
+        pil = pil.resize((b.shape[1] * scale, b.shape[0] * scale), Image.NEAREST)
+    draw = ImageDraw.Draw(pil)
+    s = scale
+    fr = sim.frontiers.points()
+    for x, y in fr:
+        draw.rectangle([x * s, y * s, (x + sim.frontiers.block) * s - 1, (y + sim.frontiers.block) * s - 1],
+                       fill=(230, 60, 60))
+    g = sim.graph
+    n = g.n
+    coords = g.coords[:n]
+    if draw_edges:
+        for i, j in g.edges():
+            draw.line([tuple(coords[i] * s), tuple(coords[j] * s)], fill=(190, 200, 230), width=1)
+    util = g.utility[:n].astype(float)
+    colours = _viridis(util / max(1.0, util.max()))
+    visited = g.visited
+    r = max(2, 2 * s)
+    for (x, y), c, v in zip(coords, colours, visited):
+        box = [x * s - r, y * s - r, x * s + r, y * s + r]
+        if v:
+            draw.ellipse(box, outline=tuple(int(t) for t in c), width=1)
+        else:
+            draw.ellipse(box, fill=tuple(int(t) for t in c))
+    traj = [(x * s, y * s) for x, y in sim.trajectory]
+    if len(traj) > 1:
+        draw.line(traj, fill=(40, 90, 230), width=max(2, s))
+    x, y = sim.position
+    R = max(4, 3 * s)
+    draw.ellipse([x * s - R, y * s - R, x * s + R, y * s + R], fill=(220, 30, 30))
+    return np.asarray(pil)
+
+
+def save_png(frame: np.ndarray, path: str | Path) -> None:
+    Image.fromarray(frame).save(path)
+
+
+def save_gif(frames: list[np.ndarray], path: str | Path, fps: int = 4) -> None:
+    import imageio.v3 as iio
+    iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
