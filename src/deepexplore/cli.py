@@ -16,10 +16,12 @@ from deepexplore.config import PROFILES
 def _parse_start(text: str | None) -> tuple[int, int] | None:
     if text is None:
         return None
+    from deepexplore.maps import MapError
     try:
         x, y = (int(v) for v in text.split(","))
     except ValueError:
-        raise SystemExit(f"error: --start must be X,Y in cells (e.g. --start 320,240), got {text!r}") from None
+        # A MapError, so that cmd_explore reports it like every other bad input (exit code 2).
+        raise MapError(f"--start must be X,Y in cells (e.g. --start 320,240), got {text!r}") from None
     return x, y
 
 

@@ -48,8 +48,8 @@ class GroundTruthGraph:
         return {
             "node_features": feats,
             "node_mask": np.ones(n, dtype=np.bool_),
-            "neighbors": self.neighbors,
-            "neighbor_mask": self.neighbor_mask,
+            "neighbors": self.neighbors.copy(),
+            "neighbor_mask": self.neighbor_mask.copy(),
             "current": np.int64(gt_index[current]),
             "action_nodes": np.where(inf_mask[current], gt_index[slots], 0).astype(np.int64),
             "action_mask": inf_mask[current].copy(),

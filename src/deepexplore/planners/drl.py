@@ -26,7 +26,7 @@ def load_policy(checkpoint: str | os.PathLike | None = None):
     if ckpt["format"] == POLICY_FORMAT:
         state, net_cfg = ckpt["policy"], ckpt["net_config"]
     elif ckpt["format"] == RUN_FORMAT:
-        state, net_cfg = ckpt["learner"]["actor"], ckpt["net_config"]
+        state, net_cfg = ckpt["actor"], ckpt["net_config"]
     else:
         raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
     net = PolicyNet(NetConfig(**net_cfg))
@@ -79,7 +79,7 @@ class DRLPlanner:
         obs = sim.observation()
         cur = int(obs["current"])
         from deepexplore.policy.batch import to_tensors
-        logits = self.policy(to_tensors(obs))[0].float()
+        logits = self.policy(to_tensors(obs))[0].float().clone()
         nbrs = obs["neighbors"][cur]
         logits[torch.from_numpy(nbrs == cur)] = float("-inf")
         if not torch.isfinite(logits).any():

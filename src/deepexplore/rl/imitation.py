@@ -49,5 +49,5 @@ def bc_update(policy, optimizer, batch: dict, labels: torch.Tensor, grad_clip: f
         acc = (logits.argmax(-1) == labels).float().mean()
         p = torch.softmax(logits.float(), -1)
         entropy = -(p * torch.log(p.clamp_min(1e-12))).sum(-1).mean()
-    return {"bc/loss": float(loss), "bc/accuracy": float(acc), "bc/entropy": float(entropy),
+    return {"bc/loss": float(loss.detach()), "bc/accuracy": float(acc), "bc/entropy": float(entropy),
             "bc/grad_norm": float(norm)}

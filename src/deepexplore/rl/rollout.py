@@ -42,13 +42,13 @@ def slot_of(obs: dict[str, np.ndarray], node: int) -> int | None:
 def policy_slot(policy, obs: dict[str, np.ndarray], greedy: bool, rng: np.random.Generator,
                 forbid_stay: bool = True) -> int:
     """The policy's action slot; "stay" (the self-loop) is excluded as in the DRL planner."""
+    cur = int(obs["current"])
     with torch.inference_mode():
         logits = policy(to_tensors(obs))[0].float()
-    cur = int(obs["current"])
-    if forbid_stay:
-        stay = torch.from_numpy(obs["neighbors"][cur] == cur) & torch.isfinite(logits)
-        if (torch.isfinite(logits) & ~stay).any():
-            logits[stay] = float("-inf")
+        if forbid_stay:
+            stay = torch.from_numpy(obs["neighbors"][cur] == cur) & torch.isfinite(logits)
+            if (torch.isfinite(logits) & ~stay).any():
+                logits = logits.masked_fill(stay, float("-inf"))
     if greedy:
         return int(torch.argmax(logits))
     p = torch.softmax(logits, -1).double().numpy()

@@ -89,11 +89,9 @@ class Counters:
 def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
     from torch.utils.tensorboard import SummaryWriter
 
-    from deepexplore.policy.network import NetConfig
-    from deepexplore.rl.buffer import ReplayBuffer
+    from deepexplore.policy.network import NetConfig, PolicyNet
     from deepexplore.rl.collector import LocalCollector, RayCollector
     from deepexplore.rl.imitation import ImitationDataset, bc_update
-    from deepexplore.rl.sac import SAC, SACConfig
 
     run = Path(cfg.run_dir)
     ckpt_path, buffer_path = run / "checkpoint.pt", run / "buffer.pt"
@@ -116,24 +114,34 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
     rng = np.random.default_rng(cfg.seed)
 
     net_config = NetConfig(precision=cfg.precision, **cfg.net)
-    sac_cfg = SACConfig(batch_size=cfg.batch_size, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
-                        actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, alpha_lr=cfg.alpha_lr, gamma=cfg.gamma,
-                        updates_per_episode=cfg.updates_per_episode, target_update_every=cfg.target_update_every,
-                        target_entropy_scale=cfg.target_entropy_scale, grad_clip=cfg.grad_clip,
-                        precision=cfg.precision)
-    learner = SAC(sac_cfg, net_config, k=PROFILES[cfg.profile].k_neighbors)
-    actor = learner.actor
+    actor = PolicyNet(net_config)
     bc_opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
-    buffer = ReplayBuffer(cfg.buffer_size)
+    learner = buffer = None  # built when the SAC phase starts (it owns the actor from then on)
     counters = Counters()
+
+    def make_learner():
+        from deepexplore.rl.buffer import ReplayBuffer
+        from deepexplore.rl.sac import SAC, SACConfig
+        sac_cfg = SACConfig(batch_size=cfg.batch_size, buffer_size=cfg.buffer_size,
+                            learning_starts=cfg.learning_starts, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
+                            alpha_lr=cfg.alpha_lr, gamma=cfg.gamma, updates_per_episode=cfg.updates_per_episode,
+                            target_update_every=cfg.target_update_every,
+                            target_entropy_scale=cfg.target_entropy_scale, grad_clip=cfg.grad_clip,
+                            precision=cfg.precision)
+        sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors)
+        return sac, ReplayBuffer(cfg.buffer_size)
+
     if resume:
-        learner.load_state_dict(ckpt["learner"])
+        actor.load_state_dict(ckpt["actor"])
         bc_opt.load_state_dict(ckpt["bc_optimizer"])
+        if ckpt.get("learner"):
+            learner, buffer = make_learner()
+            learner.load_state_dict(ckpt["learner"])
+            if buffer_path.exists():
+                buffer.load_state_dict(load_checkpoint(buffer_path)["buffer"])
         counters = Counters(**ckpt["counters"])
         rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        if buffer_path.exists():
-            buffer.load_state_dict(load_checkpoint(buffer_path)["buffer"])
         log.info("resumed %s at %s", run, dataclasses.asdict(counters))
 
     writer = SummaryWriter(str(run / "tb"))
@@ -162,12 +170,13 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
                 "teacher": cfg.teacher if cfg.dagger_iterations else None, "training_seconds": now,
                 "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
         state = {"format": RUN_FORMAT, "config": dataclasses.asdict(cfg), "net_config": net_config.to_dict(),
-                 "learner": learner.state_dict(), "bc_optimizer": bc_opt.state_dict(),
+                 "actor": actor.state_dict(), "learner": learner.state_dict() if learner is not None else {},
+                 "bc_optimizer": bc_opt.state_dict(),
                  "counters": {**dataclasses.asdict(counters), "train_seconds": now},
                  "rng": {"numpy": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()},
                  "meta": meta}
         save_atomic(state, ckpt_path)
-        if len(buffer):
+        if buffer is not None and len(buffer):
             save_atomic({"format": "deepexplore-buffer-v1", "buffer": buffer.state_dict()}, buffer_path)
         save_atomic({"format": POLICY_FORMAT, "net_config": net_config.to_dict(), "policy": actor.state_dict(),
                      "meta": meta}, run / "policy.pt")
@@ -248,6 +257,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
 
     # ------------------------------------------------------------ phase 2: SAC
     if counters.sac_episodes < cfg.sac_episodes and time.time() < deadline:
+        if learner is None:
+            learner, buffer = make_learner()
         make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=None,
                                  max_steps=cfg.episode_steps)
         local = cfg.workers == 0

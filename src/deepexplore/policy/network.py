@@ -1,0 +1,565 @@
+"""Attention-based policy and critic networks of the paper (§IV-B, after ARiADNE).
+
+Architecture (d = 128, 8 heads, 6 encoder layers, feed-forward 512, as in the paper and the
+authors' code):
+
+- **Node embedding**: ``Linear(4, d)`` of the normalised node features.
+- **Encoder**: 6 pre-LayerNorm transformer layers (attention + residual, LayerNorm +
+  feed-forward + residual). Each node attends *only to its graph neighbours* (the paper's
+  edge mask ``M``), so stacking layers propagates information along the graph. The attention
+  is computed sparsely (:class:`NeighbourAttention`): cost and memory are ~N*K, not N^2, so
+  large graphs stay cheap.
+- **Decoder**: the current node's feature attends to all real nodes (a global summary), the
+  result is concatenated with the current node's feature and projected back to d (h*c).
+- **Policy head** (:class:`PolicyNet`): a single-head pointer layer, query h*c, keys the
+  current node's neighbour features, compatibility ``q.k / sqrt(d)`` clipped by
+  ``10 tanh(.)``; the logits of invalid slots are -inf, the policy is their softmax.
+- **Critic head** (:class:`QNet`): same trunk with its own weights; one Q value per action
+  slot from an MLP over ``[h*c, h_j]`` where ``h_j`` is the encoder feature of the node that
+  slot j leads to (``action_nodes``). Why an MLP rather than the authors' single linear layer
+  on the same concatenation: a linear head makes Q additive, ``Q = f(h*c) + g(h_j)``, so the
+  only state/action interaction would be what the encoder already put into h_j; the MLP lets
+  the head combine the global state with the action node, at a cost (B*K rows of 2d x d)
+  that is negligible next to the encoder.
+
+Sparse neighbour attention. Per head h, the attention over neighbours is a sparse matrix
+``W_h`` (row i has the K entries ``w_ij`` at columns ``neighbors[i, j]``). Interleaving the
+heads node-major gives one CSR matrix with B*N*H rows and exactly K entries per row, whose
+rows are those of the (B*N, d) q/k/v projections viewed as (B*N*H, d/H), so
+
+- scores are an SDDMM (``torch.sparse.sampled_addmm``: q_i.k_j only at the graph's edges,
+  with the padded slots' -inf bias as its input),
+- the output is an SpMM (CSR @ dense, MKL),
+- the backward pass is written by hand with the same two kernels and the transposed
+  pattern, computed once per batch and shared by the 6 layers.
+
+Nothing of size B*N*K*d is ever materialised: gathering K neighbour keys and values for each
+node (B*N*K*d floats, 170 MB per tensor at B=64, N=260) is memory-bound on a CPU and cost
+about 10x the SDDMM/SpMM formulation in measurements (also for a single graph at N=260).
+Padded neighbour slots point at the node itself with weight exactly 0; a row without any
+real neighbour (a padded node) attends to itself so that its softmax stays finite.
+
+Precision. ``precision="bf16"`` runs the big Linear layers (attention in/out projections and
+feed-forward) in bfloat16 with fp32 master weights, fp32 residual stream, LayerNorm, softmax
+and sparse attention. It only pays on CPUs with AMX/AVX512-BF16 (or on GPUs); on CPUs without
+them bf16 matmuls are emulated and ~3x *slower* than fp32, so ``"fp32"`` is the default and
+``"auto"`` picks bf16 only where the CPU has AMX tiles.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import warnings
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, replace
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from deepexplore.policy.batch import to_tensors
+
+Precision = Literal["fp32", "bf16", "auto"]
+
+# torch warns once per process that sparse CSR support is "beta"; the ops used here
+# (CSR @ dense, sampled_addmm) are tested against a dense reference in the test suite.
+warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
+warnings.filterwarnings("ignore", message=".*Sparse invariant checks are implicitly disabled.*")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Sizes of the networks; defaults are the paper's (ARiADNE's) values."""
+
+    input_dim: int = 4
+    embed_dim: int = 128
+    n_heads: int = 8
+    n_layers: int = 6
+    ff_dim: int = 512
+    tanh_clip: float = 10.0
+    precision: Precision = "fp32"
+
+    def with_(self, **changes) -> "NetConfig":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_precision(precision: Precision) -> Literal["fp32", "bf16"]:
+    """``"auto"`` means bf16 where the CPU has AMX tiles (bf16 matmuls ~8x fp32), else fp32."""
+    if precision == "auto":
+        try:
+            amx = bool(torch.cpu._is_amx_tile_supported())  # type: ignore[attr-defined]
+        except Exception:  # pragma: no cover - very old / exotic builds
+            amx = False
+        return "bf16" if amx else "fp32"
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', not {precision!r}")
+    return precision
+
+
+_ALLOCATOR_DONE = False
+
+
+def configure_allocator() -> bool:
+    """Make glibc malloc keep freed memory instead of returning it to the OS (idempotent).
+
+    By default glibc serves allocations above its mmap threshold (128 kB, growing to at most
+    32 MB) with fresh ``mmap`` pages and unmaps them on free, so activations are page-faulted
+    in again on every forward: B*N*512 floats = 34 MB in a learner update, 0.5 MB for one
+    graph. In this VM that made ReLU / copies / bias adds on such tensors ~3x slower.
+    ``M_MMAP_MAX = 0`` serves them from the heap and a 1 GB ``M_TRIM_THRESHOLD`` keeps the
+    heap, so memory is reused warm. Cost: the process's RSS stays at its peak.
+    Called by :class:`deepexplore.rl.sac.SAC` and by :meth:`PolicyNet.act`; set
+    ``DEEPEXPLORE_NO_MALLOPT=1`` to skip it. Returns False where glibc's ``mallopt`` is
+    unavailable (nothing changes then).
+    """
+    global _ALLOCATOR_DONE
+    if _ALLOCATOR_DONE:
+        return True
+    if os.environ.get("DEEPEXPLORE_NO_MALLOPT"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4
+        ok = bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+    except (OSError, AttributeError):
+        return False
+    _ALLOCATOR_DONE = ok
+    return ok
+
+
+# --------------------------------------------------------------------------------------------
+# Mixed-precision Linear
+# --------------------------------------------------------------------------------------------
+
+
+class MixedLinear(nn.Linear):
+    """``nn.Linear`` that can compute in bfloat16 while keeping fp32 weights.
+
+    ``compute_dtype`` None means plain fp32. With bf16, input, weight and bias are cast to
+    bf16 for the matmul (fp32 accumulation inside oneDNN/MKL); the result is returned in fp32
+    unless ``keep_low`` (used for the feed-forward's hidden layer, whose ReLU and second
+    matmul then stay in bf16 and halve the memory traffic of the widest activation).
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True, keep_low: bool = False):
+        super().__init__(in_features, out_features, bias=bias)
+        self.compute_dtype: torch.dtype | None = None
+        self.keep_low = keep_low
+
+    def forward(self, x: Tensor) -> Tensor:
+        cd = self.compute_dtype
+        if cd is None:
+            if x.dtype != self.weight.dtype:
+                x = x.to(self.weight.dtype)
+            return F.linear(x, self.weight, self.bias)
+        bias = None if self.bias is None else self.bias.to(cd)
+        y = F.linear(x.to(cd), self.weight.to(cd), bias)
+        return y if self.keep_low else y.float()
+
+
+def set_precision(module: nn.Module, precision: Precision) -> Literal["fp32", "bf16"]:
+    """Switch every :class:`MixedLinear` inside ``module``; returns the resolved precision."""
+    resolved = resolve_precision(precision)
+    dtype = torch.bfloat16 if resolved == "bf16" else None
+    for m in module.modules():
+        if isinstance(m, MixedLinear):
+            m.compute_dtype = dtype
+    return resolved
+
+
+# --------------------------------------------------------------------------------------------
+# Sparse neighbour attention
+# --------------------------------------------------------------------------------------------
+
+
+class NeighbourIndex:
+    """CSR pattern of a batch's neighbour graph, with the heads interleaved node-major.
+
+    Row ``(b*N + i)*H + h`` (node i of graph b, head h) has exactly K entries, at columns
+    ``(b*N + neighbors[b, i, j])*H + h``. Node-major rows mean that q, k, v and the output
+    are plain (B*N, d) projections viewed as (B*N*H, d/H): no head permutes/copies.
+
+    Padded neighbour slots point at the node itself and carry a -inf score bias; a row with
+    no real neighbour at all (a padded node) attends to itself, so every softmax row is
+    finite. Built once per batch and shared by all encoder layers (and by twin critics that
+    see the same graphs); the transposed pattern, needed only for backward, is built lazily.
+    """
+
+    def __init__(self, neighbors: Tensor, neighbor_mask: Tensor, n_heads: int):
+        if neighbors.dim() != 3:
+            raise ValueError(f"neighbors must be (B, N, K), got {tuple(neighbors.shape)}")
+        b, n, k = neighbors.shape
+        self.batch, self.nodes, self.k, self.n_heads = b, n, k, n_heads
+        bn = b * n
+        self.rows = bn * n_heads
+        nnz = self.rows * k
+        itype = torch.int32 if nnz < 2**31 - 1 else torch.int64
+        self.itype = itype
+        mask = neighbor_mask.to(torch.bool).reshape(bn, k)
+        empty = ~mask.any(dim=1)
+        if bool(empty.any()):
+            mask = mask.clone()
+            mask[empty, 0] = True
+        own = torch.arange(bn, dtype=torch.int64).view(bn, 1)
+        flat = (neighbors.to(torch.int64) + (torch.arange(b, dtype=torch.int64) * n).view(b, 1, 1)).reshape(bn, k)
+        cols_node = torch.where(mask, flat, own)
+        cols_node[empty] = own[empty]
+        self.cols_node = cols_node.reshape(-1)
+        self.mask = mask.view(bn, 1, k)  # the softmax's support, broadcast over heads
+        heads = torch.arange(n_heads, dtype=torch.int64).view(1, n_heads, 1)
+        self.col = (cols_node.view(bn, 1, k) * n_heads + heads).reshape(-1).to(itype)
+        self.crow = torch.arange(0, nnz + 1, k, dtype=itype)
+        self._bias: dict[torch.dtype, Tensor] = {}
+        self._zeros: dict[torch.dtype, Tensor] = {}
+        self._transpose: tuple[Tensor, Tensor, Tensor] | None = None
+
+    @classmethod
+    def from_obs(cls, obs: Mapping[str, Tensor], n_heads: int) -> "NeighbourIndex":
+        return cls(obs["neighbors"], obs["neighbor_mask"], n_heads)
+
+    def csr(self, values: Tensor) -> Tensor:
+        """Sparse (rows x rows) CSR matrix with this pattern and ``values`` (nnz,)."""
+        return torch.sparse_csr_tensor(
+            self.crow, self.col, values, size=(self.rows, self.rows), check_invariants=False
+        )
+
+    def score_bias(self, dtype: torch.dtype) -> Tensor:
+        """The pattern with values 0 (real neighbour) / -inf (padded slot)."""
+        if dtype not in self._bias:
+            bn, k = self.batch * self.nodes, self.k
+            bias = torch.zeros(bn, 1, k, dtype=dtype).masked_fill_(~self.mask, float("-inf"))
+            self._bias[dtype] = self.csr(bias.expand(bn, self.n_heads, k).reshape(-1))
+        return self._bias[dtype]
+
+    def zeros(self, dtype: torch.dtype) -> Tensor:
+        """The pattern with zero values (sampled_addmm's ``input`` with beta=0 must be finite)."""
+        if dtype not in self._zeros:
+            self._zeros[dtype] = self.csr(torch.zeros(self.col.numel(), dtype=dtype))
+        return self._zeros[dtype]
+
+    def transpose(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(crow_T, col_T, perm): CSR of the transposed pattern; ``values[perm]`` are its values.
+
+        Derived from one argsort of the B*N*K node-level columns (not of the H times larger
+        head-level pattern): row (j, h) of the transpose holds, in sorted order, the entries
+        (i, h, slot) with neighbors[i, slot] = j.
+        """
+        if self._transpose is None:
+            k, bn, heads = self.k, self.batch * self.nodes, self.n_heads
+            cols = self.cols_node
+            perm_node = torch.argsort(cols, stable=True)
+            counts = torch.bincount(cols, minlength=bn)
+            starts = torch.cumsum(counts, 0) - counts
+            target = cols[perm_node]  # sorted
+            offset = torch.arange(cols.numel(), dtype=torch.int64) - starts[target]
+            src_node = torch.div(perm_node, k, rounding_mode="floor")
+            slot = perm_node - src_node * k
+            h = torch.arange(heads, dtype=torch.int64).view(heads, 1)
+            dest = (heads * starts[target] + offset).view(1, -1) + h * counts[target].view(1, -1)
+            src_row = src_node.view(1, -1) * heads + h
+            col = torch.empty(heads * cols.numel(), dtype=torch.int64)
+            perm = torch.empty_like(col)
+            col[dest.reshape(-1)] = src_row.reshape(-1)
+            perm[dest.reshape(-1)] = (src_row * k + slot.view(1, -1)).reshape(-1)
+            row_starts = heads * starts.view(bn, 1) + h.view(1, heads) * counts.view(bn, 1)
+            crow = torch.cat([row_starts.reshape(-1), torch.tensor([heads * cols.numel()])])
+            self._transpose = (crow.to(self.itype), col.to(self.itype), perm)
+        return self._transpose
+
+    def csr_t(self, values: Tensor) -> Tensor:
+        """Transposed CSR matrix for ``values`` given in the forward pattern's order."""
+        crow, col, perm = self.transpose()
+        return torch.sparse_csr_tensor(
+            crow, col, values.index_select(0, perm), size=(self.rows, self.rows), check_invariants=False
+        )
+
+
+def _masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
+    """Softmax over the last axis restricted to ``mask``; all-masked rows give zeros."""
+    s = scores.masked_fill(~mask, float("-inf"))
+    m = s.amax(dim=-1, keepdim=True)
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    e = torch.exp(s - m)
+    denom = e.sum(dim=-1, keepdim=True)
+    return e / denom.clamp_min(torch.finfo(e.dtype).tiny)
+
+
+class _NeighbourAttentionFn(torch.autograd.Function):
+    """softmax_j(q_i . k_{n(i,j)} * scale) v_{n(i,j)}; q, k, v (B*N*H, dh) node-major."""
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float) -> Tensor:
+        # SDDMM with the -inf bias of padded slots as its input: masked scores in one pass.
+        scores = torch.sparse.sampled_addmm(index.score_bias(q.dtype), q, k.t(), beta=1.0, alpha=scale)
+        w = torch.softmax(scores.values().view(-1, index.k), dim=-1)
+        out = index.csr(w.view(-1)) @ v
+        ctx.save_for_backward(q, k, v, w)
+        ctx.index = index
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        q, k, v, w = ctx.saved_tensors
+        index: NeighbourIndex = ctx.index
+        grad_out = grad_out.contiguous()
+        need_q, need_k, need_v = ctx.needs_input_grad[:3]
+        gv = index.csr_t(w.view(-1)) @ grad_out if need_v else None
+        gq = gk = None
+        if need_q or need_k:
+            gw = torch.sparse.sampled_addmm(index.zeros(v.dtype), grad_out, v.t(), beta=0.0)
+            gw = gw.values().view(-1, index.k)
+            gs = w * (gw - (w * gw).sum(dim=-1, keepdim=True))
+            gs = gs.mul_(ctx.scale).view(-1)
+            if need_q:
+                gq = index.csr(gs) @ k
+            if need_k:
+                gk = index.csr_t(gs) @ q
+        return gq, gk, gv, None, None
+
+
+def neighbour_attention(q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float | None = None) -> Tensor:
+    """Sparse attention of every node over its graph neighbours.
+
+    ``q``, ``k``, ``v``: (B*N*H, dh), node-major (row ``(b*N + i)*H + h``, i.e. a (B*N, d)
+    projection viewed per head). Returns (B*N*H, dh). Differentiable in q, k and v
+    (hand-written backward, see :class:`_NeighbourAttentionFn`). A row with no real neighbour
+    attends to itself; duplicate real neighbours in a row count twice.
+    """
+    if scale is None:
+        scale = 1.0 / math.sqrt(q.shape[-1])
+    return _NeighbourAttentionFn.apply(q.contiguous(), k.contiguous(), v.contiguous(), index, float(scale))
+
+
+def dense_masked_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, scale: float | None = None) -> Tensor:
+    """Reference (tests only): dense attention with a boolean (…, N, N) mask, True = attend.
+
+    ``q``, ``k``, ``v`` (…, N, dh). A row whose mask is all False attends to itself, matching
+    :func:`neighbour_attention`. Costs N^2, which is what the sparse version avoids.
+    """
+    if scale is None:
+        scale = 1.0 / math.sqrt(q.shape[-1])
+    n = mask.shape[-1]
+    eye = torch.eye(n, dtype=torch.bool)
+    mask = mask | (eye & ~mask.any(dim=-1, keepdim=True))
+    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
+    w = _masked_softmax(scores, mask)
+    return torch.matmul(w, v)
+
+
+class NeighbourAttention(nn.Module):
+    """Multi-head self-attention where each node attends only to its graph neighbours.
+
+    Input (B, N, d), output (B, N, d). Q, K and V are three (B*N, d) projections whose rows,
+    viewed as (B*N*H, d/H), are exactly the rows of the CSR pattern of
+    :class:`NeighbourIndex` (no permute copies in forward or backward).
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int):
+        super().__init__()
+        if embed_dim % n_heads:
+            raise ValueError("embed_dim must be divisible by n_heads")
+        self.embed_dim, self.n_heads = embed_dim, n_heads
+        self.head_dim = embed_dim // n_heads
+        self.q = MixedLinear(embed_dim, embed_dim, bias=False)
+        self.k = MixedLinear(embed_dim, embed_dim, bias=False)
+        self.v = MixedLinear(embed_dim, embed_dim, bias=False)
+        self.out = MixedLinear(embed_dim, embed_dim, bias=False)
+
+    def forward(self, x: Tensor, index: NeighbourIndex) -> Tensor:
+        b, n, d = x.shape
+        rows, dh = b * n * self.n_heads, self.head_dim
+        q = self.q(x).view(rows, dh)
+        k = self.k(x).view(rows, dh)
+        v = self.v(x).view(rows, dh)
+        o = neighbour_attention(q, k, v, index, 1.0 / math.sqrt(dh))
+        return self.out(o.view(b, n, d))
+
+
+# --------------------------------------------------------------------------------------------
+# Encoder / decoder
+# --------------------------------------------------------------------------------------------
+
+
+class FeedForward(nn.Module):
+    """d -> ff -> d with ReLU (the hidden activation stays bf16 in bf16 mode)."""
+
+    def __init__(self, embed_dim: int, ff_dim: int):
+        super().__init__()
+        self.fc1 = MixedLinear(embed_dim, ff_dim, keep_low=True)
+        self.fc2 = MixedLinear(ff_dim, embed_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.relu(self.fc1(x)))
+
+
+class EncoderLayer(nn.Module):
+    """Pre-LayerNorm transformer layer with neighbour-only attention."""
+
+    def __init__(self, embed_dim: int, n_heads: int, ff_dim: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(embed_dim)
+        self.attn = NeighbourAttention(embed_dim, n_heads)
+        self.norm2 = nn.LayerNorm(embed_dim)
+        self.ff = FeedForward(embed_dim, ff_dim)
+
+    def forward(self, x: Tensor, index: NeighbourIndex) -> Tensor:
+        x = x + self.attn(self.norm1(x), index)
+        return x + self.ff(self.norm2(x))
+
+
+class Encoder(nn.Module):
+    """Node embedding + stacked neighbour-attention layers: (B, N, 4) -> (B, N, d)."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.embed = nn.Linear(cfg.input_dim, cfg.embed_dim)
+        self.layers = nn.ModuleList(
+            EncoderLayer(cfg.embed_dim, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.n_layers)
+        )
+
+    def forward(self, features: Tensor, index: NeighbourIndex) -> Tensor:
+        h = self.embed(features)
+        for layer in self.layers:
+            h = layer(h, index)
+        return h
+
+
+class GlobalDecoder(nn.Module):
+    """The current node attends to all real nodes; output h*c = W [attn_out, h_c] (B, d).
+
+    Pre-LayerNorm like the encoder (query and memory share the first norm, as in the
+    authors' code), followed by a feed-forward block, then the concatenation with the raw
+    current-node feature and the projection back to d.
+    """
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        d = cfg.embed_dim
+        self.n_heads = cfg.n_heads
+        self.norm1 = nn.LayerNorm(d)
+        self.q = nn.Linear(d, d, bias=False)
+        self.k = MixedLinear(d, d, bias=False)
+        self.v = MixedLinear(d, d, bias=False)
+        self.out = nn.Linear(d, d, bias=False)
+        self.norm2 = nn.LayerNorm(d)
+        self.ff = FeedForward(d, cfg.ff_dim)
+        self.project = nn.Linear(2 * d, d)
+
+    def forward(self, nodes: Tensor, current_h: Tensor, node_mask: Tensor) -> Tensor:
+        b, n, d = nodes.shape
+        heads = self.n_heads
+        dh = d // heads
+        mem = self.norm1(nodes)
+        tgt = self.norm1(current_h)  # (B, d)
+        q = self.q(tgt).view(b, heads, 1, dh)
+        k = self.k(mem).view(b, n, heads, dh).transpose(1, 2)  # (B, H, N, dh), a view
+        v = self.v(mem).view(b, n, heads, dh).transpose(1, 2)
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=node_mask.view(b, 1, 1, n))
+        h = current_h + self.out(attn.reshape(b, d))
+        h = h + self.ff(self.norm2(h))
+        return self.project(torch.cat([h, current_h], dim=-1))
+
+
+def _gather_rows(nodes: Tensor, idx: Tensor) -> Tensor:
+    """nodes (B, N, d), idx (B, ...) -> (B, ..., d)."""
+    b, _, d = nodes.shape
+    flat = idx.reshape(b, -1)
+    out = torch.gather(nodes, 1, flat.unsqueeze(-1).expand(b, flat.shape[1], d))
+    return out.view(*idx.shape, d)
+
+
+class _GraphTrunk(nn.Module):
+    """Encoder + decoder shared (architecturally, not in weights) by actor and critics."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = GlobalDecoder(cfg)
+        self.precision = set_precision(self, cfg.precision)
+
+    def set_precision(self, precision: Precision) -> None:
+        """Switch the big Linear layers between fp32 and bf16 (weights stay fp32)."""
+        self.precision = set_precision(self, precision)
+
+    def index(self, obs: Mapping[str, Tensor]) -> NeighbourIndex:
+        return NeighbourIndex.from_obs(obs, self.cfg.n_heads)
+
+    def trunk(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None) -> tuple[Tensor, Tensor]:
+        """(node features (B, N, d), h*c (B, d))."""
+        if index is None:
+            index = self.index(obs)
+        nodes = self.encoder(obs["node_features"], index)
+        current = obs["current"].reshape(-1).to(torch.int64)
+        current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
+        return nodes, self.decoder(nodes, current_h, obs["node_mask"].to(torch.bool))
+
+
+class PolicyNet(_GraphTrunk):
+    """π(a | o): logits (B, K) over the current node's neighbour slots, -inf where invalid."""
+
+    def __init__(self, cfg: NetConfig | None = None, **overrides):
+        super().__init__((cfg or NetConfig()).with_(**overrides))
+        d = self.cfg.embed_dim
+        self.pointer_q = nn.Linear(d, d, bias=False)
+        self.pointer_k = nn.Linear(d, d, bias=False)
+
+    def forward(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None = None) -> Tensor:
+        nodes, h_star = self.trunk(obs, index)
+        cur = obs["current"].reshape(-1).to(torch.int64)
+        ar = torch.arange(cur.numel())
+        nbr = obs["neighbors"][ar, cur].to(torch.int64)  # (B, K)
+        valid = obs["neighbor_mask"][ar, cur].to(torch.bool)
+        keys = self.pointer_k(_gather_rows(nodes, nbr))  # (B, K, d)
+        query = self.pointer_q(h_star)  # (B, d)
+        u = torch.matmul(keys, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(keys.shape[-1])
+        logits = self.cfg.tanh_clip * torch.tanh(u)
+        return logits.masked_fill(~valid, float("-inf"))
+
+    @torch.inference_mode()
+    def act(self, obs: Mapping[str, np.ndarray], greedy: bool = True, generator=None) -> int:
+        """Action slot for one numpy observation: argmax if ``greedy`` else a sample.
+
+        ``generator``: a ``torch.Generator`` or a ``numpy.random.Generator`` (or None for
+        torch's global RNG). Runs without autograd on the trimmed graph (no padding); the
+        first call also runs :func:`configure_allocator`.
+        """
+        configure_allocator()
+        logits = self.forward(to_tensors(obs))[0]
+        if greedy:
+            return int(torch.argmax(logits))
+        probs = torch.softmax(logits.float(), dim=-1)
+        if isinstance(generator, np.random.Generator):
+            p = probs.double().numpy()
+            return int(generator.choice(p.shape[0], p=p / p.sum()))
+        return int(torch.multinomial(probs, 1, generator=generator))
+
+
+class QNet(_GraphTrunk):
+    """Q(s, a) for each action slot: (B, K), 0 at invalid slots (ignore them via the mask).
+
+    Reads ``action_nodes`` (B, K) / ``action_mask`` (B, K) of a critic observation: slot j
+    leads to node ``action_nodes[j]`` of the critic's graph. Head: MLP([h*c, h_j]) -> 1.
+    """
+
+    def __init__(self, cfg: NetConfig | None = None, **overrides):
+        super().__init__((cfg or NetConfig()).with_(**overrides))
+        d = cfg.embed_dim
+        self.q_head = nn.Sequential(nn.Linear(2 * d, d), nn.ReLU(), nn.Linear(d, 1))
+
+    def forward(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None = None) -> Tensor:
+        nodes, h_star = self.trunk(obs, index)
+        action_nodes = obs["action_nodes"].to(torch.int64)
+        valid = obs["action_mask"].to(torch.bool)
+        h_a = _gather_rows(nodes, action_nodes)  # (B, K, d)
+        x = torch.cat([h_star.unsqueeze(1).expand_as(h_a), h_a], dim=-1)
+        q = self.q_head(x).squeeze(-1)
+        return q.masked_fill(~valid, 0.0)
