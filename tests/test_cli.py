@@ -1,0 +1,136 @@
+"""Tests for the command line: ``deepexplore explore`` and ``deepexplore benchmark``."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+from PIL import Image
+
+from deepexplore.cli import main
+
+
+def test_explore_writes_png_and_gif(tmp_path, capsys):
+    png, gif = tmp_path / "run.png", tmp_path / "run.gif"
+    rc = main(["explore", "--map", "generated:1", "--planner", "nearest", "--png", str(png), "--gif", str(gif)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    for word in ("path length", "steps", "explored", "planning ms", "median", "p95"):
+        assert word in out
+    assert "done" in out
+    with Image.open(png) as im:
+        im.verify()
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size == (640, 480) and im.mode == "RGB"
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.size == (640, 480)
+        assert im.n_frames > 10
+    # The metrics printed are the episode's: steps and frames agree (start frame + one per step).
+    steps = int(next(line.split()[1] for line in out.splitlines() if line.startswith("steps")))
+    with Image.open(gif) as im:
+        assert im.n_frames == steps + 1
+
+
+def test_explore_max_steps_not_done(capsys):
+    rc = main(["explore", "--map", "generated:1", "--planner", "nearest", "--max-steps", "3"])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert "NOT done" in out and "max_steps" in out
+
+
+def test_benchmark_outputs(tmp_path, capsys):
+    c, j, p = tmp_path / "r.csv", tmp_path / "r.json", tmp_path / "r.png"
+    rc = main(["benchmark", "--maps", "generated", "--n", "2", "--planners", "nearest,utility",
+               "--csv", str(c), "--json", str(j), "--plot", str(p)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "nearest" in out and "utility" in out
+    with c.open() as f:
+        rows = list(csv.DictReader(f))
+    cols = ["map", "planner", "distance", "steps", "explored", "success", "planning_ms_median"]
+    assert list(rows[0])[: len(cols)] == cols
+    assert len(rows) == 4
+    assert sorted((r["map"], r["planner"]) for r in rows) == [
+        ("generated:0", "nearest"), ("generated:0", "utility"),
+        ("generated:1", "nearest"), ("generated:1", "utility")]
+    for r in rows:
+        assert float(r["distance"]) > 0 and int(r["steps"]) > 0
+        assert r["success"] == "True" and 0.9 < float(r["explored"]) <= 1.0
+        assert float(r["planning_ms_median"]) >= 0
+    data = json.loads(j.read_text())
+    assert len(data["episodes"]) == 4
+    assert {s["planner"] for s in data["summary"]} == {"nearest", "utility"}
+    with Image.open(p) as im:
+        im.verify()
+    with Image.open(p) as im:
+        assert im.format == "PNG"
+
+
+@pytest.mark.parametrize("spec,fragment", [
+    ("generated:abc", "not an integer"),
+    ("nowhere/missing.png", "missing.png"),
+    ("map.txt", "accepted forms"),
+])
+def test_explore_bad_map_spec(spec, fragment, capsys):
+    rc = main(["explore", "--map", spec, "--planner", "nearest"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("error:")
+    assert fragment in err
+    assert spec in err or fragment in err
+
+
+def test_benchmark_bad_maps(capsys, tmp_path):
+    rc = main(["benchmark", "--maps", str(tmp_path / "nope"), "--n", "2", "--planners", "nearest"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nope" in err
+    rc = main(["benchmark", "--maps", str(tmp_path), "--n", "2", "--planners", "nearest"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no .png/.yaml/.yml map" in err
+
+
+def test_benchmark_bad_planner(capsys):
+    rc = main(["benchmark", "--maps", "generated", "--n", "1", "--planners", "nearest,bogus"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "bogus" in err and "nearest" in err
+
+
+def test_explore_bad_planner(capsys):
+    rc = main(["explore", "--map", "generated:1", "--planner", "bogus"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "bogus" in err and "utility" in err
+
+
+@pytest.mark.parametrize("start", ["320;240", "320", "a,b", "1,2,3"])
+def test_explore_bad_start_format(start, capsys):
+    rc = main(["explore", "--map", "generated:1", "--planner", "nearest", f"--start={start}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "--start must be X,Y" in err and repr(start) in err
+
+
+def test_explore_start_in_wall(capsys):
+    rc = main(["explore", "--map", "generated:1", "--planner", "nearest", "--start", "0,0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "wall" in err
+
+
+def test_explore_start_override(capsys):
+    from deepexplore.maps import generate_dungeon
+    import numpy as np
+
+    gm = generate_dungeon(1)
+    ys, xs = np.nonzero(gm.free)
+    x, y = int(xs[len(xs) // 2]), int(ys[len(ys) // 2])
+    rc = main(["explore", "--map", "generated:1", "--planner", "nearest", "--start", f"{x},{y}",
+               "--max-steps", "2"])
+    capsys.readouterr()
+    assert rc == 1  # accepted (two steps do not finish a map)
+
+
+def test_unknown_command_is_argparse_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fly"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
