@@ -137,7 +137,9 @@ def to_tensors(
         dtype = _DTYPES.get(key)
         if dtype is not None and value.dtype != dtype:
             value = value.astype(dtype)
-        out[key] = torch.from_numpy(np.ascontiguousarray(value)).unsqueeze(0)
+        if value.ndim and not value.flags.c_contiguous:
+            value = np.ascontiguousarray(value)
+        out[key] = torch.from_numpy(value).unsqueeze(0)
     return out
 
 

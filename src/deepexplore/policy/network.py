@@ -34,8 +34,9 @@ rows are those of the (B*N, d) q/k/v projections viewed as (B*N*H, d/H), so
   pattern, computed once per batch and shared by the 6 layers.
 
 Nothing of size B*N*K*d is ever materialised: gathering K neighbour keys and values for each
-node (B*N*K*d floats, 170 MB per tensor at B=64, N=260) is memory-bound on a CPU and cost
-about 10x the SDDMM/SpMM formulation in measurements (also for a single graph at N=260).
+node (B*N*K*d floats, 170 MB per tensor at B=64, N=260) is memory-bound on a CPU: the
+gathered weighted sum alone took ~180 ms against 9 ms for the SpMM (B=64, N=260), and a
+gather-based layer for one N=260 graph took ~1.2 ms against 0.35 ms.
 Padded neighbour slots point at the node itself with weight exactly 0; a row without any
 real neighbour (a padded node) attends to itself so that its softmax stays finite.
 
@@ -112,12 +113,13 @@ def configure_allocator() -> bool:
     By default glibc serves allocations above its mmap threshold (128 kB, growing to at most
     32 MB) with fresh ``mmap`` pages and unmaps them on free, so activations are page-faulted
     in again on every forward: B*N*512 floats = 34 MB in a learner update, 0.5 MB for one
-    graph. In this VM that made ReLU / copies / bias adds on such tensors ~3x slower.
-    ``M_MMAP_MAX = 0`` serves them from the heap and a 1 GB ``M_TRIM_THRESHOLD`` keeps the
-    heap, so memory is reused warm. Cost: the process's RSS stays at its peak.
-    Called by :class:`deepexplore.rl.sac.SAC` and by :meth:`PolicyNet.act`; set
-    ``DEEPEXPLORE_NO_MALLOPT=1`` to skip it. Returns False where glibc's ``mallopt`` is
-    unavailable (nothing changes then).
+    graph. ``M_MMAP_MAX = 0`` serves them from the heap and a 1 GB ``M_TRIM_THRESHOLD``
+    keeps the heap, so memory is reused warm. Measured here: ReLU / copy of a 34 MB tensor
+    2.5x faster, minor page faults per learner update from ~200k-375k to ~0, a whole update
+    ~5-10 % faster (a noisy, shared machine). Cost: the process's RSS stays at its peak.
+    Called when a :class:`PolicyNet` or :class:`QNet` is built (planner, rollout workers and
+    learner all profit); set ``DEEPEXPLORE_NO_MALLOPT=1`` to skip it. Returns False where
+    glibc's ``mallopt`` is unavailable (nothing changes then).
     """
     global _ALLOCATOR_DONE
     if _ALLOCATOR_DONE:
@@ -197,6 +199,7 @@ class NeighbourIndex:
             raise ValueError(f"neighbors must be (B, N, K), got {tuple(neighbors.shape)}")
         b, n, k = neighbors.shape
         self.batch, self.nodes, self.k, self.n_heads = b, n, k, n_heads
+        self.device = dev = neighbors.device
         bn = b * n
         self.rows = bn * n_heads
         nnz = self.rows * k
@@ -207,15 +210,16 @@ class NeighbourIndex:
         if bool(empty.any()):
             mask = mask.clone()
             mask[empty, 0] = True
-        own = torch.arange(bn, dtype=torch.int64).view(bn, 1)
-        flat = (neighbors.to(torch.int64) + (torch.arange(b, dtype=torch.int64) * n).view(b, 1, 1)).reshape(bn, k)
+        own = torch.arange(bn, dtype=torch.int64, device=dev).view(bn, 1)
+        graph_offset = (torch.arange(b, dtype=torch.int64, device=dev) * n).view(b, 1, 1)
+        flat = (neighbors.to(torch.int64) + graph_offset).reshape(bn, k)
         cols_node = torch.where(mask, flat, own)
         cols_node[empty] = own[empty]
         self.cols_node = cols_node.reshape(-1)
         self.mask = mask.view(bn, 1, k)  # the softmax's support, broadcast over heads
-        heads = torch.arange(n_heads, dtype=torch.int64).view(1, n_heads, 1)
+        heads = torch.arange(n_heads, dtype=torch.int64, device=dev).view(1, n_heads, 1)
         self.col = (cols_node.view(bn, 1, k) * n_heads + heads).reshape(-1).to(itype)
-        self.crow = torch.arange(0, nnz + 1, k, dtype=itype)
+        self.crow = torch.arange(0, nnz + 1, k, dtype=itype, device=dev)
         self._bias: dict[torch.dtype, Tensor] = {}
         self._zeros: dict[torch.dtype, Tensor] = {}
         self._transpose: tuple[Tensor, Tensor, Tensor] | None = None
@@ -234,14 +238,14 @@ class NeighbourIndex:
         """The pattern with values 0 (real neighbour) / -inf (padded slot)."""
         if dtype not in self._bias:
             bn, k = self.batch * self.nodes, self.k
-            bias = torch.zeros(bn, 1, k, dtype=dtype).masked_fill_(~self.mask, float("-inf"))
+            bias = torch.zeros(bn, 1, k, dtype=dtype, device=self.device).masked_fill_(~self.mask, float("-inf"))
             self._bias[dtype] = self.csr(bias.expand(bn, self.n_heads, k).reshape(-1))
         return self._bias[dtype]
 
     def zeros(self, dtype: torch.dtype) -> Tensor:
         """The pattern with zero values (sampled_addmm's ``input`` with beta=0 must be finite)."""
         if dtype not in self._zeros:
-            self._zeros[dtype] = self.csr(torch.zeros(self.col.numel(), dtype=dtype))
+            self._zeros[dtype] = self.csr(torch.zeros(self.col.numel(), dtype=dtype, device=self.device))
         return self._zeros[dtype]
 
     def transpose(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -252,16 +256,16 @@ class NeighbourIndex:
         (i, h, slot) with neighbors[i, slot] = j.
         """
         if self._transpose is None:
-            k, bn, heads = self.k, self.batch * self.nodes, self.n_heads
+            k, bn, heads, dev = self.k, self.batch * self.nodes, self.n_heads, self.device
             cols = self.cols_node
             perm_node = torch.argsort(cols, stable=True)
             counts = torch.bincount(cols, minlength=bn)
             starts = torch.cumsum(counts, 0) - counts
             target = cols[perm_node]  # sorted
-            offset = torch.arange(cols.numel(), dtype=torch.int64) - starts[target]
+            offset = torch.arange(cols.numel(), dtype=torch.int64, device=dev) - starts[target]
             src_node = torch.div(perm_node, k, rounding_mode="floor")
             slot = perm_node - src_node * k
-            h = torch.arange(heads, dtype=torch.int64).view(heads, 1)
+            h = torch.arange(heads, dtype=torch.int64, device=dev).view(heads, 1)
             dest = (heads * starts[target] + offset).view(1, -1) + h * counts[target].view(1, -1)
             src_row = src_node.view(1, -1) * heads + h
             col = torch.empty(heads * cols.numel(), dtype=torch.int64)
@@ -269,7 +273,7 @@ class NeighbourIndex:
             col[dest.reshape(-1)] = src_row.reshape(-1)
             perm[dest.reshape(-1)] = (src_row * k + slot.view(1, -1)).reshape(-1)
             row_starts = heads * starts.view(bn, 1) + h.view(1, heads) * counts.view(bn, 1)
-            crow = torch.cat([row_starts.reshape(-1), torch.tensor([heads * cols.numel()])])
+            crow = torch.cat([row_starts.reshape(-1), torch.tensor([heads * cols.numel()], device=dev)])
             self._transpose = (crow.to(self.itype), col.to(self.itype), perm)
         return self._transpose
 
@@ -325,7 +329,9 @@ class _NeighbourAttentionFn(torch.autograd.Function):
         return gq, gk, gv, None, None
 
 
-def neighbour_attention(q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float | None = None) -> Tensor:
+def neighbour_attention(
+    q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float | None = None
+) -> Tensor:
     """Sparse attention of every node over its graph neighbours.
 
     ``q``, ``k``, ``v``: (B*N*H, dh), node-major (row ``(b*N + i)*H + h``, i.e. a (B*N, d)
@@ -347,7 +353,7 @@ def dense_masked_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, scale:
     if scale is None:
         scale = 1.0 / math.sqrt(q.shape[-1])
     n = mask.shape[-1]
-    eye = torch.eye(n, dtype=torch.bool)
+    eye = torch.eye(n, dtype=torch.bool, device=mask.device)
     mask = mask | (eye & ~mask.any(dim=-1, keepdim=True))
     scores = torch.matmul(q, k.transpose(-1, -2)) * scale
     w = _masked_softmax(scores, mask)
@@ -376,6 +382,8 @@ class NeighbourAttention(nn.Module):
     def forward(self, x: Tensor, index: NeighbourIndex) -> Tensor:
         b, n, d = x.shape
         rows, dh = b * n * self.n_heads, self.head_dim
+        if self.q.compute_dtype is not None:
+            x = x.to(self.q.compute_dtype)  # cast once for the three projections
         q = self.q(x).view(rows, dh)
         k = self.k(x).view(rows, dh)
         v = self.v(x).view(rows, dh)
@@ -460,6 +468,8 @@ class GlobalDecoder(nn.Module):
         mem = self.norm1(nodes)
         tgt = self.norm1(current_h)  # (B, d)
         q = self.q(tgt).view(b, heads, 1, dh)
+        if self.k.compute_dtype is not None:
+            mem = mem.to(self.k.compute_dtype)  # cast once for both projections
         k = self.k(mem).view(b, n, heads, dh).transpose(1, 2)  # (B, H, N, dh), a view
         v = self.v(mem).view(b, n, heads, dh).transpose(1, 2)
         attn = F.scaled_dot_product_attention(q, k, v, attn_mask=node_mask.view(b, 1, 1, n))
@@ -481,6 +491,7 @@ class _GraphTrunk(nn.Module):
 
     def __init__(self, cfg: NetConfig):
         super().__init__()
+        configure_allocator()  # every process that runs these networks profits (see there)
         self.cfg = cfg
         self.encoder = Encoder(cfg)
         self.decoder = GlobalDecoder(cfg)
@@ -515,7 +526,7 @@ class PolicyNet(_GraphTrunk):
     def forward(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None = None) -> Tensor:
         nodes, h_star = self.trunk(obs, index)
         cur = obs["current"].reshape(-1).to(torch.int64)
-        ar = torch.arange(cur.numel())
+        ar = torch.arange(cur.numel(), device=cur.device)
         nbr = obs["neighbors"][ar, cur].to(torch.int64)  # (B, K)
         valid = obs["neighbor_mask"][ar, cur].to(torch.bool)
         keys = self.pointer_k(_gather_rows(nodes, nbr))  # (B, K, d)
@@ -529,10 +540,8 @@ class PolicyNet(_GraphTrunk):
         """Action slot for one numpy observation: argmax if ``greedy`` else a sample.
 
         ``generator``: a ``torch.Generator`` or a ``numpy.random.Generator`` (or None for
-        torch's global RNG). Runs without autograd on the trimmed graph (no padding); the
-        first call also runs :func:`configure_allocator`.
+        torch's global RNG). Runs without autograd on the trimmed graph (no padding).
         """
-        configure_allocator()
         logits = self.forward(to_tensors(obs))[0]
         if greedy:
             return int(torch.argmax(logits))

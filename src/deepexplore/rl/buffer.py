@@ -30,7 +30,9 @@ from deepexplore.policy.batch import CRITIC_KEYS, NODE_KEYS, OBS_KEYS, collate, 
 
 GRAPH_FIELDS: tuple[str, ...] = ("obs", "critic_obs", "next_obs", "next_critic_obs")
 # Keys of a stored record (node_mask is implied by the record's length).
-_RECORD_KEYS: tuple[str, ...] = ("node_features", "neighbors", "neighbor_mask", "current", "action_nodes", "action_mask")
+_RECORD_KEYS: tuple[str, ...] = (
+    "node_features", "neighbors", "neighbor_mask", "current", "action_nodes", "action_mask",
+)
 _STATE_VERSION = 1
 
 
@@ -38,16 +40,26 @@ def _index_dtype(n_nodes: int) -> type:
     return np.int16 if n_nodes < 2**15 else np.int32
 
 
-def compact_graph(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A trimmed, compact copy of a graph observation (a buffer record)."""
+def compact_graph(
+    obs: Mapping[str, np.ndarray],
+    like: tuple[Mapping[str, np.ndarray], dict[str, np.ndarray]] | None = None,
+) -> dict[str, np.ndarray]:
+    """A trimmed, compact copy of a graph observation (a buffer record).
+
+    ``like = (other_obs, other_record)``: node arrays that are the very same objects in
+    ``obs`` and ``other_obs`` (a belief critic observation shares them with the policy's) are
+    taken from ``other_record`` instead of being copied again.
+    """
     n = num_real_nodes(obs)
     itype = _index_dtype(n)
-    rec: dict[str, np.ndarray] = {
-        "node_features": np.array(np.asarray(obs["node_features"])[:n], dtype=np.float32),
-        "neighbors": np.array(np.asarray(obs["neighbors"])[:n], dtype=itype),
-        "neighbor_mask": np.array(np.asarray(obs["neighbor_mask"])[:n], dtype=bool),
-        "current": np.asarray(obs["current"], dtype=np.int64).reshape(()),
-    }
+    dtypes = {"node_features": np.float32, "neighbors": itype, "neighbor_mask": bool}
+    rec: dict[str, np.ndarray] = {}
+    for key, dtype in dtypes.items():
+        if like is not None and obs[key] is like[0].get(key) and key in like[1]:
+            rec[key] = like[1][key]
+        else:
+            rec[key] = np.array(np.asarray(obs[key])[:n], dtype=dtype)
+    rec["current"] = np.asarray(obs["current"], dtype=np.int64).reshape(())
     if "action_nodes" in obs:
         rec["action_nodes"] = np.array(obs["action_nodes"], dtype=itype)
         rec["action_mask"] = np.array(obs["action_mask"], dtype=bool)
@@ -93,19 +105,21 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return len(self._items)
 
-    def _record(self, field: str, obs: Mapping[str, np.ndarray]) -> dict:
+    def _record(self, field: str, obs: Mapping[str, np.ndarray], like=None) -> dict:
         prev_field = {"obs": "next_obs", "critic_obs": "next_critic_obs"}.get(field)
         if prev_field is not None and prev_field in self._prev:
             source, rec = self._prev[prev_field]
             if obs is source or _same_graph(rec, obs):
                 return rec
-        return compact_graph(obs)
+        return compact_graph(obs, like)
 
     def add(self, transition: Mapping[str, Any]) -> None:
         """Append one transition (graphs are compacted; the oldest falls out when full)."""
-        recs = {f: self._record(f, transition[f]) for f in ("obs", "critic_obs")}
-        recs["next_obs"] = compact_graph(transition["next_obs"])
-        recs["next_critic_obs"] = compact_graph(transition["next_critic_obs"])
+        obs, nxt = transition["obs"], transition["next_obs"]
+        recs = {"obs": self._record("obs", obs)}
+        recs["critic_obs"] = self._record("critic_obs", transition["critic_obs"], (obs, recs["obs"]))
+        recs["next_obs"] = compact_graph(nxt)
+        recs["next_critic_obs"] = compact_graph(transition["next_critic_obs"], (nxt, recs["next_obs"]))
         self._prev = {
             "next_obs": (transition["next_obs"], recs["next_obs"]),
             "next_critic_obs": (transition["next_critic_obs"], recs["next_critic_obs"]),

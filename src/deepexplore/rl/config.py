@@ -49,7 +49,8 @@ class TrainConfig:
     target_update_every: int = 64
     target_entropy_scale: float = 0.01   # target entropy = scale * log(K)
     critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
-    grad_clip: float = 10.0
+    grad_clip: float | None = None       # None = the authors' norms (actor 100, critics 20000)
+    bc_grad_clip: float = 10.0
     reward_distance_scale: float = 1 / 64
     reward_frontier_scale: float = 1 / 50
     reward_finish: float = 20.0

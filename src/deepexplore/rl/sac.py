@@ -15,7 +15,7 @@ One update (:meth:`SAC.update`), with valid actions only (invalid slots have pi 
   ``E[-alpha (log pi + H_bar)]`` taken on ``log alpha`` as the authors do, which lowers
   alpha while the entropy is above the target and raises it below.
 
-Target critics are hard copies, refreshed every ``target_update_interval`` updates.
+Target critics are hard copies, refreshed every ``target_update_every`` updates.
 """
 
 from __future__ import annotations
@@ -42,19 +42,20 @@ class SACConfig:
       the buffer before the first update, ``updates_per_episode`` 8 (training runs at the
       end of each episode), ``gamma`` 1 (episodes are at most 128 decisions).
     - Adam, ``actor_lr`` = ``critic_lr`` = 1e-5, ``alpha_lr`` 1e-4.
-    - ``target_update_interval`` 64: hard copy of the critics every 64 updates.
+    - ``target_update_every`` 64: hard copy of the critics every 64 updates.
     - ``target_entropy`` = ``target_entropy_scale * log(k_neighbors)`` = 0.01 log 20 (the
       paper; the authors' code used 0.05).
     - ``init_log_alpha`` -2 (authors' code).
-    - Gradient clipping by global L2 norm per network: actor 100, critics 20000 (the
-      authors' values; the critics' bound only catches blow-ups, since Q targets with
-      gamma = 1 reach tens and their gradients are large).
+    - Gradient clipping by global L2 norm, per network: actor 100, each critic 20000 (the
+      authors' values; the critics' bound is loose on purpose and only catches blow-ups).
+      ``grad_clip``, when set, replaces both bounds with one value.
     - Network sizes: d 128, 8 heads, 6 layers, feed-forward 512.
     - ``precision``: "fp32" (default) or "bf16" for the big Linear layers (see
       :mod:`deepexplore.policy.network`; bf16 pays only on CPUs with AMX), or "auto".
-    - ``tune_allocator``: switch glibc malloc to keep freed memory (see
-      :func:`~deepexplore.policy.network.configure_allocator`); the memory-bound ops of an
-      update ran 1.5-3x faster with it.
+
+    Building the networks also switches glibc malloc to keep freed memory (see
+    :func:`~deepexplore.policy.network.configure_allocator`, opt out with
+    ``DEEPEXPLORE_NO_MALLOPT=1``), which removes the page faults of large activations.
     """
 
     batch_size: int = 64
@@ -65,18 +66,25 @@ class SACConfig:
     actor_lr: float = 1e-5
     critic_lr: float = 1e-5
     alpha_lr: float = 1e-4
-    target_update_interval: int = 64
+    target_update_every: int = 64
     target_entropy_scale: float = 0.01
     k_neighbors: int = 20
     init_log_alpha: float = -2.0
     actor_grad_clip: float = 100.0
     critic_grad_clip: float = 20000.0
+    grad_clip: float | None = None
     embed_dim: int = 128
     n_heads: int = 8
     n_layers: int = 6
     ff_dim: int = 512
     precision: Precision = "fp32"
-    tune_allocator: bool = True
+
+    @property
+    def clip_norms(self) -> tuple[float, float]:
+        """(actor, critic) gradient-norm bounds."""
+        if self.grad_clip is not None:
+            return float(self.grad_clip), float(self.grad_clip)
+        return self.actor_grad_clip, self.critic_grad_clip
 
     @property
     def target_entropy(self) -> float:
@@ -120,17 +128,32 @@ class SAC:
     ``next_critic_obs`` (dicts of tensors), ``action`` (B,), ``reward`` (B,), ``done`` (B,).
     """
 
-    def __init__(self, config: SACConfig | None = None, seed: int | None = None):
-        self.config = config = config or SACConfig()
-        if config.tune_allocator:
-            configure_allocator()
-        net_cfg = config.net_config()
+    def __init__(
+        self,
+        config: SACConfig | None = None,
+        net_config: NetConfig | None = None,
+        *,
+        actor: PolicyNet | None = None,
+        k: int | None = None,
+        seed: int | None = None,
+    ):
+        """``net_config`` (default: the sizes and precision in ``config``, or ``actor.cfg``)
+        is used for all networks; ``actor`` is an existing policy to train in place (e.g.
+        after behaviour cloning; the caller may keep its reference); ``k`` overrides
+        ``config.k_neighbors`` (the target entropy's K); ``seed`` seeds the initial weights
+        without touching torch's global RNG."""
+        config = copy.copy(config) if config is not None else SACConfig()
+        if k is not None:
+            config.k_neighbors = int(k)
+        if net_config is None:
+            net_config = actor.cfg if actor is not None else config.net_config()
+        self.config = config
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)
-            self.actor = PolicyNet(net_cfg)
-            self.critic1 = QNet(net_cfg)
-            self.critic2 = QNet(net_cfg)
+            self.actor = actor if actor is not None else PolicyNet(net_config)
+            self.critic1 = QNet(net_config)
+            self.critic2 = QNet(net_config)
         self.target1 = copy.deepcopy(self.critic1)
         self.target2 = copy.deepcopy(self.critic2)
         for net in (self.target1, self.target2):
@@ -148,7 +171,7 @@ class SAC:
 
     @property
     def alpha(self) -> float:
-        return float(self.log_alpha.exp())
+        return float(self.log_alpha.detach().exp())
 
     def set_precision(self, precision: Precision) -> None:
         """Switch all five networks between fp32 and bf16 compute (weights stay fp32)."""
@@ -158,8 +181,10 @@ class SAC:
 
     # ----------------------------------------------------------------------------------------
 
-    def update(self, batch: Mapping[str, Any]) -> dict[str, float]:
-        """One gradient step of actor, both critics and temperature; returns diagnostics."""
+    def update(self, batch: Mapping[str, Any], update_actor: bool = True) -> dict[str, float]:
+        """One gradient step of both critics and, unless ``update_actor`` is False (critic
+        warm-up with a frozen, e.g. behaviour-cloned, actor), of actor and temperature.
+        Returns diagnostics (losses, entropy, alpha, Q means, gradient norms)."""
         cfg = self.config
         heads = self.net_config.n_heads
         obs, critic_obs = batch["obs"], batch["critic_obs"]
@@ -191,23 +216,27 @@ class SAC:
             q_losses.append(loss.detach())
         min_q = torch.min(q_all[0], q_all[1])
 
-        probs, logp, _ = _log_policy(self.actor(obs))
-        actor_loss = (probs * (alpha * logp - min_q)).sum(dim=-1).mean()
-        actor_loss.backward()
-        neg_entropy = (probs.detach() * logp.detach()).sum(dim=-1)
-        alpha_loss = -(self.log_alpha * (neg_entropy + cfg.target_entropy)).mean()
-        alpha_loss.backward()
-
-        actor_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.actor_grad_clip)
-        c1_norm = torch.nn.utils.clip_grad_norm_(self.critic1.parameters(), cfg.critic_grad_clip)
-        c2_norm = torch.nn.utils.clip_grad_norm_(self.critic2.parameters(), cfg.critic_grad_clip)
-        self.actor_opt.step()
+        actor_clip, critic_clip = cfg.clip_norms
+        c1_norm = torch.nn.utils.clip_grad_norm_(self.critic1.parameters(), critic_clip)
+        c2_norm = torch.nn.utils.clip_grad_norm_(self.critic2.parameters(), critic_clip)
         self.critic1_opt.step()
         self.critic2_opt.step()
-        self.alpha_opt.step()
+
+        with torch.set_grad_enabled(update_actor):
+            probs, logp, _ = _log_policy(self.actor(obs))
+            actor_loss = (probs * (alpha * logp - min_q)).sum(dim=-1).mean()
+        neg_entropy = (probs.detach() * logp.detach()).sum(dim=-1)
+        alpha_loss = -(self.log_alpha * (neg_entropy + cfg.target_entropy)).mean()
+        actor_norm = torch.zeros(())
+        if update_actor:
+            actor_loss.backward()
+            alpha_loss.backward()
+            actor_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), actor_clip)
+            self.actor_opt.step()
+            self.alpha_opt.step()
 
         self.updates += 1
-        if self.updates % cfg.target_update_interval == 0:
+        if self.updates % cfg.target_update_every == 0:
             self.update_targets()
 
         return {
@@ -242,6 +271,7 @@ class SAC:
         """
         return {
             "config": self.config.to_dict(),
+            "net_config": self.net_config.to_dict(),
             "actor": self.actor.state_dict(),
             "critic1": self.critic1.state_dict(),
             "critic2": self.critic2.state_dict(),

@@ -232,7 +232,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
             stats: dict[str, list[float]] = {}
             for _ in range(cfg.dagger_updates):
                 batch, labels = dataset.sample(cfg.bc_batch, rng)
-                for k, v in bc_update(actor, bc_opt, batch, labels, cfg.grad_clip).items():
+                for k, v in bc_update(actor, bc_opt, batch, labels, cfg.bc_grad_clip).items():
                     stats.setdefault(k, []).append(v)
                 counters.bc_updates += 1
             version += 1
@@ -318,7 +318,8 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         if f.name == "net":
             continue
         flag = "--" + f.name.replace("_", "-")
-        kind = {"int": int, "float": float, "str": str, "str | None": str}.get(str(f.type), str)
+        kind = {"int": int, "float": float, "str": str, "str | None": str,
+                "float | None": float}.get(str(f.type), str)
         p.add_argument(flag, type=kind, default=None, help=f"(default: {f.default})")
     p.add_argument("--net", default=None, help='NetConfig overrides as JSON, e.g. \'{"n_layers": 4}\'')
 

@@ -1,0 +1,274 @@
+"""Policy / critic networks: sparse attention, masking, batching, precision."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from deepexplore.policy.batch import (
+    CRITIC_KEYS,
+    belief_critic_observation,
+    collate,
+    random_observation,
+    to_tensors,
+    trim,
+)
+from deepexplore.policy.network import (
+    NetConfig,
+    NeighbourAttention,
+    NeighbourIndex,
+    PolicyNet,
+    QNet,
+    dense_masked_attention,
+    neighbour_attention,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: intra-op threads only add synchronisation, so run single-threaded."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+SMALL = NetConfig(embed_dim=32, n_heads=4, n_layers=2, ff_dim=64)
+
+
+def _random_graph(gen: torch.Generator, b: int, n: int, k: int, p_drop: float = 0.3):
+    """(neighbors, neighbor_mask) with unique neighbours per row and some padded rows."""
+    nb = torch.stack([torch.stack([torch.randperm(n, generator=gen)[:k] for _ in range(n)]) for _ in range(b)])
+    mask = torch.rand(b, n, k, generator=gen) > p_drop
+    mask[0, -2:] = False  # two padded nodes without any neighbour
+    nb = torch.where(mask, nb, torch.zeros_like(nb))
+    return nb, mask
+
+
+def _adjacency(nb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    b, n, k = nb.shape
+    adj = torch.zeros(b, n, n, dtype=torch.bool)
+    bi = torch.arange(b).view(b, 1, 1).expand(b, n, k)
+    ni = torch.arange(n).view(1, n, 1).expand(b, n, k)
+    adj[bi[mask], ni[mask], nb[mask]] = True
+    return adj
+
+
+def _heads(t: torch.Tensor, b: int, n: int, h: int) -> torch.Tensor:
+    """(B*N*H, dh) node-major -> (B, H, N, dh)."""
+    return t.view(b, n, h, -1).permute(0, 2, 1, 3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sparse_attention_equals_dense_forward_and_backward(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    b, n, k, h, dh = 3, 17, 6, 2, 4
+    nb, mask = _random_graph(gen, b, n, k)
+    index = NeighbourIndex(nb, mask, h)
+    q, kk, v = (torch.randn(b * n * h, dh, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    out = neighbour_attention(q, kk, v, index)
+    ref = dense_masked_attention(_heads(q, b, n, h), _heads(kk, b, n, h), _heads(v, b, n, h), _adjacency(nb, mask).unsqueeze(1))
+    ref = ref.permute(0, 2, 1, 3).reshape(b * n * h, dh)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn(out.shape, generator=gen, dtype=torch.float64)
+    grads = torch.autograd.grad(out, (q, kk, v), g)
+    grads_ref = torch.autograd.grad(ref, (q, kk, v), g)
+    for a, r in zip(grads, grads_ref):
+        torch.testing.assert_close(a, r)
+
+
+def test_sparse_attention_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(3)
+    b, n, k, h, dh = 2, 6, 3, 2, 3
+    nb, mask = _random_graph(gen, b, n, k)
+    index = NeighbourIndex(nb, mask, h)
+    args = tuple(torch.randn(b * n * h, dh, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    assert torch.autograd.gradcheck(lambda q, kk, v: neighbour_attention(q, kk, v, index), args)
+
+
+def test_neighbour_attention_module_equals_dense() -> None:
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(4)
+    b, n, k, d, h = 2, 30, 8, 32, 4
+    nb, mask = _random_graph(gen, b, n, k)
+    att = NeighbourAttention(d, h)
+    x = torch.randn(b, n, d, generator=gen)
+    out = att(x, NeighbourIndex(nb, mask, h))
+    q = att.q(x).view(b, n, h, -1).transpose(1, 2)
+    kk = att.k(x).view(b, n, h, -1).transpose(1, 2)
+    v = att.v(x).view(b, n, h, -1).transpose(1, 2)
+    o = dense_masked_attention(q, kk, v, _adjacency(nb, mask).unsqueeze(1)).transpose(1, 2).reshape(b, n, d)
+    torch.testing.assert_close(out, att.out(o), atol=1e-5, rtol=1e-5)
+
+
+def test_dense_reference_rows_without_neighbours_attend_to_themselves() -> None:
+    q = torch.randn(1, 3, 4)
+    v = torch.randn(1, 3, 4)
+    mask = torch.zeros(1, 3, 3, dtype=torch.bool)
+    mask[0, 0, 1] = True
+    out = dense_masked_attention(q, q, v, mask)
+    torch.testing.assert_close(out[0, 0], v[0, 1])
+    torch.testing.assert_close(out[0, 1:], v[0, 1:])
+
+
+def _obs_batch(sizes, k=8, n_max=None, critic=False, seed=0):
+    rng = np.random.default_rng(seed)
+    return [random_observation(rng, n, k, n_max=n_max, critic=critic) for n in sizes]
+
+
+def test_collate_pads_to_largest_real_graph() -> None:
+    obs = _obs_batch([5, 12, 9], n_max=40, critic=True)
+    batch = collate(obs)
+    assert set(batch) == set(CRITIC_KEYS)
+    assert batch["node_features"].shape == (3, 12, 4)
+    assert batch["neighbors"].shape == (3, 12, 8) and batch["neighbors"].dtype == torch.int64
+    assert batch["node_mask"].sum(dim=1).tolist() == [5, 12, 9]
+    assert not batch["neighbor_mask"][0, 5:].any()
+    assert (batch["node_features"][0, 5:] == 0).all()
+    assert batch["current"].shape == (3,) and batch["action_nodes"].shape == (3, 8)
+    for i, o in enumerate(obs):
+        n = int(o["node_mask"].sum())
+        np.testing.assert_array_equal(batch["neighbors"][i, :n].numpy(), o["neighbors"][:n])
+    single = to_tensors(obs[1])
+    for key, value in single.items():
+        torch.testing.assert_close(value[0], batch[key][1])
+
+
+@pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
+def test_outputs_independent_of_padding_and_batch(net_cls) -> None:
+    torch.manual_seed(1)
+    net = net_cls(SMALL).eval()
+    obs = _obs_batch([7, 25, 16], critic=True, seed=1)
+    padded = [random_observation(np.random.default_rng(1), 7, 8, n_max=60, critic=True)]
+    with torch.no_grad():
+        together = net(collate(obs))
+        for i, o in enumerate(obs):
+            alone = net(to_tensors(o))
+            torch.testing.assert_close(alone[0], together[i], atol=1e-5, rtol=1e-5)
+        # The same graph padded by the env to N_max (untrimmed) gives the same output.
+        untrimmed = {k: torch.from_numpy(np.asarray(v)).unsqueeze(0) for k, v in padded[0].items()}
+        torch.testing.assert_close(net(untrimmed)[0], together[0], atol=1e-5, rtol=1e-5)
+
+
+def test_policy_gives_zero_probability_to_non_neighbours_and_padding() -> None:
+    torch.manual_seed(2)
+    net = PolicyNet(SMALL)
+    obs = _obs_batch([6, 30, 14], k=10, seed=2)
+    for o in obs:
+        cur = int(o["current"])
+        o["neighbor_mask"][cur, 3:6] = False  # some blocked slots
+        o["neighbors"][cur, 3:6] = 0
+    batch = collate(obs)
+    logits = net(batch)
+    probs = torch.softmax(logits, dim=-1)
+    ar = torch.arange(3)
+    valid = batch["neighbor_mask"][ar, batch["current"]]
+    assert (probs[~valid] == 0).all()
+    assert torch.isneginf(logits[~valid]).all()
+    torch.testing.assert_close(probs.sum(-1), torch.ones(3))
+    # Slots map to real nodes only; a node outside the neighbour list never gets mass.
+    nodes = batch["neighbors"][ar, batch["current"]]
+    for i in range(3):
+        per_node = torch.zeros(batch["node_mask"].shape[1]).index_add_(0, nodes[i], probs[i].detach())
+        allowed = torch.zeros_like(per_node, dtype=torch.bool)
+        allowed[nodes[i][valid[i]]] = True
+        assert (per_node[~allowed] == 0).all()
+        assert not allowed[~batch["node_mask"][i]].any()
+
+
+def test_padded_node_features_do_not_matter() -> None:
+    torch.manual_seed(3)
+    net = PolicyNet(SMALL).eval()
+    (o,) = _obs_batch([10], n_max=20, seed=3)
+    a = {k: torch.from_numpy(np.asarray(v)).unsqueeze(0) for k, v in o.items()}
+    b = {k: v.clone() for k, v in a.items()}
+    b["node_features"][0, 10:] = torch.randn(10, 4) * 100
+    with torch.no_grad():
+        torch.testing.assert_close(net(a), net(b))
+
+
+def test_act_greedy_and_sampling() -> None:
+    torch.manual_seed(4)
+    net = PolicyNet(SMALL)
+    (o,) = _obs_batch([20], seed=4)
+    cur = int(o["current"])
+    o["neighbor_mask"][cur, 1:4] = False
+    with torch.no_grad():
+        logits = net(to_tensors(o))[0]
+    assert net.act(o, greedy=True) == int(torch.argmax(logits))
+    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    s1 = [net.act(o, greedy=False, generator=g1) for _ in range(50)]
+    s2 = [net.act(o, greedy=False, generator=g2) for _ in range(50)]
+    assert s1 == s2
+    rng = np.random.default_rng(0)
+    s3 = [net.act(o, greedy=False, generator=rng) for _ in range(50)]
+    valid = set(np.flatnonzero(o["neighbor_mask"][cur]).tolist())
+    assert set(s1) <= valid and set(s3) <= valid
+
+
+def test_belief_critic_observation() -> None:
+    (o,) = _obs_batch([12], seed=5)
+    c = belief_critic_observation(o)
+    cur = int(o["current"])
+    np.testing.assert_array_equal(c["action_nodes"], o["neighbors"][cur])
+    np.testing.assert_array_equal(c["action_mask"], o["neighbor_mask"][cur])
+    assert c["node_features"] is o["node_features"]
+    assert c["action_nodes"].dtype == np.int64
+    torch.manual_seed(5)
+    q = QNet(SMALL)(to_tensors(c))
+    assert q.shape == (1, 8)
+    assert (q[0][~torch.from_numpy(c["action_mask"])] == 0).all()
+
+
+def test_trim_keeps_real_nodes() -> None:
+    (o,) = _obs_batch([9], n_max=30, seed=6)
+    t = trim(o)
+    assert t["node_features"].shape == (9, 4) and t["neighbors"].shape == (9, 8)
+    assert t["current"] == o["current"]
+
+
+def test_bf16_precision_is_close_to_fp32_and_weights_stay_fp32() -> None:
+    torch.manual_seed(6)
+    net = PolicyNet(SMALL).eval()
+    batch = collate(_obs_batch([15, 22], seed=6))
+    with torch.no_grad():
+        ref = torch.softmax(net(batch), -1)
+        net.set_precision("bf16")
+        assert net.precision == "bf16"
+        low = torch.softmax(net(batch), -1)
+        net.set_precision("fp32")
+        again = torch.softmax(net(batch), -1)
+    assert all(p.dtype == torch.float32 for p in net.parameters())
+    torch.testing.assert_close(low, ref, atol=3e-2, rtol=0)
+    torch.testing.assert_close(again, ref)
+    net.set_precision("bf16")
+    loss = torch.nan_to_num(net(batch), neginf=0.0).sum()
+    loss.backward()
+    assert all(p.grad is None or (p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all()) for p in net.parameters())
+
+
+def test_full_size_network_shapes() -> None:
+    torch.manual_seed(7)
+    net = PolicyNet()
+    assert net.cfg.embed_dim == 128 and net.cfg.n_layers == 6 and net.cfg.n_heads == 8
+    assert len(net.encoder.layers) == 6 and net.encoder.layers[0].ff.fc1.out_features == 512
+    batch = collate(_obs_batch([40, 33], k=20, seed=7))
+    with torch.no_grad():
+        logits = net(batch)
+    assert logits.shape == (2, 20)
+    assert torch.isfinite(logits[batch["neighbor_mask"][torch.arange(2), batch["current"]]]).all()
+    assert (logits.abs()[torch.isfinite(logits)] <= 10.0 + 1e-6).all()  # tanh clipping C = 10
+
+
+def test_index_transpose_is_the_transposed_pattern() -> None:
+    gen = torch.Generator().manual_seed(8)
+    nb, mask = _random_graph(gen, 2, 9, 4)
+    index = NeighbourIndex(nb, mask, 3)
+    values = torch.randn(index.col.numel(), dtype=torch.float64, generator=gen)
+    dense = index.csr(values).to_dense()
+    torch.testing.assert_close(index.csr_t(values).to_dense(), dense.t())
+    assert math.isclose(float(dense.sum()), float(values.sum()))

@@ -1,0 +1,301 @@
+"""Discrete SAC and the replay buffer: learning, losses, checkpoint round trips."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from deepexplore.policy.batch import belief_critic_observation, random_observation
+from deepexplore.policy.network import PolicyNet
+from deepexplore.rl.buffer import ReplayBuffer
+from deepexplore.rl.sac import SAC, SACConfig
+
+pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny networks: intra-op threads only add synchronisation (and suffer when the cores
+    are shared), so the tests run single-threaded like the learner benchmark."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_config(**changes) -> SACConfig:
+    base = dict(
+        embed_dim=32, n_heads=4, n_layers=2, ff_dim=64, k_neighbors=4, batch_size=32,
+        actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, target_update_every=16, learning_starts=64,
+    )
+    base.update(changes)
+    return SACConfig(**base)
+
+
+class PickTask:
+    """A tiny deterministic-given-seed graph task with a unique best action per step.
+
+    8 random nodes, K = 4 slots (the node itself + its 3 nearest). At each step exactly one
+    non-self neighbour of the robot's node has utility 1 (node feature 2); moving there pays
+    +1, anything else 0. The robot moves to the chosen node; 3 decisions per episode, so the
+    best return is 3 and a policy that ignores the utility gets about 0.75.
+    """
+
+    N, K, T = 8, 4, 3
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.xy = rng.uniform(0.0, 1.0, (self.N, 2))
+        d2 = ((self.xy[:, None] - self.xy[None]) ** 2).sum(-1)
+        self.nb = np.argsort(d2, axis=1, kind="stable")[:, : self.K]
+        self.nb[:, 0] = np.arange(self.N)
+        self.cur = int(rng.integers(self.N))
+        self.t = 0
+        self.goal = int(rng.integers(1, self.K))
+
+    def obs(self) -> dict:
+        f = np.zeros((self.N, 4), np.float32)
+        f[:, :2] = self.xy
+        f[self.nb[self.cur, self.goal], 2] = 1.0
+        f[self.cur, 3] = 1.0
+        return {
+            "node_features": f,
+            "node_mask": np.ones(self.N, bool),
+            "neighbors": self.nb.astype(np.int64),
+            "neighbor_mask": np.ones((self.N, self.K), bool),
+            "current": np.int64(self.cur),
+        }
+
+    def step(self, action: int) -> tuple[float, bool]:
+        reward = 1.0 if action == self.goal else 0.0
+        self.cur = int(self.nb[self.cur, action])
+        self.t += 1
+        self.goal = int(self.rng.integers(1, self.K))
+        return reward, self.t >= self.T
+
+
+def run_episode(actor: PolicyNet, rng, greedy: bool, generator=None) -> tuple[float, list[dict]]:
+    env = PickTask(rng)
+    obs, ret, transitions = env.obs(), 0.0, []
+    while True:
+        action = actor.act(obs, greedy=greedy, generator=generator)
+        reward, done = env.step(action)
+        nxt = env.obs()
+        ret += reward
+        transitions.append(
+            dict(obs=obs, critic_obs=belief_critic_observation(obs), action=action, reward=reward,
+                 next_obs=nxt, next_critic_obs=belief_critic_observation(nxt), done=done)
+        )
+        obs = nxt
+        if done:
+            return ret, transitions
+
+
+def greedy_return(actor: PolicyNet, episodes: int = 30) -> float:
+    rng = np.random.default_rng(12345)  # the same evaluation episodes every time
+    return float(np.mean([run_episode(actor, rng, greedy=True)[0] for _ in range(episodes)]))
+
+
+def train(sac: SAC, episodes: int, seed: int = 0) -> tuple[ReplayBuffer, list[dict]]:
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    buf = ReplayBuffer(1000)
+    infos = []
+    for _ in range(episodes):
+        buf.add_episode(run_episode(sac.actor, rng, greedy=False, generator=gen)[1])
+        if len(buf) >= sac.config.learning_starts:
+            for _ in range(2):
+                infos.append(sac.update(buf.sample(sac.config.batch_size, rng)))
+    return buf, infos
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_sac_improves_greedy_return_on_pick_task(precision: str) -> None:
+    torch.manual_seed(0)
+    sac = SAC(tiny_config(precision=precision), seed=0)
+    before = greedy_return(sac.actor)
+    _, infos = train(sac, episodes=60)
+    after = greedy_return(sac.actor)
+    assert all(math.isfinite(v) for info in infos for v in info.values())
+    assert after >= 2.7, (before, after)
+    assert after > before + 1.0
+
+
+def test_update_reports_and_target_schedule() -> None:
+    sac = SAC(tiny_config(target_update_every=4), seed=1)
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(200)
+    for _ in range(20):
+        buf.add_episode(run_episode(sac.actor, rng, greedy=False)[1])
+    keys = {"critic1_loss", "critic2_loss", "actor_loss", "alpha_loss", "alpha", "entropy",
+            "q1_mean", "q2_mean", "target_q_mean", "actor_grad_norm", "updates"}
+    for i in range(1, 5):
+        info = sac.update(buf.sample(16, rng))
+        assert keys <= set(info)
+        same = all(torch.equal(a, b) for a, b in zip(sac.critic1.parameters(), sac.target1.parameters()))
+        assert same == (i == 4), i  # hard copy exactly every 4 updates
+    assert sac.updates == 4
+    assert 0.0 <= info["entropy"] <= math.log(4) + 1e-6
+    assert math.isclose(SACConfig().target_entropy, 0.01 * math.log(20))
+
+
+def test_soft_value_uses_valid_actions_only() -> None:
+    """Blocked slots must not enter V(s'), the actor loss or the entropy (no NaN either)."""
+    sac = SAC(tiny_config(), seed=2)
+    rng = np.random.default_rng(2)
+    buf = ReplayBuffer(100)
+    for _ in range(12):
+        eps = run_episode(sac.actor, rng, greedy=False)[1]
+        for t in eps:  # block slot 3 of every node
+            for key in ("obs", "next_obs"):
+                o = t[key]
+                o["neighbor_mask"] = o["neighbor_mask"].copy()
+                o["neighbor_mask"][:, 3] = False
+            t["critic_obs"] = belief_critic_observation(t["obs"])
+            t["next_critic_obs"] = belief_critic_observation(t["next_obs"])
+            t["action"] = min(t["action"], 2)
+        buf.add_episode(eps)
+    batch = buf.sample(16, rng)
+    with torch.no_grad():
+        logits = sac.actor(batch["next_obs"])
+    assert torch.isneginf(logits[:, 3]).all()
+    info = sac.update(batch)
+    assert all(math.isfinite(v) for v in info.values())
+    assert info["entropy"] <= math.log(3) + 1e-6  # at most 3 valid actions
+    for p in sac.actor.parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all()
+
+
+def _roundtrip(obj):
+    f = io.BytesIO()
+    torch.save(obj, f)
+    f.seek(0)
+    return torch.load(f, weights_only=True)
+
+
+def test_state_dict_roundtrip_resumes_exactly() -> None:
+    sac = SAC(tiny_config(target_update_every=5), seed=3)
+    buf, _ = train(sac, episodes=25, seed=3)
+    assert sac.updates > 0
+    state = _roundtrip({"sac": sac.state_dict(), "buffer": buf.state_dict(), "policy": sac.policy_state_dict()})
+
+    sac2 = SAC(SACConfig.from_dict(state["sac"]["config"]), seed=99)
+    sac2.load_state_dict(state["sac"])
+    buf2 = ReplayBuffer(1)
+    buf2.load_state_dict(state["buffer"])
+    assert sac2.updates == sac.updates and len(buf2) == len(buf) and buf2.capacity == buf.capacity
+    for a, b in zip(sac.actor.parameters(), sac2.actor.parameters()):
+        assert torch.equal(a, b)
+    policy = PolicyNet(sac.net_config)
+    policy.load_state_dict(state["policy"])
+    for a, b in zip(policy.state_dict().values(), sac2.actor.state_dict().values()):
+        assert torch.equal(a, b)
+
+    # Same samples from both buffers, same update results: an exact resume.
+    b1 = buf.sample(16, np.random.default_rng(7))
+    b2 = buf2.sample(16, np.random.default_rng(7))
+    for f in ("obs", "critic_obs", "next_obs", "next_critic_obs"):
+        for k in b1[f]:
+            assert torch.equal(b1[f][k], b2[f][k]), (f, k)
+    for k in ("action", "reward", "done"):
+        assert torch.equal(b1[k], b2[k])
+    for _ in range(6):  # crosses a target refresh
+        i1, i2 = sac.update(b1), sac2.update(b2)
+        assert i1 == i2
+    for a, b in zip(sac.target2.parameters(), sac2.target2.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_buffer_fifo_compact_and_shared() -> None:
+    rng = np.random.default_rng(4)
+    buf = ReplayBuffer(capacity=10)
+    episode = []
+    obs = random_observation(rng, 30, 20, n_max=100)
+    for t in range(6):
+        nxt = random_observation(rng, 31 + t, 20, n_max=100)
+        episode.append(dict(obs=obs, critic_obs=belief_critic_observation(obs), action=t % 3,
+                            reward=float(t), next_obs=nxt, next_critic_obs=belief_critic_observation(nxt),
+                            done=t == 5))
+        obs = nxt
+    buf.add_episode(episode)
+    items = list(buf._items)
+    assert items[1].obs is items[0].next_obs  # consecutive graphs stored once
+    assert items[0].obs["node_features"].shape == (30, 4)  # trimmed from N_max = 100
+    assert items[0].obs["neighbors"].dtype == np.int16
+    assert items[0].critic_obs["node_features"] is items[0].obs["node_features"]  # belief critic: shared
+    buf.add_episode(episode)
+    assert len(buf) == 10
+    assert [t.reward for t in buf._items][:2] == [2.0, 3.0]  # the oldest two fell out
+    batch = buf.sample(4, np.random.default_rng(0))
+    assert batch["obs"]["node_features"].shape[0] == 4
+    assert batch["obs"]["node_features"].shape[1] == int(batch["obs"]["node_mask"].sum(1).max())
+    assert batch["critic_obs"]["action_nodes"].dtype == torch.int64
+    with pytest.raises(ValueError):
+        buf.sample(11)
+
+    state = _roundtrip(buf.state_dict())
+    buf2 = ReplayBuffer(1)
+    buf2.load_state_dict(state)
+    items2 = list(buf2._items)
+    assert items2[1].obs is items2[0].next_obs  # sharing survives the round trip
+    for t1, t2 in zip(buf._items, buf2._items):
+        for f in ("obs", "critic_obs", "next_obs", "next_critic_obs"):
+            r1, r2 = getattr(t1, f), getattr(t2, f)
+            assert r1.keys() == r2.keys()
+            for k in r1:
+                assert r1[k].dtype == r2[k].dtype and np.array_equal(r1[k], r2[k])
+        assert (t1.action, t1.reward, t1.done) == (t2.action, t2.reward, t2.done)
+
+
+def test_update_with_privileged_critic_graphs_of_other_sizes() -> None:
+    """Critic graphs (ground truth) differ from the policy's: more nodes, own indices."""
+    rng = np.random.default_rng(6)
+    sac = SAC(tiny_config(k_neighbors=6), seed=6)
+    buf = ReplayBuffer(50)
+
+    def critic_of(obs: dict) -> dict:
+        gt = random_observation(rng, 25 + int(rng.integers(0, 10)), 6, n_max=64)
+        cur = int(obs["current"])
+        gt["action_mask"] = obs["neighbor_mask"][cur].copy()
+        gt["action_nodes"] = np.where(gt["action_mask"], rng.integers(0, 25, size=6), 0)
+        return gt
+
+    obs = random_observation(rng, 10, 6, n_max=40)
+    for t in range(20):
+        nxt = random_observation(rng, 8 + t % 5, 6, n_max=40)
+        valid = np.flatnonzero(obs["neighbor_mask"][int(obs["current"])])
+        buf.add(dict(obs=obs, critic_obs=critic_of(obs), action=int(rng.choice(valid)), reward=float(t % 2),
+                     next_obs=nxt, next_critic_obs=critic_of(nxt), done=t % 7 == 6))
+        obs = nxt
+    batch = buf.sample(12, rng)
+    assert batch["critic_obs"]["node_features"].shape[1] > batch["obs"]["node_features"].shape[1]
+    for _ in range(3):
+        info = sac.update(batch)
+    assert all(math.isfinite(v) for v in info.values())
+
+
+def test_frozen_actor_warmup_and_external_actor() -> None:
+    """``update(update_actor=False)`` trains the critics only; an external actor is trained in place."""
+    torch.manual_seed(8)
+    actor = PolicyNet(tiny_config().net_config())
+    sac = SAC(tiny_config(grad_clip=10.0), actor.cfg, actor=actor, k=4, seed=8)
+    assert sac.actor is actor and sac.config.clip_norms == (10.0, 10.0)
+    rng = np.random.default_rng(8)
+    buf = ReplayBuffer(100)
+    for _ in range(12):
+        buf.add_episode(run_episode(actor, rng, greedy=False)[1])
+    batch = buf.sample(16, rng)
+    before = [p.detach().clone() for p in actor.parameters()]
+    critic_before = [p.detach().clone() for p in sac.critic1.parameters()]
+    alpha = sac.alpha
+    info = sac.update(batch, update_actor=False)
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert sac.alpha == alpha and info["actor_grad_norm"] == 0.0
+    assert not all(torch.equal(a, b) for a, b in zip(critic_before, sac.critic1.parameters()))
+    sac.update(batch)
+    assert not all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert sac.alpha != alpha
