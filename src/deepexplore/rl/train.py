@@ -30,12 +30,15 @@ log = logging.getLogger("deepexplore.train")
 
 
 # ---------------------------------------------------------------------------------- helpers
-def _make_worker(index: int, cfg: TrainConfig, net_config: dict, teacher: str | None, max_steps: int):
+def _make_worker(index: int, cfg: TrainConfig, net_config: dict, teacher: str | None, max_steps: int,
+                 generation: int = 0):
     from deepexplore.rl.rollout import RolloutWorker
     env_kwargs = {"reward_distance_scale": cfg.reward_distance_scale,
                   "reward_frontier_scale": cfg.reward_frontier_scale, "reward_finish": cfg.reward_finish}
     return RolloutWorker(MapPool(cfg.maps, cfg.holdout), PROFILES[cfg.profile], net_config, teacher,
-                         seed=cfg.seed * 1000 + index + 1, max_steps=max_steps, env_kwargs=env_kwargs)
+                         # A resumed run (a later generation) must not replay the maps it already saw.
+                         seed=int(np.random.SeedSequence([cfg.seed, index, generation]).generate_state(1)[0]),
+                         max_steps=max_steps, env_kwargs=env_kwargs)
 
 
 def git_revision() -> str:
@@ -216,7 +219,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
     # ------------------------------------------------------------ phase 1: DAgger warm start
     if counters.dagger_iterations < cfg.dagger_iterations:
         make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=cfg.teacher,
-                                 max_steps=cfg.dagger_max_steps)
+                                 max_steps=cfg.dagger_max_steps, generation=counters.dagger_iterations)
         collector = LocalCollector(make) if cfg.workers == 0 else RayCollector(make, cfg.workers, cfg.address)
         dataset = ImitationDataset(cfg.dagger_dataset)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
@@ -260,7 +263,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
         if learner is None:
             learner, buffer = make_learner()
         make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=None,
-                                 max_steps=cfg.episode_steps)
+                                 max_steps=cfg.episode_steps, generation=1_000_000 + counters.sac_episodes)
         local = cfg.workers == 0
         collector = LocalCollector(make) if local else RayCollector(make, cfg.workers, cfg.address)
         collector.broadcast({k: v.clone() for k, v in actor.state_dict().items()}, version)

@@ -1,0 +1,122 @@
+"""Training life-cycle: DAgger and SAC phases, Ray workers, resume, checkpoints, the DRL planner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from deepexplore.cli import main as cli_main
+from deepexplore.planners import make_planner, run_episode
+from deepexplore.rl.checkpoint import CheckpointError, load_checkpoint, save_atomic
+from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.train import train
+from deepexplore.sim import Explorer
+from deepexplore.maps import generate_dungeon
+
+TINY_NET = {"n_layers": 1, "embed_dim": 16, "n_heads": 2, "ff_dim": 32}
+
+
+def tiny_config(tmp_path, **kw) -> TrainConfig:
+    base = dict(run_dir=str(tmp_path / "run"), workers=0, eval_maps=1, max_hours=0.2, episode_steps=12,
+                learning_starts=20, batch_size=4, buffer_size=200, updates_per_episode=2, net=TINY_NET,
+                dagger_episodes=1, dagger_updates=2, dagger_max_steps=15, bc_batch=4, precision="fp32")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_sac_phase_updates_and_checkpoints(tmp_path):
+    run = train(tiny_config(tmp_path, sac_episodes=3))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["sac_episodes"] == 3
+    assert ckpt["counters"]["sac_updates"] == 2 * 2  # learning starts after 20 steps = 2 episodes
+    assert json.loads((run / "config.json").read_text())["sac_episodes"] == 3
+    assert (run / "buffer.pt").is_file() and (run / "policy.pt").is_file()
+    assert any((run / "tb").iterdir())
+
+
+def test_resume_continues_counters_and_weights(tmp_path):
+    run = train(tiny_config(tmp_path, sac_episodes=3))
+    first = load_checkpoint(run / "checkpoint.pt")
+    with pytest.raises(SystemExit, match="--resume"):
+        train(tiny_config(tmp_path, sac_episodes=3))  # refuses to overwrite a run
+    run = train(tiny_config(tmp_path, sac_episodes=5), resume=True)
+    second = load_checkpoint(run / "checkpoint.pt")
+    assert second["counters"]["sac_episodes"] == 5
+    assert second["counters"]["sac_updates"] == first["counters"]["sac_updates"] + 2 * 2
+    assert second["learner"]["updates"] == second["counters"]["sac_updates"]
+    # The buffer came back: 5 episodes of 12 steps fit in 200.
+    assert len(load_checkpoint(run / "buffer.pt")["buffer"]["action"]) == 5 * 12
+
+
+def test_resume_restores_exact_state(tmp_path):
+    """Resuming with no further work leaves weights, optimiser and counters as saved."""
+    run = train(tiny_config(tmp_path, sac_episodes=3))
+    before = load_checkpoint(run / "checkpoint.pt")
+    train(tiny_config(tmp_path, sac_episodes=3), resume=True)
+    after = load_checkpoint(run / "checkpoint.pt")
+    for k, v in before["actor"].items():
+        assert torch.equal(v, after["actor"][k]), k
+    assert before["counters"]["sac_updates"] == after["counters"]["sac_updates"]
+    assert before["rng"]["numpy"] == after["rng"]["numpy"]
+
+
+def test_dagger_phase_learns_teacher_labels(tmp_path):
+    run = train(tiny_config(tmp_path, dagger_iterations=2, teacher="nearest"))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["dagger_iterations"] == 2
+    assert ckpt["counters"]["bc_updates"] == 4
+
+
+def test_two_ray_workers_smoke(tmp_path):
+    pytest.importorskip("ray")
+    run = train(tiny_config(tmp_path, sac_episodes=4, workers=2))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["sac_episodes"] == 4
+    assert ckpt["counters"]["env_steps"] > 0
+
+
+def test_corrupted_checkpoint_gives_clear_error(tmp_path):
+    bad = tmp_path / "policy.pt"
+    bad.write_bytes(b"\x80\x02 this is not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupted"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+    save_atomic({"no": "format"}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a deepexplore checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    assert not list(tmp_path.glob("*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_truncated_checkpoint_is_rejected_by_planner_and_cli(tmp_path, capsys):
+    run = train(tiny_config(tmp_path, sac_episodes=1))
+    data = (run / "policy.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        make_planner("drl", checkpoint=tmp_path / "cut.pt")
+    code = cli_main(["explore", "--planner", "drl", "--checkpoint", str(tmp_path / "cut.pt"), "--map", "generated:1"])
+    assert code == 2
+    assert "corrupted" in capsys.readouterr().err
+
+
+def test_drl_planner_from_checkpoint_moves_validly(tmp_path):
+    run = train(tiny_config(tmp_path, sac_episodes=1))
+    planner = make_planner("drl", checkpoint=run / "policy.pt")
+    sim = Explorer(generate_dungeon(3))
+    res = run_episode(sim, planner, max_steps=30)  # move_to raises on an invalid waypoint
+    assert res.steps > 0 and res.distance > 0
+    # the no-stay rule: the robot never "moves" to its own node
+    assert all(a != b for a, b in zip(res.trajectory, res.trajectory[1:]))
+
+
+def test_config_rejects_bad_values(tmp_path):
+    with pytest.raises(ValueError, match="critic"):
+        tiny_config(tmp_path, critic="oracle").validate()
+    with pytest.raises(ValueError, match="batch size"):
+        tiny_config(tmp_path, batch_size=500, buffer_size=100).validate()
+    (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
+    with pytest.raises(ValueError, match="unknown keys"):
+        TrainConfig.load(tmp_path / "c.json")
