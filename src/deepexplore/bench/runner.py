@@ -47,6 +47,7 @@ def _run_job(job: Job) -> list[dict]:
         rec = result.record()
         rec["map"] = job.map_spec
         rec["planning_ms_p95"] = round(result.planning_ms_p95, 4)
+        rec["setup_ms"] = round(result.setup_ms, 2)
         rec["end_reason"] = result.end_reason
         out.append(rec)
     return out
@@ -101,6 +102,7 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
             "steps_mean": float(np.mean([r["steps"] for r in rs])),
             "explored_mean": float(np.mean([r["explored"] for r in rs])),
             "planning_ms_median": float(np.median([r["planning_ms_median"] for r in rs])),
+            "setup_ms_mean": float(np.mean([r.get("setup_ms", 0.0) for r in rs])),
         }
         if base and p != baseline:
             # Paired on maps that both finished, so one failure does not flatter anybody.
@@ -116,14 +118,15 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
 def format_table(rows: list[dict], baseline: str | None = "nearest") -> str:
     key = "vs_" + (baseline or "")
     head = f"{'planner':<10} {'episodes':>8} {'success':>8} {'distance (mean ± std)':>24} {'steps':>7} " \
-           f"{'explored':>9} {'plan ms':>8} {'vs ' + (baseline or '-'):>12}"
+           f"{'explored':>9} {'plan ms':>8} {'setup s':>8} {'vs ' + (baseline or '-'):>12}"
     lines = [head, "-" * len(head)]
     for r in rows:
         vs = f"{100 * r[key]:+.1f} %" if key in r else "—"
         lines.append(
             f"{r['planner']:<10} {r['episodes']:>8} {100 * r['success']:>7.1f}% "
             f"{r['distance_mean']:>13.1f} ± {r['distance_std']:<8.1f} {r['steps_mean']:>7.1f} "
-            f"{100 * r['explored_mean']:>8.2f}% {r['planning_ms_median']:>8.2f} {vs:>12}")
+            f"{100 * r['explored_mean']:>8.2f}% {r['planning_ms_median']:>8.2f} "
+            f"{r['setup_ms_mean'] / 1e3:>8.2f} {vs:>12}")
     return "\n".join(lines)
 
 

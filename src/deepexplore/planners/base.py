@@ -38,6 +38,7 @@ class EpisodeResult:
     planning_ms: list[float] = field(repr=False, default_factory=list)
     trajectory: list[tuple[int, int]] = field(repr=False, default_factory=list)
     end_reason: str = ""
+    setup_ms: float = 0.0  # planner.reset (the oracle plans its whole tour there)
 
     @property
     def planning_ms_median(self) -> float:
@@ -68,7 +69,9 @@ def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
     """
     max_steps = sim.config.max_steps if max_steps is None else max_steps
     sim.reset()
+    t_setup = time.perf_counter()
     planner.reset(sim)
+    setup_ms = (time.perf_counter() - t_setup) * 1e3
     times: list[float] = []
     reason = "done"
     update_s = 0.0
@@ -90,7 +93,7 @@ def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
     return EpisodeResult(
         map=sim.map.name, planner=planner.name, distance=sim.travel_distance, steps=sim.steps,
         explored=sim.explored_ratio, success=sim.done, planning_ms=times,
-        trajectory=list(sim.trajectory), end_reason=reason,
+        trajectory=list(sim.trajectory), end_reason=reason, setup_ms=setup_ms,
     )
 
 
