@@ -120,3 +120,14 @@ def test_config_rejects_bad_values(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
     with pytest.raises(ValueError, match="unknown keys"):
         TrainConfig.load(tmp_path / "c.json")
+
+
+def test_learning_curve_from_tensorboard_logs(tmp_path):
+    from PIL import Image
+
+    from deepexplore.rl.curves import plot_learning_curve, read_scalars
+    run = train(tiny_config(tmp_path, sac_episodes=1))
+    pts = read_scalars(run, "eval/distance_vs_hours")
+    assert len(pts) == 1 and pts[0][1] > 0
+    plot_learning_curve([run], tmp_path / "curve.png")
+    assert Image.open(tmp_path / "curve.png").size[0] > 100

@@ -1,0 +1,67 @@
+"""Learning curves from a run's TensorBoard logs.
+
+    python -m deepexplore.rl.curves runs/NAME [runs/OTHER ...] --out docs/learning_curve.png
+
+Plots the greedy-evaluation path length on the held-out validation maps against training
+time (the ``eval/distance_vs_hours`` scalar, whose step is the run's training seconds), with
+the nearest-frontier planner's mean on the same maps as a reference line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def read_scalars(run_dir: str | Path, tag: str) -> list[tuple[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(Path(run_dir) / "tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    if tag not in acc.Tags().get("scalars", []):
+        return []
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
+def plot_learning_curve(run_dirs: list[str | Path], out: str | Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    baseline = None
+    for run in run_dirs:
+        pts = read_scalars(run, "eval/distance_vs_hours")
+        if not pts:
+            raise SystemExit(f"error: {run} has no eval/distance_vs_hours scalars in {Path(run) / 'tb'}")
+        hours = [s / 3600 for s, _ in pts]
+        ax.plot(hours, [v for _, v in pts], marker="o", ms=3, label=Path(run).name)
+        base_file = Path(run) / "eval_baseline.json"
+        if base_file.exists():
+            b = json.loads(base_file.read_text())
+            baseline = sum(b["nearest"]) / len(b["nearest"])
+    if baseline is not None:
+        ax.axhline(baseline, color="grey", ls="--", label="nearest frontier (same maps)")
+        ax.axhline(0.88 * baseline, color="grey", ls=":", label="12 % shorter than nearest")
+    ax.set_xlabel("training time (hours, 2-core CPU)")
+    ax.set_ylabel("greedy path length on validation maps (cells)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+")
+    p.add_argument("--out", default="learning_curve.png")
+    args = p.parse_args(argv)
+    plot_learning_curve(args.runs, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
