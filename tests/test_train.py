@@ -131,3 +131,21 @@ def test_learning_curve_from_tensorboard_logs(tmp_path):
     assert len(pts) == 1 and pts[0][1] > 0
     plot_learning_curve([run], tmp_path / "curve.png")
     assert Image.open(tmp_path / "curve.png").size[0] > 100
+
+
+class _LowestIndexPolicy(torch.nn.Module):
+    """A deliberately bad policy: always the neighbour with the lowest node index (loops)."""
+
+    def forward(self, obs):
+        cur = obs["current"].reshape(-1)
+        nbr = obs["neighbors"][torch.arange(len(cur)), cur].float()
+        valid = obs["neighbor_mask"][torch.arange(len(cur)), cur]
+        return (-nbr).masked_fill(~valid, float("-inf"))
+
+
+def test_drl_loop_guard_rescues_a_looping_policy():
+    from deepexplore.planners.drl import DRLPlanner
+    planner = DRLPlanner.from_policy(_LowestIndexPolicy())
+    res = run_episode(Explorer(generate_dungeon(4)), planner)
+    assert res.success
+    assert planner.guard_fired > 0

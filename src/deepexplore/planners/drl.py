@@ -41,10 +41,12 @@ def load_policy(checkpoint: str | os.PathLike | None = None):
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
-    Two guards keep a learned policy from wasting an episode, and are counted in
+    Two guards keep a learned policy from wasting an episode, and the second is counted in
     ``guard_fired``: "stay" (the self-loop) is never chosen, since a second scan from the same
-    spot sees nothing new, and a two-node oscillation (A, B, A, B with no new information)
-    hands one decision to the nearest-frontier planner.
+    spot sees nothing new; and a loop -- returning to a node with exactly the knowledge the
+    robot had when it last left it, so the cycle gained nothing -- hands that decision to the
+    nearest-frontier planner. Walking back through visited nodes towards new frontiers does
+    not trigger it: the map has grown since those nodes were last left.
     """
 
     name = "drl"
@@ -70,7 +72,7 @@ class DRLPlanner:
 
     def reset(self, sim: Explorer) -> None:
         self.guard_fired = 0
-        self._recent: list[tuple[int, int]] = []
+        self._known_when_left: dict[int, int] = {}
 
     @torch.inference_mode()
     def plan(self, sim: Explorer) -> int | None:
@@ -90,11 +92,10 @@ class DRLPlanner:
             p = torch.softmax(logits, -1).double().numpy()
             slot = int(self.rng.choice(len(p), p=p / p.sum()))
         target = int(nbrs[slot])
-        key = (sim.known_reachable, target)
-        self._recent.append(key)
-        if len(self._recent) >= 4 and self._recent[-1] == self._recent[-3] and self._recent[-2] == self._recent[-4]:
+        key = int(sim.graph.keys[target])
+        if self._known_when_left.get(key) == sim.known_reachable:
             self.guard_fired += 1
-            self._recent.clear()
             fb = self._fallback.plan(sim)
-            return fb if fb is not None else target
+            target = fb if fb is not None else target
+        self._known_when_left[int(sim.graph.keys[cur])] = sim.known_reachable
         return target
