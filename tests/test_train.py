@@ -133,19 +133,32 @@ def test_learning_curve_from_tensorboard_logs(tmp_path):
     assert Image.open(tmp_path / "curve.png").size[0] > 100
 
 
-class _LowestIndexPolicy(torch.nn.Module):
-    """A deliberately bad policy: always the neighbour with the lowest node index (loops)."""
+class _GreedyUtilityPolicy(torch.nn.Module):
+    """A myopic policy: the neighbour with the most utility, else the lowest index.
+
+    Once no neighbour has utility it oscillates between two nodes forever -- the failure the
+    loop guard exists for.
+    """
 
     def forward(self, obs):
+        b = torch.arange(obs["current"].numel())
         cur = obs["current"].reshape(-1)
-        nbr = obs["neighbors"][torch.arange(len(cur)), cur].float()
-        valid = obs["neighbor_mask"][torch.arange(len(cur)), cur]
-        return (-nbr).masked_fill(~valid, float("-inf"))
+        nbr = obs["neighbors"][b, cur]
+        utility = obs["node_features"][b[:, None], nbr, 2]
+        logits = 10 * utility - 1e-3 * nbr.float()
+        return logits.masked_fill(~obs["neighbor_mask"][b, cur], float("-inf"))
 
 
 def test_drl_loop_guard_rescues_a_looping_policy():
     from deepexplore.planners.drl import DRLPlanner
-    planner = DRLPlanner.from_policy(_LowestIndexPolicy())
-    res = run_episode(Explorer(generate_dungeon(4)), planner)
-    assert res.success
-    assert planner.guard_fired > 0
+    planner = DRLPlanner.from_policy(_GreedyUtilityPolicy())
+    sim = Explorer(generate_dungeon(4))
+    res = run_episode(sim, planner)
+    assert res.success and planner.guard_fired > 0
+
+    class Unguarded(DRLPlanner):  # the same policy without the guard never finishes
+        def _start_rescue(self, sim):
+            return None
+
+    bare = Unguarded.from_policy(_GreedyUtilityPolicy())
+    assert not run_episode(sim, bare).success

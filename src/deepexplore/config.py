@@ -1,4 +1,5 @@
-"""Simulator and graph settings, with the paper's small-scale profile as defaults."""
+"""Simulator and graph settings: the paper's small-scale profile (the defaults) and the
+large-scale profile of its §V-B, both in cells of their own grid."""
 
 from __future__ import annotations
 
@@ -7,13 +8,60 @@ from dataclasses import asdict, dataclass, replace
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Every knob of the simulator and the informative graph (units: cells).
+    """Every knob of the simulator and the informative graph (lengths in cells).
 
     Defaults are the paper's small-scale setting (§IV-C and the authors' code): 640 x 480
     Dungeon maps, an 80-cell lidar of 720 rays, frontiers on the 4 x 4 min-pooled belief,
-    a 30 x 30 node lattice, k = 20 neighbours.
+    a 30 x 30 node lattice, k = 20 neighbours. ``resolution`` is 1.0 there, i.e. the small
+    profile is in pixels, and a "metre" in its reports is a pixel.
+
+    The ``large`` profile (:data:`PROFILES`\\ ``["large"]``) is the paper's large-scale
+    simulation (§V-B) on a 0.4 m grid: sensor range 20 m = 50 cells, node spacing 2 m = 5
+    cells, k = 5 in the dense graph (the node itself and its 4 lattice neighbours), k = 10 in
+    the sparse graph, sparse radius D_th = 12 m = 30 cells, a replan every 0.8 s, 2 m/s.
+    The settings the paper leaves open are chosen so that the policy trained on the small
+    profile sees node features on the same scale. The yardstick is the sensor range, the one
+    length both settings share (80 cells small, 50 cells large; ratio 5/8):
+
+    - ``coord_scale = 400``: the small profile divides coordinates by 640, so one sensor
+      range is 80/640 = 0.125 in feature units; 640 * 50/80 = 400 gives the large profile's
+      50-cell range the same 0.125. A 130 m x 100 m office (325 x 250 cells) then spans
+      0.81 x 0.63, a 150 m forest 0.94 x 0.94 -- inside the [0, 1] x [0, 0.75] the policy
+      saw in training.
+    - ``frontier_block = 2`` (0.8 m): the small block is 4/80 = 1/20 of the sensor range;
+      1/20 of 50 cells is 2.5, and 2 (not 3) keeps a frontier block inside every 2 m corridor
+      and door-wide opening (a 2-cell block is always free somewhere in a run of 3 free
+      cells, a 3-cell block needs 5). The authors' own 0.4 m code uses the same
+      FRONTIER_CELL_SIZE = 2 * CELL_SIZE.
+    - ``utility_margin = 6.25`` (2.5 m): the same 1/8 of the sensor range as 10/80, so
+      frontiers count up to 43.75 cells = 17.5 m.
+    - ``utility_scale = 62.5`` and ``utility_threshold = 6``: utility counts frontier blocks,
+      and a frontier is a line, so the count grows with its length in blocks. Per sensor
+      range the small profile has 80/4 = 20 blocks, the large one 50/2 = 25, i.e. 1.25
+      times as many for the same frontier seen at the same relative size. Scaling the
+      divisor (50 -> 62.5) and the "ignore u <= 5" cut-off (5 -> 6.25, counts are integers
+      so u <= 6) by 1.25 gives the same normalised utility and the same cut-off (a frontier
+      of 1/4 sensor range) as in training.
+    - ``done_explored_ratio = 0.99``: the paper's completion criterion ("more than 99 % of
+      the free area"); a fixed cell count would get stricter as the maps grow (the scaling
+      benchmark goes to 16x the base area). ``done_unknown_cells`` keeps the small value
+      (it is unused by the simulator when the ratio is set).
+    - ``max_steps = 3000`` decisions: a 2 m edge per decision covers the 1,000-1,500 m the
+      paper's office needs with ample slack (the small profile's 256 covers ~1,200 px at
+      ~20 px an edge the same way); pass max_steps explicitly for larger maps.
+    - ``num_rays = 720`` and ``max_wall_cells = 10`` stay: 720 rays are 0.44 cells apart at
+      50 cells, so the scan has no gaps, and rays still stop behind a wall (walls there are
+      1 cell thick; up to 10 cells of a thick obstacle are marked).
+
+    Time and motion fields (``replan_period_s``, ``robot_speed``) and the sparse graph
+    (``k_sparse``, ``sparse_radius``) are read only by the large-scale machinery (continuous
+    motion, rarefaction); the small profile's decide-on-arrival simulation ignores them.
     """
 
+    # Profile name, for reports and checkpoints.
+    name: str = "small"
+    # Metres per cell: 1.0 in the small profile (its units are pixels), 0.4 in the large one.
+    resolution: float = 1.0
     sensor_range: float = 80.0
     num_rays: int = 720
     # Rays pass through at most this many consecutive wall cells (marking them) and stop
@@ -25,7 +73,15 @@ class SimConfig:
     # node_spacing wins when set.
     node_grid: tuple[int, int] = (30, 30)
     node_spacing: float | None = None
+    # k nearest neighbours of each node in the dense collision-free graph (the node itself
+    # included, as in the paper's code).
     k_neighbors: int = 20
+    # Neighbours per node in the sparse (rarefied) information graph (the paper: 10).
+    k_sparse: int = 10
+    # Rarefaction keeps line-of-sight break points at most this far apart (cells): the
+    # paper's D_th = 12 m, 0.6 of its 20 m sensor range; the small default keeps that ratio
+    # (0.6 * 80 = 48 px), the large profile has 12 m / 0.4 m = 30 cells.
+    sparse_radius: float = 48.0
     # Utility = frontiers within (sensor_range - utility_margin) in line of sight; counts
     # <= utility_threshold are zeroed (the paper: "ignore nodes with u <= 5").
     utility_margin: float = 10.0
@@ -37,11 +93,26 @@ class SimConfig:
     max_steps: int = 256
     # Coordinates are divided by this in the network features (the paper: 640).
     coord_scale: float = 640.0
+    # Utility (a count of frontier blocks) is divided by this in the network features.
     utility_scale: float = 50.0
+    # Continuous motion: the planner replans every replan_period_s seconds while the robot
+    # drives at robot_speed metres per second (robot_speed / resolution cells per second;
+    # in the small profile, whose cells are pixels, that reads as px/s).
+    replan_period_s: float = 0.8
+    robot_speed: float = 2.0
 
     @property
     def utility_range(self) -> float:
         return self.sensor_range - self.utility_margin
+
+    @property
+    def speed_cells(self) -> float:
+        """Robot speed in cells per second."""
+        return self.robot_speed / self.resolution
+
+    def metres(self, cells: float) -> float:
+        """A length in cells, in metres (pixels in the small profile)."""
+        return float(cells) * self.resolution
 
     def with_(self, **changes) -> "SimConfig":
         return replace(self, **changes)
@@ -49,6 +120,44 @@ class SimConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_profile(cls, name: str, **changes) -> "SimConfig":
+        """The named profile (see :func:`profile_names`), with optional field overrides."""
+        try:
+            base = PROFILES[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown profile {name!r}; choose one of {', '.join(profile_names())}"
+            ) from None
+        return base.with_(**changes) if changes else base
+
 
 SMALL = SimConfig()
-PROFILES: dict[str, SimConfig] = {"small": SMALL}
+
+# The paper's large-scale simulation (§V-B) on a 0.4 m grid; see the SimConfig docstring for
+# the values the paper does not give (frontier block, utility margin/threshold, scales).
+LARGE = SimConfig(
+    name="large",
+    resolution=0.4,
+    sensor_range=50.0,        # 20 m
+    node_spacing=5.0,         # 2 m
+    k_neighbors=5,            # dense graph
+    k_sparse=10,              # sparse graph
+    sparse_radius=30.0,       # D_th = 12 m
+    frontier_block=2,         # 0.8 m
+    utility_margin=6.25,      # 2.5 m: utility range 17.5 m
+    utility_threshold=6,      # 5 * 25/20 blocks per sensor range
+    done_explored_ratio=0.99,
+    max_steps=3000,
+    coord_scale=400.0,        # 640 * 50/80
+    utility_scale=62.5,       # 50 * 25/20
+    replan_period_s=0.8,
+    robot_speed=2.0,          # m/s = 5 cells/s
+)
+
+PROFILES: dict[str, SimConfig] = {"small": SMALL, "large": LARGE}
+
+
+def profile_names() -> list[str]:
+    """Names accepted by ``--profile`` and :meth:`SimConfig.from_profile`, sorted."""
+    return sorted(PROFILES)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.sim.explorer import Explorer
 
@@ -44,8 +45,9 @@ class DRLPlanner:
     Two guards keep a learned policy from wasting an episode, and the second is counted in
     ``guard_fired``: "stay" (the self-loop) is never chosen, since a second scan from the same
     spot sees nothing new; and a loop -- returning to a node with exactly the knowledge the
-    robot had when it last left it, so the cycle gained nothing -- hands that decision to the
-    nearest-frontier planner. Walking back through visited nodes towards new frontiers does
+    robot had when it last left it, so the cycle gained nothing -- hands control to the
+    nearest-frontier planner until the robot reaches the frontier node it chose (as the
+    authors' ROS planner does). Walking back through visited nodes towards new frontiers does
     not trigger it: the map has grown since those nodes were last left.
     """
 
@@ -73,11 +75,35 @@ class DRLPlanner:
     def reset(self, sim: Explorer) -> None:
         self.guard_fired = 0
         self._known_when_left: dict[int, int] = {}
+        self._rescue_key: int | None = None  # frontier node the fallback is driving to
+
+    def _continue_rescue(self, sim: Explorer) -> int | None:
+        """The next fallback step towards the kept frontier node, or None once it is over."""
+        g = sim.graph
+        idx = int(g.index_of_key[self._rescue_key])
+        if idx != sim.current and (g.utility[idx] > 0 or g.visible_frontiers[idx] > 0):
+            dist, pred = g.shortest_paths(sim.current)
+            if np.isfinite(dist[idx]):
+                return first_step_towards(pred, sim.current, idx)
+        self._rescue_key = None  # arrived, or nothing left to see there: the policy resumes
+        return None
+
+    def _start_rescue(self, sim: Explorer) -> int | None:
+        found = self._fallback.target(sim)
+        if found is None:
+            return None
+        target, pred = found
+        self._rescue_key = int(sim.graph.keys[target])
+        return first_step_towards(pred, sim.current, target)
 
     @torch.inference_mode()
     def plan(self, sim: Explorer) -> int | None:
         if sim.exhausted and not (sim.graph.visible_frontiers[: sim.graph.n] > 0).any():
             return None
+        if self._rescue_key is not None:
+            step = self._continue_rescue(sim)
+            if step is not None:
+                return step
         obs = sim.observation()
         cur = int(obs["current"])
         from deepexplore.policy.batch import to_tensors
@@ -95,7 +121,7 @@ class DRLPlanner:
         key = int(sim.graph.keys[target])
         if self._known_when_left.get(key) == sim.known_reachable:
             self.guard_fired += 1
-            fb = self._fallback.plan(sim)
+            fb = self._start_rescue(sim)
             target = fb if fb is not None else target
         self._known_when_left[int(sim.graph.keys[cur])] = sim.known_reachable
         return target

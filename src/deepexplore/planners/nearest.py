@@ -35,7 +35,8 @@ class NearestFrontierPlanner:
     def reset(self, sim: Explorer) -> None:
         pass
 
-    def plan(self, sim: Explorer) -> int | None:
+    def target(self, sim: Explorer) -> tuple[int, np.ndarray] | None:
+        """The nearest candidate node and the shortest-path predecessors, or None."""
         cand = frontier_candidates(sim)
         if len(cand) == 0:
             return None
@@ -43,5 +44,11 @@ class NearestFrontierPlanner:
         cand = cand[np.isfinite(dist[cand])]
         if len(cand) == 0:
             return None
-        target = cand[np.argmin(dist[cand])]
-        return first_step_towards(pred, sim.current, int(target))
+        return int(cand[np.argmin(dist[cand])]), pred
+
+    def plan(self, sim: Explorer) -> int | None:
+        found = self.target(sim)
+        if found is None:
+            return None
+        target, pred = found
+        return first_step_towards(pred, sim.current, target)
