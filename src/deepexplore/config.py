@@ -28,27 +28,34 @@ class SimConfig:
       50-cell range the same 0.125. A 130 m x 100 m office (325 x 250 cells) then spans
       0.81 x 0.63, a 150 m forest 0.94 x 0.94 -- inside the [0, 1] x [0, 0.75] the policy
       saw in training.
-    - ``frontier_block = 2`` (0.8 m): the small block is 4/80 = 1/20 of the sensor range;
-      1/20 of 50 cells is 2.5, and 2 (not 3) keeps a frontier block inside every 2 m corridor
-      and door-wide opening (a 2-cell block is always free somewhere in a run of 3 free
-      cells, a 3-cell block needs 5). The authors' own 0.4 m code uses the same
-      FRONTIER_CELL_SIZE = 2 * CELL_SIZE.
+    - ``frontier_block = 1`` (0.4 m, i.e. per-cell frontiers): 1/20 of the sensor range, as
+      in the small profile, would be 2.5 cells, but the min-pool rule (a block is a frontier
+      only if all its cells are known free) meets 1-cell walls here, not the Dungeon's 16 px
+      ones. A room glimpsed through a 1 m door at a grazing angle is revealed as a sliver
+      narrower than a cell, which holds no free 2 x 2 block: no frontier, and the room
+      passes for explored. Measured with the nearest-frontier planner on office:0-4: with
+      2-cell blocks every run stalls at 88-98 % explored, with 1-cell blocks all five reach
+      99 %. The authors' 0.4 m code also detects frontiers per cell (it downsamples them
+      to 0.8 m only for counting).
     - ``utility_margin = 6.25`` (2.5 m): the same 1/8 of the sensor range as 10/80, so
       frontiers count up to 43.75 cells = 17.5 m.
-    - ``utility_scale = 62.5`` and ``utility_threshold = 6``: utility counts frontier blocks,
-      and a frontier is a line, so the count grows with its length in blocks. Per sensor
-      range the small profile has 80/4 = 20 blocks, the large one 50/2 = 25, i.e. 1.25
-      times as many for the same frontier seen at the same relative size. Scaling the
-      divisor (50 -> 62.5) and the "ignore u <= 5" cut-off (5 -> 6.25, counts are integers
-      so u <= 6) by 1.25 gives the same normalised utility and the same cut-off (a frontier
-      of 1/4 sensor range) as in training.
+    - ``utility_scale = 125``: utility counts frontier blocks, and a frontier is a line, so
+      the count grows with its length in blocks. Per sensor range the small profile has
+      80/4 = 20 blocks, the large one 50/1 = 50, i.e. 2.5 times as many for the same
+      frontier seen at the same relative size; 50 * 2.5 = 125 gives the policy the same
+      normalised utility as in training.
+    - ``utility_threshold = 2`` ("ignore u <= 2", frontiers up to 0.8 m): scaling the small
+      cut-off (5 blocks, a quarter of the sensor range) the same way would give 12, but the
+      end of a 2 m corridor is a frontier of only 5 cells, so any cut-off of 5 or more hides
+      corridor ends and the exploration stops early (seen on the office maps). 2 still drops
+      single-cell specks at corners, like the authors' MIN_UTILITY = 1 on 0.8 m voxels.
     - ``done_explored_ratio = 0.99``: the paper's completion criterion ("more than 99 % of
       the free area"); a fixed cell count would get stricter as the maps grow (the scaling
       benchmark goes to 16x the base area). ``done_unknown_cells`` keeps the small value
       (it is unused by the simulator when the ratio is set).
-    - ``max_steps = 3000`` decisions: a 2 m edge per decision covers the 1,000-1,500 m the
-      paper's office needs with ample slack (the small profile's 256 covers ~1,200 px at
-      ~20 px an edge the same way); pass max_steps explicitly for larger maps.
+    - ``max_steps = 4000`` decisions of one 2 m edge each: the nearest-frontier planner
+      needs 1,000-1,900 of them (2.2-3.7 km) on the generated offices and forests, so this
+      leaves about 2x slack; pass max_steps explicitly for larger maps.
     - ``num_rays = 720`` and ``max_wall_cells = 10`` stay: 720 rays are 0.44 cells apart at
       50 cells, so the scan has no gaps, and rays still stop behind a wall (walls there are
       1 cell thick; up to 10 cells of a thick obstacle are marked).
@@ -144,13 +151,13 @@ LARGE = SimConfig(
     k_neighbors=5,            # dense graph
     k_sparse=10,              # sparse graph
     sparse_radius=30.0,       # D_th = 12 m
-    frontier_block=2,         # 0.8 m
+    frontier_block=1,         # per-cell frontiers (1-cell walls, 1 m doors)
     utility_margin=6.25,      # 2.5 m: utility range 17.5 m
-    utility_threshold=6,      # 5 * 25/20 blocks per sensor range
+    utility_threshold=2,      # ignore frontiers up to 0.8 m; a 2 m corridor end is 5 cells
     done_explored_ratio=0.99,
-    max_steps=3000,
+    max_steps=4000,
     coord_scale=400.0,        # 640 * 50/80
-    utility_scale=62.5,       # 50 * 25/20
+    utility_scale=125.0,      # 50 * (50/1) / (80/4) frontier blocks per sensor range
     replan_period_s=0.8,
     robot_speed=2.0,          # m/s = 5 cells/s
 )

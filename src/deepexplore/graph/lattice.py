@@ -32,8 +32,10 @@ def lattice_axes(shape: tuple[int, int], config: SimConfig) -> tuple[np.ndarray,
         if config.node_spacing <= 0:
             raise ValueError(f"node_spacing must be > 0 cells, got {config.node_spacing}")
         s = float(config.node_spacing)
-        xs = np.round(np.arange(s / 2, w, s)).astype(np.int64)
-        ys = np.round(np.arange(s / 2, h, s)).astype(np.int64)
+        # floor(x + 0.5), not np.round: banker's rounding of 2.5, 7.5, 12.5, ... alternates
+        # down and up and pairs the lattice lines, which splits a k = 5 graph into clusters.
+        xs = np.floor(np.arange(s / 2, w, s) + 0.5).astype(np.int64)
+        ys = np.floor(np.arange(s / 2, h, s) + 0.5).astype(np.int64)
     else:
         nx, ny = config.node_grid
         if nx < 2 or ny < 2:

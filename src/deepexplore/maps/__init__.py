@@ -2,6 +2,7 @@
 
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap, MapError
+from deepexplore.maps.large import generate_forest, generate_office
 from deepexplore.maps.loaders import load_dungeon_png, load_ros_map, save_ros_map
 from deepexplore.maps.spec import GENERATORS, list_map_specs, load_map
 
@@ -10,6 +11,8 @@ __all__ = [
     "GridMap",
     "MapError",
     "generate_dungeon",
+    "generate_forest",
+    "generate_office",
     "list_map_specs",
     "load_dungeon_png",
     "load_map",

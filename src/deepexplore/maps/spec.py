@@ -3,6 +3,8 @@
 Command lines and configs pass strings, so every way to get a map goes through here:
 
 - ``generated:SEED`` / ``generated:SEED:key=value,...`` — :func:`generate_dungeon` with knobs
+- ``office:SEED[:knobs]`` / ``forest:SEED[:knobs]`` — the large-scale generators of
+  :mod:`deepexplore.maps.large` (0.4 m cells; use them with the ``large`` profile)
 - ``path/to/map.png`` — a Dungeon PNG; ``path/to/map.yaml`` (``.yml``) — a ROS map_server map
 
 Sets (:func:`list_map_specs`): ``generated`` (needs n), ``generated:A-B`` (inclusive range),
@@ -21,12 +23,17 @@ import yaml
 
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap, MapError
+from deepexplore.maps.large import generate_forest, generate_office
 from deepexplore.maps.loaders import load_dungeon_png, load_ros_map
 
 # Spec prefix -> generator. A generator is called as ``fn(seed, **knobs)`` and must return a
-# GridMap that depends only on its arguments. Later modules add e.g. "office", "forest":
-#     GENERATORS["office"] = generate_office
-GENERATORS: dict[str, Callable[..., GridMap]] = {"generated": generate_dungeon}
+# GridMap that depends only on its arguments. Further generators register the same way:
+#     GENERATORS["mine"] = generate_mine
+GENERATORS: dict[str, Callable[..., GridMap]] = {
+    "generated": generate_dungeon,
+    "office": generate_office,   # large.py: 130 m x 100 m office floor, 0.4 m cells
+    "forest": generate_forest,   # large.py: 150 m x 150 m forest, 0.4 m cells
+}
 
 MAP_SUFFIXES = (".png", ".yaml", ".yml")
 _RANGE = re.compile(r"^(\d+)-(\d+)$")

@@ -13,8 +13,8 @@ class UtilityFrontierPlanner:
     """Minimise ``potential_scale * path_length - gain_scale * frontier_length`` over nodes.
 
     As in explore_lite both terms are lengths: the graph path in cells and the visible
-    frontier as (frontier blocks x block size) cells. A goal is blacklisted when it is
-    unreachable or when ``patience`` decisions in a row bring the robot no closer to it
+    frontier as (frontier blocks x block size) cells. Unreachable goals are skipped, and a goal
+    is blacklisted when ``patience`` decisions in a row bring the robot no closer to it
     (explore_lite's progress timeout), so the planner cannot stall on one goal.
     """
 
@@ -33,14 +33,10 @@ class UtilityFrontierPlanner:
 
     def plan(self, sim: Explorer) -> int | None:
         g = sim.graph
-        cand = frontier_candidates(sim)
-        if len(cand) == 0:
-            return None
         dist, pred = g.shortest_paths(sim.current)
-        keys = g.keys[cand]
-        ok = np.isfinite(dist[cand]) & ~np.isin(keys, list(self.blacklist))
-        self.blacklist.update(keys[~np.isfinite(dist[cand])].tolist())
-        cand = cand[ok]
+        # Unreachable goals are skipped, not blacklisted: the graph may connect them later.
+        allowed = np.isfinite(dist) & ~np.isin(g.keys[: g.n], list(self.blacklist))
+        cand = frontier_candidates(sim, allowed)
         if len(cand) == 0:
             return None
         gain = np.where(g.utility[cand] > 0, g.utility[cand], g.visible_frontiers[cand])
