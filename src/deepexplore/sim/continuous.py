@@ -1,0 +1,519 @@
+"""Continuous-motion exploration (issue 4, item 4): drive, scan along the way, replan on a clock.
+
+The discrete :class:`~deepexplore.sim.explorer.Explorer` teleports the robot from node to node
+and decides on arrival. :class:`ContinuousExplorer` keeps the same belief, frontiers and
+informative graph but gives the robot a float position that moves at ``config.speed_cells``
+cells per second along straight graph edges, and :func:`run_continuous_episode` asks the
+planner again every ``config.replan_period_s`` seconds of simulated time, wherever the robot is.
+
+Design choices (all documented here, once):
+
+- **Where the robot is.** The robot is always on a graph edge ``(a, b)`` at progress ``s``
+  cells from ``a`` (or exactly at a node). Graph nodes are never removed and known cells never
+  change, so an edge that was clear stays clear: the robot is always connected to the graph
+  and no node for the robot's position has to be added to it. ``sim.current`` -- what planners
+  see -- is the node the robot is at or *last passed* (``a`` while it drives from ``a`` to
+  ``b``); nodes passed are marked visited (the guidepost) on arrival, as in the discrete sim.
+- **Routing.** A waypoint (any node, not necessarily a neighbour) is reached along the
+  shortest path of the dense informative graph from the robot's *position*: Dijkstra runs
+  from a virtual source joined to ``a`` (cost ``s``) and ``b`` (cost ``L - s``), so a
+  mid-edge change of waypoint either continues to ``b`` or turns back to ``a``, whichever
+  is shorter. Turning back retraces the same edge.
+- **Collision semantics.** The repository's one rule for "a straight segment is free" is
+  :func:`~deepexplore.sensing.raycast.segment_clear` (the Bresenham cells of the segment).
+  Before the robot drives (any part of) an edge, the edge is checked with ``segment_clear``
+  on the belief *at that moment*; a failed check raises :class:`UnsafeMotionError` (it cannot
+  happen for graph edges, whose cells are known free forever). Partial motions lie on the
+  checked edge, and the cells the robot occupies are that edge's Bresenham cells. Every
+  motion is logged in ``motion_log`` with the number of scans done when it was checked, and
+  ``known_at`` stamps every cell with the scan that revealed it, so tests can rebuild the
+  belief at any moment and replay the checks (see :meth:`ContinuousExplorer.belief_at`).
+- **Sensing.** The lidar scans from every cell the robot enters (each Bresenham cell of the
+  edge, i.e. at least once per cell along the edge's major axis -- at most sqrt(2) cells of
+  motion on a diagonal), which includes the cell of the node it arrives at; frontiers and
+  graph are updated incrementally after each scan (the discrete sim's ``_sense``).
+- **Time.** Driving takes distance / speed. Each decision (planner call, routing and the
+  oscillation guard) is timed with the wall clock, and that time plus the sensing updates
+  done since the previous decision -- the paper's per-step planning time (frontiers + graph
+  update + inference) -- is added to the simulated clock while the robot stands still, as a
+  real robot that stops to think. The planner is asked every ``replan_period_s`` of driving
+  after the previous decision, and at once when the robot reaches its waypoint (so it never
+  idles with nothing to do); a planner that answers "stay" (the node the robot stands on)
+  idles the robot until the next tick.
+- **Oscillation guard.** The planner's distinct waypoints since the robot last reached one
+  are kept; when the last four read A, B, A, B within ``guard_window`` decisions, the guard
+  fires (counted), and the robot drives to the nearest-frontier target (the nearest node with
+  utility, as :class:`~deepexplore.planners.nearest.NearestFrontierPlanner` picks it) without
+  asking the planner until it gets there or that node has nothing left to see.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from deepexplore.config import SimConfig
+from deepexplore.graph.lattice import lattice_axes
+from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.sensing.belief import UNKNOWN
+from deepexplore.sensing.frontiers import FrontierMap
+from deepexplore.sensing.lidar import scan, scan_bounds
+from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sim.explorer import Explorer
+
+__all__ = ["ContinuousExplorer", "ContinuousResult", "Motion", "UnsafeMotionError", "bresenham_cells",
+           "run_continuous_episode"]
+
+NEVER = np.iinfo(np.int32).max
+
+
+class UnsafeMotionError(RuntimeError):
+    """A motion whose segment is not known free (a bug: graph edges are always clear)."""
+
+
+def bresenham_cells(a: tuple[int, int], b: tuple[int, int]) -> list[tuple[int, int]]:
+    """The cells of the Bresenham line from ``a`` to ``b``, both ends included.
+
+    The same walk as :func:`~deepexplore.sensing.raycast.segment_clear`, so the cells a robot
+    occupies on an edge are exactly the cells that check found free.
+    """
+    xa, ya = int(a[0]), int(a[1])
+    xb, yb = int(b[0]), int(b[1])
+    dx, dy = abs(xb - xa), abs(yb - ya)
+    x, y = xa, ya
+    error = dx - dy
+    x_inc = 1 if xb > xa else -1
+    y_inc = 1 if yb > ya else -1
+    dx *= 2
+    dy *= 2
+    out = [(x, y)]
+    while not (x == xb and y == yb):
+        if error > 0:
+            x += x_inc
+            error -= dy
+        else:
+            y += y_inc
+            error += dx
+        out.append((x, y))
+    return out
+
+
+class Motion(NamedTuple):
+    """One logged motion: the robot set off from ``(x, y)`` along edge ``(ax, ay)-(bx, by)``
+    (towards b if ``forward``) after ``scans`` scans; its points start at
+    ``trajectory[traj_index]`` and run to the next motion's first point (or the end)."""
+
+    x: float
+    y: float
+    ax: float
+    ay: float
+    bx: int
+    by: int
+    scans: int
+    forward: int
+    traj_index: int
+
+
+@dataclass
+class _Edge:
+    a: int
+    b: int
+    pa: np.ndarray  # float (x, y) of a
+    pb: np.ndarray
+    length: float
+    cells: list[tuple[int, int]]
+
+    def point(self, s: float) -> tuple[float, float]:
+        t = 0.0 if self.length == 0 else s / self.length
+        p = self.pa + t * (self.pb - self.pa)
+        return float(p[0]), float(p[1])
+
+    def boundary(self, i: int, forward: bool) -> float:
+        """Progress at which the robot leaves cell ``i`` (towards b if ``forward``)."""
+        m = len(self.cells) - 1
+        return ((i + 0.5) if forward else (i - 0.5)) / m * self.length
+
+
+class ContinuousExplorer(Explorer):
+    """An :class:`Explorer` whose robot drives continuously; see the module docstring.
+
+    State beyond the discrete sim: ``pose`` (float x, y in cells), ``edge``/``progress``
+    (the edge the robot is on and how far along it), ``route`` (nodes still to pass),
+    ``clock`` (simulated seconds), ``trajectory`` (float points, one per scan and per turn),
+    ``motion_log`` and ``known_at`` (for replaying the collision checks).
+    """
+
+    # ------------------------------------------------------------------ episode
+    def reset(self) -> None:
+        self.known_at = np.full(self.map.shape, NEVER, dtype=np.int32)
+        self.scans = 0
+        self.sense_s = 0.0  # wall time of sensing updates not yet charged to a decision
+        self.clock = 0.0
+        self.drive_time = 0.0
+        self.idle_time = 0.0
+        self.think_time = 0.0
+        self.edge: _Edge | None = None
+        self.progress = 0.0
+        self.cell_i = 0
+        self.forward = True
+        self.route: list[int] = []
+        self.waypoint: int | None = None
+        self.motion_log: list[Motion] = []
+        super().reset()
+        self.pose = (float(self.position[0]), float(self.position[1]))
+        self.trajectory = [self.pose]
+        self.sense_s = 0.0
+
+    def _sense(self) -> int:
+        """Scan from the robot's cell ``self.position``; update frontiers and graph (not current)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        box = scan_bounds(self.position, cfg.sensor_range, self.map.shape)
+        x0, x1, y0, y1 = box
+        before = self.belief[y0:y1 + 1, x0:x1 + 1] == UNKNOWN
+        self.known_reachable += scan(self.belief, self.map.free, self.reachable, self.position,
+                                     cfg.sensor_range, cfg.num_rays, cfg.max_wall_cells)
+        self.scans += 1
+        seen = before & (self.belief[y0:y1 + 1, x0:x1 + 1] != UNKNOWN)
+        self.known_at[y0:y1 + 1, x0:x1 + 1][seen] = self.scans
+        if self.frontiers is None:
+            self.frontiers = FrontierMap(self.belief, cfg.frontier_block)
+            observed = 0
+        else:
+            b = self.frontiers.block
+            bx0, bx1 = max(0, x0 // b - 1), x1 // b + 2
+            by0, by1 = max(0, y0 // b - 1), y1 // b + 2
+            fb = self.frontiers.frontier[by0:by1, bx0:bx1].copy()
+            self.frontiers.update(self.belief, box)
+            observed = int((fb & ~self.frontiers.frontier[by0:by1, bx0:bx1]).sum())
+        self.graph.update_all(self.belief, self.frontiers, box)
+        self.sense_s += time.perf_counter() - t0
+        return observed
+
+    def move_to(self, node: int):  # pragma: no cover - guard against mixing the two sims
+        raise NotImplementedError("ContinuousExplorer drives with drive(); use run_continuous_episode")
+
+    def belief_at(self, scans: int) -> np.ndarray:
+        """The belief as it was after the first ``scans`` scans (cells never change once known)."""
+        out = self.belief.copy()
+        out[self.known_at > scans] = UNKNOWN
+        return out
+
+    # ------------------------------------------------------------------ geometry
+    def _node_xy(self, i: int) -> np.ndarray:
+        return self.graph.coords[i].astype(float)
+
+    def _make_edge(self, a: int, b: int) -> _Edge:
+        pa, pb = self._node_xy(a), self._node_xy(b)
+        if not segment_clear(self.belief, pa[0], pa[1], pb[0], pb[1]):
+            raise UnsafeMotionError(f"edge {a}->{b} {tuple(pa)}->{tuple(pb)} is not known free")
+        cells = bresenham_cells(tuple(self.graph.coords[a]), tuple(self.graph.coords[b]))
+        return _Edge(a, b, pa, pb, float(np.hypot(*(pb - pa))), cells)
+
+    @property
+    def at_node(self) -> bool:
+        return self.edge is None
+
+    def route_from_pose(self, target: int) -> list[int] | None:
+        """Nodes to pass, in order, to reach ``target`` from the robot's position (None: unreachable).
+
+        When the robot is mid-edge the first node is one end of that edge (turning back to
+        ``a`` or going on to ``b``); at a node the list starts after it.
+        """
+        g = self.graph
+        n = g.n
+        if self.edge is None:
+            if target == self.current:
+                return []
+            dist, pred = g.shortest_paths(self.current)
+            if not np.isfinite(dist[target]):
+                return None
+            src = self.current
+        else:
+            e = self.edge
+            adj = g.adjacency().tocoo()
+            rows = np.concatenate([adj.row, [n, n]])
+            cols = np.concatenate([adj.col, [e.a, e.b]])
+            w = np.concatenate([adj.data, [max(self.progress, 1e-9), max(e.length - self.progress, 1e-9)]])
+            m = csr_matrix((w, (rows, cols)), shape=(n + 1, n + 1))
+            dist, pred = dijkstra(m, directed=True, indices=n, return_predecessors=True)
+            if not np.isfinite(dist[target]):
+                return None
+            src = n
+        path = [int(target)]
+        while pred[path[-1]] != src:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
+
+    # ------------------------------------------------------------------ motion
+    def _arrive(self, node: int) -> None:
+        self.edge = None
+        self.progress = 0.0
+        self.cell_i = 0
+        self.current = int(node)
+        xy = self.graph.coords[node]
+        self.position = (int(xy[0]), int(xy[1]))
+        self.pose = (float(xy[0]), float(xy[1]))
+        self.graph.mark_visited(node)
+
+    def _start_next_edge(self) -> bool:
+        """Put the robot on the edge towards ``route[0]``; False if the route is done."""
+        if self.edge is not None:
+            return True
+        while self.route and self.route[0] == self.current:
+            self.route.pop(0)
+        if not self.route:
+            return False
+        nxt = self.route[0]
+        if not self.graph.is_neighbour(self.current, nxt):
+            raise UnsafeMotionError(f"route step {self.current}->{nxt} is not a graph edge")
+        self.edge = self._make_edge(self.current, nxt)
+        self.progress = 0.0
+        self.cell_i = 0
+        self.forward = True
+        self._log_motion()
+        return True
+
+    def _log_motion(self) -> None:
+        e = self.edge
+        ax, ay = self.graph.coords[e.a]
+        bx, by = self.graph.coords[e.b]
+        self.motion_log.append(Motion(self.pose[0], self.pose[1], float(ax), float(ay), int(bx), int(by),
+                                      self.scans, int(self.forward), len(self.trajectory) - 1))
+
+    def set_route(self, route: list[int]) -> None:
+        """Follow ``route`` (from :meth:`route_from_pose`); may turn the robot around mid-edge."""
+        self.route = list(route)
+        e = self.edge
+        if e is None or not self.route:
+            return
+        want_b = self.route[0] == e.b
+        if self.route[0] not in (e.a, e.b):
+            raise UnsafeMotionError("a mid-edge route must start at an end of the edge")
+        if want_b != self.forward:
+            # Turn around on the same edge: re-check it on today's belief and log the motion.
+            if not segment_clear(self.belief, e.pa[0], e.pa[1], e.pb[0], e.pb[1]):
+                raise UnsafeMotionError(f"edge {e.a}->{e.b} is not known free")
+            self.forward = want_b
+            self._log_motion()
+
+    def drive(self, max_cells: float) -> tuple[float, bool]:
+        """Drive at most ``max_cells`` along the route, scanning in each new cell.
+
+        Returns (cells driven, whether the route's last node was reached). Stops early when the
+        exploration is done.
+        """
+        driven = 0.0
+        while driven < max_cells - 1e-12:
+            if not self._start_next_edge():
+                break
+            e = self.edge
+            i = self.cell_i
+            m = len(e.cells) - 1
+            end = e.length if self.forward else 0.0
+            at_last = (i == m) if self.forward else (i == 0)
+            stop = end if at_last else e.boundary(i, self.forward)
+            step = abs(stop - self.progress)
+            left = max_cells - driven
+            if step > left:
+                self.progress += left if self.forward else -left
+                driven += left
+                self.pose = e.point(self.progress)
+                self.trajectory.append(self.pose)
+                break
+            driven += step
+            self.progress = stop
+            self.pose = e.point(self.progress)
+            if at_last:
+                node = e.b if self.forward else e.a
+                self._arrive(node)
+                if self.route and self.route[0] == node:
+                    self.route.pop(0)
+                self.trajectory.append(self.pose)
+            else:
+                # Crossed into the next cell: scan from it.
+                j = i + 1 if self.forward else i - 1
+                self.cell_i = j
+                self.position = e.cells[j]
+                self.trajectory.append(self.pose)
+                self._sense()
+                if self.done:
+                    break
+        self.travel_distance += driven
+        return driven, (self.edge is None and not self.route)
+
+
+@dataclass
+class ContinuousResult:
+    map: str
+    planner: str
+    distance: float  # metres
+    makespan: float  # seconds: driving + idle + planning
+    drive_time: float
+    think_time: float
+    explored_area: float  # m^2 of reachable free space known
+    explored: float  # ratio
+    success: bool
+    replans: int  # decisions taken (planner calls and guard fallbacks)
+    waypoint_changes: int  # decisions that changed the waypoint before it was reached
+    guard_fired: int
+    end_reason: str
+    planning_s: list[float] = field(repr=False, default_factory=list)
+    trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
+
+    @property
+    def planning_s_median(self) -> float:
+        return float(np.median(self.planning_s)) if self.planning_s else 0.0
+
+    @property
+    def planning_s_p95(self) -> float:
+        return float(np.percentile(self.planning_s, 95)) if self.planning_s else 0.0
+
+    @property
+    def efficiency_per_m(self) -> float:
+        """m^2 explored per metre travelled (Table II)."""
+        return self.explored_area / self.distance if self.distance > 0 else 0.0
+
+    @property
+    def efficiency_per_s(self) -> float:
+        """m^2 explored per second of makespan (Table II)."""
+        return self.explored_area / self.makespan if self.makespan > 0 else 0.0
+
+    def record(self) -> dict:
+        return {
+            "map": self.map, "planner": self.planner, "distance_m": round(self.distance, 2),
+            "makespan_s": round(self.makespan, 2), "explored_m2": round(self.explored_area, 1),
+            "explored": round(self.explored, 5), "success": self.success,
+            "m2_per_m": round(self.efficiency_per_m, 3), "m2_per_s": round(self.efficiency_per_s, 3),
+            "planning_ms_median": round(1e3 * self.planning_s_median, 3),
+            "planning_ms_p95": round(1e3 * self.planning_s_p95, 3),
+            "replans": self.replans, "waypoint_changes": self.waypoint_changes,
+            "guard_fired": self.guard_fired, "end_reason": self.end_reason,
+        }
+
+
+def _edge_seconds(config: SimConfig, shape) -> float:
+    if config.node_spacing is not None:
+        spacing = float(config.node_spacing)
+    else:
+        xs, _ = lattice_axes(shape, config)
+        spacing = float(np.diff(xs).mean()) if len(xs) > 1 else 1.0
+    return spacing / config.speed_cells
+
+
+def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float | None = None,
+                           guard_window: int = 8, max_decisions: int | None = None) -> ContinuousResult:
+    """Explore with continuous motion until done, until nothing is left, or for ``max_time_s``.
+
+    ``max_time_s`` (simulated seconds, planning included) defaults to ``config.max_steps``
+    edges' worth of driving. ``max_decisions`` optionally caps the number of decisions.
+    ``guard_window`` is the oscillation guard's window in decisions (0 disables the guard).
+    See the module docstring for the time and guard semantics.
+    """
+    cfg = sim.config
+    if max_time_s is None:
+        max_time_s = cfg.max_steps * _edge_seconds(cfg, sim.map.shape)
+    speed = cfg.speed_cells
+    period = cfg.replan_period_s
+    sim.reset()
+    planner.reset(sim)
+    nearest = NearestFrontierPlanner()
+    planning: list[float] = []
+    replans = changes = fired = 0
+    history: list[tuple[int, int]] = []  # (decision index, planner waypoint) since last reached
+    fallback: int | None = None  # key of the nearest-frontier node the guard drives to
+    reason = "done"
+
+    def fallback_target() -> int | None:
+        found = nearest.target(sim)
+        return None if found is None else int(found[0])
+
+    while not sim.done:
+        if sim.clock >= max_time_s:
+            reason = "max_time"
+            break
+        if max_decisions is not None and replans >= max_decisions:
+            reason = "max_decisions"
+            break
+        # ---------------------------------------------------------------- decide
+        t0 = time.perf_counter()
+        g = sim.graph
+        target: int | None = None
+        if fallback is not None:
+            idx = int(g.index_of_key[fallback])
+            if idx == sim.current and sim.at_node or not (g.utility[idx] > 0 or g.visible_frontiers[idx] > 0):
+                fallback = None
+            else:
+                target = idx
+        if target is None:
+            w = planner.plan(sim)
+            if w is not None:
+                w = int(w)
+                if not history or history[-1][1] != w:
+                    if sim.waypoint is not None and w != sim.waypoint:
+                        changes += 1
+                    history.append((replans, w))
+                    h = history[-4:]
+                    if (len(h) == 4 and h[0][1] == h[2][1] and h[1][1] == h[3][1] and h[0][1] != h[1][1]
+                            and h[3][0] - h[0][0] <= guard_window):
+                        fired += 1
+                        history.clear()
+                        fb = fallback_target()
+                        if fb is not None:
+                            fallback = int(g.keys[fb])
+                            w = fb
+                target = w
+            else:
+                target = fallback_target()
+        route = None if target is None else sim.route_from_pose(target)
+        if route is None and target is not None:
+            # The planner's waypoint is out of reach: go to the nearest frontier instead.
+            target = fallback_target()
+            route = None if target is None else sim.route_from_pose(target)
+        replans += 1
+        think = time.perf_counter() - t0 + sim.sense_s
+        sim.sense_s = 0.0
+        planning.append(think)
+        sim.clock += think
+        sim.think_time += think
+        if route is None:
+            if sim.at_node:
+                reason = "no_target"
+                break
+            route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
+            target = route[-1]
+        sim.waypoint = target
+        sim.set_route(route)
+        # ---------------------------------------------------------------- drive
+        budget = min(period, max(0.0, max_time_s - sim.clock)) * speed
+        if budget < 1e-9:
+            sim.clock = max(sim.clock, max_time_s)  # out of time (only planning time was left)
+            continue
+        driven, arrived = sim.drive(budget)
+        dt = driven / speed
+        sim.clock += dt
+        sim.drive_time += dt
+        if arrived:
+            history.clear()
+            sim.waypoint = None
+            if fallback is not None and sim.current == int(g.index_of_key[fallback]):
+                fallback = None
+            if driven == 0.0:
+                # "Stay": nothing to drive to; wait for the next tick.
+                idle = min(period, max(0.0, max_time_s - sim.clock))
+                sim.clock += max(idle, 1e-6)
+                sim.idle_time += idle
+
+    area = sim.known_reachable * cfg.resolution ** 2
+    return ContinuousResult(
+        map=sim.map.name, planner=getattr(planner, "name", type(planner).__name__),
+        distance=cfg.metres(sim.travel_distance), makespan=sim.clock, drive_time=sim.drive_time,
+        think_time=sim.think_time, explored_area=area, explored=sim.explored_ratio,
+        success=sim.done, replans=replans, waypoint_changes=changes, guard_fired=fired,
+        end_reason=reason, planning_s=planning, trajectory=list(sim.trajectory),
+    )
