@@ -6,6 +6,7 @@ from typing import Callable
 
 from deepexplore.planners.base import EpisodeResult, Planner, run_episode
 from deepexplore.planners.drl import DRLPlanner
+from deepexplore.planners.hierarchical import HierarchicalPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.oracle import OraclePlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
@@ -15,6 +16,7 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
     "oracle": OraclePlanner,
     "utility": UtilityFrontierPlanner,
     "drl": DRLPlanner,
+    "hierarchical": HierarchicalPlanner,
 }
 
 
