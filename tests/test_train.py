@@ -162,3 +162,19 @@ def test_drl_loop_guard_rescues_a_looping_policy():
 
     bare = Unguarded.from_policy(_GreedyUtilityPolicy())
     assert not run_episode(sim, bare).success
+
+
+def test_shipped_model_loads_and_explores():
+    from deepexplore.planners.drl import DRLPlanner
+    from deepexplore.rl.checkpoint import POLICY_FORMAT, default_policy_path
+    ckpt = load_checkpoint(default_policy_path(), POLICY_FORMAT)
+    for key in ("command", "data", "training_seconds", "git_revision"):
+        assert key in ckpt["meta"], key
+    planner = DRLPlanner()  # the default checkpoint
+    res = run_episode(Explorer(generate_dungeon(11)), planner)
+    assert res.success
+
+
+def test_explore_defaults_to_the_shipped_model(capsys):
+    assert cli_main(["explore", "--map", "generated:2"]) == 0
+    assert "planner       drl" in capsys.readouterr().out
