@@ -14,22 +14,10 @@ import torch
 
 from deepexplore.config import SimConfig
 from deepexplore.policy.batch import to_tensors
+from deepexplore.rl.buffer import compact_graph as compact
 from deepexplore.rl.mappool import MapPool
 from deepexplore.sim.env import ExplorationEnv
 from deepexplore.sim.explorer import Explorer
-
-
-def compact(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A graph observation in its smallest exact form (int16 indices), for buffers and datasets."""
-    out = {}
-    for key, value in obs.items():
-        if key in ("neighbors", "action_nodes"):
-            out[key] = value.astype(np.int16) if value.size and value.max() < 32767 else value.astype(np.int32)
-        elif key == "current":
-            out[key] = np.int64(value)
-        else:
-            out[key] = np.asarray(value)
-    return out
 
 
 def slot_of(obs: dict[str, np.ndarray], node: int) -> int | None:

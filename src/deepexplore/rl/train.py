@@ -309,7 +309,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
         maybe_eval(force=True)
     save(final=True)
     writer.close()
-    log.info("run %s saved: %s", run, dataclasses.asdict(counters))
+    log.info("run %s saved after %.0f s of training: %s", run, elapsed(),
+             {k: v for k, v in dataclasses.asdict(counters).items() if k != "train_seconds"})
     return run
 
 
