@@ -178,3 +178,16 @@ def test_shipped_model_loads_and_explores():
 def test_explore_defaults_to_the_shipped_model(capsys):
     assert cli_main(["explore", "--map", "generated:2"]) == 0
     assert "planner       drl" in capsys.readouterr().out
+
+
+def test_cli_resume_keeps_saved_budgets_unless_given(tmp_path):
+    run_dir = tmp_path / "run"
+    common = ["train", "--run-dir", str(run_dir), "--workers", "0", "--eval-maps", "1", "--episode-steps", "12",
+              "--learning-starts", "20", "--batch-size", "4", "--buffer-size", "200", "--updates-per-episode", "1",
+              "--precision", "fp32", "--net", json.dumps(TINY_NET)]
+    assert cli_main(common + ["--sac-episodes", "2"]) == 0
+    # --resume without --sac-episodes keeps the saved budget (2): nothing more to do.
+    assert cli_main(["train", "--run-dir", str(run_dir), "--resume"]) == 0
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["sac_episodes"] == 2
+    assert cli_main(["train", "--run-dir", str(run_dir), "--resume", "--sac-episodes", "3"]) == 0
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["sac_episodes"] == 3

@@ -89,7 +89,17 @@ class Counters:
 
 
 # ---------------------------------------------------------------------------------- train
-def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
+RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes", "eval_minutes",
+                      "checkpoint_minutes", "learner_threads")
+
+
+def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: set[str] | None = None) -> Path:
+    """Run (or, with ``resume``, continue) training as configured; returns the run directory.
+
+    On resume the saved config is used; only the fields named in ``overrides`` (default: all
+    of ``RESUME_OVERRIDABLE``) are taken from ``cfg``, so budgets can be extended while
+    everything that shapes learning stays as it was.
+    """
     from torch.utils.tensorboard import SummaryWriter
 
     from deepexplore.policy.network import NetConfig, PolicyNet
@@ -101,9 +111,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "") -> Path:
     if resume:
         ckpt = load_checkpoint(ckpt_path, RUN_FORMAT)
         saved = TrainConfig(**ckpt["config"])
-        # Budgets may be extended on resume; everything that shapes learning comes from the run.
-        for name in ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes",
-                     "eval_minutes", "checkpoint_minutes", "learner_threads"):
+        names = RESUME_OVERRIDABLE if overrides is None else [n for n in RESUME_OVERRIDABLE if n in overrides]
+        for name in names:
             setattr(saved, name, getattr(cfg, name))
         cfg = saved
     elif ckpt_path.exists():
@@ -328,20 +337,23 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default=None, help='NetConfig overrides as JSON, e.g. \'{"n_layers": 4}\'')
 
 
-def config_from_args(args) -> TrainConfig:
+def config_from_args(args) -> tuple[TrainConfig, set[str]]:
+    """The config from --config and flags, and the names of the flags actually given."""
     cfg = TrainConfig.load(args.config) if args.config else TrainConfig()
+    given = set()
     for f in dataclasses.fields(TrainConfig):
         value = getattr(args, f.name, None)
         if value is not None:
             setattr(cfg, f.name, json.loads(value) if f.name == "net" else value)
-    return cfg
+            given.add(f.name)
+    return cfg, given
 
 
 def main(args) -> int:
-    cfg = config_from_args(args)
+    cfg, given = config_from_args(args)
     command = "deepexplore train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "deepexplore train"
     try:
-        train(cfg, resume=args.resume, command=command)
+        train(cfg, resume=args.resume, command=command, overrides=given)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
