@@ -10,29 +10,12 @@ from deepexplore.graph import GroundTruthGraph, InformativeGraph, LatticeGraph, 
 from deepexplore.maps import GridMap, generate_dungeon
 from deepexplore.sensing import FREE, FrontierMap, segment_clear
 from deepexplore.sim import Explorer
+from _reference import bresenham_cells as walk_cells
 
 CUSTOM = SimConfig(node_spacing=12, k_neighbors=8, sensor_range=50.0)
 
 
 # --------------------------------------------------------------------------- helpers
-def walk_cells(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:
-    """4-connected Bresenham cells from start to end, inclusive (independent of the package)."""
-    cells = []
-    x, y = x0, y0
-    dx, dy = abs(x1 - x0), abs(y1 - y0)
-    sx = 1 if x1 > x0 else -1
-    sy = 1 if y1 > y0 else -1
-    err = dx - dy
-    while True:
-        cells.append((x, y))
-        if (x, y) == (x1, y1):
-            return cells
-        if err > 0:
-            x += sx
-            err -= 2 * dy
-        else:
-            y += sy
-            err += 2 * dx
 
 
 def rebuilt(sim: Explorer) -> InformativeGraph:

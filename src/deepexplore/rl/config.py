@@ -6,6 +6,11 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from deepexplore.rl.sac import SACConfig
+
+# The SAC defaults (the paper's §IV-C values) are defined once, in SACConfig.
+_SAC = SACConfig()
+
 
 @dataclass
 class TrainConfig:
@@ -37,19 +42,19 @@ class TrainConfig:
     # --- SAC (paper §IV-C) ---
     sac_episodes: int = 0            # SAC episodes to run after the warm start (0 = none)
     critic: str = "ground_truth"     # "ground_truth" (privileged) or "belief" (ARiADNE ablation)
-    batch_size: int = 64
-    buffer_size: int = 2500
-    learning_starts: int = 1000
-    actor_lr: float = 1e-5
-    critic_lr: float = 1e-5
-    alpha_lr: float = 1e-4
-    gamma: float = 1.0
+    batch_size: int = _SAC.batch_size
+    buffer_size: int = _SAC.buffer_size
+    learning_starts: int = _SAC.learning_starts
+    actor_lr: float = _SAC.actor_lr
+    critic_lr: float = _SAC.critic_lr
+    alpha_lr: float = _SAC.alpha_lr
+    gamma: float = _SAC.gamma
     episode_steps: int = 128
-    updates_per_episode: int = 8
-    target_update_every: int = 64
-    target_entropy_scale: float = 0.01   # target entropy = scale * log(K)
+    updates_per_episode: int = _SAC.updates_per_episode
+    target_update_every: int = _SAC.target_update_every
+    target_entropy_scale: float = _SAC.target_entropy_scale   # target entropy = scale * log(K)
     critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
-    grad_clip: float | None = None       # None = the authors' norms (actor 100, critics 20000)
+    grad_clip: float | None = _SAC.grad_clip  # None = the authors' norms (actor 100, critics 20000)
     bc_grad_clip: float = 10.0
     reward_distance_scale: float = 1 / 64
     reward_frontier_scale: float = 1 / 50

@@ -134,12 +134,9 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     def make_learner():
         from deepexplore.rl.buffer import ReplayBuffer
         from deepexplore.rl.sac import SAC, SACConfig
-        sac_cfg = SACConfig(batch_size=cfg.batch_size, buffer_size=cfg.buffer_size,
-                            learning_starts=cfg.learning_starts, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
-                            alpha_lr=cfg.alpha_lr, gamma=cfg.gamma, updates_per_episode=cfg.updates_per_episode,
-                            target_update_every=cfg.target_update_every,
-                            target_entropy_scale=cfg.target_entropy_scale, grad_clip=cfg.grad_clip,
-                            precision=cfg.precision)
+        # Every SACConfig field that TrainConfig also names comes from the run's config.
+        shared = {f.name for f in dataclasses.fields(SACConfig)} & {f.name for f in dataclasses.fields(cfg)}
+        sac_cfg = SACConfig(**{name: getattr(cfg, name) for name in shared})
         sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors)
         return sac, ReplayBuffer(cfg.buffer_size)
 
