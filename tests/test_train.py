@@ -191,3 +191,16 @@ def test_cli_resume_keeps_saved_budgets_unless_given(tmp_path):
     assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["sac_episodes"] == 2
     assert cli_main(["train", "--run-dir", str(run_dir), "--resume", "--sac-episodes", "3"]) == 0
     assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["sac_episodes"] == 3
+
+
+def test_init_policy_starts_the_actor_from_a_checkpoint(tmp_path):
+    first = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
+    src = load_checkpoint(first / "policy.pt")
+    # No work in the second run: its saved actor must be exactly the initial one.
+    second = train(tiny_config(tmp_path / "b", init_policy=str(first / "policy.pt")))
+    got = load_checkpoint(second / "policy.pt")
+    assert got["meta"]["init_policy"] == str(first / "policy.pt")
+    for k, v in src["policy"].items():
+        assert torch.equal(v, got["policy"][k]), k
+    with pytest.raises(ValueError, match="does not exist"):
+        train(tiny_config(tmp_path / "c", init_policy=str(tmp_path / "missing.pt")))

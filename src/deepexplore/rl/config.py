@@ -24,6 +24,7 @@ class TrainConfig:
     address: str | None = None       # an existing Ray cluster ("auto" or host:port); None = local
     learner_threads: int = 1
     precision: str = "auto"          # bf16 matmuls where the CPU has AMX, else fp32
+    init_policy: str | None = None   # start the actor from this policy checkpoint (e.g. the shipped model)
     max_hours: float = 1.0           # wall-clock budget of this invocation (resume to continue)
     checkpoint_minutes: float = 5.0
     eval_minutes: float = 10.0

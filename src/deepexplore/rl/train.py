@@ -126,7 +126,15 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     rng = np.random.default_rng(cfg.seed)
 
     net_config = NetConfig(precision=cfg.precision, **cfg.net)
+    init = None
+    if cfg.init_policy and not resume:
+        init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
+        # The network's shape comes from the checkpoint; only the run's precision is kept.
+        net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision})
     actor = PolicyNet(net_config)
+    if init is not None:
+        actor.load_state_dict(init["policy"])
+        log.info("actor initialised from %s", cfg.init_policy)
     bc_opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
     learner = buffer = None  # built when the SAC phase starts (it owns the actor from then on)
     counters = Counters()
@@ -175,7 +183,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
 
     def save(final: bool = False) -> None:
         now = elapsed()
-        meta = {"command": command, "data": cfg.maps, "profile": cfg.profile, "critic": cfg.critic,
+        meta = {"command": command, "data": cfg.maps, "init_policy": cfg.init_policy, "profile": cfg.profile, "critic": cfg.critic,
                 "teacher": cfg.teacher if cfg.dagger_iterations else None, "training_seconds": now,
                 "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
         state = {"format": RUN_FORMAT, "config": dataclasses.asdict(cfg), "net_config": net_config.to_dict(),
