@@ -199,8 +199,13 @@ def test_init_policy_starts_the_actor_from_a_checkpoint(tmp_path):
     # No work in the second run: its saved actor must be exactly the initial one.
     second = train(tiny_config(tmp_path / "b", init_policy=str(first / "policy.pt")))
     got = load_checkpoint(second / "policy.pt")
-    assert got["meta"]["init_policy"] == str(first / "policy.pt")
+    assert got["meta"]["init_policy"]["path"] == str(first / "policy.pt")
+    assert got["meta"]["init_policy"]["meta"]["counters"]["dagger_iterations"] == 1
     for k, v in src["policy"].items():
         assert torch.equal(v, got["policy"][k]), k
+    # The learning curve of the second run starts where the first one's training ended.
+    from deepexplore.rl.curves import lineage_seconds
+    assert lineage_seconds(second) == pytest.approx(src["meta"]["training_seconds"])
+    assert lineage_seconds(first) == 0.0
     with pytest.raises(ValueError, match="does not exist"):
         train(tiny_config(tmp_path / "c", init_policy=str(tmp_path / "missing.pt")))

@@ -4,7 +4,8 @@
 
 Plots the greedy-evaluation path length on the held-out validation maps against training
 time (the ``eval/distance_vs_hours`` scalar, whose step is the run's training seconds), with
-the nearest-frontier planner's mean on the same maps as a reference line.
+the nearest-frontier planner's mean on the same maps as a reference line. A run started with
+``--init-policy`` is shifted by the training time of the policy it started from.
 """
 
 from __future__ import annotations
@@ -24,6 +25,23 @@ def read_scalars(run_dir: str | Path, tag: str) -> list[tuple[int, float]]:
     return [(e.step, e.value) for e in acc.Scalars(tag)]
 
 
+def lineage_seconds(run_dir: str | Path) -> float:
+    """Training seconds behind a run's starting policy (``--init-policy``), along the whole chain.
+
+    A run started from another run's policy begins at that policy's training time, so chained
+    runs plot as one curve on a common time axis.
+    """
+    f = Path(run_dir) / "init_policy.json"
+    if not f.exists():
+        return 0.0
+    total, meta = 0.0, json.loads(f.read_text()).get("meta", {})
+    while meta:
+        total += float(meta.get("training_seconds", 0.0))
+        parent = meta.get("init_policy")
+        meta = parent.get("meta", {}) if isinstance(parent, dict) else {}
+    return total
+
+
 def plot_learning_curve(run_dirs: list[str | Path], out: str | Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -35,8 +53,10 @@ def plot_learning_curve(run_dirs: list[str | Path], out: str | Path) -> None:
         pts = read_scalars(run, "eval/distance_vs_hours")
         if not pts:
             raise SystemExit(f"error: {run} has no eval/distance_vs_hours scalars in {Path(run) / 'tb'}")
-        hours = [s / 3600 for s, _ in pts]
-        ax.plot(hours, [v for _, v in pts], marker="o", ms=3, label=Path(run).name)
+        offset = lineage_seconds(run)
+        hours = [(offset + s) / 3600 for s, _ in pts]
+        label = Path(run).name + (f" (starts from a policy trained {offset / 3600:.2f} h)" if offset else "")
+        ax.plot(hours, [v for _, v in pts], marker="o", ms=3, label=label)
         base_file = Path(run) / "eval_baseline.json"
         if base_file.exists():
             b = json.loads(base_file.read_text())

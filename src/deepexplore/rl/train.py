@@ -132,9 +132,14 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         # The network's shape comes from the checkpoint; only the run's precision is kept.
         net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision})
     actor = PolicyNet(net_config)
+    init_file = run / "init_policy.json"
     if init is not None:
         actor.load_state_dict(init["policy"])
+        # Recorded once, so the lineage survives even if the file at init_policy changes later.
+        run.mkdir(parents=True, exist_ok=True)
+        init_file.write_text(json.dumps({"path": cfg.init_policy, "meta": init.get("meta", {})}, default=str))
         log.info("actor initialised from %s", cfg.init_policy)
+    lineage = json.loads(init_file.read_text()) if init_file.exists() else None
     bc_opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
     learner = buffer = None  # built when the SAC phase starts (it owns the actor from then on)
     counters = Counters()
@@ -183,7 +188,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
 
     def save(final: bool = False) -> None:
         now = elapsed()
-        meta = {"command": command, "data": cfg.maps, "init_policy": cfg.init_policy, "profile": cfg.profile, "critic": cfg.critic,
+        meta = {"command": command, "data": cfg.maps, "init_policy": lineage, "profile": cfg.profile, "critic": cfg.critic,
                 "teacher": cfg.teacher if cfg.dagger_iterations else None, "training_seconds": now,
                 "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
         state = {"format": RUN_FORMAT, "config": dataclasses.asdict(cfg), "net_config": net_config.to_dict(),
