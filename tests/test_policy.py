@@ -272,3 +272,99 @@ def test_index_transpose_is_the_transposed_pattern() -> None:
     dense = index.csr(values).to_dense()
     torch.testing.assert_close(index.csr_t(values).to_dense(), dense.t())
     assert math.isclose(float(dense.sum()), float(values.sum()))
+
+
+# --------------------------------------------------------------------------- inference fast path
+def _both_paths(net, batch, index=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(reference output, fast-path output) of ``net`` on ``batch`` without autograd."""
+    with torch.inference_mode():
+        net.fast_inference = False
+        ref = net(batch, index)
+        net.fast_inference = True
+        assert net.inference_trunk() is not None
+        fast = net(batch, index)
+    return ref, fast
+
+
+def _assert_same_logits(ref: torch.Tensor, fast: torch.Tensor, atol: float) -> None:
+    assert torch.equal(torch.isfinite(ref), torch.isfinite(fast))  # same -inf (masked) slots
+    finite = torch.isfinite(ref)
+    torch.testing.assert_close(fast[finite], ref[finite], atol=atol, rtol=0)
+
+
+@pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
+@pytest.mark.parametrize("cfg", [SMALL, NetConfig()], ids=["small", "paper"])
+def test_fast_path_equals_reference_on_padded_batches(net_cls, cfg) -> None:
+    torch.manual_seed(10)
+    net = net_cls(cfg).eval()
+    sizes = [7, 40, 23, 3]
+    obs = _obs_batch(sizes, k=12, n_max=50, critic=True, seed=10)
+    obs[2]["neighbor_mask"][3] = False  # a real node without any neighbour (attends to itself)
+    # B > 1 padded to the largest graph, B = 1 trimmed, and B = 1 untrimmed (env padding).
+    batches = [collate(obs)] + [to_tensors(o) for o in obs]
+    batches.append({k: torch.from_numpy(np.asarray(v)).unsqueeze(0) for k, v in obs[0].items()})
+    for batch in batches:
+        ref, fast = _both_paths(net, batch)
+        _assert_same_logits(ref, fast, atol=1e-5)
+    # A shared precomputed index (as the SAC learner passes to the twin critics).
+    batch = collate(obs)
+    _assert_same_logits(*_both_paths(net, batch, NeighbourIndex.from_obs(batch, cfg.n_heads)), atol=1e-5)
+
+
+def test_shipped_model_fast_path_on_simulator_observations() -> None:
+    from deepexplore.maps import generate_dungeon
+    from deepexplore.planners import NearestFrontierPlanner
+    from deepexplore.planners.drl import load_policy
+    from deepexplore.sim import Explorer
+
+    net, _ = load_policy()  # the shipped checkpoint, unchanged
+    sim = Explorer(generate_dungeon(3))
+    planner = NearestFrontierPlanner()
+    planner.reset(sim)
+    checked = []
+    while not sim.done and sim.graph.n < 200:
+        obs = sim.observation()
+        if sim.steps % 8 == 0:
+            ref, fast = _both_paths(net, to_tensors(obs))
+            _assert_same_logits(ref, fast, atol=1e-4)
+            checked.append(sim.graph.n)
+        target = planner.plan(sim)
+        if target is None:
+            break
+        sim.move_to(target)
+    assert len(checked) >= 3 and max(checked) >= 100
+
+
+def test_fast_path_only_without_autograd_and_follows_weight_updates() -> None:
+    torch.manual_seed(11)
+    net = PolicyNet(SMALL)
+    batch = collate(_obs_batch([9, 14], seed=11))
+    assert net.inference_trunk() is None  # autograd on: the differentiable modules' path
+    logits = net(batch)
+    assert logits.requires_grad
+    with torch.no_grad():
+        first = net.inference_trunk()
+        assert first is not None and net.inference_trunk() is first  # cached
+        before = net(batch)
+    # An optimiser step changes the weights in place: the packed copy must follow.
+    opt = torch.optim.SGD(net.parameters(), lr=0.01)
+    torch.nan_to_num(logits, neginf=0.0).square().sum().backward()
+    opt.step()
+    ref, fast = _both_paths(net, batch)
+    _assert_same_logits(ref, fast, atol=1e-5)
+    assert float(torch.nan_to_num(fast - before).abs().max()) > 1e-2  # the step did change them
+    with torch.no_grad():
+        assert net.inference_trunk() is not first
+    # So must load_state_dict and a copy of the module.
+    other = PolicyNet(SMALL)
+    other.load_state_dict(net.state_dict())
+    _assert_same_logits(_both_paths(net, batch)[1], _both_paths(other, batch)[1], atol=1e-6)
+    import copy
+
+    clone = copy.deepcopy(net)
+    assert clone._inference is None
+    _assert_same_logits(_both_paths(clone, batch)[1], ref, atol=1e-5)
+    # bf16 keeps its mixed-precision layers.
+    net.set_precision("bf16")
+    with torch.no_grad():
+        assert net.inference_trunk() is None

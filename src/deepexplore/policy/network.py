@@ -55,7 +55,7 @@ import os
 import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -295,15 +295,24 @@ def _masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
     return e / denom.clamp_min(torch.finfo(e.dtype).tiny)
 
 
+def _sparse_attention(q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float) -> tuple[Tensor, Tensor]:
+    """(output (rows, dh), weights (rows, K)): the forward pass shared by autograd and inference.
+
+    ``q``, ``k``, ``v`` need not be contiguous: both kernels take any row stride, which lets
+    the inference path feed them strided views of one fused QKV projection.
+    """
+    # SDDMM with the -inf bias of padded slots as its input: masked scores in one pass.
+    scores = torch.sparse.sampled_addmm(index.score_bias(q.dtype), q, k.t(), beta=1.0, alpha=scale)
+    w = torch.softmax(scores.values().view(-1, index.k), dim=-1)
+    return index.csr(w.view(-1)) @ v, w
+
+
 class _NeighbourAttentionFn(torch.autograd.Function):
     """softmax_j(q_i . k_{n(i,j)} * scale) v_{n(i,j)}; q, k, v (B*N*H, dh) node-major."""
 
     @staticmethod
     def forward(ctx, q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float) -> Tensor:
-        # SDDMM with the -inf bias of padded slots as its input: masked scores in one pass.
-        scores = torch.sparse.sampled_addmm(index.score_bias(q.dtype), q, k.t(), beta=1.0, alpha=scale)
-        w = torch.softmax(scores.values().view(-1, index.k), dim=-1)
-        out = index.csr(w.view(-1)) @ v
+        out, w = _sparse_attention(q, k, v, index, scale)
         ctx.save_for_backward(q, k, v, w)
         ctx.index = index
         ctx.scale = scale
@@ -486,6 +495,132 @@ def _gather_rows(nodes: Tensor, idx: Tensor) -> Tensor:
     return out.view(*idx.shape, d)
 
 
+# --------------------------------------------------------------------------------------------
+# Inference fast path
+# --------------------------------------------------------------------------------------------
+
+
+class _PackedLayer(NamedTuple):
+    """One encoder layer's weights in the layout the inference path multiplies with."""
+
+    ln1: tuple[Tensor, Tensor, float]
+    qkv_t: Tensor  # (d, 3d): [q_h, k_h, v_h] per head h, so a row viewed (H, 3, dh) splits by head
+    out_t: Tensor  # (d, d)
+    ln2: tuple[Tensor, Tensor, float]
+    fc1_t: Tensor  # (d, ff)
+    fc1_b: Tensor
+    fc2_t: Tensor  # (ff, d)
+    fc2_b: Tensor
+
+
+def _ln(norm: nn.LayerNorm) -> tuple[Tensor, Tensor, float]:
+    return norm.weight.detach(), norm.bias.detach(), norm.eps
+
+
+def _t(linear: nn.Linear) -> Tensor:
+    """``W^T`` materialised once: MKL's sgemm is up to ~1.35x faster with a row-major (in, out)
+    right operand than with the transposed view ``F.linear`` hands it (512 -> 128: 198 vs 267 us
+    at N = 216)."""
+    return linear.weight.detach().t().contiguous()
+
+
+class _InferenceTrunk:
+    """A trunk's weights re-packed for forward passes without autograd, and those passes.
+
+    Same math as the modules (tests compare the logits), fewer and cheaper kernels:
+
+    - Q, K and V of a layer are one (d, 3d) matmul, its columns ordered per head as
+      [q_h | k_h | v_h], so the (B*N, 3d) result viewed as (B*N*H, 3, dh) gives q, k and v as
+      strided (B*N*H, dh) views that the sparse kernels read directly (no split copies).
+    - Weights are stored transposed (see :func:`_t`); residual additions and biases go into
+      the matmuls' accumulators (``addmm_``); ReLU is in place. The residual stream is one
+      (B*N, d) buffer updated in place.
+    - The decoder folds W_k into the (single) query and W_v after the attention-weighted sum,
+      so no N x d x d key/value projection is computed: ``q_h . (W_k m_j)_h = (W_k,h^T q_h) . m_j``
+      and ``sum_j w_hj (W_v m_j)_h = W_v,h (sum_j w_hj m_j)``.
+    - The pointer folds W_k into the query the same way: ``(W_k g_j) . (W_q h) = g_j . (W_k^T W_q h)``.
+
+    Built lazily by :meth:`_GraphTrunk.inference_trunk` and rebuilt whenever a parameter is
+    replaced or changed in place (optimiser steps and ``load_state_dict`` bump ``_version``).
+    """
+
+    def __init__(self, trunk: "_GraphTrunk"):
+        cfg = trunk.cfg
+        d, heads = cfg.embed_dim, cfg.n_heads
+        self.n_heads, self.head_dim = heads, d // heads
+        self.scale = 1.0 / math.sqrt(self.head_dim)
+        enc, dec = trunk.encoder, trunk.decoder
+        self.embed_t, self.embed_b = _t(enc.embed), enc.embed.bias.detach()
+        self.layers = [self._pack(layer, heads) for layer in enc.layers]
+        self.dec_ln1, self.dec_ln2 = _ln(dec.norm1), _ln(dec.norm2)
+        self.dec_q_t = _t(dec.q)
+        self.dec_k = dec.k.weight.detach().view(heads, self.head_dim, d)  # (H, dh, d)
+        self.dec_v_t = dec.v.weight.detach().view(heads, self.head_dim, d).transpose(1, 2).contiguous()
+        self.dec_out_t = _t(dec.out)
+        self.dec_fc1_t, self.dec_fc1_b = _t(dec.ff.fc1), dec.ff.fc1.bias.detach()
+        self.dec_fc2_t, self.dec_fc2_b = _t(dec.ff.fc2), dec.ff.fc2.bias.detach()
+        self.project_t, self.project_b = _t(dec.project), dec.project.bias.detach()
+        self.pointer: Tensor | None = None
+        if isinstance(trunk, PolicyNet):
+            # (d, d) with h* @ pointer = W_k^T W_q h*, scaled by 1/sqrt(d) of the compatibility.
+            wq, wk = trunk.pointer_q.weight.detach(), trunk.pointer_k.weight.detach()
+            self.pointer = (wq.t() @ wk) / math.sqrt(d)
+
+    @staticmethod
+    def _pack(layer: "EncoderLayer", heads: int) -> _PackedLayer:
+        att = layer.attn
+        d = att.embed_dim
+        qkv = torch.stack([m.weight.detach().view(heads, d // heads, d) for m in (att.q, att.k, att.v)], dim=1)
+        return _PackedLayer(
+            ln1=_ln(layer.norm1),
+            qkv_t=qkv.reshape(3 * d, d).t().contiguous(),
+            out_t=_t(att.out),
+            ln2=_ln(layer.norm2),
+            fc1_t=_t(layer.ff.fc1),
+            fc1_b=layer.ff.fc1.bias.detach(),
+            fc2_t=_t(layer.ff.fc2),
+            fc2_b=layer.ff.fc2.bias.detach(),
+        )
+
+    def encode(self, features: Tensor, index: NeighbourIndex) -> Tensor:
+        """(B, N, 4) -> (B, N, d), as :class:`Encoder`."""
+        b, n, _ = features.shape
+        x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
+        d = x.shape[1]
+        for w in self.layers:
+            h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
+            qkv = torch.mm(h, w.qkv_t).view(-1, 3, self.head_dim)  # rows (b*N + i)*H + h
+            o, _ = _sparse_attention(qkv[:, 0], qkv[:, 1], qkv[:, 2], index, self.scale)
+            x.addmm_(o.view(b * n, d), w.out_t)
+            h = F.layer_norm(x, (d,), *w.ln2[:2], eps=w.ln2[2])
+            x.addmm_(torch.addmm(w.fc1_b, h, w.fc1_t).relu_(), w.fc2_t).add_(w.fc2_b)
+        return x.view(b, n, d)
+
+    def decode(self, nodes: Tensor, current: Tensor, node_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """(h_c (B, d), h*c (B, d)) for nodes (B, N, d), as :class:`GlobalDecoder`."""
+        b, n, d = nodes.shape
+        heads, dh = self.n_heads, self.head_dim
+        ar = torch.arange(b, device=nodes.device)
+        current_h = nodes[ar, current]
+        mem = F.layer_norm(nodes, (d,), *self.dec_ln1[:2], eps=self.dec_ln1[2])
+        q = torch.mm(mem[ar, current], self.dec_q_t).view(b, heads, dh)  # norm1 is per row
+        qk = torch.bmm(q.transpose(0, 1), self.dec_k)  # (H, B, d): W_k,h^T q_h
+        scores = torch.bmm(mem, qk.permute(1, 2, 0)).mul_(self.scale)  # (B, N, H)
+        scores.masked_fill_(~node_mask.unsqueeze(-1), float("-inf"))
+        w = torch.softmax(scores, dim=1)
+        pooled = torch.bmm(w.transpose(1, 2), mem)  # (B, H, d)
+        attn = torch.bmm(pooled.transpose(0, 1), self.dec_v_t)  # (H, B, dh)
+        h = torch.addmm(current_h, attn.transpose(0, 1).reshape(b, d), self.dec_out_t)
+        f = F.layer_norm(h, (d,), *self.dec_ln2[:2], eps=self.dec_ln2[2])
+        h.addmm_(torch.addmm(self.dec_fc1_b, f, self.dec_fc1_t).relu_(), self.dec_fc2_t).add_(self.dec_fc2_b)
+        return current_h, torch.addmm(self.project_b, torch.cat([h, current_h], dim=-1), self.project_t)
+
+    def pointer_scores(self, h_star: Tensor, neighbour_h: Tensor) -> Tensor:
+        """Compatibilities u (B, K) of :class:`PolicyNet` (before the tanh clipping)."""
+        assert self.pointer is not None
+        return torch.bmm(neighbour_h, torch.mm(h_star, self.pointer).unsqueeze(-1)).squeeze(-1)
+
+
 class _GraphTrunk(nn.Module):
     """Encoder + decoder shared (architecturally, not in weights) by actor and critics."""
 
@@ -496,6 +631,45 @@ class _GraphTrunk(nn.Module):
         self.encoder = Encoder(cfg)
         self.decoder = GlobalDecoder(cfg)
         self.precision = set_precision(self, cfg.precision)
+        #: Forward passes without autograd (planner, rollouts, SAC targets) run
+        #: :class:`_InferenceTrunk`; False forces the modules' path (tests, benchmarks).
+        self.fast_inference = True
+        self._inference: tuple[tuple[Tensor, ...], list[int], _InferenceTrunk] | None = None
+
+    def __getstate__(self) -> dict:
+        # The packed copy is derived data: neither pickle nor deep-copy it.
+        state = self.__dict__.copy()
+        state["_inference"] = None
+        return state
+
+    def _apply(self, fn, recurse: bool = True):
+        # .to(), .double(), share_memory() ... may swap parameter storage: repack.
+        self._inference = None
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        # load_state_dict(assign=True) replaces the Parameter objects themselves: repack.
+        self._inference = None
+        super()._load_from_state_dict(*args, **kwargs)
+
+    def inference_trunk(self) -> _InferenceTrunk | None:
+        """The packed weights when this forward pass may use them, else None.
+
+        Only without autograd (``no_grad`` / ``inference_mode``) and in fp32: training keeps
+        the modules' differentiable path, bf16 its mixed-precision layers. The packed copy is
+        rebuilt when a parameter changed in place (optimiser steps, ``load_state_dict``,
+        ``copy_`` all bump ``Tensor._version``); checking the versions costs ~7 us, against
+        ~270 us for walking ``self.parameters()``, so the parameter tuple is kept.
+        """
+        if not self.fast_inference or torch.is_grad_enabled() or self.precision != "fp32":
+            return None
+        cached = self._inference
+        if cached is None or [p._version for p in cached[0]] != cached[1]:
+            params = tuple(self.parameters())
+            # Normal (not inference-mode) tensors, so that the cache also serves no_grad calls.
+            with torch.inference_mode(False), torch.no_grad():
+                cached = self._inference = (params, [p._version for p in params], _InferenceTrunk(self))
+        return cached[2]
 
     def set_precision(self, precision: Precision) -> None:
         """Switch the big Linear layers between fp32 and bf16 (weights stay fp32)."""
@@ -504,14 +678,20 @@ class _GraphTrunk(nn.Module):
     def index(self, obs: Mapping[str, Tensor]) -> NeighbourIndex:
         return NeighbourIndex.from_obs(obs, self.cfg.n_heads)
 
-    def trunk(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None) -> tuple[Tensor, Tensor]:
-        """(node features (B, N, d), h*c (B, d))."""
+    def trunk(
+        self, obs: Mapping[str, Tensor], index: NeighbourIndex | None, fast: _InferenceTrunk | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """(node features (B, N, d), h*c (B, d)); with ``fast`` through the packed weights."""
         if index is None:
             index = self.index(obs)
-        nodes = self.encoder(obs["node_features"], index)
         current = obs["current"].reshape(-1).to(torch.int64)
+        node_mask = obs["node_mask"].to(torch.bool)
+        if fast is not None:
+            nodes = fast.encode(obs["node_features"], index)
+            return nodes, fast.decode(nodes, current, node_mask)[1]
+        nodes = self.encoder(obs["node_features"], index)
         current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
-        return nodes, self.decoder(nodes, current_h, obs["node_mask"].to(torch.bool))
+        return nodes, self.decoder(nodes, current_h, node_mask)
 
 
 class PolicyNet(_GraphTrunk):
@@ -524,14 +704,18 @@ class PolicyNet(_GraphTrunk):
         self.pointer_k = nn.Linear(d, d, bias=False)
 
     def forward(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None = None) -> Tensor:
-        nodes, h_star = self.trunk(obs, index)
+        fast = self.inference_trunk()
+        nodes, h_star = self.trunk(obs, index, fast)
         cur = obs["current"].reshape(-1).to(torch.int64)
         ar = torch.arange(cur.numel(), device=cur.device)
         nbr = obs["neighbors"][ar, cur].to(torch.int64)  # (B, K)
         valid = obs["neighbor_mask"][ar, cur].to(torch.bool)
-        keys = self.pointer_k(_gather_rows(nodes, nbr))  # (B, K, d)
-        query = self.pointer_q(h_star)  # (B, d)
-        u = torch.matmul(keys, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(keys.shape[-1])
+        if fast is not None:
+            u = fast.pointer_scores(h_star, _gather_rows(nodes, nbr))
+        else:
+            keys = self.pointer_k(_gather_rows(nodes, nbr))  # (B, K, d)
+            query = self.pointer_q(h_star)  # (B, d)
+            u = torch.matmul(keys, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(keys.shape[-1])
         logits = self.cfg.tanh_clip * torch.tanh(u)
         return logits.masked_fill(~valid, float("-inf"))
 
@@ -565,7 +749,7 @@ class QNet(_GraphTrunk):
         self.q_head = nn.Sequential(nn.Linear(2 * d, d), nn.ReLU(), nn.Linear(d, 1))
 
     def forward(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None = None) -> Tensor:
-        nodes, h_star = self.trunk(obs, index)
+        nodes, h_star = self.trunk(obs, index, self.inference_trunk())
         action_nodes = obs["action_nodes"].to(torch.int64)
         valid = obs["action_mask"].to(torch.bool)
         h_a = _gather_rows(nodes, action_nodes)  # (B, K, d)
