@@ -40,6 +40,12 @@ gather-based layer for one N=260 graph took ~1.2 ms against 0.35 ms.
 Padded neighbour slots point at the node itself with weight exactly 0; a row without any
 real neighbour (a padded node) attends to itself so that its softmax stays finite.
 
+Inference. Forward passes without autograd (the planner, rollout workers, SAC's target
+values) go through :class:`_InferenceTrunk`: the same math on a cached, re-packed copy of the
+weights (transposed for MKL, decoder and pointer key projections folded into their query,
+residuals accumulated in place), ~1.3x faster for one 200-260-node graph on one core.
+Training keeps the modules' differentiable path; ``fast_inference = False`` forces it.
+
 Precision. ``precision="bf16"`` runs the big Linear layers (attention in/out projections and
 feed-forward) in bfloat16 with fp32 master weights, fp32 residual stream, LayerNorm, softmax
 and sparse attention. It only pays on CPUs with AMX/AVX512-BF16 (or on GPUs); on CPUs without
@@ -206,19 +212,21 @@ class NeighbourIndex:
         itype = torch.int32 if nnz < 2**31 - 1 else torch.int64
         self.itype = itype
         mask = neighbor_mask.to(torch.bool).reshape(bn, k)
+        own = torch.arange(bn, dtype=torch.int64, device=dev).view(bn, 1)
+        flat = neighbors.to(torch.int64).reshape(bn, k)
+        if b > 1:
+            flat = flat + (torch.arange(b, dtype=torch.int64, device=dev) * n).repeat_interleave(n).view(bn, 1)
+        # Padded slots, and every slot of a row without real neighbours, point at the node itself.
+        cols_node = torch.where(mask, flat, own)
         empty = ~mask.any(dim=1)
         if bool(empty.any()):
             mask = mask.clone()
             mask[empty, 0] = True
-        own = torch.arange(bn, dtype=torch.int64, device=dev).view(bn, 1)
-        graph_offset = (torch.arange(b, dtype=torch.int64, device=dev) * n).view(b, 1, 1)
-        flat = (neighbors.to(torch.int64) + graph_offset).reshape(bn, k)
-        cols_node = torch.where(mask, flat, own)
-        cols_node[empty] = own[empty]
         self.cols_node = cols_node.reshape(-1)
         self.mask = mask.view(bn, 1, k)  # the softmax's support, broadcast over heads
-        heads = torch.arange(n_heads, dtype=torch.int64, device=dev).view(1, n_heads, 1)
-        self.col = (cols_node.view(bn, 1, k) * n_heads + heads).reshape(-1).to(itype)
+        # In the index dtype from the start (the int64 broadcast add was the slowest step here).
+        heads = torch.arange(n_heads, dtype=itype, device=dev).view(1, n_heads, 1)
+        self.col = (cols_node.to(itype).view(bn, 1, k) * n_heads + heads).reshape(-1)
         self.crow = torch.arange(0, nnz + 1, k, dtype=itype, device=dev)
         self._bias: dict[torch.dtype, Tensor] = {}
         self._zeros: dict[torch.dtype, Tensor] = {}
@@ -296,11 +304,7 @@ def _masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
 
 
 def _sparse_attention(q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float) -> tuple[Tensor, Tensor]:
-    """(output (rows, dh), weights (rows, K)): the forward pass shared by autograd and inference.
-
-    ``q``, ``k``, ``v`` need not be contiguous: both kernels take any row stride, which lets
-    the inference path feed them strided views of one fused QKV projection.
-    """
+    """(output (rows, dh), weights (rows, K)): the forward pass shared by autograd and inference."""
     # SDDMM with the -inf bias of padded slots as its input: masked scores in one pass.
     scores = torch.sparse.sampled_addmm(index.score_bias(q.dtype), q, k.t(), beta=1.0, alpha=scale)
     w = torch.softmax(scores.values().view(-1, index.k), dim=-1)
@@ -504,8 +508,10 @@ class _PackedLayer(NamedTuple):
     """One encoder layer's weights in the layout the inference path multiplies with."""
 
     ln1: tuple[Tensor, Tensor, float]
-    qkv_t: Tensor  # (d, 3d): [q_h, k_h, v_h] per head h, so a row viewed (H, 3, dh) splits by head
-    out_t: Tensor  # (d, d)
+    q_t: Tensor  # (d, d)
+    k_t: Tensor
+    v_t: Tensor
+    out_t: Tensor
     ln2: tuple[Tensor, Tensor, float]
     fc1_t: Tensor  # (d, ff)
     fc1_b: Tensor
@@ -520,7 +526,7 @@ def _ln(norm: nn.LayerNorm) -> tuple[Tensor, Tensor, float]:
 def _t(linear: nn.Linear) -> Tensor:
     """``W^T`` materialised once: MKL's sgemm is up to ~1.35x faster with a row-major (in, out)
     right operand than with the transposed view ``F.linear`` hands it (512 -> 128: 198 vs 267 us
-    at N = 216)."""
+    at N = 230)."""
     return linear.weight.detach().t().contiguous()
 
 
@@ -529,12 +535,11 @@ class _InferenceTrunk:
 
     Same math as the modules (tests compare the logits), fewer and cheaper kernels:
 
-    - Q, K and V of a layer are one (d, 3d) matmul, its columns ordered per head as
-      [q_h | k_h | v_h], so the (B*N, 3d) result viewed as (B*N*H, 3, dh) gives q, k and v as
-      strided (B*N*H, dh) views that the sparse kernels read directly (no split copies).
-    - Weights are stored transposed (see :func:`_t`); residual additions and biases go into
-      the matmuls' accumulators (``addmm_``); ReLU is in place. The residual stream is one
-      (B*N, d) buffer updated in place.
+    - Weights are stored transposed (see :func:`_t`); residual additions go into the matmuls'
+      accumulators (``addmm_``), biases and ReLU are applied in place. The residual stream is
+      one (B*N, d) buffer updated in place. (Q, K and V stay three matmuls: one fused (d, 3d)
+      matmul, split into strided per-head views, measured ~2 % slower over the encoder, as the
+      sparse kernels then copy q and k to contiguous memory anyway.)
     - The decoder folds W_k into the (single) query and W_v after the attention-weighted sum,
       so no N x d x d key/value projection is computed: ``q_h . (W_k m_j)_h = (W_k,h^T q_h) . m_j``
       and ``sum_j w_hj (W_v m_j)_h = W_v,h (sum_j w_hj m_j)``.
@@ -551,7 +556,7 @@ class _InferenceTrunk:
         self.scale = 1.0 / math.sqrt(self.head_dim)
         enc, dec = trunk.encoder, trunk.decoder
         self.embed_t, self.embed_b = _t(enc.embed), enc.embed.bias.detach()
-        self.layers = [self._pack(layer, heads) for layer in enc.layers]
+        self.layers = [self._pack(layer) for layer in enc.layers]
         self.dec_ln1, self.dec_ln2 = _ln(dec.norm1), _ln(dec.norm2)
         self.dec_q_t = _t(dec.q)
         self.dec_k = dec.k.weight.detach().view(heads, self.head_dim, d)  # (H, dh, d)
@@ -567,13 +572,13 @@ class _InferenceTrunk:
             self.pointer = (wq.t() @ wk) / math.sqrt(d)
 
     @staticmethod
-    def _pack(layer: "EncoderLayer", heads: int) -> _PackedLayer:
+    def _pack(layer: "EncoderLayer") -> _PackedLayer:
         att = layer.attn
-        d = att.embed_dim
-        qkv = torch.stack([m.weight.detach().view(heads, d // heads, d) for m in (att.q, att.k, att.v)], dim=1)
         return _PackedLayer(
             ln1=_ln(layer.norm1),
-            qkv_t=qkv.reshape(3 * d, d).t().contiguous(),
+            q_t=_t(att.q),
+            k_t=_t(att.k),
+            v_t=_t(att.v),
             out_t=_t(att.out),
             ln2=_ln(layer.norm2),
             fc1_t=_t(layer.ff.fc1),
@@ -589,15 +594,18 @@ class _InferenceTrunk:
         d = x.shape[1]
         for w in self.layers:
             h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
-            qkv = torch.mm(h, w.qkv_t).view(-1, 3, self.head_dim)  # rows (b*N + i)*H + h
-            o, _ = _sparse_attention(qkv[:, 0], qkv[:, 1], qkv[:, 2], index, self.scale)
+            # (B*N, d) projections viewed as (B*N*H, dh): row (b*N + i)*H + h, the index's rows.
+            q, k, v = (torch.mm(h, wt).view(-1, self.head_dim) for wt in (w.q_t, w.k_t, w.v_t))
+            o, _ = _sparse_attention(q, k, v, index, self.scale)
             x.addmm_(o.view(b * n, d), w.out_t)
             h = F.layer_norm(x, (d,), *w.ln2[:2], eps=w.ln2[2])
-            x.addmm_(torch.addmm(w.fc1_b, h, w.fc1_t).relu_(), w.fc2_t).add_(w.fc2_b)
+            # mm + add_ rather than addmm(bias, ...), whose broadcast bias copy into the (B*N, ff)
+            # output measured ~2 % slower over the whole encoder.
+            x.addmm_(torch.mm(h, w.fc1_t).add_(w.fc1_b).relu_(), w.fc2_t).add_(w.fc2_b)
         return x.view(b, n, d)
 
-    def decode(self, nodes: Tensor, current: Tensor, node_mask: Tensor) -> tuple[Tensor, Tensor]:
-        """(h_c (B, d), h*c (B, d)) for nodes (B, N, d), as :class:`GlobalDecoder`."""
+    def decode(self, nodes: Tensor, current: Tensor, node_mask: Tensor) -> Tensor:
+        """h*c (B, d) for nodes (B, N, d), as :class:`GlobalDecoder`."""
         b, n, d = nodes.shape
         heads, dh = self.n_heads, self.head_dim
         ar = torch.arange(b, device=nodes.device)
@@ -613,7 +621,7 @@ class _InferenceTrunk:
         h = torch.addmm(current_h, attn.transpose(0, 1).reshape(b, d), self.dec_out_t)
         f = F.layer_norm(h, (d,), *self.dec_ln2[:2], eps=self.dec_ln2[2])
         h.addmm_(torch.addmm(self.dec_fc1_b, f, self.dec_fc1_t).relu_(), self.dec_fc2_t).add_(self.dec_fc2_b)
-        return current_h, torch.addmm(self.project_b, torch.cat([h, current_h], dim=-1), self.project_t)
+        return torch.addmm(self.project_b, torch.cat([h, current_h], dim=-1), self.project_t)
 
     def pointer_scores(self, h_star: Tensor, neighbour_h: Tensor) -> Tensor:
         """Compatibilities u (B, K) of :class:`PolicyNet` (before the tanh clipping)."""
@@ -688,7 +696,7 @@ class _GraphTrunk(nn.Module):
         node_mask = obs["node_mask"].to(torch.bool)
         if fast is not None:
             nodes = fast.encode(obs["node_features"], index)
-            return nodes, fast.decode(nodes, current, node_mask)[1]
+            return nodes, fast.decode(nodes, current, node_mask)
         nodes = self.encoder(obs["node_features"], index)
         current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
         return nodes, self.decoder(nodes, current_h, node_mask)
