@@ -54,6 +54,10 @@ def main() -> None:
         nearest.reset(sim)
         drl.plan(sim)  # warm-up (numba, torch)
         while not sim.done and sim.steps < 256:
+            # A fresh decision at every state: the planner may keep its previous waypoint (or a
+            # fallback's) across calls and skip the network, but the robot here is driven by the
+            # nearest-frontier planner, so a kept DRL waypoint would time a no-op.
+            drl.reset(sim)
             t0 = time.perf_counter()
             drl.plan(sim)
             t1 = time.perf_counter()

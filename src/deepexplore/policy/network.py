@@ -230,6 +230,7 @@ class NeighbourIndex:
         self.crow = torch.arange(0, nnz + 1, k, dtype=itype, device=dev)
         self._bias: dict[torch.dtype, Tensor] = {}
         self._zeros: dict[torch.dtype, Tensor] = {}
+        self._scratch: dict[tuple[torch.dtype, int], tuple[Tensor, Tensor]] = {}
         self._transpose: tuple[Tensor, Tensor, Tensor] | None = None
 
     @classmethod
@@ -249,6 +250,19 @@ class NeighbourIndex:
             bias = torch.zeros(bn, 1, k, dtype=dtype, device=self.device).masked_fill_(~self.mask, float("-inf"))
             self._bias[dtype] = self.csr(bias.expand(bn, self.n_heads, k).reshape(-1))
         return self._bias[dtype]
+
+    def scratch(self, dtype: torch.dtype, head_dim: int) -> tuple[Tensor, Tensor]:
+        """(scores CSR, output (rows, head_dim)): buffers that passes without autograd reuse.
+
+        Every encoder layer overwrites them, so they only serve callers that consume a layer's
+        attention output before the next layer runs (:class:`_InferenceTrunk`).
+        """
+        key = (dtype, head_dim)
+        if key not in self._scratch:
+            scores = self.csr(torch.empty(self.col.numel(), dtype=dtype, device=self.device))
+            out = torch.empty(self.rows, head_dim, dtype=dtype, device=self.device)
+            self._scratch[key] = (scores, out)
+        return self._scratch[key]
 
     def zeros(self, dtype: torch.dtype) -> Tensor:
         """The pattern with zero values (sampled_addmm's ``input`` with beta=0 must be finite)."""
@@ -303,12 +317,29 @@ def _masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:
     return e / denom.clamp_min(torch.finfo(e.dtype).tiny)
 
 
-def _sparse_attention(q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float) -> tuple[Tensor, Tensor]:
-    """(output (rows, dh), weights (rows, K)): the forward pass shared by autograd and inference."""
+def _sparse_attention(
+    q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float, reuse: bool = False
+) -> tuple[Tensor, Tensor]:
+    """(output (rows, dh), weights (rows, K)): the forward pass shared by autograd and inference.
+
+    ``reuse`` (no autograd only) writes the scores and the output into the index's scratch
+    buffers: ``sampled_addmm`` into its own input skips copying the whole pattern (values
+    and indices) into a fresh result, and the SpMM skips an allocation; ~1.13x on this
+    function for a 216-node graph. The output is then overwritten by the next call.
+    """
     # SDDMM with the -inf bias of padded slots as its input: masked scores in one pass.
-    scores = torch.sparse.sampled_addmm(index.score_bias(q.dtype), q, k.t(), beta=1.0, alpha=scale)
+    bias = index.score_bias(q.dtype)
+    if reuse:
+        scores, out = index.scratch(q.dtype, q.shape[1])
+        scores.values().copy_(bias.values())
+        torch.sparse.sampled_addmm(scores, q, k.t(), beta=1.0, alpha=scale, out=scores)
+    else:
+        scores = torch.sparse.sampled_addmm(bias, q, k.t(), beta=1.0, alpha=scale)
     w = torch.softmax(scores.values().view(-1, index.k), dim=-1)
-    return index.csr(w.view(-1)) @ v, w
+    weights = index.csr(w.view(-1))
+    if reuse:
+        return torch.mm(weights, v, out=out), w
+    return weights @ v, w
 
 
 class _NeighbourAttentionFn(torch.autograd.Function):
@@ -596,7 +627,7 @@ class _InferenceTrunk:
             h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
             # (B*N, d) projections viewed as (B*N*H, dh): row (b*N + i)*H + h, the index's rows.
             q, k, v = (torch.mm(h, wt).view(-1, self.head_dim) for wt in (w.q_t, w.k_t, w.v_t))
-            o, _ = _sparse_attention(q, k, v, index, self.scale)
+            o, _ = _sparse_attention(q, k, v, index, self.scale, reuse=True)
             x.addmm_(o.view(b * n, d), w.out_t)
             h = F.layer_norm(x, (d,), *w.ln2[:2], eps=w.ln2[2])
             # mm + add_ rather than addmm(bias, ...), whose broadcast bias copy into the (B*N, ff)
