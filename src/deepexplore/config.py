@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
+MOTIONS = ("discrete", "continuous")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -60,6 +62,13 @@ class SimConfig:
       50 cells, so the scan has no gaps, and rays still stop behind a wall (walls there are
       1 cell thick; up to 10 cells of a thick obstacle are marked).
 
+    - ``motion = "continuous"`` and ``rarefaction = True``: the paper evaluates at this scale
+      with a robot that drives while it plans, and feeds its policy the rarefied graph (the
+      dense one has thousands of nodes, with far frontiers more hops away than the encoder's
+      six layers reach). The benchmark runs a profile in its ``motion`` mode unless told
+      otherwise, and the ``drl`` planner rarefies when ``rarefaction`` is set (``drl-dense``
+      never does).
+
     Time and motion fields (``replan_period_s``, ``robot_speed``) and the sparse graph
     (``k_sparse``, ``sparse_radius``) are read only by the large-scale machinery (continuous
     motion, rarefaction); the small profile's decide-on-arrival simulation ignores them.
@@ -107,6 +116,16 @@ class SimConfig:
     # in the small profile, whose cells are pixels, that reads as px/s).
     replan_period_s: float = 0.8
     robot_speed: float = 2.0
+    # How the profile is run by default: "discrete" (decide on arrival at each neighbour node,
+    # the paper's training setting) or "continuous" (drive and replan on a clock, sim/continuous.py).
+    motion: str = "discrete"
+    # Whether the ``drl`` planner feeds its policy the rarefied graph (graph/rarefaction.py)
+    # rather than the dense one.
+    rarefaction: bool = False
+
+    def __post_init__(self) -> None:
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {self.motion!r}")
 
     @property
     def utility_range(self) -> float:
@@ -160,6 +179,8 @@ LARGE = SimConfig(
     utility_scale=125.0,      # 50 * (50/1) / (80/4) frontier blocks per sensor range
     replan_period_s=0.8,
     robot_speed=2.0,          # m/s = 5 cells/s
+    motion="continuous",
+    rarefaction=True,
 )
 
 PROFILES: dict[str, SimConfig] = {"small": SMALL, "large": LARGE}

@@ -19,6 +19,9 @@ Design choices (all documented here, once):
   from a virtual source joined to ``a`` (cost ``s``) and ``b`` (cost ``L - s``), so a
   mid-edge change of waypoint either continues to ``b`` or turns back to ``a``, whichever
   is shorter. Turning back retraces the same edge.
+  Edges can also leave the graph (a node's k nearest change when a closer node appears);
+  when the next edge of the route is gone, the path to the same waypoint is planned again
+  (counted in ``reroutes``).
 - **Collision semantics.** The repository's one rule for "a straight segment is free" is
   :func:`~deepexplore.sensing.raycast.segment_clear` (the Bresenham cells of the segment).
   Before the robot drives (any part of) an edge, the edge is checked with ``segment_clear``
@@ -148,6 +151,8 @@ class ContinuousExplorer(Explorer):
     ``motion_log`` and ``known_at`` (for replaying the collision checks).
     """
 
+    far_waypoints = True
+
     # ------------------------------------------------------------------ episode
     def reset(self) -> None:
         self.known_at = np.full(self.map.shape, NEVER, dtype=np.int32)
@@ -162,6 +167,7 @@ class ContinuousExplorer(Explorer):
         self.cell_i = 0
         self.forward = True
         self.route: list[int] = []
+        self.reroutes = 0  # routes planned again because one of their edges left the graph
         self.waypoint: int | None = None
         self.motion_log: list[Motion] = []
         super().reset()
@@ -271,7 +277,16 @@ class ContinuousExplorer(Explorer):
             return False
         nxt = self.route[0]
         if not self.graph.is_neighbour(self.current, nxt):
-            raise UnsafeMotionError(f"route step {self.current}->{nxt} is not a graph edge")
+            # k-NN rows change as nodes appear (a diagonal edge gives way to a newly found
+            # lattice neighbour), so a route planned a few scans ago may use an edge that has
+            # left the graph: plan the path to the same waypoint again on today's graph.
+            route = self.route_from_pose(self.route[-1])
+            if not route or not self.graph.is_neighbour(self.current, route[0]):
+                raise UnsafeMotionError(f"route step {self.current}->{nxt} is not a graph edge and "
+                                        f"node {self.route[-1]} cannot be reached any more")
+            self.reroutes += 1
+            self.route = route
+            nxt = route[0]
         self.edge = self._make_edge(self.current, nxt)
         self.progress = 0.0
         self.cell_i = 0
@@ -363,6 +378,7 @@ class ContinuousResult:
     waypoint_changes: int  # decisions that changed the waypoint before it was reached
     guard_fired: int
     end_reason: str
+    reroutes: int = 0  # see ContinuousExplorer.reroutes
     planning_s: list[float] = field(repr=False, default_factory=list)
     trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
 
@@ -393,7 +409,7 @@ class ContinuousResult:
             "planning_ms_median": round(1e3 * self.planning_s_median, 3),
             "planning_ms_p95": round(1e3 * self.planning_s_p95, 3),
             "replans": self.replans, "waypoint_changes": self.waypoint_changes,
-            "guard_fired": self.guard_fired, "end_reason": self.end_reason,
+            "guard_fired": self.guard_fired, "reroutes": self.reroutes, "end_reason": self.end_reason,
         }
 
 
@@ -515,5 +531,5 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
         distance=cfg.metres(sim.travel_distance), makespan=sim.clock, drive_time=sim.drive_time,
         think_time=sim.think_time, explored_area=area, explored=sim.explored_ratio,
         success=sim.done, replans=replans, waypoint_changes=changes, guard_fired=fired,
-        end_reason=reason, planning_s=planning, trajectory=list(sim.trajectory),
+        end_reason=reason, reroutes=sim.reroutes, planning_s=planning, trajectory=list(sim.trajectory),
     )

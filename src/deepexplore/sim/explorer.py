@@ -15,7 +15,7 @@ from scipy import ndimage
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph
-from deepexplore.maps.gridmap import GridMap
+from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.sensing.belief import FREE, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
@@ -39,10 +39,32 @@ def reachable_free(gridmap: GridMap) -> np.ndarray:
     return labels == labels[gridmap.start[1], gridmap.start[0]]
 
 
+def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
+    """Raise :class:`MapError` when a metric profile meets a map with other cell sizes.
+
+    A profile's lengths are in cells of its own grid, so the large profile (0.4 m cells)
+    would see a Dungeon PNG (pixels) with a 20-pixel sensor. The small profile is in pixels
+    (``resolution == 1``) and takes any map, as the paper's training does.
+    """
+    if config.resolution == 1.0:
+        return
+    if abs(gridmap.resolution - config.resolution) > 1e-6 * config.resolution:
+        raise MapError(
+            f"map {gridmap.name!r} has {gridmap.resolution:g} m cells, but the {config.name!r} profile "
+            f"is set for {config.resolution:g} m cells; use a map at that resolution (office:SEED, "
+            f"forest:SEED, or a ROS map saved at {config.resolution:g} m/cell) or --profile small"
+        )
+
+
 class Explorer:
     """One exploration episode on one map. Call ``reset`` to start (again)."""
 
+    #: Whether planners may return any reachable node as the waypoint (the continuous sim
+    #: routes to it along the dense graph) rather than only a neighbour of ``current``.
+    far_waypoints: bool = False
+
     def __init__(self, gridmap: GridMap, config: SimConfig = SMALL) -> None:
+        check_profile_fits(gridmap, config)
         self.map = gridmap
         self.config = config
         self.reachable = reachable_free(gridmap)
