@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable
 
 from deepexplore.planners.base import EpisodeResult, Planner, run_episode
@@ -15,7 +16,8 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
     "nearest": NearestFrontierPlanner,
     "oracle": OraclePlanner,
     "utility": UtilityFrontierPlanner,
-    "drl": DRLPlanner,
+    "drl": DRLPlanner,  # rarefied graph where the profile says so (large), dense otherwise
+    "drl-dense": partial(DRLPlanner, rarefaction=False),  # the same model, never rarefied
     "hierarchical": HierarchicalPlanner,
 }
 

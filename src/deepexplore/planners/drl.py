@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.sim.explorer import Explorer
@@ -42,40 +44,78 @@ def load_policy(checkpoint: str | os.PathLike | None = None):
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
-    Two guards keep a learned policy from wasting an episode, and the second is counted in
-    ``guard_fired``: "stay" (the self-loop) is never chosen, since a second scan from the same
-    spot sees nothing new; and a loop -- returning to a node with exactly the knowledge the
-    robot had when it last left it, so the cycle gained nothing -- hands control to the
-    nearest-frontier planner until the robot reaches the frontier node it chose (as the
+    **Which graph.** With ``rarefaction`` the policy reads the sparse graph of Alg. 1
+    (:func:`~deepexplore.graph.rarefaction.rarefy` around the robot's node, rebuilt at every
+    decision) instead of the dense one; ``None`` (the default) follows the profile's
+    ``rarefaction`` flag (on in ``large``, off in ``small``), so the same model runs on both
+    without retraining. A sparse neighbour can be up to ``sparse_radius`` away, so the chosen
+    node is handed back as a far waypoint where the simulator routes to any node
+    (``sim.far_waypoints``: the continuous sim drives there along the dense graph, i.e.
+    ``SparseGraph.dense_path_to``) and as the first edge of that dense path otherwise.
+    ``keep_covered`` is passed to ``rarefy``: False (the default) keeps one node per group
+    of utility nodes (the centres) rather than every one of them (Alg. 1's ``V_s <- U``).
+    The large profile's per-cell frontiers give many more utility nodes than the small maps
+    the policy was trained on, and a policy shown every one of them wandered: on the 40-60 m
+    offices office:1-2 (tuning floors, not reported ones) the centres alone gave 45 % and
+    29 % shorter paths, at a third of the inference time. On office:0 (130 m x 100 m) the
+    planner without this and without the commitment below drove 7.4 km and stopped at 94 %
+    explored at the time cap; with both it finished in 5.1 km.
+
+    **Guards.** Two guards keep a learned policy from wasting an episode, and the second is
+    counted in ``guard_fired``: "stay" (the self-loop) is never chosen, since a second scan
+    from the same spot sees nothing new; and a loop -- returning to a node with exactly the
+    knowledge the robot had when it last left it, so the cycle gained nothing -- hands control
+    to the nearest-frontier planner until the robot reaches the frontier node it chose (as the
     authors' ROS planner does). Walking back through visited nodes towards new frontiers does
     not trigger it: the map has grown since those nodes were last left.
+
+    **Commitment.** The policy was trained to decide on arrival at its waypoint. The continuous
+    sim asks every ``replan_period_s``, mid-edge, and a policy asked there changes its mind
+    (on small offices at the large profile, office:1-2 at 40-60 m: 130 waypoint changes per
+    run and the oscillation guard firing 6-13 times, against 6-11 changes and no firing with
+    commitment, and 9-25 % shorter paths). So the chosen node is kept until the robot
+    reaches it or, if it was chosen for its utility, until its utility is gone; asked in
+    between, the planner returns it without running the network. In the discrete sim the
+    dense waypoint is always reached before the next decision, so nothing changes there.
+
+    After each decision ``last_sparse`` is the sparse graph it used (None on the dense graph)
+    and ``last_timing`` its ``(rarefaction s, inference s)``, for benchmarks.
     """
 
-    name = "drl"
-
     def __init__(self, checkpoint: str | os.PathLike | None = None, greedy: bool = True, seed: int = 0,
-                 threads: int | None = 1):
+                 threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False):
         if threads is not None:
             torch.set_num_threads(threads)
         self.policy, self.meta = load_policy(checkpoint)
-        self.greedy = greedy
-        self.rng = np.random.default_rng(seed)
-        self._fallback = NearestFrontierPlanner()
+        self._setup(greedy, seed, rarefaction, keep_covered)
 
     @classmethod
-    def from_policy(cls, policy, greedy: bool = True, seed: int = 0) -> "DRLPlanner":
+    def from_policy(cls, policy, greedy: bool = True, seed: int = 0, rarefaction: bool | None = None,
+                    keep_covered: bool = False) -> "DRLPlanner":
         """Wrap an in-memory ``PolicyNet`` (used by training's evaluation)."""
         self = cls.__new__(cls)
         self.policy, self.meta = policy, {}
+        self._setup(greedy, seed, rarefaction, keep_covered)
+        return self
+
+    def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool) -> None:
         self.greedy = greedy
         self.rng = np.random.default_rng(seed)
+        self.rarefaction = rarefaction
+        self.keep_covered = keep_covered
+        # "drl" is the planner as the profile runs it; "drl-dense" the forced no-rarefaction
+        # ablation, named apart so that both can sit in one benchmark table.
+        self.name = "drl-dense" if rarefaction is False else "drl"
         self._fallback = NearestFrontierPlanner()
-        return self
 
     def reset(self, sim: Explorer) -> None:
         self.guard_fired = 0
         self._known_when_left: dict[int, int] = {}
         self._rescue_key: int | None = None  # frontier node the fallback is driving to
+        self._goal: tuple[int, bool] | None = None  # (key, chosen for utility) of the kept waypoint
+        self.sparse = sim.config.rarefaction if self.rarefaction is None else bool(self.rarefaction)
+        self.last_sparse: SparseGraph | None = None
+        self.last_timing = (0.0, 0.0)
 
     def _continue_rescue(self, sim: Explorer) -> int | None:
         """The next fallback step towards the kept frontier node, or None once it is over."""
@@ -96,6 +136,14 @@ class DRLPlanner:
         self._rescue_key = int(sim.graph.keys[target])
         return first_step_towards(pred, sim.current, target)
 
+    def _observe(self, sim: Explorer) -> tuple[dict[str, np.ndarray], SparseGraph | None]:
+        """The policy's observation: the dense graph's, or the rarefied graph's around the robot."""
+        if not self.sparse:
+            return sim.observation(), None
+        g, cfg = sim.graph, sim.config
+        sg = rarefy(g, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse, keep_covered=self.keep_covered)
+        return sg.observation(g, cfg), sg
+
     @torch.inference_mode()
     def plan(self, sim: Explorer) -> int | None:
         if sim.exhausted and not (sim.graph.visible_frontiers[: sim.graph.n] > 0).any():
@@ -104,24 +152,60 @@ class DRLPlanner:
             step = self._continue_rescue(sim)
             if step is not None:
                 return step
-        obs = sim.observation()
+        kept = self._kept_goal(sim)
+        if kept is not None:
+            return kept
+        t0 = time.perf_counter()
+        obs, sg = self._observe(sim)
+        t1 = time.perf_counter()
         cur = int(obs["current"])
+        nbrs = obs["neighbors"][cur]
+        self.last_sparse, self.last_timing = sg, (t1 - t0, 0.0)
+        if not (obs["neighbor_mask"][cur] & (nbrs != cur)).any():
+            # Nothing but "stay" to choose from (e.g. a sparse graph that is the robot alone:
+            # no utility left, only frontiers below the threshold): the fallback finishes off.
+            return self._fallback.plan(sim)
         from deepexplore.policy.batch import to_tensors
         logits = self.policy(to_tensors(obs))[0].float().clone()
-        nbrs = obs["neighbors"][cur]
+        self.last_timing = (t1 - t0, time.perf_counter() - t1)
         logits[torch.from_numpy(nbrs == cur)] = float("-inf")
-        if not torch.isfinite(logits).any():
-            return self._fallback.plan(sim)
         if self.greedy:
             slot = int(torch.argmax(logits))
         else:
             p = torch.softmax(logits, -1).double().numpy()
             slot = int(self.rng.choice(len(p), p=p / p.sum()))
-        target = int(nbrs[slot])
+        if sg is None:
+            target = int(nbrs[slot])
+        elif sim.far_waypoints:
+            target = int(sg.nodes[nbrs[slot]])
+        else:
+            target = int(sg.dense_path_to(int(nbrs[slot]))[1])
+        goal = target if sg is None or sim.far_waypoints else int(sg.nodes[nbrs[slot]])
+        self._goal = (int(sim.graph.keys[goal]), bool(sim.graph.utility[goal] > 0))
         key = int(sim.graph.keys[target])
         if self._known_when_left.get(key) == sim.known_reachable:
             self.guard_fired += 1
+            self._goal = None
             fb = self._start_rescue(sim)
             target = fb if fb is not None else target
-        self._known_when_left[int(sim.graph.keys[cur])] = sim.known_reachable
+        self._known_when_left[int(sim.graph.keys[sim.current])] = sim.known_reachable
         return target
+
+    def _kept_goal(self, sim: Explorer) -> int | None:
+        """The committed waypoint (or, in the discrete sim, the next step to it), if still wanted."""
+        if self._goal is None:
+            return None
+        g = sim.graph
+        key, for_utility = self._goal
+        idx = int(g.index_of_key[key])
+        reached = idx == sim.current and getattr(sim, "at_node", True)
+        if reached or (for_utility and not g.utility[idx] > 0):
+            self._goal = None
+            return None
+        if sim.far_waypoints:
+            return idx
+        dist, pred = g.shortest_paths(sim.current)
+        if not np.isfinite(dist[idx]):
+            self._goal = None
+            return None
+        return first_step_towards(pred, sim.current, idx)
