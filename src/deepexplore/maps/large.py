@@ -568,8 +568,14 @@ def generate_office(
     door_lattice: float = 2.0,
     free_fraction: float | tuple[float, float] = (0.40, 0.60),
     max_tries: int = 30,
+    area_scale: float = 1.0,
 ) -> GridMap:
     """An office floor of ``width_m`` x ``height_m`` metres on a ``resolution`` m grid.
+
+    ``area_scale`` multiplies the floor area (for the scaling benchmark: ``office:0:area_scale=16``
+    is 520 m x 400 m): both sides and both corridor counts grow by its square root, so the
+    larger floor is a tiling of the same kind of blocks, rooms and corridors, not the same few
+    corridors stretched around huge blocks.
 
     Layout: an outer wall; a grid of main corridors (``corridors_x`` running north-south,
     ``corridors_y`` east-west, each ``corridor_width`` m wide) of which a random spanning
@@ -601,9 +607,14 @@ def generate_office(
     as inclusive (x0, x1, y0, y1) cell rectangles, and counts of cores, sealed rooms and
     furniture.
     """
+    scale = _as_nonneg(area_scale, "area_scale")
+    if scale <= 0:
+        raise MapError(f"generator knob area_scale={area_scale!r} must be > 0")
+    side = math.sqrt(scale)
+    width_m, height_m = _as_nonneg(width_m, "width_m") * side, _as_nonneg(height_m, "height_m") * side
     seed, w, h, res = _check_common(seed, width_m, height_m, resolution, 10.0)
-    nxr = _as_range(corridors_x, "corridors_x", lo=1)
-    nyr = _as_range(corridors_y, "corridors_y", lo=1)
+    nxr = tuple(max(1, round(v * side)) for v in _as_range(corridors_x, "corridors_x", lo=1))
+    nyr = tuple(max(1, round(v * side)) for v in _as_range(corridors_y, "corridors_y", lo=1))
     cwm = _as_mrange(corridor_width, "corridor_width", lo=res)
     rsm = _as_mrange(room_size, "room_size", lo=2 * res)
     dwm = _as_mrange(door_width, "door_width", lo=res)
@@ -662,7 +673,7 @@ def generate_office(
             "width_m": float(width_m), "height_m": float(height_m), "resolution": res,
             "corridors_x": nxr, "corridors_y": nyr, "corridor_width": cwm, "room_size": rsm,
             "door_width": dwm, "open_width": owm, "clutter": clutter, "door_lattice": lattice_m,
-            "free_fraction": ff, **probs,
+            "free_fraction": ff, "area_scale": scale, **probs,
         },
     }
     return GridMap(free=free, start=start, resolution=res, origin=(0.0, 0.0),
