@@ -28,7 +28,8 @@ def _parse_start(text: str | None) -> tuple[int, int] | None:
 def _planner_kwargs(args) -> dict[str, dict]:
     kwargs: dict[str, dict] = {}
     if getattr(args, "checkpoint", None):
-        kwargs["drl"] = {"checkpoint": args.checkpoint}
+        for name in ("drl", "drl-dense"):
+            kwargs[name] = {"checkpoint": args.checkpoint}
     return kwargs
 
 
@@ -55,7 +56,11 @@ def cmd_explore(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    sim = Explorer(gridmap, config)
+    try:
+        sim = Explorer(gridmap, config)
+    except MapError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     frames: list[np.ndarray] = []
     on_step = (lambda s: frames.append(render_frame(s))) if args.gif else None
     if args.gif:
@@ -80,9 +85,12 @@ def cmd_explore(args) -> int:
 
 def cmd_benchmark(args) -> int:
     from deepexplore.bench import format_table, plot, run_benchmark, summarize, write_csv, write_json
-    from deepexplore.maps import MapError, list_map_specs
+    from deepexplore.maps import MapError, list_map_specs, load_map
+    from deepexplore.viz import plot_trajectories
 
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    config = PROFILES[args.profile]
+    motion = args.motion or config.motion
     try:
         specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
     except MapError as e:
@@ -90,14 +98,17 @@ def cmd_benchmark(args) -> int:
         return 2
     t0 = time.time()
     try:
-        records = run_benchmark(planners, specs, workers=args.workers, config=PROFILES[args.profile],
-                                planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps)
-    except (ValueError, FileNotFoundError) as e:
+        records = run_benchmark(planners, specs, workers=args.workers, config=config,
+                                planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps,
+                                motion=motion, trajectories=1 if args.trajectories else 0)
+    except (ValueError, FileNotFoundError, MapError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = summarize(records, baseline="nearest" if "nearest" in planners else None)
-    print(format_table(rows, baseline="nearest" if "nearest" in planners else None))
-    print(f"{len(specs)} maps x {len(planners)} planners in {time.time() - t0:.1f} s with {args.workers} worker(s)")
+    baseline = "nearest" if "nearest" in planners else None
+    rows = summarize(records, baseline=baseline)
+    print(format_table(rows, baseline=baseline))
+    print(f"{len(specs)} maps x {len(planners)} planners ({args.profile} profile, {motion} motion) in "
+          f"{time.time() - t0:.1f} s with {args.workers} worker(s)")
     if args.csv:
         write_csv(records, args.csv)
         print(f"wrote {args.csv}")
@@ -107,6 +118,10 @@ def cmd_benchmark(args) -> int:
     if args.plot:
         plot(records, args.plot, title=f"{args.maps}: {len(specs)} maps")
         print(f"wrote {args.plot}")
+    if args.trajectories:
+        first = [r for r in records if r["map"] == specs[0]]
+        plot_trajectories(load_map(specs[0]), first, args.trajectories, title=f"{specs[0]} ({args.profile} profile)")
+        print(f"wrote {args.trajectories}")
     return 0
 
 
@@ -120,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     e = sub.add_parser("explore", help="explore one map with one planner and report the metrics")
-    e.add_argument("--planner", default=None, help="nearest | utility | oracle | drl (default: drl if a model is available)")
+    e.add_argument("--planner", default=None,
+                   help="nearest | utility | hierarchical | oracle | drl | drl-dense (default: drl if a model is "
+                        "available)")
     e.add_argument("--map", default="generated:0",
                    help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
     e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
@@ -132,18 +149,32 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_explore)
 
     b = sub.add_parser("benchmark", help="run several planners on the same maps and print a table")
-    b.add_argument("--planners", default="nearest,utility", help="comma-separated planner names")
+    b.add_argument("--planners", default="nearest,utility",
+                   help="comma-separated planner names: nearest, utility, hierarchical, oracle, drl (the shipped "
+                        "model; on the rarefied graph where the profile says so, i.e. --profile large), "
+                        "drl-dense (the same model on the dense graph, no rarefaction)")
     b.add_argument("--maps", default="generated",
-                   help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'")
+                   help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'; "
+                        "for --profile large: 'office', 'forest' or 'office:A-B' (0.4 m cells)")
     b.add_argument("--n", type=int, default=100, help="number of maps (first N after --offset)")
     b.add_argument("--offset", type=int, default=0, help="skip this many maps of the set first (held-out slices)")
     b.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    b.add_argument("--profile", default="small", choices=sorted(PROFILES))
-    b.add_argument("--max-steps", type=int, default=None)
+    b.add_argument("--profile", default="small", choices=sorted(PROFILES),
+                   help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
+                        "rarefaction)")
+    b.add_argument("--motion", default=None, choices=["discrete", "continuous"],
+                   help="discrete: decide on arrival at each node; continuous: drive and replan every "
+                        "replan_period_s, Table II metrics (default: the profile's, continuous for large)")
+    b.add_argument("--max-steps", type=int, default=None,
+                   help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
+                        "(continuous); default: the profile's max_steps")
     b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
     b.add_argument("--csv", default=None, help="per-episode records as CSV")
     b.add_argument("--json", default=None, help="summary and per-episode records as JSON")
     b.add_argument("--plot", default=None, help="box plot of path lengths (PNG)")
+    b.add_argument("--trajectories", default=None, metavar="PNG",
+                   help="trajectory comparison on the first map: one panel per planner with its path, "
+                        "length and time (the paper's Fig. 5)")
     b.set_defaults(func=cmd_benchmark)
 
     try:

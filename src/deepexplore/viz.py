@@ -72,3 +72,56 @@ def save_png(frame: np.ndarray, path: str | Path) -> None:
 def save_gif(frames: list[np.ndarray], path: str | Path, fps: int = 4) -> None:
     import imageio.v3 as iio
     iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
+
+
+def plot_trajectories(gridmap, records: list[dict], path: str | Path, title: str = "",
+                      panel_inches: float = 3.2, dpi: int = 90, columns: int = 3) -> None:
+    """One panel per planner on the same map (the paper's Fig. 5): the ground-truth floor plan
+    with the robot's path coloured by progress (dark = start), path length and time in the title.
+
+    ``records`` are benchmark records with a ``trajectory`` (points in cells); continuous ones
+    give metres and seconds, discrete ones path length in cells. Panels fill rows of
+    ``columns``; the picture is kept small (``panel_inches`` per panel at ``dpi``) so that it
+    can live in the docs.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    runs = [r for r in records if r.get("trajectory")]
+    if not runs:
+        raise ValueError("no record carries a trajectory; run the benchmark with trajectories kept")
+    h, w = gridmap.shape
+    aspect = h / w
+    ncol = min(columns, len(runs))
+    nrow = -(-len(runs) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(panel_inches * ncol, (panel_inches * aspect + 0.35) * nrow + 0.3),
+                             squeeze=False)
+    for ax in axes.flat[len(runs):]:
+        ax.set_axis_off()
+    floor = np.where(gridmap.free, 1.0, 0.25)
+    for ax, r in zip(axes.flat, runs):
+        ax.imshow(floor, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+        pts = np.asarray(r["trajectory"], dtype=float)
+        seg = np.stack([pts[:-1], pts[1:]], axis=1)
+        lc = LineCollection(seg, cmap="plasma", linewidths=0.8)
+        lc.set_array(np.linspace(0, 1, len(seg)))
+        ax.add_collection(lc)
+        ax.plot(*pts[0], "o", color="tab:green", ms=4)
+        if "makespan_s" in r:
+            label = f"{r['planner']}: {r['distance_m']:.0f} m, {r['makespan_s']:.0f} s"
+        else:
+            label = f"{r['planner']}: {r['distance']:.0f} cells, {r['steps']} steps"
+        if not r["success"]:
+            label += f" ({100 * r['explored']:.0f} %, not done)"
+        ax.set_title(label, fontsize=8)
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
