@@ -1,0 +1,158 @@
+"""Large-scale evaluation (issue 4): the shipped policy on the rarefied graph in continuous
+motion, its no-rarefaction variant, the Table II benchmark and the trajectory figure."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from deepexplore.bench import summarize
+from deepexplore.bench.runner import format_table
+from deepexplore.cli import main
+from deepexplore.config import PROFILES
+from deepexplore.maps import MapError, load_map
+from deepexplore.planners import make_planner, run_episode
+from deepexplore.sim import Explorer
+from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+from test_continuous import check_motions
+
+LARGE = PROFILES["large"]
+# A 40 m x 30 m office with one corridor each way: the large profile's cells, lattice and
+# sensor, explored in seconds.
+KNOBS = "width_m=40,height_m=30,corridors_x=1,corridors_y=1"
+TINY = f"office:1:{KNOBS}"
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load_map(TINY)
+
+
+class Recorder:
+    """Wraps a DRL planner and records, for each decision that ran the policy, the waypoint
+    returned and the sparse graph it was chosen on."""
+
+    def __init__(self, planner):
+        self.inner = planner
+        self.name = planner.name
+        self.calls: list[tuple[int, int, object]] = []
+
+    def reset(self, sim):
+        self.inner.reset(sim)
+
+    def plan(self, sim):
+        timing, fired = self.inner.last_timing, self.inner.guard_fired
+        w = self.inner.plan(sim)
+        # The network ran (a new timing with inference in it) and the loop guard did not
+        # override it: the waypoint is the policy's choice.
+        if self.inner.last_timing is not timing and self.inner.last_timing[1] > 0 and self.inner.guard_fired == fired:
+            self.calls.append((int(w), sim.current, self.inner.last_sparse))
+        return w
+
+
+def test_drl_on_sparse_graph_moves_validly(tiny):
+    sim = ContinuousExplorer(tiny, LARGE)
+    rec = Recorder(make_planner("drl"))
+    res = run_continuous_episode(sim, rec, max_time_s=60.0)
+    assert rec.inner.sparse and rec.name == "drl"
+    assert res.explored > 0.3 and res.distance > 30.0, res.record()
+    check_motions(sim)  # every motion on a known-free, truly free edge
+    assert len(rec.calls) >= 3
+    for w, cur, sg in rec.calls:
+        # The waypoint is a sparse node other than the robot's (a far waypoint, reached along
+        # the dense graph).
+        assert sg is not None and w in set(sg.nodes.tolist()) and w != cur
+        path = sg.dense_path_to(sg.index_of(w))
+        assert path[0] == cur and path[-1] == w
+    # At the start every node sees frontiers; once rooms are explored the sparse graph is smaller.
+    last = rec.calls[-1][2]
+    assert len(last) < last.n_dense
+
+
+def test_drl_without_rarefaction_runs(tiny):
+    sim = ContinuousExplorer(tiny, LARGE)
+    planner = make_planner("drl-dense")
+    res = run_continuous_episode(sim, planner, max_time_s=30.0)
+    assert planner.name == "drl-dense" and res.planner == "drl-dense"
+    assert not planner.sparse and planner.last_sparse is None
+    assert res.explored > 0.2 and res.replans > 10
+    check_motions(sim)
+
+
+def test_sparse_drl_in_discrete_sim_steps_along_dense_edges(tiny):
+    """Where only neighbours are valid waypoints, the sparse choice becomes its first dense edge
+    (move_to raises on anything else)."""
+    sim = Explorer(tiny, LARGE)
+    planner = make_planner("drl")
+    res = run_episode(sim, planner, max_steps=40)
+    assert planner.sparse and res.steps == 40 or res.success
+    assert res.distance >= 5.0 * res.steps - 1e-6  # one 2 m (5-cell) lattice edge per step at least
+
+
+def test_office_area_scale_knob():
+    base = load_map(f"office:0:{KNOBS}")
+    big = load_map(f"office:0:{KNOBS},area_scale=4")
+    assert big.shape == (2 * base.shape[0], 2 * base.shape[1])
+    assert big.meta["knobs"]["area_scale"] == 4.0
+    with pytest.raises(MapError, match="area_scale"):
+        load_map(f"office:0:{KNOBS},area_scale=0")
+
+
+def test_large_profile_rejects_maps_in_other_units():
+    with pytest.raises(MapError, match="0.4 m cells"):
+        Explorer(load_map("generated:0"), LARGE)
+
+
+def test_continuous_summary_pools_steps_and_pairs_baseline():
+    def rec(planner, m, dist, steps, success=True):
+        return {"map": m, "planner": planner, "distance_m": dist, "makespan_s": dist / 2, "m2_per_m": 1.0,
+                "m2_per_s": 2.0, "explored": 0.99, "success": success, "guard_fired": 1,
+                "planning_ms": steps}
+    records = [rec("nearest", "a", 100.0, [1.0, 2.0]), rec("drl", "a", 80.0, [10.0, 20.0, 30.0]),
+               rec("nearest", "b", 200.0, [3.0]), rec("drl", "b", 900.0, [40.0], success=False)]
+    rows = {r["planner"]: r for r in summarize(records)}
+    assert rows["drl"]["planning_ms_median"] == 25.0  # pooled over the 4 steps, not per episode
+    assert rows["drl"]["planning_ms_p95"] == pytest.approx(np.percentile([10, 20, 30, 40], 95))
+    assert rows["drl"]["distance_m_mean"] == 490.0 and rows["drl"]["success"] == 0.5
+    assert rows["drl"]["vs_nearest"] == pytest.approx(-0.2)  # only map a: b failed
+    table = format_table(list(rows.values()))
+    assert "makespan s" in table and "-20.0 %" in table
+
+
+def test_large_benchmark_cli_end_to_end(tmp_path, capsys):
+    c, j, t = tmp_path / "r.csv", tmp_path / "r.json", tmp_path / "traj.png"
+    rc = main(["benchmark", "--profile", "large", "--maps", f"office:1-2:{KNOBS}", "--n", "1",
+               "--planners", "nearest,drl,drl-dense", "--max-steps", "40",
+               "--csv", str(c), "--json", str(j), "--trajectories", str(t)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    for word in ("distance m", "makespan s", "plan s/step", "m²/m", "m²/s", "continuous motion"):
+        assert word in out
+    with c.open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["planner"] for r in rows] == ["nearest", "drl", "drl-dense"]
+    for r in rows:
+        assert r["map"] == TINY
+        assert float(r["distance_m"]) > 0 and float(r["makespan_s"]) >= float(r["distance_m"]) / 2.0
+        assert float(r["m2_per_m"]) > 0 and float(r["planning_ms_p95"]) >= float(r["planning_ms_median"])
+        assert "planning_ms" not in r and "trajectory" not in r
+    data = json.loads(j.read_text())
+    assert {s["planner"] for s in data["summary"]} == {"nearest", "drl", "drl-dense"}
+    for e in data["episodes"]:  # per-step times kept for pooling, trajectories not
+        assert "trajectory" not in e and len(e["planning_ms"]) == e["replans"]
+    with Image.open(t) as im:
+        assert im.format == "PNG" and im.size[0] > 2.5 * im.size[1]  # three panels in a row
+
+
+@pytest.mark.parametrize("argv,fragment", [
+    (["--profile", "large", "--maps", "generated:0-0"], "0.4 m cells"),
+    (["--profile", "large", "--maps", f"office:1-1:{KNOBS}", "--planners", "nearest,bogus"], "unknown planner"),
+])
+def test_large_benchmark_cli_bad_input(argv, fragment, capsys):
+    rc = main(["benchmark", "--n", "1", "--max-steps", "5", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error:") and fragment in err
