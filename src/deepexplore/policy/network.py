@@ -43,7 +43,8 @@ real neighbour (a padded node) attends to itself so that its softmax stays finit
 Inference. Forward passes without autograd (the planner, rollout workers, SAC's target
 values) go through :class:`_InferenceTrunk`: the same math on a cached, re-packed copy of the
 weights (transposed for MKL, decoder and pointer key projections folded into their query,
-residuals accumulated in place), ~1.3x faster for one 200-260-node graph on one core.
+residuals accumulated in place, attention buffers reused across layers), ~1.35-1.4x faster
+for one 200-260-node graph on one core (``benchmarks/bench_drl.py`` prints both paths).
 Training keeps the modules' differentiable path; ``fast_inference = False`` forces it.
 
 Precision. ``precision="bf16"`` runs the big Linear layers (attention in/out projections and
@@ -575,6 +576,8 @@ class _InferenceTrunk:
       so no N x d x d key/value projection is computed: ``q_h . (W_k m_j)_h = (W_k,h^T q_h) . m_j``
       and ``sum_j w_hj (W_v m_j)_h = W_v,h (sum_j w_hj m_j)``.
     - The pointer folds W_k into the query the same way: ``(W_k g_j) . (W_q h) = g_j . (W_k^T W_q h)``.
+    - The sparse attention writes into the index's scratch buffers (``reuse`` of
+      :func:`_sparse_attention`).
 
     Built lazily by :meth:`_GraphTrunk.inference_trunk` and rebuilt whenever a parameter is
     replaced or changed in place (optimiser steps and ``load_state_dict`` bump ``_version``).
@@ -683,13 +686,17 @@ class _GraphTrunk(nn.Module):
 
     def _apply(self, fn, recurse: bool = True):
         # .to(), .double(), share_memory() ... may swap parameter storage: repack.
-        self._inference = None
+        self.drop_inference_cache()
         return super()._apply(fn, recurse)
 
     def _load_from_state_dict(self, *args, **kwargs) -> None:
         # load_state_dict(assign=True) replaces the Parameter objects themselves: repack.
-        self._inference = None
+        self.drop_inference_cache()
         super()._load_from_state_dict(*args, **kwargs)
+
+    def drop_inference_cache(self) -> None:
+        """Forget the packed weights; the next forward pass without autograd repacks them."""
+        self._inference = None
 
     def inference_trunk(self) -> _InferenceTrunk | None:
         """The packed weights when this forward pass may use them, else None.
@@ -698,7 +705,9 @@ class _GraphTrunk(nn.Module):
         the modules' differentiable path, bf16 its mixed-precision layers. The packed copy is
         rebuilt when a parameter changed in place (optimiser steps, ``load_state_dict``,
         ``copy_`` all bump ``Tensor._version``); checking the versions costs ~7 us, against
-        ~270 us for walking ``self.parameters()``, so the parameter tuple is kept.
+        ~270 us for walking ``self.parameters()``, so the parameter tuple is kept. Writes
+        through ``param.data`` bypass the version counter: call :meth:`drop_inference_cache`
+        after them.
         """
         if not self.fast_inference or torch.is_grad_enabled() or self.precision != "fp32":
             return None
