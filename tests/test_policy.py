@@ -368,3 +368,21 @@ def test_fast_path_only_without_autograd_and_follows_weight_updates() -> None:
     net.set_precision("bf16")
     with torch.no_grad():
         assert net.inference_trunk() is None
+
+
+@pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
+@pytest.mark.parametrize("n", [1, 2])
+def test_one_and_two_node_graphs(net_cls, n) -> None:
+    """Graphs with N*H < K (a start in a closet) used to crash the sparse kernels."""
+    torch.manual_seed(3)
+    net = net_cls(NetConfig()).eval()  # paper sizes: H = 8, K = 20
+    obs = random_observation(np.random.default_rng(n), n, 20, critic=True)
+    untrimmed = random_observation(np.random.default_rng(n), n, 20, n_max=12, critic=True)
+    ref, fast = _both_paths(net, to_tensors(obs))
+    _assert_same_logits(ref, fast, atol=1e-4)
+    valid = torch.from_numpy(obs["action_mask"] if net_cls is QNet else obs["neighbor_mask"][int(obs["current"])])
+    assert valid.any() and torch.isfinite(ref[0][valid]).all()
+    # Padding it further by hand changes nothing for the real nodes.
+    big = {k: torch.from_numpy(np.asarray(v)).unsqueeze(0) for k, v in untrimmed.items()}
+    with torch.inference_mode():
+        _assert_same_logits(ref, net(big), atol=1e-5)

@@ -523,6 +523,29 @@ class GlobalDecoder(nn.Module):
         return self.project(torch.cat([h, current_h], dim=-1))
 
 
+def _pad_tiny_graphs(obs: Mapping[str, Tensor], n_heads: int) -> Mapping[str, Tensor]:
+    """Pad graphs too small for the sparse kernels with masked, edgeless nodes.
+
+    The head-level pattern has B*N*H rows of K entries; ``sampled_addmm`` corrupts memory when
+    a row holds more entries than the matrix has columns (N*H < K: graphs of 1-2 nodes for the
+    paper's H = 8, K = 20, e.g. a start in a closet). Padded nodes are masked out of the
+    decoder and have no neighbours, so the real nodes' outputs are unchanged.
+    """
+    b, n, k = obs["neighbors"].shape
+    need = -(-k // n_heads)
+    if n >= need:
+        return obs
+    pad = need - n
+
+    def grow(t: Tensor) -> Tensor:
+        return torch.cat([t, t.new_zeros((b, pad, *t.shape[2:]))], dim=1)
+
+    out = dict(obs)
+    for key in ("node_features", "neighbors", "neighbor_mask", "node_mask"):
+        out[key] = grow(obs[key])
+    return out
+
+
 def _gather_rows(nodes: Tensor, idx: Tensor) -> Tensor:
     """nodes (B, N, d), idx (B, ...) -> (B, ..., d)."""
     b, _, d = nodes.shape
@@ -731,6 +754,7 @@ class _GraphTrunk(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """(node features (B, N, d), h*c (B, d)); with ``fast`` through the packed weights."""
         if index is None:
+            obs = _pad_tiny_graphs(obs, self.cfg.n_heads)
             index = self.index(obs)
         current = obs["current"].reshape(-1).to(torch.int64)
         node_mask = obs["node_mask"].to(torch.bool)
