@@ -156,3 +156,37 @@ def test_large_benchmark_cli_bad_input(argv, fragment, capsys):
     rc = main(["benchmark", "--n", "1", "--max-steps", "5", *argv])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error:") and fragment in err
+
+
+def test_reversible_route_drives_one_way_edges_backwards(tiny):
+    """escape_route's routes may take an edge b -> a that only exists as a -> b (the dense graph
+    is directed): the robot drives it backwards over the forward edge's own cells."""
+    sim = ContinuousExplorer(tiny, LARGE)
+    run_continuous_episode(sim, make_planner("nearest"), max_time_s=40.0)
+    g = sim.graph
+
+    def drive_until_arrived():
+        for _ in range(100):
+            _, arrived = sim.drive(5.0)
+            if arrived:
+                return
+        raise AssertionError("did not arrive")
+
+    if not sim.at_node:
+        sim.set_route([sim.edge.b if sim.forward else sim.edge.a])
+        drive_until_arrived()
+    edges = {tuple(e) for e in g.edges().tolist()}
+    dist, _ = g.shortest_paths(sim.current)
+    one_way = [(a, b) for a, b in edges if (b, a) not in edges and np.isfinite(dist[b]) and b != sim.current]
+    assert one_way, "the tiny office has no one-way edge to test with"
+    a, b = one_way[0]
+    sim.set_route(sim.route_from_pose(b))
+    drive_until_arrived()
+    assert sim.current == b and not g.is_neighbour(b, a)
+    sim.set_route([a], reversible=True)
+    drive_until_arrived()
+    assert sim.current == a and sim.motion_log[-1].forward == 0  # edge a -> b, driven towards a
+    check_motions(sim)
+    route = sim.escape_route()  # from any node: steps are edges one way or the other
+    assert route and all(g.is_neighbour(u, v) or g.is_neighbour(v, u)
+                         for u, v in zip([sim.current] + route[:-1], route))

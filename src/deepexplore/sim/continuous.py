@@ -21,7 +21,9 @@ Design choices (all documented here, once):
   is shorter. Turning back retraces the same edge.
   Edges can also leave the graph (a node's k nearest change when a closer node appears);
   when the next edge of the route is gone, the path to the same waypoint is planned again
-  (counted in ``reroutes``).
+  (counted in ``reroutes``). When nothing is reachable on the directed graph but frontiers
+  are reachable with edges driven backwards (a one-way region), the robot drives out that
+  way (``escape_route``, counted in ``escapes``).
 - **Collision semantics.** The repository's one rule for "a straight segment is free" is
   :func:`~deepexplore.sensing.raycast.segment_clear` (the Bresenham cells of the segment).
   Before the robot drives (any part of) an edge, the edge is checked with ``segment_clear``
@@ -167,6 +169,7 @@ class ContinuousExplorer(Explorer):
         self.cell_i = 0
         self.forward = True
         self.route: list[int] = []
+        self.route_reversible = False
         self.reroutes = 0  # routes planned again because one of their edges left the graph
         self.waypoint: int | None = None
         self.motion_log: list[Motion] = []
@@ -276,23 +279,57 @@ class ContinuousExplorer(Explorer):
         if not self.route:
             return False
         nxt = self.route[0]
-        if not self.graph.is_neighbour(self.current, nxt):
+        g = self.graph
+        backwards = self.route_reversible and not g.is_neighbour(self.current, nxt) \
+            and g.is_neighbour(nxt, self.current)
+        if not g.is_neighbour(self.current, nxt) and not backwards:
             # k-NN rows change as nodes appear (a diagonal edge gives way to a newly found
             # lattice neighbour), so a route planned a few scans ago may use an edge that has
             # left the graph: plan the path to the same waypoint again on today's graph.
             route = self.route_from_pose(self.route[-1])
-            if not route or not self.graph.is_neighbour(self.current, route[0]):
+            if not route or not g.is_neighbour(self.current, route[0]):
                 raise UnsafeMotionError(f"route step {self.current}->{nxt} is not a graph edge and "
                                         f"node {self.route[-1]} cannot be reached any more")
             self.reroutes += 1
             self.route = route
             nxt = route[0]
-        self.edge = self._make_edge(self.current, nxt)
-        self.progress = 0.0
-        self.cell_i = 0
-        self.forward = True
+        if not backwards:
+            self.edge = self._make_edge(self.current, nxt)
+            self.progress = 0.0
+            self.cell_i = 0
+            self.forward = True
+        else:
+            # Only the edge nxt -> current exists (see escape_route): drive it backwards, over
+            # its own cells, as a mid-edge turnaround does.
+            self.edge = self._make_edge(nxt, self.current)
+            self.progress = self.edge.length
+            self.cell_i = len(self.edge.cells) - 1
+            self.forward = False
         self._log_motion()
         return True
+
+    def escape_route(self) -> list[int] | None:
+        """From a node: a route to the nearest frontier candidate over edges taken in either
+        direction, or None if there is none.
+
+        The dense graph is directed (k-NN rows: A may list B among its k nearest while B does
+        not list A), so a region can be entered along edges with no way back, and planners,
+        which route on the directed graph, then see nothing reachable (office:200 with drl
+        stopped at 57 % explored). Driving an edge backwards retraces the forward edge's own
+        cells, known free, so the symmetrised graph is safe to drive on.
+        """
+        from deepexplore.planners.nearest import frontier_candidates
+
+        g = self.graph
+        adj = g.adjacency()
+        dist, pred = dijkstra(adj.maximum(adj.T), directed=True, indices=self.current, return_predecessors=True)
+        cand = frontier_candidates(self, np.isfinite(dist[: g.n]))
+        if len(cand) == 0:
+            return None
+        path = [int(cand[np.argmin(dist[cand])])]
+        while pred[path[-1]] != self.current:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
 
     def _log_motion(self) -> None:
         e = self.edge
@@ -301,9 +338,13 @@ class ContinuousExplorer(Explorer):
         self.motion_log.append(Motion(self.pose[0], self.pose[1], float(ax), float(ay), int(bx), int(by),
                                       self.scans, int(self.forward), len(self.trajectory) - 1))
 
-    def set_route(self, route: list[int]) -> None:
-        """Follow ``route`` (from :meth:`route_from_pose`); may turn the robot around mid-edge."""
+    def set_route(self, route: list[int], reversible: bool = False) -> None:
+        """Follow ``route`` (from :meth:`route_from_pose`); may turn the robot around mid-edge.
+
+        ``reversible``: the route may drive edges backwards (an :meth:`escape_route`).
+        """
         self.route = list(route)
+        self.route_reversible = reversible
         e = self.edge
         if e is None or not self.route:
             return
@@ -379,6 +420,7 @@ class ContinuousResult:
     guard_fired: int
     end_reason: str
     reroutes: int = 0  # see ContinuousExplorer.reroutes
+    escapes: int = 0  # routes over reversed edges out of a one-way region (escape_route)
     planning_s: list[float] = field(repr=False, default_factory=list)
     trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
 
@@ -409,7 +451,8 @@ class ContinuousResult:
             "planning_ms_median": round(1e3 * self.planning_s_median, 3),
             "planning_ms_p95": round(1e3 * self.planning_s_p95, 3),
             "replans": self.replans, "waypoint_changes": self.waypoint_changes,
-            "guard_fired": self.guard_fired, "reroutes": self.reroutes, "end_reason": self.end_reason,
+            "guard_fired": self.guard_fired, "reroutes": self.reroutes, "escapes": self.escapes,
+            "end_reason": self.end_reason,
         }
 
 
@@ -440,7 +483,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
     planner.reset(sim)
     nearest = NearestFrontierPlanner()
     planning: list[float] = []
-    replans = changes = fired = 0
+    replans = changes = fired = escapes = 0
     history: list[tuple[int, int]] = []  # (decision index, planner waypoint) since last reached
     fallback: int | None = None  # key of the nearest-frontier node the guard drives to
     reason = "done"
@@ -487,6 +530,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
             else:
                 target = fallback_target()
         route = None if target is None else sim.route_from_pose(target)
+        escaping = False
         if route is None and target is not None:
             # The planner's waypoint is out of reach: go to the nearest frontier instead.
             target = fallback_target()
@@ -497,6 +541,13 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
         planning.append(think)
         sim.clock += think
         sim.think_time += think
+        if route is None and sim.at_node:
+            # Nothing reachable on the directed graph: leave along reversed edges if that helps.
+            route = sim.escape_route()
+            if route is not None:
+                escapes += 1
+                escaping = True
+                target = route[-1]
         if route is None:
             if sim.at_node:
                 reason = "no_target"
@@ -504,7 +555,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
             route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
             target = route[-1]
         sim.waypoint = target
-        sim.set_route(route)
+        sim.set_route(route, reversible=escaping)
         # ---------------------------------------------------------------- drive
         budget = min(period, max(0.0, max_time_s - sim.clock)) * speed
         if budget < 1e-9:
@@ -531,5 +582,5 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
         distance=cfg.metres(sim.travel_distance), makespan=sim.clock, drive_time=sim.drive_time,
         think_time=sim.think_time, explored_area=area, explored=sim.explored_ratio,
         success=sim.done, replans=replans, waypoint_changes=changes, guard_fired=fired,
-        end_reason=reason, reroutes=sim.reroutes, planning_s=planning, trajectory=list(sim.trajectory),
+        end_reason=reason, reroutes=sim.reroutes, escapes=escapes, planning_s=planning, trajectory=list(sim.trajectory),
     )
