@@ -141,7 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--map", default="generated:0",
                    help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
     e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
-    e.add_argument("--profile", default="small", choices=sorted(PROFILES))
+    e.add_argument("--profile", default="small", choices=sorted(PROFILES),
+                   help="simulator settings; explore always decides on arrival at each node (discrete "
+                        "motion), `benchmark --profile large` drives continuously")
     e.add_argument("--max-steps", type=int, default=None, help="decision cap (default: the profile's)")
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
