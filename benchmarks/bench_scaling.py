@@ -5,8 +5,9 @@ at 1x, 260 m x 200 m at 4x, 520 m x 400 m at 16x; corridors scale with the sides
 ``drl`` planner on the large profile in continuous motion -- the full pipeline of a replanning
 step: lidar scans and the incremental frontier + graph update since the last step, the dense
 Dijkstra and rarefaction, the policy's inference, the routing. Episodes stop when the floor
-is done or after ``--decisions`` replanning steps (default 4000, about 50 minutes of simulated
-driving; the 4x and 16x floors are only partly explored then, which the table says).
+is done or after ``--decisions`` replanning steps (default 3000, about 40 minutes of simulated
+driving; the larger floors, and the DRL planner on the base one, are only partly explored
+then, which the table says).
 
 Printed per scale: floor size, decisions, explored area, dense and sparse graph size at the
 end (sparse: median / max over the steps), per-step planning time (median / p95 / max, ms),
@@ -19,7 +20,7 @@ the cost should follow (no faster than linearly), not the size of the unexplored
 planner keeps its waypoint until it is reached (see ``DRLPlanner``), so most steps run no
 network; the last column is the cost of the steps that did.
 
-    python benchmarks/bench_scaling.py                       # scales 1,4,16, 4000 decisions
+    python benchmarks/bench_scaling.py                       # scales 1,4,16, 3000 decisions
     python benchmarks/bench_scaling.py --scales 1,4 --decisions 500
 
 Each scale runs in its own spawned process (so peak RSS is that scale's alone), one after
@@ -128,7 +129,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scales", default="1,4,16", help="area multiples of the 130 m x 100 m floor")
     ap.add_argument("--seed", type=int, default=200, help="office seed (not one of the benchmark's)")
-    ap.add_argument("--decisions", type=int, default=4000, help="replanning steps at most per floor")
+    ap.add_argument("--decisions", type=int, default=3000, help="replanning steps at most per floor")
     args = ap.parse_args()
     scales = [float(s) for s in args.scales.split(",")]
     cpu = min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
