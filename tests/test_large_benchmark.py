@@ -175,14 +175,25 @@ def test_reversible_route_drives_one_way_edges_backwards(tiny):
     if not sim.at_node:
         sim.set_route([sim.edge.b if sim.forward else sim.edge.a])
         drive_until_arrived()
-    edges = {tuple(e) for e in g.edges().tolist()}
-    dist, _ = g.shortest_paths(sim.current)
-    one_way = [(a, b) for a, b in edges if (b, a) not in edges and np.isfinite(dist[b]) and b != sim.current]
-    assert one_way, "the tiny office has no one-way edge to test with"
-    a, b = one_way[0]
-    sim.set_route(sim.route_from_pose(b))
-    drive_until_arrived()
-    assert sim.current == b and not g.is_neighbour(b, a)
+    def one_way(into=None):
+        edges = {tuple(e) for e in g.edges().tolist()}
+        dist, _ = g.shortest_paths(sim.current)
+        return [(a, b) for a, b in edges if (b, a) not in edges and np.isfinite(dist[b])
+                and (b == into if into is not None else b != sim.current)]
+
+    # Drive to the end of a one-way edge; the map grows on the way and may drop that edge (a
+    # closer node appears), so try a few until the robot stands at the end of one.
+    for _ in range(10):
+        found = one_way(into=sim.current)
+        if found:
+            break
+        candidates = one_way()
+        assert candidates, "the tiny office has no one-way edge to test with"
+        sim.set_route(sim.route_from_pose(candidates[0][1]))
+        drive_until_arrived()
+    assert found, "never stood at the end of a one-way edge"
+    a, b = found[0]
+    assert sim.current == b and g.is_neighbour(a, b) and not g.is_neighbour(b, a)
     sim.set_route([a], reversible=True)
     drive_until_arrived()
     assert sim.current == a and sim.motion_log[-1].forward == 0  # edge a -> b, driven towards a
