@@ -209,3 +209,14 @@ def test_init_policy_starts_the_actor_from_a_checkpoint(tmp_path):
     assert lineage_seconds(first) == 0.0
     with pytest.raises(ValueError, match="does not exist"):
         train(tiny_config(tmp_path / "c", init_policy=str(tmp_path / "missing.pt")))
+
+
+def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
+    import os
+    import stat
+    path = save_atomic({"format": "x", "a": torch.ones(2)}, tmp_path / "c.pt")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    assert [p.name for p in tmp_path.iterdir()] == ["c.pt"]
+    assert torch.equal(load_checkpoint(path)["a"], torch.ones(2))
