@@ -347,3 +347,12 @@ class TestFrontiers:
             fresh = FrontierMap(belief, 4)
             np.testing.assert_array_equal(fm.frontier, fresh.frontier)
         assert fm.count() > 0
+
+
+def test_line_cells_is_the_reference_walk():
+    from deepexplore.sensing.raycast import line_cells
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        x0, y0, x1, y1 = (int(v) for v in rng.integers(-5, 60, 4))
+        got = [tuple(map(int, c)) for c in line_cells(x0, y0, x1, y1)]
+        assert got == bresenham_cells(x0, y0, x1, y1)

@@ -6,6 +6,7 @@ import numba as nb
 import numpy as np
 
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
+from deepexplore.sensing.raycast import line_start, line_step
 
 
 @nb.njit(cache=True, nogil=True)
@@ -21,15 +22,9 @@ def _cast_ray(
 ) -> int:
     """Walk one ray; return the number of reachable cells that turned from unknown to free."""
     h, w = free.shape
-    dx = abs(xb - xa)
-    dy = abs(yb - ya)
+    error, x_inc, y_inc, dx2, dy2 = line_start(xa, ya, xb, yb)
     x = xa
     y = ya
-    error = dx - dy
-    x_inc = 1 if xb > xa else -1
-    y_inc = 1 if yb > ya else -1
-    dx *= 2
-    dy *= 2
     wall_cells = 0
     newly_free = 0
     while 0 <= x < w and 0 <= y < h:
@@ -51,12 +46,7 @@ def _cast_ray(
                     newly_free += 1
             else:
                 belief[y, x] = OCCUPIED
-        if error > 0:
-            x += x_inc
-            error -= dy
-        else:
-            y += y_inc
-            error += dx
+        x, y, error = line_step(x, y, error, x_inc, y_inc, dx2, dy2)
     return newly_free
 
 

@@ -68,7 +68,7 @@ from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.sensing.belief import UNKNOWN
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
-from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sensing.raycast import line_cells, segment_clear
 from deepexplore.sim.explorer import Explorer
 
 __all__ = ["ContinuousExplorer", "ContinuousResult", "Motion", "UnsafeMotionError", "bresenham_cells",
@@ -84,28 +84,10 @@ class UnsafeMotionError(RuntimeError):
 def bresenham_cells(a: tuple[int, int], b: tuple[int, int]) -> list[tuple[int, int]]:
     """The cells of the Bresenham line from ``a`` to ``b``, both ends included.
 
-    The same walk as :func:`~deepexplore.sensing.raycast.segment_clear`, so the cells a robot
-    occupies on an edge are exactly the cells that check found free.
+    The walk of :func:`~deepexplore.sensing.raycast.segment_clear` (``line_cells``), so the cells
+    a robot occupies on an edge are exactly the cells that check found free.
     """
-    xa, ya = int(a[0]), int(a[1])
-    xb, yb = int(b[0]), int(b[1])
-    dx, dy = abs(xb - xa), abs(yb - ya)
-    x, y = xa, ya
-    error = dx - dy
-    x_inc = 1 if xb > xa else -1
-    y_inc = 1 if yb > ya else -1
-    dx *= 2
-    dy *= 2
-    out = [(x, y)]
-    while not (x == xb and y == yb):
-        if error > 0:
-            x += x_inc
-            error -= dy
-        else:
-            y += y_inc
-            error += dx
-        out.append((x, y))
-    return out
+    return [(int(x), int(y)) for x, y in line_cells(int(a[0]), int(a[1]), int(b[0]), int(b[1]))]
 
 
 class Motion(NamedTuple):
