@@ -136,7 +136,6 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     if init is not None:
         actor.load_state_dict(init["policy"])
         # Recorded once, so the lineage survives even if the file at init_policy changes later.
-        run.mkdir(parents=True, exist_ok=True)
         init_file.write_text(json.dumps({"path": cfg.init_policy, "meta": init.get("meta", {})}, default=str))
         log.info("actor initialised from %s", cfg.init_policy)
     lineage = json.loads(init_file.read_text()) if init_file.exists() else None
