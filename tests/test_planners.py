@@ -19,6 +19,7 @@ from deepexplore.planners import (
     Planner,
     UtilityFrontierPlanner,
     make_planner,
+    parse_planner_spec,
     run_episode,
 )
 from deepexplore.sim import Explorer
@@ -209,8 +210,28 @@ def test_make_planner_unknown_name():
 def test_make_planner_kwargs():
     p = make_planner("utility", potential_scale=2.0, patience=3)
     assert isinstance(p, UtilityFrontierPlanner) and p.potential_scale == 2.0 and p.patience == 3
-    with pytest.raises(TypeError):
+    with pytest.raises(ValueError, match="no setting bogus"):
         make_planner("nearest", bogus=1)
+
+
+def test_planner_spec_sets_constructor_arguments():
+    p = make_planner("utility:potential_scale=1.5:patience=2")
+    assert isinstance(p, UtilityFrontierPlanner) and p.potential_scale == 1.5 and p.patience == 2
+    assert parse_planner_spec("drl-dense") == ("drl-dense", {})
+    assert parse_planner_spec("utility:gain_scale=2") == ("utility", {"gain_scale": 2})
+    # keyword arguments override the spec's settings
+    assert make_planner("utility:patience=2", patience=7).patience == 7
+
+
+@pytest.mark.parametrize("spec, match", [
+    ("utility:potential_scale", "write NAME:KEY=VALUE"),
+    ("utility:=3", "write NAME:KEY=VALUE"),
+    ("utility:speed=3", "no setting speed.*potential_scale, gain_scale, patience"),
+    ("nearset:patience=3", "unknown planner 'nearset'"),
+])
+def test_planner_spec_errors_name_the_problem(spec, match):
+    with pytest.raises(ValueError, match=match):
+        make_planner(spec)
 
 
 # --------------------------------------------------------------------------- fidelity

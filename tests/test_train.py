@@ -117,6 +117,11 @@ def test_config_rejects_bad_values(tmp_path):
         tiny_config(tmp_path, critic="oracle").validate()
     with pytest.raises(ValueError, match="batch size"):
         tiny_config(tmp_path, batch_size=500, buffer_size=100).validate()
+    with pytest.raises(ValueError, match="no setting bogus"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="utility:bogus=1").validate()
+    with pytest.raises(ValueError, match="classical planner or the oracle"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="drl").validate()
+    tiny_config(tmp_path, dagger_iterations=1, teacher="utility:potential_scale=1.0").validate()
     (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
     with pytest.raises(ValueError, match="unknown keys"):
         TrainConfig.load(tmp_path / "c.json")

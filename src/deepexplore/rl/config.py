@@ -31,7 +31,7 @@ class TrainConfig:
     eval_maps: int = 20              # validation maps (held out) for the greedy evaluation
     # --- warm start by imitation (DAgger); 0 iterations = SAC only ---
     dagger_iterations: int = 0
-    teacher: str = "oracle"
+    teacher: str = "oracle"          # planner spec, e.g. "utility:potential_scale=1.0"
     dagger_episodes: int = 8         # episodes collected per iteration
     dagger_updates: int = 100        # actor updates per iteration
     dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
@@ -81,5 +81,10 @@ class TrainConfig:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
         if self.dagger_iterations > 0 and not self.teacher:
             raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
+        if self.dagger_iterations > 0 and self.teacher.split(":")[0].startswith("drl"):
+            raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
+        if self.dagger_iterations > 0:
+            from deepexplore.planners import make_planner
+            make_planner(self.teacher)  # unknown names or settings fail here, before any work
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch size {self.batch_size} exceeds the buffer size {self.buffer_size}")
