@@ -96,6 +96,19 @@ def test_benchmark_bad_planner(capsys):
     assert rc == 2 and "bogus" in err and "nearest" in err
 
 
+def test_benchmark_planner_specs_are_separate_rows(tmp_path, capsys):
+    j = tmp_path / "r.json"
+    rc = main(["benchmark", "--maps", "generated", "--n", "2", "--planners",
+               "utility,utility:potential_scale=1.5", "--json", str(j)])
+    assert rc == 0
+    data = json.loads(j.read_text())
+    assert [s["planner"] for s in data["summary"]] == ["utility", "utility:potential_scale=1.5"]
+    assert len(data["episodes"]) == 4
+    rc = main(["benchmark", "--maps", "generated", "--n", "1", "--planners", "utility:speed=2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no setting speed" in err and "potential_scale" in err
+
+
 def test_explore_bad_planner(capsys):
     rc = main(["explore", "--map", "generated:1", "--planner", "bogus"])
     err = capsys.readouterr().err

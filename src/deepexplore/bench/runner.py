@@ -64,7 +64,7 @@ def _run_job(job: Job) -> list[dict]:
         for name in job.planners:
             res = run_continuous_episode(csim, make_planner(name, **kwargs.get(name, {})))
             rec = res.record()
-            rec["map"] = job.map_spec
+            rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
             rec["planning_ms"] = [round(1e3 * t, 3) for t in res.planning_s]
             if job.keep_trajectory:
                 rec["trajectory"] = res.trajectory
@@ -74,7 +74,7 @@ def _run_job(job: Job) -> list[dict]:
     for name in job.planners:
         result = run_episode(sim, make_planner(name, **kwargs.get(name, {})), job.max_steps)
         rec = result.record()
-        rec["map"] = job.map_spec
+        rec["map"], rec["planner"] = job.map_spec, name
         rec["planning_ms_p95"] = round(result.planning_ms_p95, 4)
         rec["setup_ms"] = round(result.setup_ms, 2)
         rec["end_reason"] = result.end_reason
@@ -195,13 +195,14 @@ def format_table(rows: list[dict], baseline: str | None = "nearest") -> str:
     if rows and "makespan_s_mean" in rows[0]:
         return _format_continuous(rows, baseline)
     key = "vs_" + (baseline or "")
-    head = f"{'planner':<10} {'episodes':>8} {'success':>8} {'distance (mean ± std)':>24} {'steps':>7} " \
+    pw = max([10] + [len(r["planner"]) for r in rows])
+    head = f"{'planner':<{pw}} {'episodes':>8} {'success':>8} {'distance (mean ± std)':>24} {'steps':>7} " \
            f"{'explored':>9} {'plan ms':>8} {'setup s':>8} {'vs ' + (baseline or '-'):>12}"
     lines = [head, "-" * len(head)]
     for r in rows:
         vs = f"{100 * r[key]:+.1f} %" if key in r else "—"
         lines.append(
-            f"{r['planner']:<10} {r['episodes']:>8} {100 * r['success']:>7.1f}% "
+            f"{r['planner']:<{pw}} {r['episodes']:>8} {100 * r['success']:>7.1f}% "
             f"{r['distance_mean']:>13.1f} ± {r['distance_std']:<8.1f} {r['steps_mean']:>7.1f} "
             f"{100 * r['explored_mean']:>8.2f}% {r['planning_ms_median']:>8.2f} "
             f"{r['setup_ms_mean'] / 1e3:>8.2f} {vs:>12}")
@@ -213,7 +214,7 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
         return f"{format(r[key + '_mean'], fmt)} ± {format(r[key + '_std'], fmt)}"
 
     key = "vs_" + (baseline or "")
-    cols = [("planner", 12), ("success", 8), ("distance m", 17), ("makespan s", 17), ("plan s/step", 15),
+    cols = [("planner", max([12] + [len(r["planner"]) for r in rows])), ("success", 8), ("distance m", 17), ("makespan s", 17), ("plan s/step", 15),
             ("median ms", 9), ("p95 ms", 8), ("m²/m", 12), ("m²/s", 12), ("guard", 6),
             ("dist vs " + (baseline or "-"), 16)]
     head = " ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(cols))
