@@ -190,12 +190,17 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
     return rows
 
 
+def _name_width(rows: list[dict], minimum: int) -> int:
+    """Width of the planner column: planner specs with settings can be long."""
+    return max([minimum] + [len(r["planner"]) for r in rows])
+
+
 def format_table(rows: list[dict], baseline: str | None = "nearest") -> str:
     """The summary as a text table (Table I columns, or Table II's for continuous rows)."""
     if rows and "makespan_s_mean" in rows[0]:
         return _format_continuous(rows, baseline)
     key = "vs_" + (baseline or "")
-    pw = max([10] + [len(r["planner"]) for r in rows])
+    pw = _name_width(rows, 10)
     head = f"{'planner':<{pw}} {'episodes':>8} {'success':>8} {'distance (mean ± std)':>24} {'steps':>7} " \
            f"{'explored':>9} {'plan ms':>8} {'setup s':>8} {'vs ' + (baseline or '-'):>12}"
     lines = [head, "-" * len(head)]
@@ -214,8 +219,8 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
         return f"{format(r[key + '_mean'], fmt)} ± {format(r[key + '_std'], fmt)}"
 
     key = "vs_" + (baseline or "")
-    cols = [("planner", max([12] + [len(r["planner"]) for r in rows])), ("success", 8), ("distance m", 17), ("makespan s", 17), ("plan s/step", 15),
-            ("median ms", 9), ("p95 ms", 8), ("m²/m", 12), ("m²/s", 12), ("guard", 6),
+    cols = [("planner", _name_width(rows, 12)), ("success", 8), ("distance m", 17), ("makespan s", 17),
+            ("plan s/step", 15), ("median ms", 9), ("p95 ms", 8), ("m²/m", 12), ("m²/s", 12), ("guard", 6),
             ("dist vs " + (baseline or "-"), 16)]
     head = " ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(cols))
     lines = [head, "-" * len(head)]

@@ -81,10 +81,10 @@ class TrainConfig:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
         if self.dagger_iterations > 0 and not self.teacher:
             raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
-        if self.dagger_iterations > 0 and self.teacher.split(":")[0].startswith("drl"):
-            raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
         if self.dagger_iterations > 0:
-            from deepexplore.planners import make_planner
+            from deepexplore.planners import make_planner, parse_planner_spec
+            if parse_planner_spec(self.teacher)[0].startswith("drl"):
+                raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
             make_planner(self.teacher)  # unknown names or settings fail here, before any work
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch size {self.batch_size} exceeds the buffer size {self.buffer_size}")
