@@ -7,8 +7,9 @@ import pytest
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph import GroundTruthGraph, InformativeGraph, LatticeGraph, lattice_axes
+from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
 from deepexplore.maps import GridMap, generate_dungeon
-from deepexplore.sensing import FREE, FrontierMap, segment_clear
+from deepexplore.sensing import FREE, OCCUPIED, FrontierMap, segment_clear
 from deepexplore.sim import Explorer
 from _reference import bresenham_cells as walk_cells
 
@@ -406,7 +407,7 @@ def test_non_default_map_and_config_explores():
     obs = sim.observation()
     n = sim.graph.n
     assert obs["neighbors"].shape == (n, 8)
-    assert obs["node_features"].shape == (n, 4)
+    assert obs["node_features"].shape == (n, len(NODE_FEATURES))
     assert n > 30
     # The lidar range is the config's: nothing known beyond 51 cells of every visited position.
     yy, xx = np.mgrid[: gm.height, : gm.width]
@@ -454,3 +455,32 @@ def test_ground_truth_graph(seed, config):
             assert tuple(gt.graph.coords[j]) == tuple(g.coords[i])
             assert feats[j, 2] == pytest.approx(g.utility[i] / config.utility_scale)
         random_walk(sim, rng, 3)
+
+
+def test_path_distance_feature():
+    """The fifth node feature is the graph path length from the robot, over coord_scale."""
+    sim = Explorer(generate_dungeon(4))
+    random_walk(sim, np.random.default_rng(4), 25)
+    obs = sim.observation()
+    scale = sim.config.coord_scale
+    f = obs["node_features"][:, NODE_FEATURES.index("path_distance")]
+    xy = sim.graph.coords[: sim.graph.n].astype(float)
+    straight = np.hypot(*(xy - xy[sim.current]).T) / scale
+    assert f[sim.current] == 0
+    # Never shorter than the straight line; exactly it for the robot's direct neighbours.
+    assert (f >= straight.astype(np.float32) - 1e-6).all() and (f > straight * 1.05).any()
+    nbrs = obs["neighbors"][sim.current][obs["neighbor_mask"][sim.current]]
+    np.testing.assert_allclose(f[nbrs], straight[nbrs], rtol=1e-6)
+    assert f.max() <= PATH_DISTANCE_CAP
+
+
+def test_path_distance_caps_unreachable_nodes():
+    g = InformativeGraph((40, 40), (5, 5), SimConfig(node_grid=(4, 4), k_neighbors=4))
+    belief = np.full((40, 40), FREE, np.uint8)
+    belief[:, 18:22] = OCCUPIED  # a wall splits the map: the far half is unreachable
+    g.rebuild_all(belief, FrontierMap(belief, 4))
+    dist, _ = g.shortest_paths(int(g.index_of_key[g.extra_key]))
+    from deepexplore.graph.informative import node_features
+    f = node_features(g.coords[: g.n], g.utility[: g.n], g.visited, dist, g.config)[:, 4]
+    assert np.isinf(dist).any() and (f[np.isinf(dist)] == PATH_DISTANCE_CAP).all()
+    assert (f[np.isfinite(dist)] < PATH_DISTANCE_CAP).all()

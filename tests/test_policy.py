@@ -24,6 +24,7 @@ from deepexplore.policy.network import (
     QNet,
     dense_masked_attention,
     neighbour_attention,
+    widen_input,
 )
 
 pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
@@ -386,3 +387,26 @@ def test_one_and_two_node_graphs(net_cls, n) -> None:
     big = {k: torch.from_numpy(np.asarray(v)).unsqueeze(0) for k, v in untrimmed.items()}
     with torch.inference_mode():
         _assert_same_logits(ref, net(big), atol=1e-5)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_network_reads_its_input_dim_features_and_widening_keeps_outputs(fast) -> None:
+    torch.manual_seed(5)
+    net4 = PolicyNet(SMALL).eval()
+    obs = to_tensors(random_observation(np.random.default_rng(5), 30, 8))  # the paper's 4 features
+    extra = dict(obs)
+    extra["node_features"] = torch.cat([obs["node_features"], torch.rand(1, 30, 1)], dim=-1)
+    net5 = PolicyNet(SMALL.with_(input_dim=5)).eval()
+    net5.load_state_dict(widen_input(net4.state_dict(), 5))
+    net4.fast_inference = net5.fast_inference = fast
+    with torch.no_grad():
+        base = net4(obs)
+        torch.testing.assert_close(net4(extra), base)  # a 4-feature model ignores the 5th column
+        torch.testing.assert_close(net5(extra), base)  # the widened model starts where it was
+        net5.encoder.embed.weight.data[:, 4] = 1.0  # ... and does read the new feature
+        net5.drop_inference_cache()
+        assert not torch.allclose(net5(extra), base)
+        with pytest.raises(ValueError, match="reads 5 node features but the observation has 4"):
+            net5(obs)
+    with pytest.raises(ValueError, match="cannot narrow"):
+        widen_input(net5.state_dict(), 4)

@@ -264,7 +264,7 @@ def test_no_utility_gives_robot_only():
     assert isinstance(sg, SparseGraph) and sg.nodes.tolist() == [0] and sg.current == 0
     assert sg.neighbor_mask.sum() == 1 and sg.edges().shape == (0, 2)
     obs = sg.observation(g)
-    assert obs["node_features"].shape == (1, 4)
+    assert obs["node_features"].shape == (1, 5) and obs["node_features"][0, 4] == 0  # its own path length
 
 
 def test_bad_arguments():

@@ -10,6 +10,10 @@ from deepexplore.graph.lattice import LatticeGraph
 from deepexplore.sensing.belief import ground_truth_belief
 
 
+#: Node features of a critic observation: x, y, utility (-1 where unexplored), explored flag.
+GROUND_TRUTH_FEATURES = 4
+
+
 class GroundTruthGraph:
     """The informative graph's lattice laid over the whole reachable free space.
 

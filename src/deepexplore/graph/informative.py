@@ -10,6 +10,29 @@ from deepexplore.graph.lattice import Box, LatticeGraph
 from deepexplore.sensing.frontiers import FrontierMap
 
 
+#: Columns of a policy observation's ``node_features``. The first four are the paper's node
+#: (x, y, utility u, guidepost g); the fifth, the graph path length from the robot's node, is
+#: ours. A network reads the first ``NetConfig.input_dim`` of them, so models trained on the
+#: paper's four features run unchanged. Why the fifth: the teacher planners rank frontier nodes
+#: by path length, which a 6-layer neighbour-attention encoder can only estimate from the
+#: coordinates; behaviour cloning disagreed with its teacher on 12-15 % of the states.
+NODE_FEATURES: tuple[str, ...] = ("x", "y", "utility", "guidepost", "path_distance")
+#: Path lengths are divided by ``coord_scale`` like the coordinates and capped here (4 map
+#: widths); nodes the robot cannot reach get the cap.
+PATH_DISTANCE_CAP = 4.0
+
+
+def node_features(coords: np.ndarray, utility: np.ndarray, visited: np.ndarray, path_length: np.ndarray,
+                  config: SimConfig) -> np.ndarray:
+    """(N, 5) float32 policy features of N nodes (see :data:`NODE_FEATURES`), normalised."""
+    feats = np.empty((len(coords), len(NODE_FEATURES)), dtype=np.float32)
+    feats[:, :2] = coords / config.coord_scale
+    feats[:, 2] = utility / config.utility_scale
+    feats[:, 3] = visited
+    feats[:, 4] = np.minimum(np.asarray(path_length, dtype=np.float64) / config.coord_scale, PATH_DISTANCE_CAP)
+    return feats
+
+
 class InformativeGraph(LatticeGraph):
     """``LatticeGraph`` over the belief, with per-node utility and a visited flag (guidepost).
 

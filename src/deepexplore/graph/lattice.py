@@ -210,9 +210,19 @@ class LatticeGraph:
 
     def adjacency(self) -> csr_matrix:
         """Sparse matrix of Euclidean edge lengths, for shortest paths."""
-        e = self.edges()
-        d = np.linalg.norm((self.coords[e[:, 0]] - self.coords[e[:, 1]]).astype(float), axis=1)
-        return csr_matrix((d, (e[:, 0], e[:, 1])), shape=(self.n, self.n))
+        # Built as CSR directly: np.nonzero yields the edges row by row, so the row pointer is a
+        # cumulative count and no COO sort is needed (it was most of a shortest-path call).
+        n = self.n
+        rows, slots = np.nonzero(self.edge_ok[:n])
+        cols = self.knn[rows, slots]
+        keep = rows != cols
+        rows, cols = rows[keep], cols[keep]
+        # 1-D takes of x and y: ~2.5x faster than fancy-indexing the (N, 2) int array.
+        x, y = self.coords[:n, 0].astype(np.float64), self.coords[:n, 1].astype(np.float64)
+        d = np.hypot(x[rows] - x[cols], y[rows] - y[cols])
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+        return csr_matrix((d, cols, indptr), shape=(n, n))
 
     def shortest_paths(self, source: int) -> tuple[np.ndarray, np.ndarray]:
         """Graph distances and predecessors from ``source`` (Dijkstra, directed edges)."""

@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from deepexplore.config import SimConfig
-from deepexplore.graph.informative import InformativeGraph
+from deepexplore.graph.informative import InformativeGraph, node_features
 from deepexplore.sensing.raycast import segment_clear, segments_clear
 
 # ---------------------------------------------------------------------------------- kernels
@@ -336,14 +336,13 @@ class SparseGraph:
         """The same dict contract as ``Explorer.observation()``, over the sparse nodes.
 
         Features come from the dense graph the sparse one was built from: coordinates,
-        utility and guidepost of the kept nodes, normalised as in the dense observation.
+        utility, guidepost and dense-graph path length of the kept nodes, normalised as in the
+        dense observation.
         """
         cfg = config if config is not None else graph.config
         idx = self.nodes
-        feats = np.empty((len(idx), 4), dtype=np.float32)
-        feats[:, :2] = graph.coords[idx] / cfg.coord_scale
-        feats[:, 2] = graph.utility[idx] / cfg.utility_scale
-        feats[:, 3] = graph.visited_keys[graph.keys[idx]]
+        feats = node_features(graph.coords[idx], graph.utility[idx], graph.visited_keys[graph.keys[idx]],
+                              self.dense_dist[idx], cfg)
         return {
             "node_features": feats,
             "node_mask": np.ones(len(idx), dtype=np.bool_),

@@ -2,7 +2,8 @@
 
 A graph observation (the contract with the simulator) is a dict of numpy arrays:
 
-- ``node_features`` float32 (N, 4)
+- ``node_features`` float32 (N, F): x, y, utility, guidepost, path length from the robot
+  (``deepexplore.graph.informative.NODE_FEATURES``; a network reads the first ``input_dim``).
 - ``node_mask`` bool (N,): True for real nodes; real nodes come first, the rest is padding.
 - ``neighbors`` int (N, K): indices of each node's graph neighbours, padded with 0.
 - ``neighbor_mask`` bool (N, K): True for real neighbours.

@@ -83,6 +83,8 @@ warnings.filterwarnings("ignore", message=".*Sparse invariant checks are implici
 class NetConfig:
     """Sizes of the networks; defaults are the paper's (ARiADNE's) values."""
 
+    # Node features read: 4 = the paper's (x, y, utility, guidepost); 5 adds the graph path
+    # length from the robot (deepexplore.graph.informative.NODE_FEATURES).
     input_dim: int = 4
     embed_dim: int = 128
     n_heads: int = 8
@@ -469,7 +471,7 @@ class EncoderLayer(nn.Module):
 
 
 class Encoder(nn.Module):
-    """Node embedding + stacked neighbour-attention layers: (B, N, 4) -> (B, N, d)."""
+    """Node embedding + stacked neighbour-attention layers: (B, N, input_dim) -> (B, N, d)."""
 
     def __init__(self, cfg: NetConfig):
         super().__init__()
@@ -521,6 +523,20 @@ class GlobalDecoder(nn.Module):
         h = current_h + self.out(attn.reshape(b, d))
         h = h + self.ff(self.norm2(h))
         return self.project(torch.cat([h, current_h], dim=-1))
+
+
+def widen_input(state: Mapping[str, Tensor], input_dim: int) -> dict[str, Tensor]:
+    """A trunk's state dict with its node embedding widened to ``input_dim`` input features.
+
+    The new features get zero weights, so the network computes exactly what it did before
+    until training gives them weight: a trained model can be fine-tuned with extra features.
+    """
+    out = dict(state)
+    w = state["encoder.embed.weight"]
+    if input_dim < w.shape[1]:
+        raise ValueError(f"cannot narrow the node embedding from {w.shape[1]} to {input_dim} features")
+    out["encoder.embed.weight"] = torch.cat([w, w.new_zeros(w.shape[0], input_dim - w.shape[1])], dim=1)
+    return out
 
 
 def _pad_tiny_graphs(obs: Mapping[str, Tensor], n_heads: int) -> Mapping[str, Tensor]:
@@ -749,6 +765,18 @@ class _GraphTrunk(nn.Module):
     def index(self, obs: Mapping[str, Tensor]) -> NeighbourIndex:
         return NeighbourIndex.from_obs(obs, self.cfg.n_heads)
 
+    def input_features(self, features: Tensor) -> Tensor:
+        """The first ``input_dim`` node features, which are the ones this network was trained on.
+
+        Observations may carry more columns than an older model reads (see
+        ``deepexplore.graph.informative.NODE_FEATURES``); fewer is an error.
+        """
+        have, need = features.shape[-1], self.cfg.input_dim
+        if have < need:
+            raise ValueError(f"the network reads {need} node features but the observation has {have}; "
+                             "build observations with this version of deepexplore (Explorer.observation)")
+        return features if have == need else features[..., :need]
+
     def trunk(
         self, obs: Mapping[str, Tensor], index: NeighbourIndex | None, fast: _InferenceTrunk | None = None
     ) -> tuple[Tensor, Tensor]:
@@ -758,10 +786,11 @@ class _GraphTrunk(nn.Module):
             index = self.index(obs)
         current = obs["current"].reshape(-1).to(torch.int64)
         node_mask = obs["node_mask"].to(torch.bool)
+        features = self.input_features(obs["node_features"])
         if fast is not None:
-            nodes = fast.encode(obs["node_features"], index)
+            nodes = fast.encode(features, index)
             return nodes, fast.decode(nodes, current, node_mask)
-        nodes = self.encoder(obs["node_features"], index)
+        nodes = self.encoder(features, index)
         current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
         return nodes, self.decoder(nodes, current_h, node_mask)
 

@@ -136,12 +136,15 @@ class SAC:
         actor: PolicyNet | None = None,
         k: int | None = None,
         seed: int | None = None,
+        critic_net_config: NetConfig | None = None,
     ):
         """``net_config`` (default: the sizes and precision in ``config``, or ``actor.cfg``)
         is used for all networks; ``actor`` is an existing policy to train in place (e.g.
         after behaviour cloning; the caller may keep its reference); ``k`` overrides
         ``config.k_neighbors`` (the target entropy's K); ``seed`` seeds the initial weights
-        without touching torch's global RNG."""
+        without touching torch's global RNG; ``critic_net_config`` (default: ``net_config``)
+        sizes the critics, whose input features differ from the actor's when they read the
+        ground-truth graph."""
         config = copy.copy(config) if config is not None else SACConfig()
         if k is not None:
             config.k_neighbors = int(k)
@@ -152,8 +155,8 @@ class SAC:
             if seed is not None:
                 torch.manual_seed(seed)
             self.actor = actor if actor is not None else PolicyNet(net_config)
-            self.critic1 = QNet(net_config)
-            self.critic2 = QNet(net_config)
+            self.critic1 = QNet(critic_net_config or net_config)
+            self.critic2 = QNet(critic_net_config or net_config)
         self.target1 = copy.deepcopy(self.critic1)
         self.target2 = copy.deepcopy(self.critic2)
         for net in (self.target1, self.target2):

@@ -102,7 +102,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
+    from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
     from deepexplore.rl.collector import LocalCollector, RayCollector
     from deepexplore.rl.imitation import ImitationDataset, bc_update
 
@@ -129,8 +130,14 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     init = None
     if cfg.init_policy and not resume:
         init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
-        # The network's shape comes from the checkpoint; only the run's precision is kept.
-        net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision})
+        # The network's shape comes from the checkpoint; only the run's precision is kept, and
+        # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
+        init_dim = init["net_config"].get("input_dim", 4)
+        input_dim = max(init_dim, int(cfg.net.get("input_dim", init_dim)))
+        net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision, "input_dim": input_dim})
+        if input_dim > init_dim:
+            init["policy"] = widen_input(init["policy"], input_dim)
+            log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
     actor = PolicyNet(net_config)
     init_file = run / "init_policy.json"
     if init is not None:
@@ -149,7 +156,12 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         # Every SACConfig field that TrainConfig also names comes from the run's config.
         shared = {f.name for f in dataclasses.fields(SACConfig)} & {f.name for f in dataclasses.fields(cfg)}
         sac_cfg = SACConfig(**{name: getattr(cfg, name) for name in shared})
-        sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors)
+        # The privileged critic reads the ground-truth graph's features; the ARiADNE ablation's
+        # critic reads the actor's observation, so it gets the actor's input width.
+        critic_net = (net_config.with_(input_dim=GROUND_TRUTH_FEATURES) if cfg.critic == "ground_truth"
+                      else net_config)
+        sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors,
+                  critic_net_config=critic_net)
         return sac, ReplayBuffer(cfg.buffer_size)
 
     if resume:

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from deepexplore.config import SMALL, SimConfig
+from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.explorer import Explorer
 
@@ -89,10 +90,11 @@ class ExplorationEnv(gym.Env):
         n = self.max_nodes
         # Utility can count at most every frontier block in the utility disc.
         max_util = np.pi * (config.utility_range / config.frontier_block + 1) ** 2 / config.utility_scale
-        high = np.array([shape[1] / config.coord_scale, shape[0] / config.coord_scale, max_util, 1.0],
-                        dtype=np.float32)
+        high = np.array([shape[1] / config.coord_scale, shape[0] / config.coord_scale, max_util, 1.0,
+                         PATH_DISTANCE_CAP], dtype=np.float32)
+        f = len(NODE_FEATURES)
         self.observation_space = spaces.Dict({
-            "node_features": spaces.Box(np.zeros((n, 4), np.float32), np.tile(high, (n, 1)), dtype=np.float32),
+            "node_features": spaces.Box(np.zeros((n, f), np.float32), np.tile(high, (n, 1)), dtype=np.float32),
             "node_mask": spaces.MultiBinary(n),
             "neighbors": spaces.Box(0, n - 1, shape=(n, k), dtype=np.int64),
             "neighbor_mask": spaces.MultiBinary([n, k]),

@@ -14,7 +14,7 @@ from scipy import ndimage
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.ground_truth import GroundTruthGraph
-from deepexplore.graph.informative import InformativeGraph
+from deepexplore.graph.informative import InformativeGraph, node_features
 from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.sensing.belief import FREE, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
@@ -163,10 +163,8 @@ class Explorer:
         n = g.n
         cfg = self.config
         neighbors, mask = g.neighbour_arrays()
-        feats = np.empty((n, 4), dtype=np.float32)
-        feats[:, :2] = g.coords[:n] / cfg.coord_scale
-        feats[:, 2] = g.utility[:n] / cfg.utility_scale
-        feats[:, 3] = g.visited
+        path_length, _ = g.shortest_paths(self.current)
+        feats = node_features(g.coords[:n], g.utility[:n], g.visited, path_length, cfg)
         return {
             "node_features": feats,
             "node_mask": np.ones(n, dtype=np.bool_),
