@@ -410,3 +410,11 @@ def test_network_reads_its_input_dim_features_and_widening_keeps_outputs(fast) -
             net5(obs)
     with pytest.raises(ValueError, match="cannot narrow"):
         widen_input(net5.state_dict(), 4)
+
+
+def test_collate_refuses_mixed_feature_widths() -> None:
+    rng = np.random.default_rng(3)
+    a, b = random_observation(rng, 6, 4), random_observation(rng, 6, 4)
+    b["node_features"] = np.concatenate([b["node_features"], np.zeros((6, 1), np.float32)], axis=1)
+    with pytest.raises(ValueError, match="cannot batch node_features of shape \\(N, 5\\) with \\(N, 4\\)"):
+        collate([a, b])

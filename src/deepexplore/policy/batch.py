@@ -111,7 +111,15 @@ def collate(
             arr = np.zeros((batch, n_max) + first.shape[1:], dtype=dtype)
             for i, o in enumerate(observations):
                 n = sizes[i]
-                arr[i, :n] = np.asarray(o[key])[:n]
+                value = np.asarray(o[key])
+                if value.shape[1:] != first.shape[1:]:
+                    raise ValueError(
+                        f"cannot batch {key} of shape (N, {', '.join(map(str, value.shape[1:]))}) with "
+                        f"(N, {', '.join(map(str, first.shape[1:]))}): the observations come from different "
+                        "settings or deepexplore versions (e.g. a replay buffer saved before node "
+                        "features had 5 columns); resume such a run with the version that wrote it, or "
+                        "start a new run")
+                arr[i, :n] = value[:n]
         else:
             arr = np.stack([np.asarray(o[key]) for o in observations])
             if dtype is not None and arr.dtype != dtype:
