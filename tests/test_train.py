@@ -216,6 +216,24 @@ def test_init_policy_starts_the_actor_from_a_checkpoint(tmp_path):
         train(tiny_config(tmp_path / "c", init_policy=str(tmp_path / "missing.pt")))
 
 
+def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
+    first = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
+    src = load_checkpoint(first / "policy.pt")
+    assert src["net_config"]["input_dim"] == 4
+    # Widened and trained (DAgger, then SAC with the 4-feature ground-truth critic) without errors.
+    second = train(tiny_config(tmp_path / "b", init_policy=str(first / "policy.pt"), net={"input_dim": 5},
+                               dagger_iterations=1, teacher="nearest", sac_episodes=3))
+    got = load_checkpoint(second / "policy.pt")
+    assert got["net_config"]["input_dim"] == 5 and got["policy"]["encoder.embed.weight"].shape[1] == 5
+    assert load_checkpoint(second / "checkpoint.pt")["counters"]["sac_updates"] > 0
+    # With no training the widened model decides exactly as the one it came from.
+    third = train(tiny_config(tmp_path / "c", init_policy=str(first / "policy.pt"), net={"input_dim": 5}))
+    old, new = make_planner("drl", checkpoint=first / "policy.pt"), make_planner("drl", checkpoint=third / "policy.pt")
+    assert new.policy.cfg.input_dim == 5
+    a, b = run_episode(Explorer(generate_dungeon(2)), old), run_episode(Explorer(generate_dungeon(2)), new)
+    assert a.distance == b.distance and a.steps == b.steps
+
+
 def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
     import os
     import stat
