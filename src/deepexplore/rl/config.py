@@ -54,6 +54,10 @@ class TrainConfig:
     updates_per_episode: int = _SAC.updates_per_episode
     target_update_every: int = _SAC.target_update_every
     target_entropy_scale: float = _SAC.target_entropy_scale   # target entropy = scale * log(K)
+    # log of the initial temperature. The default (alpha = 0.135) flattened a warm-started policy
+    # in ~100 updates (entropy 0.43 -> 2.9 of log 20 = 3.0: the critic's Q barely differs
+    # between actions early on, so the entropy bonus dominates); fine-tuning wants it far lower.
+    init_log_alpha: float = _SAC.init_log_alpha
     critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
     grad_clip: float | None = _SAC.grad_clip  # None = the authors' norms (actor 100, critics 20000)
     bc_grad_clip: float = 10.0
