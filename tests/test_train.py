@@ -232,6 +232,8 @@ def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
     assert new.policy.cfg.input_dim == 5
     a, b = run_episode(Explorer(generate_dungeon(2)), old), run_episode(Explorer(generate_dungeon(2)), new)
     assert a.distance == b.distance and a.steps == b.steps
+    with pytest.raises(ValueError, match="cannot narrow the node embedding from 5 to 4"):
+        train(tiny_config(tmp_path / "d", init_policy=str(third / "policy.pt"), net={"input_dim": 4}))
 
 
 def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):

@@ -197,12 +197,16 @@ class LatticeGraph:
         kernels.compact_neighbours(self.knn, self.knn_count, self.edge_ok, n, out, mask)
         return out, mask
 
+    def _edge_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sources, targets) of the directed edges, self-loops excluded, in row order."""
+        rows, slots = np.nonzero(self.edge_ok[: self.n])
+        cols = self.knn[rows, slots]
+        keep = rows != cols
+        return rows[keep], cols[keep]
+
     def edges(self) -> np.ndarray:
         """(E, 2) array of directed edges (i, j), self-loops excluded."""
-        rows, slots = np.nonzero(self.edge_ok[: self.n])
-        j = self.knn[rows, slots]
-        keep = rows != j
-        return np.stack([rows[keep], j[keep]], axis=1)
+        return np.stack(self._edge_endpoints(), axis=1)
 
     def edge_set_by_key(self) -> set[tuple[int, int]]:
         e = self.edges()
@@ -213,10 +217,7 @@ class LatticeGraph:
         # Built as CSR directly: np.nonzero yields the edges row by row, so the row pointer is a
         # cumulative count and no COO sort is needed (it was most of a shortest-path call).
         n = self.n
-        rows, slots = np.nonzero(self.edge_ok[:n])
-        cols = self.knn[rows, slots]
-        keep = rows != cols
-        rows, cols = rows[keep], cols[keep]
+        rows, cols = self._edge_endpoints()
         # 1-D takes of x and y: ~2.5x faster than fancy-indexing the (N, 2) int array.
         x, y = self.coords[:n, 0].astype(np.float64), self.coords[:n, 1].astype(np.float64)
         d = np.hypot(x[rows] - x[cols], y[rows] - y[cols])

@@ -132,11 +132,11 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
         # The network's shape comes from the checkpoint; only the run's precision is kept, and
         # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
-        init_dim = init["net_config"].get("input_dim", 4)
-        input_dim = max(init_dim, int(cfg.net.get("input_dim", init_dim)))
+        init_dim = init["net_config"]["input_dim"]
+        input_dim = int(cfg.net.get("input_dim", init_dim))
         net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision, "input_dim": input_dim})
-        if input_dim > init_dim:
-            init["policy"] = widen_input(init["policy"], input_dim)
+        if input_dim != init_dim:
+            init["policy"] = widen_input(init["policy"], input_dim)  # narrowing is refused there
             log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
     actor = PolicyNet(net_config)
     init_file = run / "init_policy.json"
