@@ -9,10 +9,13 @@ choice (``DRLPlanner.plan``). Baseline in the same run: the nearest-frontier dec
 (update + Dijkstra) on the same states. Without ``--checkpoint`` an untrained network of the
 paper's size is timed (the cost does not depend on the weights).
 
-A second table times the policy's forward pass alone on each state's observation, once through
-the modules (the differentiable training path, ``fast_inference = False``) and once through the
-packed inference path that the planner uses, alternating which goes first, so that both see the
-same machine load (the ratio column is the median of per-state ratios).
+The planner runs at its default precision (``auto``: int8 feed-forward blocks where the CPU
+has VNNI, see ``deepexplore.policy.int8``); ``--precision fp32`` times the exact path instead.
+
+A second table times the policy's forward pass alone on each state's observation through the
+modules (the differentiable training path, ``fast_inference = False``), the packed fp32
+inference path, and the packed path with int8 feed-forward blocks, rotating which goes first,
+so that all see the same machine load (ratio columns are medians of per-state ratios).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ os.environ["NUMBA_NUM_THREADS"] = "1"
 os.environ["OMP_NUM_THREADS"] = "1"
 
 import argparse  # noqa: E402
+import copy  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -42,11 +46,20 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=10, help="generated maps")
     p.add_argument("--checkpoint", default=None)
+    p.add_argument("--precision", default="auto", help="the planner's: auto, int8 or fp32")
     args = p.parse_args()
     torch.set_num_threads(1)
-    drl = DRLPlanner(args.checkpoint) if args.checkpoint else DRLPlanner.from_policy(PolicyNet().eval())
+    if args.checkpoint:
+        drl = DRLPlanner(args.checkpoint, precision=args.precision)
+    else:
+        drl = DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)
+    print(f"planner precision: {drl.precision}")
+    nets = {}
+    for name, int8 in (("fp32", False), ("int8", True)):
+        nets[name] = copy.deepcopy(drl.policy)
+        nets[name].inference_int8 = int8
     nearest = NearestFrontierPlanner()
-    rows = []  # (nodes, update ms, drl ms, nearest ms, reference forward ms, fast forward ms)
+    rows = []  # (nodes, update ms, drl ms, nearest ms, reference / fp32 / int8 forward ms)
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")
     for seed in range(args.n):
         sim = Explorer(generate_dungeon(seed))
@@ -68,7 +81,7 @@ def main() -> None:
             sim.move_to(target)
             obs = sim.observation()
             t3 = time.perf_counter()
-            forward = forward_times(drl.policy, obs, first_fast=len(rows) % 2 == 1)
+            forward = forward_times(nets, obs, rotation=len(rows) % 3)
             rows.append((sim.graph.n, (t3 - t2) * 1e3, (t1 - t0) * 1e3, (t2 - t1) * 1e3, *forward))
     a = np.array(rows)
     print(f"{'nodes':>8} {'states':>7} {'update ms':>10} {'DRL decision ms':>16} {'p95':>7} "
@@ -84,30 +97,33 @@ def main() -> None:
               f"{np.median(drl_ms) / np.median(near_ms):>12.1f}")
     print("target: DRL decision median <= 8 ms at 201-260 nodes (authors' code: ~145 ms on this machine)")
     print()
-    print("policy forward pass alone: modules (training path) vs packed inference path (planner's)")
-    print(f"{'nodes':>8} {'states':>7} {'reference ms':>13} {'p95':>7} {'fast ms':>8} {'p95':>7} {'ratio':>6}")
+    print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
+    print(f"{'nodes':>8} {'states':>7} {'reference ms':>13} {'packed fp32 ms':>15} {'packed int8 ms':>15} "
+          f"{'ref/fp32':>9} {'fp32/int8':>10}")
     for lo, hi, name in BINS:
         sel = a[(a[:, 0] >= lo) & (a[:, 0] <= hi)]
         if not len(sel):
             continue
-        ref, fast = sel[:, 4], sel[:, 5]
-        print(f"{name:>8} {len(sel):>7} {np.median(ref):>13.2f} {np.percentile(ref, 95):>7.2f} "
-              f"{np.median(fast):>8.2f} {np.percentile(fast, 95):>7.2f} {np.median(ref / fast):>6.2f}")
+        ref, fp32, int8 = sel[:, 4], sel[:, 5], sel[:, 6]
+        print(f"{name:>8} {len(sel):>7} {np.median(ref):>13.2f} {np.median(fp32):>15.2f} {np.median(int8):>15.2f} "
+              f"{np.median(ref / fp32):>9.2f} {np.median(fp32 / int8):>10.2f}")
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 @torch.inference_mode()
-def forward_times(policy: PolicyNet, obs: dict, first_fast: bool) -> tuple[float, float]:
-    """(reference ms, fast ms): one forward pass of each path on ``obs``, in the given order."""
+def forward_times(nets: dict[str, PolicyNet], obs: dict, rotation: int) -> tuple[float, float, float]:
+    """(reference ms, packed fp32 ms, packed int8 ms): one forward pass of each on ``obs``."""
     batch = to_tensors(obs)
+    paths = [("reference", nets["fp32"], False), ("fp32", nets["fp32"], True), ("int8", nets["int8"], True)]
+    paths = paths[rotation:] + paths[:rotation]
     times = {}
-    for fast in (first_fast, not first_fast):
-        policy.fast_inference = fast
+    for name, net, fast in paths:
+        net.fast_inference = fast
         t0 = time.perf_counter()
-        policy(batch)
-        times[fast] = (time.perf_counter() - t0) * 1e3
-    policy.fast_inference = True
-    return times[False], times[True]
+        net(batch)
+        times[name] = (time.perf_counter() - t0) * 1e3
+        net.fast_inference = True
+    return times["reference"], times["fp32"], times["int8"]
 
 
 if __name__ == "__main__":

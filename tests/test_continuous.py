@@ -164,3 +164,55 @@ def test_mid_edge_turnaround_is_logged_and_safe():
     assert arrived and driven == pytest.approx(2.0)
     assert sim.pose == (float(sim.graph.coords[start][0]), float(sim.graph.coords[start][1]))
     check_motions(sim)
+
+
+class CheckingPlanner(UtilityFrontierPlanner):
+    """Utility planner that, every few decisions, compares the sim's incrementally updated
+    frontiers and graph (tight per-scan boxes, utilities deferred to the end of each drive)
+    with ones rebuilt from scratch on the same belief."""
+
+    def __init__(self, every: int = 2):
+        super().__init__()
+        self.every, self.calls, self.checked = every, 0, 0
+
+    def plan(self, sim):
+        from deepexplore.graph.informative import InformativeGraph
+        from deepexplore.sensing.frontiers import FrontierMap
+
+        self.calls += 1
+        if self.calls % self.every == 0:
+            frontiers = FrontierMap(sim.belief, sim.config.frontier_block)
+            np.testing.assert_array_equal(sim.frontiers.frontier, frontiers.frontier)
+            g = InformativeGraph(sim.map.shape, sim.map.start, sim.config)
+            g.visited_keys[:] = sim.graph.visited_keys
+            g.rebuild_all(sim.belief, frontiers)
+            for key, (a, b) in ((k, (sim.graph.state_by_key()[k], g.state_by_key()[k]))
+                                for k in ("nodes", "edges", "utility", "visible")):
+                assert a == b, f"decision {self.calls}: {key} differ"
+            self.checked += 1
+        return super().plan(sim)
+
+
+@pytest.mark.parametrize("defer", [True, False])
+def test_incremental_sensing_equals_rebuild(defer, monkeypatch):
+    monkeypatch.setattr(ContinuousExplorer, "defer_utility", defer)
+    sim = ContinuousExplorer(small_map(), SPACED)
+    planner = CheckingPlanner()
+    res = run_continuous_episode(sim, planner, max_time_s=60.0)
+    assert planner.checked >= 5 and res.explored > 0.5
+    check_motions(sim)
+
+
+def test_deferred_utilities_change_nothing(monkeypatch):
+    """Deferring utilities to the end of each drive is an optimisation only: same episode."""
+    runs = []
+    for defer in (True, False):
+        monkeypatch.setattr(ContinuousExplorer, "defer_utility", defer)
+        sim = ContinuousExplorer(load_map("office:0"), LARGE)
+        # A decision cap, not a time cap: the makespan includes measured planning time.
+        res = run_continuous_episode(sim, UtilityFrontierPlanner(), max_time_s=1e6, max_decisions=40)
+        runs.append((np.asarray(sim.trajectory), res.distance, res.explored, sim.graph.utility[: sim.graph.n].copy()))
+    (ta, da, ea, ua), (tb, db, eb, ub) = runs
+    np.testing.assert_array_equal(ta, tb)
+    np.testing.assert_array_equal(ua, ub)
+    assert da == db and ea == eb and da > 0

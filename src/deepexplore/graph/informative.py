@@ -39,36 +39,72 @@ class InformativeGraph(LatticeGraph):
     Utility is a pure function of the belief and the frontiers, so the incremental update only
     recomputes nodes within utility range of the changed box -- the only ones whose frontier
     set or line of sight can have changed.
+
+    ``update_all(..., defer=True)`` only marks those nodes; the utilities are computed when
+    ``utility`` or ``visible_frontiers`` is next read (or at :meth:`flush_utility`), once for
+    all the scans since. Nodes are never removed and utility depends on nothing but the
+    current belief and frontiers, so the values are exactly those of computing after every
+    scan. The continuous simulator scans in every cell it drives through, several times per
+    replanning step, from positions one cell apart, whose dirty sets nearly coincide: on a
+    150 m forest the per-scan utility update was ~20 ms, most of a replanning step.
     """
 
     def __init__(self, shape: tuple[int, int], start: tuple[int, int], config: SimConfig):
         super().__init__(shape, start, config)
         self.config = config
-        self.utility = np.zeros(self.coords.shape[0], dtype=np.int64)
-        self.visible_frontiers = np.zeros(self.coords.shape[0], dtype=np.int64)
+        self._utility = np.zeros(self.coords.shape[0], dtype=np.int64)
+        self._visible_frontiers = np.zeros(self.coords.shape[0], dtype=np.int64)
+        self._utility_pending = np.zeros(self.coords.shape[0], dtype=np.bool_)
+        self._pending_sources: tuple[np.ndarray, FrontierMap] | None = None
         self.visited_keys = np.zeros(self.num_lattice + 1, dtype=np.bool_)
         self.visited_keys[self.extra_key] = True
 
     def _grow(self, need: int) -> None:
         super()._grow(need)
-        for name in ("utility", "visible_frontiers"):
+        for name in ("_utility", "_visible_frontiers", "_utility_pending"):
             old = getattr(self, name, None)
             if old is not None and old.shape[0] < self.coords.shape[0]:
-                arr = np.zeros(self.coords.shape[0], dtype=np.int64)
+                arr = np.zeros(self.coords.shape[0], dtype=old.dtype)
                 arr[: len(old)] = old
                 setattr(self, name, arr)
 
-    def update_all(self, belief: np.ndarray, frontiers: FrontierMap, box: Box) -> np.ndarray:
+    @property
+    def utility(self) -> np.ndarray:
+        """Frontier blocks in line of sight within utility range (0 below the threshold), per node."""
+        if self._pending_sources is not None:
+            self.flush_utility()
+        return self._utility
+
+    @property
+    def visible_frontiers(self) -> np.ndarray:
+        """The same count before the threshold (see ``kernels.node_utility``)."""
+        if self._pending_sources is not None:
+            self.flush_utility()
+        return self._visible_frontiers
+
+    def update_all(self, belief: np.ndarray, frontiers: FrontierMap, box: Box, defer: bool = False) -> np.ndarray:
         """Incremental update of nodes, edges and utility after a scan changed ``box``."""
         new = self.update(belief, box)
         self._grow(self.n)
         margin = int(np.ceil(self.config.utility_range)) + 2 * frontiers.block + 1
         x0, x1, y0, y1 = box
         c = self.coords[: self.n]
-        dirty = np.nonzero((c[:, 0] >= x0 - margin) & (c[:, 0] <= x1 + margin)
-                           & (c[:, 1] >= y0 - margin) & (c[:, 1] <= y1 + margin))[0]
-        self._compute_utility(belief, frontiers, dirty)
+        dirty = (c[:, 0] >= x0 - margin) & (c[:, 0] <= x1 + margin) & (c[:, 1] >= y0 - margin) & (c[:, 1] <= y1 + margin)
+        if defer:
+            self._utility_pending[: self.n] |= dirty
+            self._pending_sources = (belief, frontiers)
+        else:
+            if self._pending_sources is not None:
+                dirty |= self._utility_pending[: self.n]
+            self._compute_utility(belief, frontiers, np.nonzero(dirty)[0])
         return new
+
+    def flush_utility(self) -> None:
+        """Compute the utilities that deferred updates left pending (a no-op when none are)."""
+        if self._pending_sources is None:
+            return
+        belief, frontiers = self._pending_sources
+        self._compute_utility(belief, frontiers, np.nonzero(self._utility_pending[: self.n])[0])
 
     def rebuild_all(self, belief: np.ndarray, frontiers: FrontierMap) -> None:
         """Recompute the whole graph and every utility from scratch."""
@@ -80,13 +116,16 @@ class InformativeGraph(LatticeGraph):
         kernels.node_utility(belief, frontiers.frontier, frontiers.block, self.coords, self.keys,
                              self.visited_keys, rows,
                              float(self.config.utility_range), int(self.config.utility_threshold),
-                             self.utility, self.visible_frontiers)
+                             self._utility, self._visible_frontiers)
+        self._utility_pending[:] = False
+        self._pending_sources = None
 
     def mark_visited(self, index: int) -> None:
         """Set the guidepost of node ``index``; its utility drops to zero."""
+        # No flush needed: a pending node that is visited computes to zero anyway.
         self.visited_keys[self.keys[index]] = True
-        self.utility[index] = 0
-        self.visible_frontiers[index] = 0
+        self._utility[index] = 0
+        self._visible_frontiers[index] = 0
 
     @property
     def visited(self) -> np.ndarray:

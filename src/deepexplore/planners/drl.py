@@ -41,6 +41,20 @@ def load_policy(checkpoint: str | os.PathLike | None = None):
     return net, ckpt.get("meta", {})
 
 
+def resolve_inference_precision(precision: str) -> str:
+    """``"auto"`` -> ``"int8"`` where the CPU has VNNI (int8 matmuls ~3.5x fp32), else ``"fp32"``."""
+    if precision == "auto":
+        try:
+            vnni = bool(torch.cpu._is_vnni_supported())  # type: ignore[attr-defined]
+        except Exception:  # pragma: no cover - builds without the probe
+            vnni = False
+        return "int8" if vnni else "fp32"
+    if precision not in ("int8", "fp32"):
+        raise ValueError(f"DRL planner precision must be 'auto', 'int8' or 'fp32', not {precision!r} "
+                         "(e.g. drl:precision=fp32)")
+    return precision
+
+
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
@@ -78,27 +92,37 @@ class DRLPlanner:
     between, the planner returns it without running the network. In the discrete sim the
     dense waypoint is always reached before the next decision, so nothing changes there.
 
+    **Precision.** ``precision="int8"`` runs the encoder's feed-forward blocks in int8
+    (:mod:`deepexplore.policy.int8`, per-row dynamic activation scales): ~1.1 ms less per
+    decision at 200-260 nodes, logits within ~1 % of fp32, the same greedy action at ~99 % of
+    states. ``"auto"`` (the default) picks int8 where the CPU has VNNI int8 dot products and
+    fp32 elsewhere; ``"fp32"`` forces the exact path. ``from_policy`` defaults to fp32: it
+    wraps a network that training keeps using.
+
     After each decision ``last_sparse`` is the sparse graph it used (None on the dense graph)
     and ``last_timing`` its ``(rarefaction s, inference s)``, for benchmarks.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, greedy: bool = True, seed: int = 0,
-                 threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False):
+                 threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False,
+                 precision: str = "auto"):
         if threads is not None:
             torch.set_num_threads(threads)
         self.policy, self.meta = load_policy(checkpoint)
-        self._setup(greedy, seed, rarefaction, keep_covered)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision)
 
     @classmethod
     def from_policy(cls, policy, greedy: bool = True, seed: int = 0, rarefaction: bool | None = None,
-                    keep_covered: bool = False) -> "DRLPlanner":
+                    keep_covered: bool = False, precision: str = "fp32") -> "DRLPlanner":
         """Wrap an in-memory ``PolicyNet`` (used by training's evaluation)."""
         self = cls.__new__(cls)
         self.policy, self.meta = policy, {}
-        self._setup(greedy, seed, rarefaction, keep_covered)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision)
         return self
 
-    def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool) -> None:
+    def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str) -> None:
+        self.precision = resolve_inference_precision(precision)
+        self.policy.inference_int8 = self.precision == "int8"
         self.greedy = greedy
         self.rng = np.random.default_rng(seed)
         self.rarefaction = rarefaction

@@ -70,6 +70,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deepexplore.policy.batch import to_tensors
+from deepexplore.policy import int8 as int8_ops
+from deepexplore.policy.int8 import QuantizedLinear
 
 Precision = Literal["fp32", "bf16", "auto"]
 
@@ -622,7 +624,7 @@ class _InferenceTrunk:
     replaced or changed in place (optimiser steps and ``load_state_dict`` bump ``_version``).
     """
 
-    def __init__(self, trunk: "_GraphTrunk"):
+    def __init__(self, trunk: "_GraphTrunk", int8: bool = False):
         cfg = trunk.cfg
         d, heads = cfg.embed_dim, cfg.n_heads
         self.n_heads, self.head_dim = heads, d // heads
@@ -630,6 +632,11 @@ class _InferenceTrunk:
         enc, dec = trunk.encoder, trunk.decoder
         self.embed_t, self.embed_b = _t(enc.embed), enc.embed.bias.detach()
         self.layers = [self._pack(layer) for layer in enc.layers]
+        #: int8 weights per encoder layer, (q|k|v, fc1, fc2), when the attention's input
+        #: projections and the feed-forward block run in int8 (see ``policy.int8``)
+        self.int8_layers = [(QuantizedLinear.from_linear(layer.attn.q, layer.attn.k, layer.attn.v),
+                             QuantizedLinear.from_linear(layer.ff.fc1), QuantizedLinear.from_linear(layer.ff.fc2))
+                            for layer in enc.layers] if int8 else None
         self.dec_ln1, self.dec_ln2 = _ln(dec.norm1), _ln(dec.norm2)
         self.dec_q_t = _t(dec.q)
         self.dec_k = dec.k.weight.detach().view(heads, self.head_dim, d)  # (H, dh, d)
@@ -665,12 +672,18 @@ class _InferenceTrunk:
         b, n, _ = features.shape
         x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
         d = x.shape[1]
-        for w in self.layers:
-            h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
+        for i, w in enumerate(self.layers):
             # (B*N, d) projections viewed as (B*N*H, dh): row (b*N + i)*H + h, the index's rows.
-            q, k, v = (torch.mm(h, wt).view(-1, self.head_dim) for wt in (w.q_t, w.k_t, w.v_t))
+            if self.int8_layers is not None:
+                q, k, v = (t.view(-1, self.head_dim) for t in int8_ops.norm_projections(x, w.ln1, self.int8_layers[i][0], 3))
+            else:
+                h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
+                q, k, v = (torch.mm(h, wt).view(-1, self.head_dim) for wt in (w.q_t, w.k_t, w.v_t))
             o, _ = _sparse_attention(q, k, v, index, self.scale, reuse=True)
             x.addmm_(o.view(b * n, d), w.out_t)
+            if self.int8_layers is not None:
+                int8_ops.feed_forward_(x, w.ln2, *self.int8_layers[i][1:])
+                continue
             h = F.layer_norm(x, (d,), *w.ln2[:2], eps=w.ln2[2])
             # mm + add_ rather than addmm(bias, ...), whose broadcast bias copy into the (B*N, ff)
             # output measured ~2 % slower over the whole encoder.
@@ -715,7 +728,10 @@ class _GraphTrunk(nn.Module):
         #: Forward passes without autograd (planner, rollouts, SAC targets) run
         #: :class:`_InferenceTrunk`; False forces the modules' path (tests, benchmarks).
         self.fast_inference = True
-        self._inference: tuple[tuple[Tensor, ...], list[int], _InferenceTrunk] | None = None
+        #: The packed path runs the encoder's q/k/v projections and feed-forward blocks in int8
+        #: (``policy.int8``): the planner's default where the CPU has VNNI, never training's.
+        self.inference_int8 = False
+        self._inference: tuple[tuple[Tensor, ...], list[int], bool, _InferenceTrunk] | None = None
 
     def __getstate__(self) -> dict:
         # The packed copy is derived data: neither pickle nor deep-copy it.
@@ -751,12 +767,14 @@ class _GraphTrunk(nn.Module):
         if not self.fast_inference or torch.is_grad_enabled() or self.precision != "fp32":
             return None
         cached = self._inference
-        if cached is None or [p._version for p in cached[0]] != cached[1]:
+        int8 = bool(self.inference_int8)
+        if cached is None or cached[2] != int8 or [p._version for p in cached[0]] != cached[1]:
             params = tuple(self.parameters())
             # Normal (not inference-mode) tensors, so that the cache also serves no_grad calls.
             with torch.inference_mode(False), torch.no_grad():
-                cached = self._inference = (params, [p._version for p in params], _InferenceTrunk(self))
-        return cached[2]
+                packed = _InferenceTrunk(self, int8=int8)
+                cached = self._inference = (params, [p._version for p in params], int8, packed)
+        return cached[3]
 
     def set_precision(self, precision: Precision) -> None:
         """Switch the big Linear layers between fp32 and bf16 (weights stay fp32)."""

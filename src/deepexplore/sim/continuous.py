@@ -136,6 +136,8 @@ class ContinuousExplorer(Explorer):
     """
 
     far_waypoints = True
+    #: compute node utilities once per drive rather than after every scan (same values)
+    defer_utility = True
 
     # ------------------------------------------------------------------ episode
     def reset(self) -> None:
@@ -176,13 +178,23 @@ class ContinuousExplorer(Explorer):
             self.frontiers = FrontierMap(self.belief, cfg.frontier_block)
             observed = 0
         else:
+            # Frontiers and graph change only where cells did: most scans along a path reveal
+            # a thin crescent ahead, or nothing at all, so update for their bounding box only.
+            rows, cols = np.nonzero(seen.any(axis=1))[0], np.nonzero(seen.any(axis=0))[0]
+            if len(rows) == 0:
+                self.sense_s += time.perf_counter() - t0
+                return 0
+            box = (x0 + int(cols[0]), x0 + int(cols[-1]), y0 + int(rows[0]), y0 + int(rows[-1]))
+            x0, x1, y0, y1 = box
             b = self.frontiers.block
             bx0, bx1 = max(0, x0 // b - 1), x1 // b + 2
             by0, by1 = max(0, y0 // b - 1), y1 // b + 2
             fb = self.frontiers.frontier[by0:by1, bx0:bx1].copy()
             self.frontiers.update(self.belief, box)
             observed = int((fb & ~self.frontiers.frontier[by0:by1, bx0:bx1]).sum())
-        self.graph.update_all(self.belief, self.frontiers, box)
+        # Utilities wait until the drive ends (``drive`` flushes them): one computation for all
+        # the scans of a replanning step (see ``InformativeGraph``).
+        self.graph.update_all(self.belief, self.frontiers, box, defer=self.defer_utility)
         self.sense_s += time.perf_counter() - t0
         return observed
 
@@ -383,6 +395,9 @@ class ContinuousExplorer(Explorer):
                 if self.done:
                     break
         self.travel_distance += driven
+        t0 = time.perf_counter()
+        self.graph.flush_utility()
+        self.sense_s += time.perf_counter() - t0
         return driven, (self.edge is None and not self.route)
 
 
