@@ -1,19 +1,20 @@
-"""Int8 feed-forward blocks for the planner's forward pass (inference only).
+"""Int8 matmuls for the planner's forward pass (inference only): each encoder layer's q/k/v
+projections and feed-forward block.
 
 Why: the policy's forward pass on one 200-260-node graph is bound by fp32 matrix multiplies
-that already run near this CPU's fp32 peak (~170 GFLOP/s on one AVX-512 core), and the two
-feed-forward matmuls of each encoder layer (N x 128 x 512 and N x 512 x 128) are two thirds
-of its FLOPs. ``torch._int_mm`` (oneDNN, AVX512-VNNI) does the same int8 x int8 -> int32
-product ~3.5x faster. What makes or breaks the gain is the quantisation around it: in torch
-eager, quantising one (N, 512) activation took ~130 us, more than the matmul saved, so the
-element-wise work is done by the three fused numba kernels below (~40 us for the same).
+that already run near this CPU's fp32 peak (~170 GFLOP/s on one AVX-512 core); the q/k/v
+projections and the two feed-forward matmuls of each layer are most of its FLOPs.
+``torch._int_mm`` (oneDNN, AVX512-VNNI) does the same int8 x int8 -> int32 product ~3.5x
+faster. What makes or breaks the gain is the quantisation around it: in torch eager,
+quantising one (N, 512) activation took ~130 us, more than the matmul saved, so the
+element-wise work is done by the fused numba kernels below (LayerNorm included).
 
 Scheme (dynamic, symmetric): weights per output column, scale ``max|W[:, j]| / 127``,
 quantised once when the weights are packed; activations per row, scale ``max|x_i| / 127``,
 computed at every call, so no calibration data is needed and no input can saturate. The
-residual stream, LayerNorm, attention and every other matmul stay fp32. Measured on the
-shipped model, the logits differ from fp32 by ~1 % (relative) and the greedy action agrees
-on the states of ``tests/test_policy.py``'s check; ``benchmarks/bench_drl.py`` reports both.
+residual stream, attention, softmax and every other matmul stay fp32. On the shipped model
+the logits differ from fp32 by ~1 % (relative, median) and the greedy action is the same at
+~99 % of states (``tests/test_int8.py``); ``benchmarks/bench_drl.py`` times both paths.
 """
 
 from __future__ import annotations
