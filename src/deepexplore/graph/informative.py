@@ -89,7 +89,8 @@ class InformativeGraph(LatticeGraph):
         margin = int(np.ceil(self.config.utility_range)) + 2 * frontiers.block + 1
         x0, x1, y0, y1 = box
         c = self.coords[: self.n]
-        dirty = (c[:, 0] >= x0 - margin) & (c[:, 0] <= x1 + margin) & (c[:, 1] >= y0 - margin) & (c[:, 1] <= y1 + margin)
+        dirty = ((c[:, 0] >= x0 - margin) & (c[:, 0] <= x1 + margin)
+                 & (c[:, 1] >= y0 - margin) & (c[:, 1] <= y1 + margin))
         if defer:
             self._utility_pending[: self.n] |= dirty
             self._pending_sources = (belief, frontiers)

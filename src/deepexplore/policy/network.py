@@ -675,7 +675,8 @@ class _InferenceTrunk:
         for i, w in enumerate(self.layers):
             # (B*N, d) projections viewed as (B*N*H, dh): row (b*N + i)*H + h, the index's rows.
             if self.int8_layers is not None:
-                q, k, v = (t.view(-1, self.head_dim) for t in int8_ops.norm_projections(x, w.ln1, self.int8_layers[i][0], 3))
+                qkv = int8_ops.norm_projections(x, w.ln1, self.int8_layers[i][0], 3)
+                q, k, v = (t.view(-1, self.head_dim) for t in qkv)
             else:
                 h = F.layer_norm(x, (d,), *w.ln1[:2], eps=w.ln1[2])
                 q, k, v = (torch.mm(h, wt).view(-1, self.head_dim) for wt in (w.q_t, w.k_t, w.v_t))
