@@ -12,6 +12,7 @@ from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.hierarchical import HierarchicalPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.oracle import OraclePlanner
+from deepexplore.planners.rollout import RolloutPlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
 
 PLANNERS: dict[str, Callable[..., Planner]] = {
@@ -21,6 +22,7 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
     "drl": DRLPlanner,  # rarefied graph where the profile says so (large), dense otherwise
     "drl-dense": partial(DRLPlanner, rarefaction=False),  # the same model, never rarefied
     "hierarchical": HierarchicalPlanner,
+    "rollout": RolloutPlanner,  # privileged (simulates the true map), a teacher / yardstick
 }
 
 
@@ -62,5 +64,5 @@ def make_planner(name: str, **kwargs) -> Planner:
     return factory(**settings)
 
 
-__all__ = ["DRLPlanner", "PLANNERS", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
+__all__ = ["DRLPlanner", "PLANNERS", "RolloutPlanner", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
            "make_planner", "parse_planner_spec", "run_episode"]

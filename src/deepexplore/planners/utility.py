@@ -31,17 +31,23 @@ class UtilityFrontierPlanner:
         self.best_dist = np.inf
         self.stalled = 0
 
-    def plan(self, sim: Explorer) -> int | None:
+    def ranked_targets(self, sim: Explorer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(candidate goal nodes, best first; graph distances and predecessors from the robot)."""
         g = sim.graph
         dist, pred = g.shortest_paths(sim.current)
         # Unreachable goals are skipped, not blacklisted: the graph may connect them later.
         allowed = np.isfinite(dist) & ~np.isin(g.keys[: g.n], list(self.blacklist))
         cand = frontier_candidates(sim, allowed)
-        if len(cand) == 0:
-            return None
         gain = np.where(g.utility[cand] > 0, g.utility[cand], g.visible_frontiers[cand])
         cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
-        target = int(cand[np.argmin(cost)])
+        return cand[np.argsort(cost, kind="stable")], dist, pred
+
+    def plan(self, sim: Explorer) -> int | None:
+        g = sim.graph
+        ranked, dist, pred = self.ranked_targets(sim)
+        if len(ranked) == 0:
+            return None
+        target = int(ranked[0])
         key = int(g.keys[target])
         if key != self.goal_key:
             self.goal_key, self.best_dist, self.stalled = key, dist[target], 0

@@ -1,0 +1,36 @@
+"""Rollout planner: policy improvement over the utility planner by simulated rollouts."""
+
+from __future__ import annotations
+
+import pytest
+
+from deepexplore.maps import generate_dungeon
+from deepexplore.planners import make_planner, run_episode
+from deepexplore.sim import Explorer
+
+
+def _small(seed: int):
+    return generate_dungeon(seed, width=320, height=240, block=16, room_count=(3, 4))
+
+
+def test_one_candidate_is_the_utility_planner() -> None:
+    a = run_episode(Explorer(_small(1)), make_planner("utility:potential_scale=1.0"))
+    b = run_episode(Explorer(_small(1)), make_planner("rollout:candidates=1"))
+    assert a.trajectory == b.trajectory and a.distance == b.distance
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_rollouts_shorten_the_base_planners_path(seed) -> None:
+    base = run_episode(Explorer(_small(seed)), make_planner("utility:potential_scale=1.0"))
+    planner = make_planner("rollout:candidates=3")
+    improved = run_episode(Explorer(_small(seed)), planner)
+    assert improved.success and base.success
+    assert planner.rollouts > 0
+    # Each decision keeps the base planner's own step unless a rollout of another one is
+    # strictly shorter, so the episode should not get longer (deterministic maps).
+    assert improved.distance <= base.distance + 1e-9
+
+
+def test_bad_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="candidates must be >= 1"):
+        make_planner("rollout:candidates=0")
