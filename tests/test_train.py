@@ -236,6 +236,18 @@ def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
         train(tiny_config(tmp_path / "d", init_policy=str(third / "policy.pt"), net={"input_dim": 4}))
 
 
+def test_resume_of_a_run_started_from_a_policy_keeps_its_shape(tmp_path):
+    """A run started with --init-policy and no --net takes the policy's shape; so must its resume."""
+    first = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
+    kw = dict(init_policy=str(first / "policy.pt"), net={}, teacher="nearest")
+    run = train(tiny_config(tmp_path / "b", dagger_iterations=1, **kw))
+    run = train(tiny_config(tmp_path / "b", dagger_iterations=2, **kw), resume=True)
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["dagger_iterations"] == 2
+    assert ckpt["net_config"]["embed_dim"] == TINY_NET["embed_dim"]
+    assert load_checkpoint(run / "policy.pt")["policy"]["encoder.embed.weight"].shape == (TINY_NET["embed_dim"], 4)
+
+
 def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
     import os
     import stat
