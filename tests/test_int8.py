@@ -11,15 +11,9 @@ from deepexplore.policy import int8
 from deepexplore.policy.batch import collate, random_observation, to_tensors
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 
-pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
+              pytest.mark.usefixtures("one_thread")]  # tests/conftest.py
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _relerr(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -27,16 +27,9 @@ from deepexplore.policy.network import (
     widen_input,
 )
 
-pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
+              pytest.mark.usefixtures("one_thread")]  # tests/conftest.py
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small tensors: intra-op threads only add synchronisation, so run single-threaded."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 SMALL = NetConfig(embed_dim=32, n_heads=4, n_layers=2, ff_dim=64)
 

@@ -14,17 +14,8 @@ from deepexplore.policy.network import PolicyNet
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.sac import SAC, SACConfig
 
-pytestmark = pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: intra-op threads only add synchronisation (and suffer when the cores
-    are shared), so the tests run single-threaded like the learner benchmark."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
+              pytest.mark.usefixtures("one_thread")]  # tests/conftest.py
 
 
 def tiny_config(**changes) -> SACConfig:

@@ -92,10 +92,10 @@ class DRLPlanner:
     between, the planner returns it without running the network. In the discrete sim the
     dense waypoint is always reached before the next decision, so nothing changes there.
 
-    **Precision.** ``precision="int8"`` runs the encoder's feed-forward blocks in int8
-    (:mod:`deepexplore.policy.int8`, per-row dynamic activation scales): ~1.1 ms less per
-    decision at 200-260 nodes, logits within ~1 % of fp32, the same greedy action at ~99 % of
-    states. ``"auto"`` (the default) picks int8 where the CPU has VNNI int8 dot products and
+    **Precision.** ``precision="int8"`` runs each encoder layer's q/k/v projections and
+    feed-forward block in int8 (:mod:`deepexplore.policy.int8`, per-row dynamic activation
+    scales): ~1.3 ms less per decision at 200-260 nodes, logits within ~1 % of fp32, the same
+    greedy action at ~99 % of states. ``"auto"`` (the default) picks int8 where the CPU has VNNI int8 dot products and
     fp32 elsewhere; ``"fp32"`` forces the exact path. ``from_policy`` defaults to fp32: it
     wraps a network that training keeps using.
 

@@ -59,8 +59,8 @@ def _quantize_rows(x: np.ndarray, bits: np.ndarray, q: np.ndarray, scale: np.nda
 @nb.njit(cache=True, fastmath=True, nogil=True)
 def _layer_norm_quantize(x: np.ndarray, gamma: np.ndarray, beta: np.ndarray, eps: float, q: np.ndarray,
                          scale: np.ndarray) -> None:
-    """q, scale = quantize_rows(layer_norm(x)): the LayerNorm feeding a feed-forward block, fused
-    (it never needs to exist in fp32)."""
+    """q, scale = quantize_rows(layer_norm(x)): a LayerNorm whose output only feeds int8 matmuls,
+    fused (it never needs to exist in fp32)."""
     n, c = x.shape
     row = np.empty(c, np.float32)
     bits = row.view(np.int32)
@@ -144,14 +144,21 @@ def quantize_rows(x: Tensor) -> tuple[Tensor, np.ndarray]:
     return q, scale
 
 
+def _layer_norm_quantized(x: Tensor, norm: tuple[Tensor, Tensor, float]) -> tuple[Tensor, np.ndarray]:
+    """:func:`quantize_rows` of ``layer_norm(x)``; ``norm`` is the LayerNorm's (weight, bias, eps)."""
+    xn = x.numpy()
+    q = torch.empty(xn.shape, dtype=torch.int8)
+    s = np.empty(xn.shape[0], np.float32)
+    _layer_norm_quantize(xn, norm[0].numpy(), norm[1].numpy(), norm[2], q.numpy(), s)
+    return q, s
+
+
 def feed_forward_(x: Tensor, norm: tuple[Tensor, Tensor, float], fc1: QuantizedLinear,
                   fc2: QuantizedLinear) -> Tensor:
     """``x += fc2(relu(fc1(layer_norm(x))))`` with int8 matmuls; x contiguous fp32 (N, d),
     ``norm`` the LayerNorm's (weight, bias, eps). Returns x."""
     xn = x.numpy()
-    q = torch.empty(xn.shape, dtype=torch.int8)
-    s = np.empty(xn.shape[0], np.float32)
-    _layer_norm_quantize(xn, norm[0].numpy(), norm[1].numpy(), norm[2], q.numpy(), s)
+    q, s = _layer_norm_quantized(x, norm)
     hidden_q = torch.empty(xn.shape[0], fc1.weight.shape[1], dtype=torch.int8)
     hidden_s = np.empty(xn.shape[0], np.float32)
     _dequantize_bias_relu_quantize(torch._int_mm(q, fc1.weight).numpy(), s, fc1.scale, fc1.bias,
@@ -162,10 +169,7 @@ def feed_forward_(x: Tensor, norm: tuple[Tensor, Tensor, float], fc1: QuantizedL
 
 def norm_projections(x: Tensor, norm: tuple[Tensor, Tensor, float], weight: QuantizedLinear, parts: int) -> Tensor:
     """(parts, N, d) fp32: layer_norm(x) @ [W_1 | ... | W_parts] (no bias), each part contiguous."""
-    xn = x.numpy()
-    q = torch.empty(xn.shape, dtype=torch.int8)
-    s = np.empty(xn.shape[0], np.float32)
-    _layer_norm_quantize(xn, norm[0].numpy(), norm[1].numpy(), norm[2], q.numpy(), s)
-    out = torch.empty(parts, xn.shape[0], weight.weight.shape[1] // parts, dtype=torch.float32)
+    q, s = _layer_norm_quantized(x, norm)
+    out = torch.empty(parts, x.shape[0], weight.weight.shape[1] // parts, dtype=torch.float32)
     _dequantize_split(torch._int_mm(q, weight.weight).numpy(), s, weight.scale, out.numpy())
     return out

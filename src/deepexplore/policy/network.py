@@ -71,7 +71,6 @@ from torch import Tensor, nn
 
 from deepexplore.policy.batch import to_tensors
 from deepexplore.policy import int8 as int8_ops
-from deepexplore.policy.int8 import QuantizedLinear
 
 Precision = Literal["fp32", "bf16", "auto"]
 
@@ -634,8 +633,9 @@ class _InferenceTrunk:
         self.layers = [self._pack(layer) for layer in enc.layers]
         #: int8 weights per encoder layer, (q|k|v, fc1, fc2), when the attention's input
         #: projections and the feed-forward block run in int8 (see ``policy.int8``)
-        self.int8_layers = [(QuantizedLinear.from_linear(layer.attn.q, layer.attn.k, layer.attn.v),
-                             QuantizedLinear.from_linear(layer.ff.fc1), QuantizedLinear.from_linear(layer.ff.fc2))
+        quantized = int8_ops.QuantizedLinear.from_linear
+        self.int8_layers = [(quantized(layer.attn.q, layer.attn.k, layer.attn.v),
+                             quantized(layer.ff.fc1), quantized(layer.ff.fc2))
                             for layer in enc.layers] if int8 else None
         self.dec_ln1, self.dec_ln2 = _ln(dec.norm1), _ln(dec.norm2)
         self.dec_q_t = _t(dec.q)

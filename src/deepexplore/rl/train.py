@@ -126,11 +126,12 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
-    net_config = NetConfig(precision=cfg.precision, **cfg.net)
     if resume:
         # The shape the run was built with (from its --init-policy, possibly widened), not the
         # flags': a run started from a 5-feature model has no "net" settings of its own.
         net_config = NetConfig(**{**ckpt["net_config"], "precision": cfg.precision})
+    else:
+        net_config = NetConfig(precision=cfg.precision, **cfg.net)
     init = None
     if cfg.init_policy and not resume:
         init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
