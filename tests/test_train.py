@@ -68,6 +68,16 @@ def test_dagger_phase_learns_teacher_labels(tmp_path):
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["counters"]["dagger_iterations"] == 2
     assert ckpt["counters"]["bc_updates"] == 4
+    assert sorted(f.name for f in (run / "dagger_data").iterdir()) == ["iter-00000.pt", "iter-00001.pt"]
+
+
+def test_dagger_resume_gets_its_dataset_back(tmp_path, caplog):
+    run = train(tiny_config(tmp_path, dagger_iterations=2, teacher="nearest"))
+    collected = load_checkpoint(run / "checkpoint.pt")["counters"]["env_steps"]
+    with caplog.at_level("INFO"):
+        train(tiny_config(tmp_path, dagger_iterations=3, teacher="nearest"), resume=True)
+    # Every step of the two first iterations was a labelled sample (capacity 40000).
+    assert f"DAgger dataset: {collected} samples restored" in caplog.text
 
 
 def test_two_ray_workers_smoke(tmp_path):

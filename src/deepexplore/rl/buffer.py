@@ -176,7 +176,6 @@ class ReplayBuffer:
         ``n_nodes`` tensor to split them again.
         """
         ids: dict[int, tuple[int, int]] = {}
-        pools: list[dict[str, Any]] = []
         pool_of_keys: dict[tuple[str, ...], int] = {}
         pool_recs: list[list[dict]] = []
         refs = np.zeros((len(self._items), len(GRAPH_FIELDS), 2), dtype=np.int64)
@@ -193,19 +192,7 @@ class ReplayBuffer:
                     ids[key] = (p, len(pool_recs[p]))
                     pool_recs[p].append(rec)
                 refs[t_i, f_i] = ids[key]
-        for sig, p in sorted(pool_of_keys.items(), key=lambda kv: kv[1]):
-            recs = pool_recs[p]
-            pool: dict[str, Any] = {
-                "keys": list(sig),
-                "n_nodes": torch.tensor([r["node_features"].shape[0] for r in recs], dtype=torch.int64),
-            }
-            for k in sig:
-                if k in NODE_KEYS:
-                    arr = np.concatenate([r[k].astype(_widest(recs, k), copy=False) for r in recs], axis=0)
-                else:
-                    arr = np.stack([r[k].astype(_widest(recs, k), copy=False) for r in recs])
-                pool[k] = torch.from_numpy(np.ascontiguousarray(arr))
-            pools.append(pool)
+        pools = [pack_records(pool_recs[p]) for _, p in sorted(pool_of_keys.items(), key=lambda kv: kv[1])]
         items = list(self._items)
         return {
             "version": _STATE_VERSION,
@@ -222,26 +209,7 @@ class ReplayBuffer:
         if int(state.get("version", 0)) != _STATE_VERSION:
             raise ValueError(f"unsupported replay buffer state version {state.get('version')!r}")
         self.capacity = int(state["capacity"])
-        pools: list[list[dict]] = []
-        for pool in state["pools"]:
-            sizes = pool["n_nodes"].numpy()
-            starts = np.concatenate([[0], np.cumsum(sizes)])
-            arrays = {k: pool[k].numpy() for k in pool["keys"]}
-            recs = []
-            for i, n in enumerate(sizes):
-                itype = _index_dtype(int(n))
-                rec = {}
-                for k, arr in arrays.items():
-                    v = arr[starts[i] : starts[i + 1]] if k in NODE_KEYS else arr[i]
-                    if k in ("neighbors", "action_nodes"):
-                        v = v.astype(itype)
-                    elif k == "current":
-                        v = np.asarray(v, dtype=np.int64).reshape(())
-                    else:
-                        v = np.array(v)
-                    rec[k] = v
-                recs.append(rec)
-            pools.append(recs)
+        pools = [unpack_records(pool) for pool in state["pools"]]
         refs = state["refs"].numpy()
         actions = state["action"].tolist()
         rewards = state["reward"].tolist()
@@ -251,6 +219,50 @@ class ReplayBuffer:
             g = [pools[p][i] for p, i in refs[t_i]]
             self._items.append(_Transition(g[0], g[1], actions[t_i], rewards[t_i], g[2], g[3], dones[t_i]))
         self._prev = {}
+
+
+def pack_records(recs: list[dict]) -> dict[str, Any]:
+    """Graph records with the same keys as one pool of tensors (``weights_only``-loadable).
+
+    Node-level arrays are concatenated, with a per-record ``n_nodes`` tensor to split them
+    again; :func:`unpack_records` is the inverse.
+    """
+    keys = [k for k in _RECORD_KEYS if k in recs[0]]
+    if any(sorted(r) != sorted(keys) for r in recs):
+        raise ValueError("pack_records needs records with the same keys")
+    pool: dict[str, Any] = {
+        "keys": keys,
+        "n_nodes": torch.tensor([r["node_features"].shape[0] for r in recs], dtype=torch.int64),
+    }
+    for k in keys:
+        if k in NODE_KEYS:
+            arr = np.concatenate([r[k].astype(_widest(recs, k), copy=False) for r in recs], axis=0)
+        else:
+            arr = np.stack([r[k].astype(_widest(recs, k), copy=False) for r in recs])
+        pool[k] = torch.from_numpy(np.ascontiguousarray(arr))
+    return pool
+
+
+def unpack_records(pool: Mapping[str, Any]) -> list[dict]:
+    """The records of a :func:`pack_records` pool, with their compact dtypes restored."""
+    sizes = pool["n_nodes"].numpy()
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    arrays = {k: pool[k].numpy() for k in pool["keys"]}
+    recs = []
+    for i, n in enumerate(sizes):
+        itype = _index_dtype(int(n))
+        rec = {}
+        for k, arr in arrays.items():
+            v = arr[starts[i] : starts[i + 1]] if k in NODE_KEYS else arr[i]
+            if k in ("neighbors", "action_nodes"):
+                v = v.astype(itype)
+            elif k == "current":
+                v = np.asarray(v, dtype=np.int64).reshape(())
+            else:
+                v = np.array(v)
+            rec[k] = v
+        recs.append(rec)
+    return recs
 
 
 def _widest(recs: list[dict], key: str) -> np.dtype:

@@ -8,27 +8,95 @@ where plain behaviour cloning drifts: the learner is taught in the states it act
 
 from __future__ import annotations
 
+import re
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from deepexplore.policy.batch import OBS_KEYS, collate
+from deepexplore.rl.buffer import pack_records, unpack_records
+from deepexplore.rl.checkpoint import load_checkpoint, save_atomic
+
+SHARD_FORMAT = "deepexplore-dagger-shard-v1"
+_SHARD_NAME = re.compile(r"iter-(\d+)\.pt$")
 
 
 class ImitationDataset:
-    """FIFO of (observation, teacher slot) pairs."""
+    """FIFO of (observation, teacher slot) pairs.
 
-    def __init__(self, capacity: int):
+    With a ``directory``, each iteration's samples are also written there as one shard
+    (``iter-NNNNN.pt``), so that ``--resume`` gets the dataset back: with an expensive teacher
+    (the rollout planner labels ~5 states/s) a refilled dataset would cost hours, and training
+    on the few samples of the first iterations after a resume overfits them. Shards are
+    append-only (one write per iteration, not the whole dataset per checkpoint); those that
+    have dropped out of the FIFO are deleted.
+    """
+
+    def __init__(self, capacity: int, directory: str | Path | None = None):
         self.capacity = int(capacity)
         self.items: deque = deque(maxlen=self.capacity)
+        self.directory = Path(directory) if directory is not None else None
+        self._shards: list[tuple[Path, int]] = []  # (file, samples), oldest first
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def extend(self, samples) -> None:
+    def extend(self, samples, iteration: int | None = None) -> None:
+        """Append samples; with a directory and an ``iteration``, write them as its shard."""
+        samples = list(samples)
         self.items.extend(samples)
+        if self.directory is None or iteration is None or not samples:
+            return
+        path = self.directory / f"iter-{iteration:05d}.pt"
+        save_atomic({"format": SHARD_FORMAT, "iteration": iteration, "graphs": pack_records([o for o, _ in samples]),
+                     "labels": torch.tensor([label for _, label in samples], dtype=torch.int64)}, path)
+        self._shards = [(f, n) for f, n in self._shards if f != path] + [(path, len(samples))]
+        self._prune()
+
+    def restore(self, iterations: int) -> int:
+        """Reload the shards of iterations ``< iterations`` (the checkpointed ones); returns the
+        number of samples restored. Shards of later iterations (written after the last
+        checkpoint, so about to be collected again) are deleted."""
+        if self.directory is None or not self.directory.is_dir():
+            return 0
+        shards = []
+        for f in self.directory.iterdir():
+            m = _SHARD_NAME.search(f.name)
+            if m is None:
+                continue
+            if int(m.group(1)) >= iterations:
+                f.unlink()
+            else:
+                shards.append((int(m.group(1)), f))
+        kept, total = [], 0
+        for _, f in sorted(shards, reverse=True):  # newest first, until the FIFO is full
+            if total >= self.capacity:
+                break
+            shard = load_checkpoint(f, SHARD_FORMAT)
+            samples = list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True))
+            kept.append((f, samples))
+            total += len(samples)
+        self.items.clear()
+        self._shards = []
+        for f, samples in reversed(kept):
+            self.items.extend(samples)
+            self._shards.append((f, len(samples)))
+        self._prune()
+        return len(self.items)
+
+    def _prune(self) -> None:
+        """Delete the oldest shards once the newer ones alone fill the FIFO."""
+        newer = 0
+        for i in range(len(self._shards) - 1, -1, -1):
+            if newer >= self.capacity:
+                for f, _ in self._shards[: i + 1]:
+                    f.unlink(missing_ok=True)
+                self._shards = self._shards[i + 1 :]
+                return
+            newer += self._shards[i][1]
 
     def sample(self, batch_size: int, rng: np.random.Generator):
         idx = rng.integers(0, len(self.items), size=batch_size)

@@ -256,16 +256,18 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=cfg.teacher,
                                  max_steps=cfg.dagger_max_steps, generation=counters.dagger_iterations)
         collector = LocalCollector(make) if cfg.workers == 0 else RayCollector(make, cfg.workers, cfg.address)
-        dataset = ImitationDataset(cfg.dagger_dataset)
+        dataset = ImitationDataset(cfg.dagger_dataset, run / "dagger_data")
+        if resume:
+            log.info("DAgger dataset: %d samples restored from %s", dataset.restore(counters.dagger_iterations),
+                     dataset.directory)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
         while counters.dagger_iterations < cfg.dagger_iterations and time.time() < deadline:
             it = counters.dagger_iterations
             beta = cfg.dagger_beta0 * cfg.dagger_beta_decay ** it
             collector.broadcast({k: v.clone() for k, v in actor.state_dict().items()}, version)
             episodes = collector.run([("dagger_episode", (beta,))] * cfg.dagger_episodes)
-            for ep in episodes:
-                dataset.extend(ep["samples"])
-                counters.env_steps += ep["steps"]
+            dataset.extend([s for ep in episodes for s in ep["samples"]], iteration=it)
+            counters.env_steps += sum(ep["steps"] for ep in episodes)
             actor.train()
             stats: dict[str, list[float]] = {}
             for _ in range(cfg.dagger_updates):

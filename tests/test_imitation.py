@@ -1,0 +1,66 @@
+"""The DAgger dataset: FIFO sampling and its append-only shards for --resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepexplore.rl.checkpoint import CheckpointError
+from deepexplore.rl.imitation import ImitationDataset
+
+
+def _sample(i: int, n_nodes: int = 5, k: int = 3):
+    rng = np.random.default_rng(i)
+    obs = {"node_features": rng.random((n_nodes, 4), dtype=np.float32),
+           "neighbors": rng.integers(0, n_nodes, (n_nodes, k)).astype(np.int16),
+           "neighbor_mask": rng.random((n_nodes, k)) < 0.7,
+           "current": np.asarray(i % n_nodes, dtype=np.int64).reshape(())}
+    return obs, i % k
+
+
+def _same(a, b) -> bool:
+    return a[1] == b[1] and all(np.array_equal(a[0][key], b[0][key]) and a[0][key].dtype == b[0][key].dtype
+                                for key in a[0])
+
+
+def test_shards_restore_the_fifo_exactly(tmp_path):
+    data = ImitationDataset(10, tmp_path)
+    for it in range(3):
+        data.extend([_sample(10 * it + j, n_nodes=4 + j) for j in range(4)], iteration=it)
+    assert len(data) == 10  # 12 collected, the 2 oldest fell out
+    back = ImitationDataset(10, tmp_path)
+    assert back.restore(iterations=3) == 10
+    assert all(_same(a, b) for a, b in zip(data.items, back.items, strict=True))
+    batch, labels = back.sample(6, np.random.default_rng(0))
+    assert batch["node_features"].shape[0] == 6 and labels.shape == (6,)
+
+
+def test_shards_out_of_the_fifo_are_deleted(tmp_path):
+    data = ImitationDataset(8, tmp_path)
+    for it in range(5):
+        data.extend([_sample(it * 4 + j) for j in range(4)], iteration=it)
+    # The two newest shards hold the 8 samples the FIFO keeps; older ones are gone.
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["iter-00003.pt", "iter-00004.pt"]
+
+
+def test_restore_drops_shards_written_after_the_checkpoint(tmp_path):
+    data = ImitationDataset(100, tmp_path)
+    for it in range(3):
+        data.extend([_sample(it)], iteration=it)
+    back = ImitationDataset(100, tmp_path)
+    # The checkpoint counted 2 iterations: the third is collected again after the resume.
+    assert back.restore(iterations=2) == 2
+    assert not (tmp_path / "iter-00002.pt").exists()
+
+
+def test_corrupted_shard_gives_a_clear_error(tmp_path):
+    ImitationDataset(10, tmp_path).extend([_sample(0)], iteration=0)
+    (tmp_path / "iter-00000.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupted"):
+        ImitationDataset(10, tmp_path).restore(iterations=1)
+
+
+def test_without_a_directory_nothing_is_written(tmp_path):
+    data = ImitationDataset(10)
+    data.extend([_sample(0)], iteration=0)
+    assert len(data) == 1 and data.restore(iterations=1) == 0
