@@ -242,6 +242,69 @@ def test_buffer_fifo_compact_and_shared() -> None:
         assert (t1.action, t1.reward, t1.done) == (t2.action, t2.reward, t2.done)
 
 
+def _chain_episode(rng, length: int, rewards) -> list[dict]:
+    episode, obs = [], random_observation(rng, 20, 20, n_max=40)
+    for t in range(length):
+        nxt = random_observation(rng, 21 + t, 20, n_max=40)
+        episode.append(dict(obs=obs, critic_obs=belief_critic_observation(obs), action=t % 3, reward=rewards[t],
+                            next_obs=nxt, next_critic_obs=belief_critic_observation(nxt), done=t == length - 1))
+        obs = nxt
+    return episode
+
+
+def test_n_step_transitions_sum_rewards_and_share_graphs() -> None:
+    rng = np.random.default_rng(8)
+    one, three = ReplayBuffer(20), ReplayBuffer(20, n_step=3, gamma=0.5)
+    episode = _chain_episode(rng, 5, [1.0, 2.0, 3.0, 4.0, 5.0])
+    one.add_episode(episode)
+    three.add_episode(episode)
+    items, singles = list(three._items), list(one._items)
+    assert [t.reward for t in items] == [1 + 1 + 0.75, 2 + 1.5 + 1, 3 + 2 + 1.25, 4 + 2.5, 5.0]
+    assert [t.steps for t in items] == [3, 3, 3, 2, 1]
+    assert [t.done for t in items] == [False, False, True, True, True]  # windows reaching the end
+    for i, t in enumerate(items):
+        end = min(i + 3, 5) - 1
+        assert np.array_equal(t.next_obs["node_features"], singles[end].next_obs["node_features"])
+        assert (t.action, t.obs["node_features"].shape) == (singles[i].action, singles[i].obs["node_features"].shape)
+    assert items[0].next_obs is items[3].obs  # graphs stay stored once
+    batch = three.sample(5, np.random.default_rng(0))
+    assert sorted(batch["steps"].tolist()) == [1, 2, 3, 3, 3]
+    back = ReplayBuffer(1)
+    back.load_state_dict(_roundtrip(three.state_dict()))
+    assert [(t.reward, t.steps, t.done) for t in back._items] == [(t.reward, t.steps, t.done) for t in items]
+    assert (back.n_step, back.gamma) == (3, 0.5)
+    assert back._items[0].next_obs is back._items[3].obs
+    with pytest.raises(ValueError, match="after done"):
+        ReplayBuffer(20).add_episode(episode + episode)
+    with pytest.raises(ValueError, match="n_step"):
+        ReplayBuffer(20, n_step=0)
+
+
+def test_critic_target_bootstraps_with_gamma_to_the_steps() -> None:
+    """A 3-step transition with gamma 0.5 bootstraps with 0.125 V(s'): the target changes by
+    exactly (0.125 - 0.5) V(s') against the same transition marked as 1 step."""
+    sac = SAC(tiny_config(gamma=0.5), seed=5)
+    rng = np.random.default_rng(5)
+    buf = ReplayBuffer(50)
+    episode = run_episode(sac.actor, rng, greedy=False)[1]
+    for t in episode:
+        t["done"] = False
+    buf.add_episode(episode)
+    batch = buf.sample(3, np.random.default_rng(1))
+    targets = []
+    for steps in (1.0, 3.0):
+        clone = SAC(tiny_config(gamma=0.5), seed=5)
+        targets.append(clone.update({**batch, "steps": torch.full((3,), steps)})["target_q_mean"])
+    with torch.no_grad():
+        probs = torch.softmax(sac.actor(batch["next_obs"]), -1)
+        from deepexplore.policy.network import NeighbourIndex
+        idx = NeighbourIndex.from_obs(batch["next_critic_obs"], sac.net_config.n_heads)
+        tq = torch.min(sac.target1(batch["next_critic_obs"], idx), sac.target2(batch["next_critic_obs"], idx))
+        logp = torch.log(probs.clamp_min(1e-30))
+        v = (probs * (tq - sac.alpha * logp)).sum(-1).mean()
+    assert targets[1] - targets[0] == pytest.approx(float((0.125 - 0.5) * v), abs=1e-5)
+
+
 def test_update_with_privileged_critic_graphs_of_other_sizes() -> None:
     """Critic graphs (ground truth) differ from the policy's: more nodes, own indices."""
     rng = np.random.default_rng(6)

@@ -4,6 +4,14 @@ A transition is a mapping with keys ``obs``, ``critic_obs``, ``action`` (int slo
 ``reward`` (float), ``next_obs``, ``next_critic_obs``, ``done`` (bool); the four graphs
 follow the observation contract of :mod:`deepexplore.policy.batch`.
 
+With ``n_step > 1``, :meth:`ReplayBuffer.add_episode` stores n-step transitions instead: the
+reward is the discounted sum of the next n rewards (fewer at the episode's end), the next
+graphs are those n decisions later, and ``steps`` records n so that the critic target
+bootstraps with gamma**n. Why: with the paper's gamma = 1 and episodes of up to 128
+decisions, a 1-step target moves the finishing reward back one decision per target-critic
+refresh, which a CPU budget of a few hundred updates never completes (measured: critics
+under-estimated Monte-Carlo returns by ~30 % after 864 updates).
+
 Compactness (the paper's buffer holds 2500 transitions, each with up to four graphs):
 
 - graphs are trimmed to their real nodes (the env pads them to N_max),
@@ -33,7 +41,7 @@ GRAPH_FIELDS: tuple[str, ...] = ("obs", "critic_obs", "next_obs", "next_critic_o
 _RECORD_KEYS: tuple[str, ...] = (
     "node_features", "neighbors", "neighbor_mask", "current", "action_nodes", "action_mask",
 )
-_STATE_VERSION = 1
+_STATE_VERSION = 2  # 2 added ``steps`` (n-step transitions); version 1 states load as 1-step
 
 
 def _index_dtype(n_nodes: int) -> type:
@@ -88,15 +96,24 @@ class _Transition(NamedTuple):
     next_obs: dict
     next_critic_obs: dict
     done: bool
+    steps: int = 1  # decisions between obs and next_obs (the target bootstraps with gamma**steps)
 
 
 class ReplayBuffer:
-    """FIFO buffer of at most ``capacity`` transitions; oldest are dropped first."""
+    """FIFO buffer of at most ``capacity`` transitions; oldest are dropped first.
 
-    def __init__(self, capacity: int):
+    ``n_step`` and ``gamma`` shape what :meth:`add_episode` stores (see the module docstring);
+    :meth:`add` always stores the 1-step transition it is given.
+    """
+
+    def __init__(self, capacity: int, n_step: int = 1, gamma: float = 1.0):
         if capacity <= 0:
             raise ValueError("capacity must be positive")
+        if n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {n_step}")
         self.capacity = int(capacity)
+        self.n_step = int(n_step)
+        self.gamma = float(gamma)
         self._items: deque[_Transition] = deque(maxlen=self.capacity)
         # The previous transition's next graphs and the objects they were made from, to share
         # them with the next transition's obs / critic_obs.
@@ -113,8 +130,8 @@ class ReplayBuffer:
                 return rec
         return compact_graph(obs, like)
 
-    def add(self, transition: Mapping[str, Any]) -> None:
-        """Append one transition (graphs are compacted; the oldest falls out when full)."""
+    def _compact(self, transition: Mapping[str, Any]) -> _Transition:
+        """The stored form of a 1-step transition (graphs compacted, shared with the previous one's)."""
         obs, nxt = transition["obs"], transition["next_obs"]
         recs = {"obs": self._record("obs", obs)}
         recs["critic_obs"] = self._record("critic_obs", transition["critic_obs"], (obs, recs["obs"]))
@@ -124,30 +141,37 @@ class ReplayBuffer:
             "next_obs": (transition["next_obs"], recs["next_obs"]),
             "next_critic_obs": (transition["next_critic_obs"], recs["next_critic_obs"]),
         }
-        self._items.append(
-            _Transition(
-                recs["obs"],
-                recs["critic_obs"],
-                int(transition["action"]),
-                float(transition["reward"]),
-                recs["next_obs"],
-                recs["next_critic_obs"],
-                bool(transition["done"]),
-            )
-        )
+        return _Transition(recs["obs"], recs["critic_obs"], int(transition["action"]), float(transition["reward"]),
+                           recs["next_obs"], recs["next_critic_obs"], bool(transition["done"]))
+
+    def add(self, transition: Mapping[str, Any]) -> None:
+        """Append one transition (graphs are compacted; the oldest falls out when full)."""
+        self._items.append(self._compact(transition))
 
     def add_episode(self, transitions: Iterable[Mapping[str, Any]]) -> None:
-        """Append an episode's transitions in order (consecutive graphs are shared)."""
-        for t in transitions:
-            self.add(t)
+        """Append an episode's transitions in order (consecutive graphs are shared), as
+        n-step transitions when ``n_step > 1``."""
+        steps = [self._compact(t) for t in transitions]
         self._prev = {}
+        if any(t.done for t in steps[:-1]):
+            raise ValueError("an episode's transitions continue after done=True; add them as separate episodes")
+        if self.n_step == 1:
+            self._items.extend(steps)
+            return
+        for i, first in enumerate(steps):
+            window = steps[i : i + self.n_step]
+            last = window[-1]
+            reward = sum(self.gamma**j * w.reward for j, w in enumerate(window))
+            self._items.append(first._replace(reward=reward, next_obs=last.next_obs,
+                                              next_critic_obs=last.next_critic_obs, done=last.done,
+                                              steps=len(window)))
 
     def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> dict[str, Any]:
         """A uniform batch without replacement, collated to tensors.
 
         Returns ``{"obs", "critic_obs", "next_obs", "next_critic_obs"}`` (dicts of tensors,
         each padded to its own largest graph) and ``action`` int64 (B,), ``reward`` float32
-        (B,), ``done`` float32 (B,).
+        (B,), ``done`` float32 (B,), ``steps`` float32 (B,) (decisions to the next graphs).
         """
         n = len(self._items)
         if batch_size > n:
@@ -163,6 +187,7 @@ class ReplayBuffer:
         batch["action"] = torch.tensor([t.action for t in items], dtype=torch.int64)
         batch["reward"] = torch.tensor([t.reward for t in items], dtype=torch.float32)
         batch["done"] = torch.tensor([t.done for t in items], dtype=torch.float32)
+        batch["steps"] = torch.tensor([t.steps for t in items], dtype=torch.float32)
         return batch
 
     # ----------------------------------------------------------------------------------------
@@ -202,22 +227,29 @@ class ReplayBuffer:
             "action": torch.tensor([t.action for t in items], dtype=torch.int64),
             "reward": torch.tensor([t.reward for t in items], dtype=torch.float64),
             "done": torch.tensor([t.done for t in items], dtype=torch.bool),
+            "steps": torch.tensor([t.steps for t in items], dtype=torch.int64),
+            "n_step": self.n_step,
+            "gamma": self.gamma,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore from :meth:`state_dict` (records shared as they were when saved)."""
-        if int(state.get("version", 0)) != _STATE_VERSION:
+        if int(state.get("version", 0)) not in (1, _STATE_VERSION):
             raise ValueError(f"unsupported replay buffer state version {state.get('version')!r}")
         self.capacity = int(state["capacity"])
+        self.n_step = int(state.get("n_step", 1))
+        self.gamma = float(state.get("gamma", self.gamma))
         pools = [unpack_records(pool) for pool in state["pools"]]
         refs = state["refs"].numpy()
         actions = state["action"].tolist()
         rewards = state["reward"].tolist()
         dones = state["done"].tolist()
+        steps = state["steps"].tolist() if "steps" in state else [1] * len(dones)
         self._items = deque(maxlen=self.capacity)
         for t_i in range(refs.shape[0]):
             g = [pools[p][i] for p, i in refs[t_i]]
-            self._items.append(_Transition(g[0], g[1], actions[t_i], rewards[t_i], g[2], g[3], dones[t_i]))
+            self._items.append(_Transition(g[0], g[1], actions[t_i], rewards[t_i], g[2], g[3], dones[t_i],
+                                           steps[t_i]))
         self._prev = {}
 
 

@@ -50,6 +50,10 @@ class TrainConfig:
     critic_lr: float = _SAC.critic_lr
     alpha_lr: float = _SAC.alpha_lr
     gamma: float = _SAC.gamma
+    # Critic targets over n decisions (1 = the paper's). With gamma = 1 and up to 128-decision
+    # episodes, 1-step targets need far more updates than a CPU run makes to carry the
+    # finishing reward back (see rl/buffer.py).
+    n_step: int = 1
     episode_steps: int = 128
     updates_per_episode: int = _SAC.updates_per_episode
     target_update_every: int = _SAC.target_update_every
@@ -90,5 +94,7 @@ class TrainConfig:
             if parse_planner_spec(self.teacher)[0].startswith("drl"):
                 raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
             make_planner(self.teacher)  # unknown names or settings fail here, before any work
+        if self.n_step < 1:
+            raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch size {self.batch_size} exceeds the buffer size {self.buffer_size}")

@@ -8,7 +8,9 @@ observation (the ground-truth graph, or the informative graph itself for the
 One update (:meth:`SAC.update`), with valid actions only (invalid slots have pi = 0):
 
 - soft value of s': ``V(s') = sum_a pi(a|s') [min_i Qtarg_i(s', a) - alpha log pi(a|s')]``
-- critic loss: ``0.5 (Q_i(s, a) - (r + gamma (1 - done) V(s')))^2`` for each critic,
+- critic loss: ``0.5 (Q_i(s, a) - (r + gamma^n (1 - done) V(s')))^2`` for each critic, where
+  n is the transition's ``steps`` (1, or more for the buffer's n-step transitions, whose
+  ``r`` is then the discounted sum of n rewards),
 - actor loss: ``sum_a pi(a|s) (alpha log pi(a|s) - min_i Q_i(s, a))`` (Q detached, values
   of the critics before this update's step, as in the authors' code),
 - temperature loss: ``-log_alpha (E_pi[log pi] + target_entropy)``, i.e. the paper's
@@ -195,6 +197,7 @@ class SAC:
         action = batch["action"].to(torch.int64).view(-1, 1)
         reward = batch["reward"].to(torch.float32).view(-1)
         done = batch["done"].to(torch.float32).view(-1)
+        steps = batch["steps"].to(torch.float32).view(-1) if "steps" in batch else torch.ones_like(done)
         alpha = self.log_alpha.detach().exp()
 
         with torch.no_grad():
@@ -202,7 +205,7 @@ class SAC:
             next_index = NeighbourIndex.from_obs(next_critic_obs, heads)
             tq = torch.min(self.target1(next_critic_obs, next_index), self.target2(next_critic_obs, next_index))
             v_next = (next_probs * (tq - alpha * next_logp)).sum(dim=-1)
-            target = reward + cfg.gamma * (1.0 - done) * v_next
+            target = reward + cfg.gamma**steps * (1.0 - done) * v_next
 
         # Each network's forward/backward in turn: peak memory holds one graph at a time.
         for opt in (self.actor_opt, self.critic1_opt, self.critic2_opt, self.alpha_opt):

@@ -167,7 +167,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
                       else net_config)
         sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors,
                   critic_net_config=critic_net)
-        return sac, ReplayBuffer(cfg.buffer_size)
+        return sac, ReplayBuffer(cfg.buffer_size, n_step=cfg.n_step, gamma=cfg.gamma)
 
     if resume:
         actor.load_state_dict(ckpt["actor"])
