@@ -43,6 +43,15 @@ def test_shards_out_of_the_fifo_are_deleted(tmp_path):
     assert sorted(f.name for f in tmp_path.iterdir()) == ["iter-00003.pt", "iter-00004.pt"]
 
 
+def test_restore_deletes_shards_older_than_the_fifo(tmp_path):
+    data = ImitationDataset(100, tmp_path)
+    for it in range(5):
+        data.extend([_sample(it * 4 + j) for j in range(4)], iteration=it)
+    back = ImitationDataset(8, tmp_path)  # a smaller FIFO than the one that wrote them
+    assert back.restore(iterations=5) == 8
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["iter-00003.pt", "iter-00004.pt"]
+
+
 def test_restore_drops_shards_written_after_the_checkpoint(tmp_path):
     data = ImitationDataset(100, tmp_path)
     for it in range(3):

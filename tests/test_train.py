@@ -127,6 +127,8 @@ def test_config_rejects_bad_values(tmp_path):
         tiny_config(tmp_path, critic="oracle").validate()
     with pytest.raises(ValueError, match="batch size"):
         tiny_config(tmp_path, batch_size=500, buffer_size=100).validate()
+    with pytest.raises(ValueError, match="--n-step must be >= 1"):
+        tiny_config(tmp_path, n_step=0).validate()
     with pytest.raises(ValueError, match="no setting bogus"):
         tiny_config(tmp_path, dagger_iterations=1, teacher="utility:bogus=1").validate()
     with pytest.raises(ValueError, match="classical planner or the oracle"):

@@ -155,9 +155,6 @@ class ReplayBuffer:
         self._prev = {}
         if any(t.done for t in steps[:-1]):
             raise ValueError("an episode's transitions continue after done=True; add them as separate episodes")
-        if self.n_step == 1:
-            self._items.extend(steps)
-            return
         for i, first in enumerate(steps):
             window = steps[i : i + self.n_step]
             last = window[-1]

@@ -74,7 +74,8 @@ class ImitationDataset:
         kept, total = [], 0
         for _, f in sorted(shards, reverse=True):  # newest first, until the FIFO is full
             if total >= self.capacity:
-                break
+                f.unlink()  # older than everything the FIFO keeps
+                continue
             shard = load_checkpoint(f, SHARD_FORMAT)
             samples = list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True))
             kept.append((f, samples))
