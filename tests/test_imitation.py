@@ -73,3 +73,39 @@ def test_without_a_directory_nothing_is_written(tmp_path):
     data = ImitationDataset(10)
     data.extend([_sample(0)], iteration=0)
     assert len(data) == 1 and data.restore(iterations=1) == 0
+
+
+def test_shards_with_different_neighbour_widths_round_trip(tmp_path):
+    # Sparse graphs (large profile) vary in width from state to state; small ones have k = 20.
+    mixed = [_sample(0, k=3), _sample(1, k=7), _sample(2, n_nodes=9, k=5)]
+    ImitationDataset(10, tmp_path).extend(mixed, iteration=0)
+    back = ImitationDataset(10, tmp_path)
+    assert back.restore(iterations=1) == 3
+    for (obs, label), (got, got_label) in zip(mixed, back.items, strict=True):
+        k = obs["neighbors"].shape[1]
+        assert got_label == label and got["neighbors"].shape[1] == 7
+        np.testing.assert_array_equal(got["neighbors"][:, :k], obs["neighbors"])
+        np.testing.assert_array_equal(got["neighbor_mask"][:, :k], obs["neighbor_mask"])
+        assert not got["neighbor_mask"][:, k:].any()  # the padding is masked out
+
+
+def test_rehearsal_draws_its_share_from_an_earlier_runs_shards(tmp_path):
+    from deepexplore.rl.imitation import load_shards
+    old_dir = tmp_path / "old"
+    old = ImitationDataset(100, old_dir)
+    for it in range(3):
+        old.extend([_sample(100 + 10 * it + j, k=7) for j in range(4)], iteration=it)
+    rehearsal = load_shards(old_dir, max_samples=8)
+    assert len(rehearsal) == 8  # the newest two shards
+    assert all(_same(a, b) for a, b in zip(list(old.items)[4:], rehearsal.items, strict=True))
+    assert sorted(f.name for f in old_dir.iterdir()) == ["iter-00000.pt", "iter-00001.pt", "iter-00002.pt"]
+
+    new = ImitationDataset(10)
+    new.extend([_sample(j, k=3) for j in range(4)])
+    batch, labels = new.sample(8, np.random.default_rng(0), rehearsal, rehearsal_fraction=0.25)
+    # 6 new graphs (width 3) and 2 old ones (width 7) in one batch, padded to width 7.
+    assert batch["neighbors"].shape[0] == 8 and batch["neighbors"].shape[2] == 7
+    widths = batch["neighbor_mask"].any(dim=1).sum(dim=1)  # used slots per graph
+    assert (widths[:6] <= 3).all() and (widths[6:] > 3).any()
+    with pytest.raises(FileNotFoundError, match="no DAgger shards"):
+        load_shards(tmp_path / "nothing", 8)

@@ -275,3 +275,22 @@ def test_bad_arguments():
         rarefy(g, belief, 0, radius=RADIUS, k_sparse=0)
     with pytest.raises(ValueError):
         rarefy(g, belief, 0, radius=RADIUS, k_sparse=K_SPARSE, chain_edges="some")
+
+
+def test_sparse_teacher_label_is_the_neighbour_furthest_along_the_way():
+    from deepexplore.rl.rollout import sparse_teacher_slot
+    g, belief = corridor_graph()
+    t = _set_single_target(g, (188, 196))
+    sg = rarefy(g, belief, 0, radius=40.0, k_sparse=K_SPARSE)
+    slot = sparse_teacher_slot(g, sg, goal=t, tolerance=0.0)
+    cur = sg.current
+    chosen = int(sg.nodes[sg.neighbors[cur, slot]])
+    on_path = set(sg.dense_path_to(sg.index_of(t)).tolist())
+    nbrs = [int(sg.nodes[j]) for j, ok in zip(sg.neighbors[cur], sg.neighbor_mask[cur]) if ok and j != cur]
+    assert chosen in on_path  # no detour in a corridor
+    # Of the neighbours on the way, the one that leaves the least still to drive.
+    left = {v: sg.dense_dist[t] - sg.dense_dist[v] for v in nbrs if v in on_path}
+    assert left[chosen] == min(left.values()) and len(left) >= 2
+    # At the goal there is nothing left to approach: no label.
+    at_goal = rarefy(g, belief, t, radius=40.0, k_sparse=K_SPARSE)
+    assert sparse_teacher_slot(g, at_goal, goal=t, tolerance=0.0) is None

@@ -181,6 +181,25 @@ def test_drl_loop_guard_rescues_a_looping_policy():
     assert not run_episode(sim, bare).success
 
 
+def test_drl_loop_guard_on_the_sparse_graph_in_the_discrete_sim():
+    """On the rarefied graph the discrete sim walks to a far waypoint edge by edge; the loop
+    test must look at the waypoint (where the next decision is made), not the first edge."""
+    from deepexplore.config import LARGE
+    from deepexplore.maps import load_map
+    from deepexplore.planners.drl import DRLPlanner
+
+    class LowestIndex(torch.nn.Module):  # shuttles between the graph's first two nodes
+        def forward(self, obs):
+            b = torch.arange(obs["current"].numel())
+            nbr = obs["neighbors"][b, obs["current"].reshape(-1)]
+            return (-nbr.float()).masked_fill(~obs["neighbor_mask"][b, obs["current"].reshape(-1)], float("-inf"))
+
+    sim = Explorer(load_map("office:1003:width_m=50,height_m=40"), LARGE)
+    planner = DRLPlanner.from_policy(LowestIndex(), rarefaction=True)
+    res = run_episode(sim, planner, max_steps=1500)
+    assert res.success and planner.guard_fired > 0
+
+
 def test_shipped_model_loads_and_explores():
     from deepexplore.planners.drl import DRLPlanner
     from deepexplore.rl.checkpoint import POLICY_FORMAT, default_policy_path
@@ -269,3 +288,40 @@ def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
     assert [p.name for p in tmp_path.iterdir()] == ["c.pt"]
     assert torch.equal(load_checkpoint(path)["a"], torch.ones(2))
+
+
+def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
+    """With a rarefying profile, DAgger labels the policy's own observation (the sparse graph)
+    and drives to sparse waypoints along the dense graph, as the drl planner does."""
+    from deepexplore.config import LARGE
+    from deepexplore.policy.network import NetConfig
+    from deepexplore.rl.mappool import MapPool
+    from deepexplore.rl.rollout import RolloutWorker
+    pool = MapPool("office:1003:width_m=50,height_m=40", holdout=0)
+    worker = RolloutWorker(pool, LARGE, NetConfig(precision="fp32", **TINY_NET).to_dict(), "hierarchical",
+                           seed=0, max_steps=1500)
+    ep = worker.dagger_episode(beta=1.0)  # the teacher's labels drive
+    teacher = run_episode(Explorer(pool.sample(np.random.default_rng(0)), LARGE), make_planner("hierarchical"))
+    assert ep["success"] and ep["samples"]
+    # Executed on the sparse graph the teacher is no worse than on its own dense steps.
+    assert ep["distance"] <= 1.05 * teacher.distance
+    for obs, label in ep["samples"]:
+        cur = int(obs["current"])
+        assert obs["neighbor_mask"][cur, label] and obs["neighbors"][cur, label] != cur
+    # Several nodes per decision: the waypoints are sparse-graph neighbours, not dense edges.
+    assert ep["steps"] > 1.5 * len(ep["samples"])
+
+
+def test_rehearsal_run_mixes_profiles(tmp_path):
+    """A large-profile DAgger stage that rehearses a small-profile run's labels trains on both."""
+    small = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
+    assert any((small / "dagger_data").iterdir())
+    run = train(tiny_config(tmp_path / "b", profile="large", maps="office:1000-1003:width_m=50,height_m=40",
+                            holdout=2, dagger_iterations=1, teacher="nearest", dagger_max_steps=60,
+                            rehearsal_data=str(small / "dagger_data"), rehearsal_fraction=0.5))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["bc_updates"] == 2 and ckpt["config"]["rehearsal_data"] == str(small / "dagger_data")
+    with pytest.raises(ValueError, match="--rehearsal-fraction"):
+        tiny_config(tmp_path, rehearsal_fraction=1.0).validate()
+    with pytest.raises(ValueError, match="not a directory"):
+        tiny_config(tmp_path, rehearsal_data=str(tmp_path / "none")).validate()

@@ -206,8 +206,9 @@ class DRLPlanner:
             target = int(sg.dense_path_to(int(nbrs[slot]))[1])
         goal = target if sg is None or sim.far_waypoints else int(sg.nodes[nbrs[slot]])
         self._goal = (int(sim.graph.keys[goal]), bool(sim.graph.utility[goal] > 0))
-        key = int(sim.graph.keys[target])
-        if self._known_when_left.get(key) == sim.known_reachable:
+        # The loop test is on the waypoint, where the next decision will be made: in the
+        # discrete sim ``target`` is only the first edge towards it, a node no decision left.
+        if self._known_when_left.get(int(sim.graph.keys[goal])) == sim.known_reachable:
             self.guard_fired += 1
             self._goal = None
             fb = self._start_rescue(sim)

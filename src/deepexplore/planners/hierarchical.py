@@ -228,6 +228,13 @@ class HierarchicalPlanner:
         return tour
 
     # ------------------------------------------------------------------ decision
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The node the last decision was heading for (its kept target), or None."""
+        if self._target_key is None:
+            return None
+        t = int(sim.graph.index_of_key[self._target_key])
+        return t if t >= 0 else None
+
     def plan(self, sim: Explorer) -> int | None:
         g = sim.graph
         adj = g.adjacency()

@@ -45,6 +45,11 @@ class NearestFrontierPlanner:
             return None
         return int(cand[np.argmin(dist[cand])]), pred
 
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The frontier node a decision from here heads for, or None."""
+        found = self.target(sim)
+        return None if found is None else found[0]
+
     def plan(self, sim: Explorer) -> int | None:
         found = self.target(sim)
         if found is None:

@@ -41,18 +41,25 @@ class RolloutPlanner:
         self.base = UtilityFrontierPlanner(**self.base_settings)
         self.base.reset(sim)
         self.rollouts = 0
+        self._goal: int | None = None
 
     def _first_steps(self, sim: Explorer) -> list[int]:
         """Distinct first steps towards the base planner's best goals, its own choice first."""
         ranked, _, pred = self.base.ranked_targets(sim)
         steps: list[int] = []
+        self._goals: list[int] = []  # the goal each first step was found for
         for target in ranked:
             step = first_step_towards(pred, sim.current, int(target))
             if step not in steps:
                 steps.append(step)
+                self._goals.append(int(target))
                 if len(steps) == self.candidates:
                     break
         return steps
+
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The goal whose first step the last decision took (the base's own goal if it kept it)."""
+        return self._goal
 
     def _rollout_length(self, sim: Explorer, step: int) -> float:
         """Total path of the episode if the robot moves to ``step`` and the base finishes it."""
@@ -73,6 +80,7 @@ class RolloutPlanner:
     def plan(self, sim: Explorer) -> int | None:
         steps = self._first_steps(sim)
         if not steps:
+            self._goal = None
             return self.base.plan(sim)
         if len(steps) > 1:
             lengths = [self._rollout_length(sim, s) for s in steps]
@@ -80,4 +88,5 @@ class RolloutPlanner:
         else:
             best = 0
         own = self.base.plan(sim)  # keeps the base's goal / blacklist bookkeeping in step
+        self._goal = self.base.goal_node(sim) if best == 0 else self._goals[best]
         return own if best == 0 else steps[best]

@@ -42,6 +42,13 @@ class UtilityFrontierPlanner:
         cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
         return cand[np.argsort(cost, kind="stable")], dist, pred
 
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The goal of the last decision, or None."""
+        if self.goal_key is None:
+            return None
+        t = int(sim.graph.index_of_key[self.goal_key])
+        return t if t >= 0 else None
+
     def plan(self, sim: Explorer) -> int | None:
         g = sim.graph
         ranked, dist, pred = self.ranked_targets(sim)

@@ -26,6 +26,8 @@ import torch
 
 #: Keys whose first axis is the node axis (padded along it when batching).
 NODE_KEYS: tuple[str, ...] = ("node_features", "node_mask", "neighbors", "neighbor_mask")
+#: Node keys whose second axis is the neighbour slot (padded to the widest in a batch).
+_NEIGHBOUR_KEYS: frozenset[str] = frozenset({"neighbors", "neighbor_mask"})
 #: Keys with one value (or one fixed-size row) per graph.
 GRAPH_KEYS: tuple[str, ...] = ("current", "action_nodes", "action_mask")
 OBS_KEYS: tuple[str, ...] = ("node_features", "node_mask", "neighbors", "neighbor_mask", "current")
@@ -108,10 +110,19 @@ def collate(
         elif key in NODE_KEYS:
             first = np.asarray(observations[0][key])
             dtype = dtype or first.dtype
-            arr = np.zeros((batch, n_max) + first.shape[1:], dtype=dtype)
+            tail = first.shape[1:]
+            if key in _NEIGHBOUR_KEYS:
+                # Graphs of different settings have different neighbour counts (k = 20 on the
+                # small profile, the sparse graph's 10 + repairs on the large one): pad the
+                # slot axis too, with masked slots, so one batch can hold both.
+                tail = (max(np.shape(o[key])[1] for o in observations),)
+            arr = np.zeros((batch, n_max) + tail, dtype=dtype)
             for i, o in enumerate(observations):
                 n = sizes[i]
                 value = np.asarray(o[key])
+                if key in _NEIGHBOUR_KEYS:
+                    arr[i, :n, : value.shape[1]] = value[:n]
+                    continue
                 if value.shape[1:] != first.shape[1:]:
                     raise ValueError(
                         f"cannot batch {key} of shape (N, {', '.join(map(str, value.shape[1:]))}) with "

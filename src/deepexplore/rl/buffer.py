@@ -264,7 +264,11 @@ def pack_records(recs: list[dict]) -> dict[str, Any]:
         "n_nodes": torch.tensor([r["node_features"].shape[0] for r in recs], dtype=torch.int64),
     }
     for k in keys:
-        if k in NODE_KEYS:
+        if k in ("neighbors", "neighbor_mask"):
+            # Sparse graphs differ in neighbour width from graph to graph: pad with masked slots.
+            width = max(r[k].shape[1] for r in recs)
+            arr = np.concatenate([_pad_slots(r[k].astype(_widest(recs, k), copy=False), width) for r in recs], axis=0)
+        elif k in NODE_KEYS:
             arr = np.concatenate([r[k].astype(_widest(recs, k), copy=False) for r in recs], axis=0)
         else:
             arr = np.stack([r[k].astype(_widest(recs, k), copy=False) for r in recs])
@@ -292,6 +296,15 @@ def unpack_records(pool: Mapping[str, Any]) -> list[dict]:
             rec[k] = v
         recs.append(rec)
     return recs
+
+
+def _pad_slots(arr: np.ndarray, width: int) -> np.ndarray:
+    """(N, W) neighbour slots padded with zeros (False: masked) to (N, width)."""
+    if arr.shape[1] == width:
+        return arr
+    out = np.zeros((arr.shape[0], width), dtype=arr.dtype)
+    out[:, : arr.shape[1]] = arr
+    return out
 
 
 def _widest(recs: list[dict], key: str) -> np.dtype:

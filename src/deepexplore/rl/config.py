@@ -37,6 +37,12 @@ class TrainConfig:
     dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
     dagger_beta_decay: float = 0.7   # ... multiplied by this every iteration
     dagger_dataset: int = 40_000     # FIFO capacity, samples
+    # Rehearsal: a directory of an earlier run's DAgger shards (RUN/dagger_data); this share
+    # of every imitation batch is drawn from its newest rehearsal_samples labels, so a stage on
+    # new maps or another profile keeps what the one shipped model already does well.
+    rehearsal_data: str | None = None
+    rehearsal_fraction: float = 0.5
+    rehearsal_samples: int = 40_000
     bc_lr: float = 1e-4
     bc_batch: int = 64
     dagger_max_steps: int = 200
@@ -94,6 +100,11 @@ class TrainConfig:
             if parse_planner_spec(self.teacher)[0].startswith("drl"):
                 raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
             make_planner(self.teacher)  # unknown names or settings fail here, before any work
+        if not 0.0 <= self.rehearsal_fraction < 1.0:
+            raise ValueError(f"--rehearsal-fraction must be in [0, 1), got {self.rehearsal_fraction}")
+        if self.rehearsal_data is not None and not Path(self.rehearsal_data).is_dir():
+            raise ValueError(f"--rehearsal-data {self.rehearsal_data!r} is not a directory; pass a run's "
+                             "dagger_data directory (e.g. runs/NAME/dagger_data)")
         if self.n_step < 1:
             raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:

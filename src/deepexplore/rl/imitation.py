@@ -99,11 +99,45 @@ class ImitationDataset:
                 return
             newer += self._shards[i][1]
 
-    def sample(self, batch_size: int, rng: np.random.Generator):
-        idx = rng.integers(0, len(self.items), size=batch_size)
-        obs = [self.items[i][0] for i in idx]
-        labels = torch.tensor([self.items[i][1] for i in idx], dtype=torch.int64)
-        return collate(obs, OBS_KEYS), labels
+    def draw(self, n: int, rng: np.random.Generator) -> tuple[list, list[int]]:
+        """``n`` samples drawn uniformly with replacement: (observations, labels)."""
+        idx = rng.integers(0, len(self.items), size=n)
+        return [self.items[i][0] for i in idx], [self.items[i][1] for i in idx]
+
+    def sample(self, batch_size: int, rng: np.random.Generator, rehearsal: "ImitationDataset | None" = None,
+               rehearsal_fraction: float = 0.0):
+        """A collated batch and its labels; with ``rehearsal``, that share of it comes from there."""
+        n_old = int(round(batch_size * rehearsal_fraction)) if rehearsal is not None and len(rehearsal) else 0
+        obs, labels = self.draw(batch_size - n_old, rng)
+        if n_old:
+            old_obs, old_labels = rehearsal.draw(n_old, rng)
+            obs, labels = obs + old_obs, labels + old_labels
+        return collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)
+
+
+def load_shards(directory: str | Path, max_samples: int) -> ImitationDataset:
+    """The newest ``max_samples`` labelled samples of another run's ``dagger_data`` shards, as
+    a read-only dataset (nothing is written or deleted there).
+
+    Used for *rehearsal*: a stage that trains on new maps or a new profile keeps drawing part
+    of each batch from an earlier stage's labels, so the one model keeps the old skill too.
+    """
+    directory = Path(directory)
+    found = sorted((int(m.group(1)), f) for f in (directory.iterdir() if directory.is_dir() else [])
+                   if (m := _SHARD_NAME.search(f.name)))
+    if not found:
+        raise FileNotFoundError(f"no DAgger shards (iter-NNNNN.pt) in {directory}; point --rehearsal-data at "
+                                "a run's dagger_data directory")
+    out = ImitationDataset(max_samples)
+    chunks = []
+    for _, f in reversed(found):  # newest first, until full
+        shard = load_checkpoint(f, SHARD_FORMAT)
+        chunks.append(list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True)))
+        if sum(map(len, chunks)) >= max_samples:
+            break
+    for chunk in reversed(chunks):
+        out.items.extend(chunk)
+    return out
 
 
 def bc_update(policy, optimizer, batch: dict, labels: torch.Tensor, grad_clip: float) -> dict[str, float]:

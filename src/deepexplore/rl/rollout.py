@@ -11,8 +11,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.sparse.csgraph import dijkstra
 
 from deepexplore.config import SimConfig
+from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.policy.batch import to_tensors
 from deepexplore.rl.buffer import compact_graph as compact
 from deepexplore.rl.mappool import MapPool
@@ -25,6 +27,35 @@ def slot_of(obs: dict[str, np.ndarray], node: int) -> int | None:
     cur = int(obs["current"])
     hit = np.nonzero((obs["neighbors"][cur] == node) & obs["neighbor_mask"][cur])[0]
     return int(hit[0]) if len(hit) else None
+
+
+def sparse_teacher_slot(graph, sg: SparseGraph, goal: int, tolerance: float) -> int | None:
+    """The sparse action slot most on the way to the teacher's dense ``goal`` node, or None.
+
+    A teacher plans on the dense graph, the policy of the large profile acts on the rarefied
+    one, whose neighbours are up to ``sparse_radius`` away. The label is the sparse neighbour
+    ``n`` with the least detour ``d(robot, n) + d(n, goal)`` among those strictly closer to
+    the goal than the robot (the rule the oracle uses for its own dense steps); detours
+    within one node spacing of the least count as equal, and of those the one nearest the
+    goal wins, since the planner commits to the waypoint it picks. None when no neighbour is
+    closer to the goal (the robot is at it, or it is unreachable). ``graph`` is the dense
+    ``InformativeGraph`` ``sg`` was rarefied from; ``tolerance`` the detour slack (cells).
+    """
+    cur = sg.current
+    slots = np.nonzero(sg.neighbor_mask[cur] & (sg.neighbors[cur] != cur))[0]
+    if len(slots) == 0:
+        return None
+    # Distances *to* the goal: Dijkstra from it on the reversed (directed) dense graph.
+    to_goal = dijkstra(graph.adjacency().T.tocsr(), directed=True, indices=int(goal))
+    dense = sg.nodes[sg.neighbors[cur, slots]]
+    here = to_goal[sg.dense_current]
+    closer = np.isfinite(sg.dense_dist[dense]) & (to_goal[dense] < here - 1e-9)
+    if not closer.any():
+        return None
+    detour = np.where(closer, sg.dense_dist[dense] + to_goal[dense], np.inf)
+    near_best = detour <= detour.min() + tolerance + 1e-9
+    best = np.lexsort((slots, to_goal[dense], ~near_best))[0]
+    return int(slots[best])
 
 
 def policy_slot(policy, obs: dict[str, np.ndarray], greedy: bool, rng: np.random.Generator,
@@ -73,6 +104,8 @@ class RolloutWorker:
         sim = Explorer(self.pool.sample(self.rng, self.specs), self.config)
         teacher = self._teacher()
         teacher.reset(sim)
+        if self.config.rarefaction:
+            return self._sparse_dagger_episode(sim, teacher, beta, t0)
         samples, agree = [], 0
         while not sim.done and sim.steps < self.max_steps:
             obs = sim.observation()
@@ -87,6 +120,50 @@ class RolloutWorker:
             samples.append((compact(obs), label))
             slot = label if self.rng.random() < beta else mine
             sim.move_to(int(obs["neighbors"][int(obs["current"]), slot]))
+        return {"samples": samples, "distance": sim.travel_distance, "steps": sim.steps,
+                "explored": sim.explored_ratio, "success": sim.done,
+                "agreement": agree / max(1, len(samples)), "seconds": time.perf_counter() - t0,
+                "version": self.version}
+
+    def _sparse_dagger_episode(self, sim: Explorer, teacher, beta: float, t0: float) -> dict[str, Any]:
+        """DAgger on the rarefied graph, as the ``drl`` planner of a rarefying profile acts.
+
+        At each decision the policy sees the sparse graph around the robot; the label is the
+        sparse neighbour most on the way to the teacher's goal (``sparse_teacher_slot``; the
+        goal is the teacher's ``goal_node`` where it has one, else its next step). The chosen
+        waypoint (the label with probability ``beta``, else the policy's) is then driven to
+        along the dense graph, scanning at every node, and kept until reached or, if it was
+        chosen for its utility, until that is gone -- the planner's commitment rule. Where no
+        label exists (no sparse neighbour, or none closer to the goal) the teacher's own step
+        is taken and nothing is recorded.
+        """
+        cfg = self.config
+        samples, agree = [], 0
+        while not sim.done and sim.steps < self.max_steps:
+            step = teacher.plan(sim)
+            if step is None:
+                break
+            goal_of = getattr(teacher, "goal_node", None)
+            goal = goal_of(sim) if goal_of is not None else None
+            goal = step if goal is None or goal == sim.current else goal
+            sg = rarefy(sim.graph, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse)
+            label = sparse_teacher_slot(sim.graph, sg, goal, tolerance=cfg.node_spacing or 0.0)
+            if label is None:
+                sim.move_to(step)
+                continue
+            obs = sg.observation(sim.graph, cfg)
+            mine = policy_slot(self.policy, obs, greedy=True, rng=self.rng)
+            agree += mine == label
+            samples.append((compact(obs), label))
+            slot = label if self.rng.random() < beta else mine
+            waypoint = int(sg.nodes[sg.neighbors[sg.current, slot]])
+            for_utility = bool(sim.graph.utility[waypoint] > 0)
+            for node in sg.dense_path_to(int(sg.neighbors[sg.current, slot]))[1:]:
+                if not sim.graph.is_neighbour(sim.current, int(node)):
+                    break  # cannot happen while known free space only grows; re-decide
+                sim.move_to(int(node))
+                if sim.done or sim.steps >= self.max_steps or (for_utility and not sim.graph.utility[waypoint] > 0):
+                    break
         return {"samples": samples, "distance": sim.travel_distance, "steps": sim.steps,
                 "explored": sim.explored_ratio, "success": sim.done,
                 "agreement": agree / max(1, len(samples)), "seconds": time.perf_counter() - t0,

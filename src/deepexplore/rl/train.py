@@ -105,7 +105,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
     from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
     from deepexplore.rl.collector import LocalCollector, RayCollector
-    from deepexplore.rl.imitation import ImitationDataset, bc_update
+    from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 
     run = Path(cfg.run_dir)
     ckpt_path, buffer_path = run / "checkpoint.pt", run / "buffer.pt"
@@ -260,6 +260,11 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         if resume:
             log.info("DAgger dataset: %d samples restored from %s", dataset.restore(counters.dagger_iterations),
                      dataset.directory)
+        rehearsal = None
+        if cfg.rehearsal_data:
+            rehearsal = load_shards(cfg.rehearsal_data, cfg.rehearsal_samples)
+            log.info("rehearsal: %d samples from %s, %.0f %% of every batch", len(rehearsal), cfg.rehearsal_data,
+                     100 * cfg.rehearsal_fraction)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
         while counters.dagger_iterations < cfg.dagger_iterations and time.time() < deadline:
             it = counters.dagger_iterations
@@ -271,7 +276,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
             actor.train()
             stats: dict[str, list[float]] = {}
             for _ in range(cfg.dagger_updates):
-                batch, labels = dataset.sample(cfg.bc_batch, rng)
+                batch, labels = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction)
                 for k, v in bc_update(actor, bc_opt, batch, labels, cfg.bc_grad_clip).items():
                     stats.setdefault(k, []).append(v)
                 counters.bc_updates += 1
