@@ -142,7 +142,12 @@ def test_large_benchmark_cli_end_to_end(tmp_path, capsys):
         assert "planning_ms" not in r and "trajectory" not in r
     data = json.loads(j.read_text())
     assert {s["planner"] for s in data["summary"]} == {"nearest", "drl", "drl-dense"}
-    for e in data["episodes"]:  # per-step times kept for pooling, trajectories not
+    for e in data["episodes"]:  # per-episode timing statistics, no per-step lists by default
+        assert "trajectory" not in e and "planning_ms" not in e
+        assert e["planning_ms_p95"] >= e["planning_ms_median"] > 0
+    assert main(["benchmark", "--profile", "large", "--maps", f"office:1-2:{KNOBS}", "--n", "1",
+                 "--planners", "nearest", "--max-steps", "40", "--json", str(j), "--json-steps"]) == 0
+    for e in json.loads(j.read_text())["episodes"]:  # kept on request, for pooling
         assert "trajectory" not in e and len(e["planning_ms"]) == e["replans"]
     with Image.open(t) as im:
         assert im.format == "PNG" and im.size[0] > 2.5 * im.size[1]  # three panels in a row

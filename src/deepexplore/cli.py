@@ -113,7 +113,7 @@ def cmd_benchmark(args) -> int:
         write_csv(records, args.csv)
         print(f"wrote {args.csv}")
     if args.json:
-        write_json(records, rows, args.json)
+        write_json(records, rows, args.json, per_step=args.json_steps)
         print(f"wrote {args.json}")
     if args.plot:
         plot(records, args.plot, title=f"{args.maps}: {len(specs)} maps")
@@ -173,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
     b.add_argument("--csv", default=None, help="per-episode records as CSV")
     b.add_argument("--json", default=None, help="summary and per-episode records as JSON")
+    b.add_argument("--json-steps", action="store_true",
+                   help="also keep every step's planning time in the JSON (large: ~40 KB per large-profile "
+                        "run; without it each episode keeps its median and p95)")
     b.add_argument("--plot", default=None, help="box plot of path lengths (PNG)")
     b.add_argument("--trajectories", default=None, metavar="PNG",
                    help="trajectory comparison on the first map: one panel per planner with its path, "

@@ -25,8 +25,9 @@ from deepexplore.planners import make_planner, run_episode
 from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
 from deepexplore.sim.explorer import Explorer, check_profile_fits
 
-# Record keys holding per-step lists: left out of CSV; JSON keeps the per-step planning times
-# (so that runs can be pooled later) but not the trajectories (tens of thousands of points).
+# Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
+# of thousands of points) and, unless asked for (``per_step``), the per-step planning times
+# (~40 KB per large-profile run; the records keep their median and p95).
 LIST_KEYS = ("planning_ms", "trajectory")
 JSON_DROPPED = ("trajectory",)
 
@@ -250,8 +251,11 @@ def write_csv(records: list[dict], path: str | Path) -> None:
         w.writerows(flat)
 
 
-def write_json(records: list[dict], rows: list[dict], path: str | Path) -> None:
-    Path(path).write_text(json.dumps({"summary": rows, "episodes": _without(records, JSON_DROPPED)}, indent=1))
+def write_json(records: list[dict], rows: list[dict], path: str | Path, per_step: bool = False) -> None:
+    """Summary rows and per-episode records; ``per_step`` keeps every step's planning time
+    (needed to pool the per-step statistics of several files later)."""
+    dropped = JSON_DROPPED if per_step else LIST_KEYS
+    Path(path).write_text(json.dumps({"summary": rows, "episodes": _without(records, dropped)}, indent=1))
 
 
 def plot(records: list[dict], path: str | Path, title: str = "") -> None:
