@@ -55,6 +55,15 @@ def resolve_inference_precision(precision: str) -> str:
     return precision
 
 
+def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[dict[str, np.ndarray], SparseGraph]:
+    """The rarefied graph around the robot and the policy's observation of it, as the ``drl``
+    planner builds them (training on a rarefying profile uses this too, so that it sees the
+    same graphs): ``keep_covered=False`` keeps the group centres of the utility nodes only."""
+    g, cfg = sim.graph, sim.config
+    sg = rarefy(g, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse, keep_covered=keep_covered)
+    return sg.observation(g, cfg), sg
+
+
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
@@ -164,9 +173,7 @@ class DRLPlanner:
         """The policy's observation: the dense graph's, or the rarefied graph's around the robot."""
         if not self.sparse:
             return sim.observation(), None
-        g, cfg = sim.graph, sim.config
-        sg = rarefy(g, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse, keep_covered=self.keep_covered)
-        return sg.observation(g, cfg), sg
+        return sparse_observation(sim, self.keep_covered)
 
     @torch.inference_mode()
     def plan(self, sim: Explorer) -> int | None:

@@ -14,7 +14,8 @@ import torch
 from scipy.sparse.csgraph import dijkstra
 
 from deepexplore.config import SimConfig
-from deepexplore.graph.rarefaction import SparseGraph, rarefy
+from deepexplore.graph.rarefaction import SparseGraph
+from deepexplore.planners.drl import sparse_observation
 from deepexplore.policy.batch import to_tensors
 from deepexplore.rl.buffer import compact_graph as compact
 from deepexplore.rl.mappool import MapPool
@@ -146,12 +147,11 @@ class RolloutWorker:
             goal_of = getattr(teacher, "goal_node", None)
             goal = goal_of(sim) if goal_of is not None else None
             goal = step if goal is None or goal == sim.current else goal
-            sg = rarefy(sim.graph, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse)
+            obs, sg = sparse_observation(sim)
             label = sparse_teacher_slot(sim.graph, sg, goal, tolerance=cfg.node_spacing or 0.0)
             if label is None:
                 sim.move_to(step)
                 continue
-            obs = sg.observation(sim.graph, cfg)
             mine = policy_slot(self.policy, obs, greedy=True, rng=self.rng)
             agree += mine == label
             samples.append((compact(obs), label))
