@@ -109,3 +109,33 @@ def test_rehearsal_draws_its_share_from_an_earlier_runs_shards(tmp_path):
     assert (widths[:6] <= 3).all() and (widths[6:] > 3).any()
     with pytest.raises(FileNotFoundError, match="no DAgger shards"):
         load_shards(tmp_path / "nothing", 8)
+
+
+def test_shift_moves_coordinates_only_and_stays_in_the_box():
+    from deepexplore.rl.imitation import SHIFT_BOX, shifted
+    obs, _ = _sample(3, n_nodes=6)
+    obs["node_features"][:, :2] *= 0.3  # a small floor near the origin
+    rng = np.random.default_rng(0)
+    offsets = []
+    for _ in range(50):
+        out = shifted(obs, rng)
+        xy = out["node_features"][:, :2]
+        assert (xy >= -1e-6).all() and (xy <= np.asarray(SHIFT_BOX) + 1e-6).all()
+        delta = xy - obs["node_features"][:, :2]
+        assert np.allclose(delta, delta[0], atol=1e-6)  # one rigid translation
+        np.testing.assert_array_equal(out["node_features"][:, 2:], obs["node_features"][:, 2:])
+        assert out["neighbors"] is obs["neighbors"]
+        offsets.append(delta[0])
+    offsets = np.array(offsets)
+    assert offsets[:, 0].max() > 0.3 and offsets[:, 1].max() > 0.2  # it uses the room there is
+    spanning, _ = _sample(4, n_nodes=6)
+    spanning["node_features"][:2, :2] = [[0.0, 0.0], [1.0, 0.75]]  # a graph filling the box stays put
+    np.testing.assert_allclose(shifted(spanning, rng)["node_features"], spanning["node_features"], atol=1e-6)
+
+
+def test_rehearsal_from_several_runs(tmp_path):
+    from deepexplore.rl.imitation import load_shards
+    for name, base in (("a", 0), ("b", 50)):
+        ImitationDataset(100, tmp_path / name).extend([_sample(base + j) for j in range(3)], iteration=0)
+    both = load_shards([tmp_path / "a", tmp_path / "b"], max_samples=10)
+    assert len(both) == 6

@@ -321,6 +321,17 @@ def test_rehearsal_run_mixes_profiles(tmp_path):
                             rehearsal_data=str(small / "dagger_data"), rehearsal_fraction=0.5))
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["counters"]["bc_updates"] == 2 and ckpt["config"]["rehearsal_data"] == str(small / "dagger_data")
+    # The same from the command line, rehearsing two runs, with translated samples.
+    data = f"{small / 'dagger_data'},{run / 'dagger_data'}"
+    assert cli_main(["train", "--run-dir", str(tmp_path / "c"), "--workers", "0", "--eval-maps", "1",
+                     "--profile", "large", "--maps", "office:1000-1003:width_m=50,height_m=40", "--holdout", "2",
+                     "--dagger-iterations", "1", "--dagger-episodes", "1", "--dagger-updates", "2",
+                     "--dagger-max-steps", "40", "--bc-batch", "4", "--teacher", "nearest", "--net", json.dumps(TINY_NET),
+                     "--rehearsal-data", data, "--augment-shift", "true", "--precision", "fp32"]) == 0
+    saved = json.loads((tmp_path / "c" / "config.json").read_text())
+    assert saved["augment_shift"] is True and saved["rehearsal_data"] == data
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--run-dir", str(tmp_path / "d"), "--augment-shift", "maybe"])
     with pytest.raises(ValueError, match="--rehearsal-fraction"):
         tiny_config(tmp_path, rehearsal_fraction=1.0).validate()
     with pytest.raises(ValueError, match="not a directory"):

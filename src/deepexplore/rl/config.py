@@ -37,12 +37,16 @@ class TrainConfig:
     dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
     dagger_beta_decay: float = 0.7   # ... multiplied by this every iteration
     dagger_dataset: int = 40_000     # FIFO capacity, samples
-    # Rehearsal: a directory of an earlier run's DAgger shards (RUN/dagger_data); this share
-    # of every imitation batch is drawn from its newest rehearsal_samples labels, so a stage on
-    # new maps or another profile keeps what the one shipped model already does well.
+    # Rehearsal: directories of earlier runs' DAgger shards (RUN/dagger_data, comma-separated);
+    # this share of every imitation batch is drawn from their newest rehearsal_samples labels
+    # (each), so a stage on new maps or another profile keeps what the model already does well.
     rehearsal_data: str | None = None
     rehearsal_fraction: float = 0.5
     rehearsal_samples: int = 40_000
+    # Translate each imitation sample's node coordinates by a random offset that keeps them in
+    # the small profile's map box ([0, 1] x [0, 0.75] in feature units): exploration does not
+    # depend on where a floor lies, but a policy taught on small floors near the origin does.
+    augment_shift: bool = False
     bc_lr: float = 1e-4
     bc_batch: int = 64
     dagger_max_steps: int = 200
@@ -76,6 +80,9 @@ class TrainConfig:
     reward_finish: float = 20.0
     net: dict = field(default_factory=dict)  # NetConfig overrides (embed_dim, n_layers, ...)
 
+    def rehearsal_dirs(self) -> list[str]:
+        return [d.strip() for d in (self.rehearsal_data or "").split(",") if d.strip()]
+
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(asdict(self), indent=1))
 
@@ -102,9 +109,10 @@ class TrainConfig:
             make_planner(self.teacher)  # unknown names or settings fail here, before any work
         if not 0.0 <= self.rehearsal_fraction < 1.0:
             raise ValueError(f"--rehearsal-fraction must be in [0, 1), got {self.rehearsal_fraction}")
-        if self.rehearsal_data is not None and not Path(self.rehearsal_data).is_dir():
-            raise ValueError(f"--rehearsal-data {self.rehearsal_data!r} is not a directory; pass a run's "
-                             "dagger_data directory (e.g. runs/NAME/dagger_data)")
+        for d in self.rehearsal_dirs():
+            if not Path(d).is_dir():
+                raise ValueError(f"--rehearsal-data {d!r} is not a directory; pass runs' dagger_data "
+                                 "directories (e.g. runs/NAME/dagger_data), comma-separated")
         if self.n_step < 1:
             raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:

@@ -105,38 +105,62 @@ class ImitationDataset:
         return [self.items[i][0] for i in idx], [self.items[i][1] for i in idx]
 
     def sample(self, batch_size: int, rng: np.random.Generator, rehearsal: "ImitationDataset | None" = None,
-               rehearsal_fraction: float = 0.0):
-        """A collated batch and its labels; with ``rehearsal``, that share of it comes from there."""
+               rehearsal_fraction: float = 0.0, shift: bool = False):
+        """A collated batch and its labels; with ``rehearsal``, that share of it comes from there;
+        with ``shift``, every graph is translated at random (``shifted``)."""
         n_old = int(round(batch_size * rehearsal_fraction)) if rehearsal is not None and len(rehearsal) else 0
         obs, labels = self.draw(batch_size - n_old, rng)
         if n_old:
             old_obs, old_labels = rehearsal.draw(n_old, rng)
             obs, labels = obs + old_obs, labels + old_labels
+        if shift:
+            obs = [shifted(o, rng) for o in obs]
         return collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)
 
 
-def load_shards(directory: str | Path, max_samples: int) -> ImitationDataset:
-    """The newest ``max_samples`` labelled samples of another run's ``dagger_data`` shards, as
-    a read-only dataset (nothing is written or deleted there).
+#: The coordinate box of the small profile's 640 x 480 maps in feature units (x / 640, y / 640).
+SHIFT_BOX = (1.0, 0.75)
+
+
+def shifted(obs: dict, rng: np.random.Generator, box: tuple[float, float] = SHIFT_BOX) -> dict:
+    """``obs`` with its node coordinates (features 0, 1) moved by one random offset that keeps
+    them inside ``box`` (a graph already spanning the box stays put). Labels stay valid: only
+    positions move, not the graph, the utilities or the path lengths."""
+    feats = obs["node_features"]
+    lo, hi = feats[:, :2].min(axis=0), feats[:, :2].max(axis=0)
+    room = np.maximum(np.asarray(box, dtype=np.float64) - hi, 0.0)
+    back = np.maximum(lo, 0.0)
+    offset = rng.uniform(-back, room).astype(np.float32)
+    out = dict(obs)
+    out["node_features"] = feats.copy()
+    out["node_features"][:, :2] += offset
+    return out
+
+
+def load_shards(directories, max_samples: int) -> ImitationDataset:
+    """The newest ``max_samples`` labelled samples of each of other runs' ``dagger_data``
+    shard directories (one path or several), as a read-only dataset (nothing is written or
+    deleted there).
 
     Used for *rehearsal*: a stage that trains on new maps or a new profile keeps drawing part
-    of each batch from an earlier stage's labels, so the one model keeps the old skill too.
+    of each batch from earlier stages' labels, so the one model keeps the old skill too.
     """
-    directory = Path(directory)
-    found = sorted((int(m.group(1)), f) for f in (directory.iterdir() if directory.is_dir() else [])
-                   if (m := _SHARD_NAME.search(f.name)))
-    if not found:
-        raise FileNotFoundError(f"no DAgger shards (iter-NNNNN.pt) in {directory}; point --rehearsal-data at "
-                                "a run's dagger_data directory")
-    out = ImitationDataset(max_samples)
-    chunks = []
-    for _, f in reversed(found):  # newest first, until full
-        shard = load_checkpoint(f, SHARD_FORMAT)
-        chunks.append(list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True)))
-        if sum(map(len, chunks)) >= max_samples:
-            break
-    for chunk in reversed(chunks):
-        out.items.extend(chunk)
+    dirs = [Path(directories)] if isinstance(directories, (str, Path)) else [Path(d) for d in directories]
+    out = ImitationDataset(max_samples * len(dirs))
+    for directory in dirs:
+        found = sorted((int(m.group(1)), f) for f in (directory.iterdir() if directory.is_dir() else [])
+                       if (m := _SHARD_NAME.search(f.name)))
+        if not found:
+            raise FileNotFoundError(f"no DAgger shards (iter-NNNNN.pt) in {directory}; point --rehearsal-data "
+                                    "at runs' dagger_data directories")
+        chunks = []
+        for _, f in reversed(found):  # newest first, until full
+            shard = load_checkpoint(f, SHARD_FORMAT)
+            chunks.append(list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True)))
+            if sum(map(len, chunks)) >= max_samples:
+                break
+        for chunk in reversed(chunks):
+            out.items.extend(chunk)
     return out
 
 

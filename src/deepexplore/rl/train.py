@@ -262,7 +262,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
                      dataset.directory)
         rehearsal = None
         if cfg.rehearsal_data:
-            rehearsal = load_shards(cfg.rehearsal_data, cfg.rehearsal_samples)
+            rehearsal = load_shards(cfg.rehearsal_dirs(), cfg.rehearsal_samples)
             log.info("rehearsal: %d samples from %s, %.0f %% of every batch", len(rehearsal), cfg.rehearsal_data,
                      100 * cfg.rehearsal_fraction)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
@@ -276,7 +276,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
             actor.train()
             stats: dict[str, list[float]] = {}
             for _ in range(cfg.dagger_updates):
-                batch, labels = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction)
+                batch, labels = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction,
+                                               shift=cfg.augment_shift)
                 for k, v in bc_update(actor, bc_opt, batch, labels, cfg.bc_grad_clip).items():
                     stats.setdefault(k, []).append(v)
                 counters.bc_updates += 1
@@ -357,6 +358,13 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
 
 
 # ---------------------------------------------------------------------------------- CLI
+def _flag_value(text: str) -> bool:
+    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value
+
+
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="a config JSON (e.g. a run's config.json); flags override it")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
@@ -365,7 +373,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
             continue
         flag = "--" + f.name.replace("_", "-")
         kind = {"int": int, "float": float, "str": str, "str | None": str,
-                "float | None": float}.get(str(f.type), str)
+                "float | None": float, "bool": _flag_value}.get(str(f.type), str)
         p.add_argument(flag, type=kind, default=None, help=f"(default: {f.default})")
     p.add_argument("--net", default=None, help='NetConfig overrides as JSON, e.g. \'{"n_layers": 4}\'')
 
