@@ -336,3 +336,29 @@ def test_rehearsal_run_mixes_profiles(tmp_path):
         tiny_config(tmp_path, rehearsal_fraction=1.0).validate()
     with pytest.raises(ValueError, match="not a directory"):
         tiny_config(tmp_path, rehearsal_data=str(tmp_path / "none")).validate()
+
+
+def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
+    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.rl.checkpoint import POLICY_FORMAT, blend_policies
+    cfg = NetConfig(precision="fp32", **TINY_NET)
+    nets = []
+    for seed, name in ((0, "a.pt"), (1, "b.pt")):
+        torch.manual_seed(seed)
+        net = PolicyNet(cfg)
+        save_atomic({"format": POLICY_FORMAT, "net_config": cfg.to_dict(), "policy": net.state_dict(),
+                     "meta": {"name": name}}, tmp_path / name)
+        nets.append(net.state_dict())
+    out = blend_policies(tmp_path / "a.pt", tmp_path / "b.pt", 0.75, tmp_path / "c.pt")
+    c = load_checkpoint(out, POLICY_FORMAT)
+    for k, v in c["policy"].items():
+        torch.testing.assert_close(v, 0.25 * nets[0][k] + 0.75 * nets[1][k])
+    assert c["meta"]["wise_ft"]["alpha"] == 0.75 and c["meta"]["wise_ft"]["base_meta"] == {"name": "a.pt"}
+    make_planner("drl", checkpoint=str(out))  # loads as a planner
+    other = NetConfig(precision="fp32", **{**TINY_NET, "embed_dim": 8})
+    save_atomic({"format": POLICY_FORMAT, "net_config": other.to_dict(), "policy": PolicyNet(other).state_dict()},
+                tmp_path / "d.pt")
+    with pytest.raises(CheckpointError, match="networks differ"):
+        blend_policies(tmp_path / "a.pt", tmp_path / "d.pt", 0.5, tmp_path / "e.pt")
+    with pytest.raises(ValueError, match="alpha"):
+        blend_policies(tmp_path / "a.pt", tmp_path / "b.pt", 1.5, tmp_path / "e.pt")

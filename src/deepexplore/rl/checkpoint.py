@@ -64,3 +64,26 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str | None = None)
 def default_policy_path() -> Path:
     """The model shipped inside the package."""
     return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"
+
+
+def blend_policies(base: str | os.PathLike, finetuned: str | os.PathLike, alpha: float,
+                   out: str | os.PathLike) -> Path:
+    """Write ``(1 - alpha) * base + alpha * finetuned`` (weight interpolation, "WiSE-FT") as a
+    policy checkpoint and return its path.
+
+    ``finetuned`` must be a fine-tuning of ``base`` (same network shape): a stage on new maps
+    or another profile forgets some of the old skill, and the blend trades part of the new
+    skill for it back (the shipped model is such a blend, see docs/results.md). Both lineages
+    and ``alpha`` go into the new checkpoint's ``meta``.
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    a, b = load_checkpoint(base, POLICY_FORMAT), load_checkpoint(finetuned, POLICY_FORMAT)
+    if a["net_config"] != b["net_config"] or a["policy"].keys() != b["policy"].keys():
+        raise CheckpointError(f"cannot blend {base} and {finetuned}: their networks differ "
+                              f"({a['net_config']} vs {b['net_config']}); blend a model with its own fine-tuning")
+    state = {k: torch.lerp(a["policy"][k].float(), b["policy"][k].float(), alpha).to(a["policy"][k].dtype)
+             if a["policy"][k].is_floating_point() else b["policy"][k] for k in a["policy"]}
+    meta = {"wise_ft": {"alpha": alpha, "base": str(base), "base_meta": a.get("meta", {}),
+                        "finetuned": str(finetuned), "finetuned_meta": b.get("meta", {})}}
+    return save_atomic({"format": POLICY_FORMAT, "net_config": b["net_config"], "policy": state, "meta": meta}, out)
