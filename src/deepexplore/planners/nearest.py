@@ -33,9 +33,10 @@ class NearestFrontierPlanner:
     """
 
     name = "nearest"
+    _goal: int | None = None  # the last decision's target (also for users that never reset)
 
     def reset(self, sim: Explorer) -> None:
-        pass
+        self._goal = None
 
     def target(self, sim: Explorer) -> tuple[int, np.ndarray] | None:
         """The nearest candidate node and the shortest-path predecessors, or None."""
@@ -46,12 +47,12 @@ class NearestFrontierPlanner:
         return int(cand[np.argmin(dist[cand])]), pred
 
     def goal_node(self, sim: Explorer) -> int | None:
-        """The frontier node a decision from here heads for, or None."""
-        found = self.target(sim)
-        return None if found is None else found[0]
+        """The frontier node the last decision headed for, or None."""
+        return self._goal
 
     def plan(self, sim: Explorer) -> int | None:
         found = self.target(sim)
+        self._goal = None if found is None else found[0]
         if found is None:
             return None
         target, pred = found

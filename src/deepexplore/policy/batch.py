@@ -27,7 +27,7 @@ import torch
 #: Keys whose first axis is the node axis (padded along it when batching).
 NODE_KEYS: tuple[str, ...] = ("node_features", "node_mask", "neighbors", "neighbor_mask")
 #: Node keys whose second axis is the neighbour slot (padded to the widest in a batch).
-_NEIGHBOUR_KEYS: frozenset[str] = frozenset({"neighbors", "neighbor_mask"})
+NEIGHBOUR_KEYS: frozenset[str] = frozenset({"neighbors", "neighbor_mask"})
 #: Keys with one value (or one fixed-size row) per graph.
 GRAPH_KEYS: tuple[str, ...] = ("current", "action_nodes", "action_mask")
 OBS_KEYS: tuple[str, ...] = ("node_features", "node_mask", "neighbors", "neighbor_mask", "current")
@@ -111,7 +111,7 @@ def collate(
             first = np.asarray(observations[0][key])
             dtype = dtype or first.dtype
             tail = first.shape[1:]
-            if key in _NEIGHBOUR_KEYS:
+            if key in NEIGHBOUR_KEYS:
                 # Graphs of different settings have different neighbour counts (k = 20 on the
                 # small profile, the sparse graph's 10 + repairs on the large one): pad the
                 # slot axis too, with masked slots, so one batch can hold both.
@@ -120,7 +120,7 @@ def collate(
             for i, o in enumerate(observations):
                 n = sizes[i]
                 value = np.asarray(o[key])
-                if key in _NEIGHBOUR_KEYS:
+                if key in NEIGHBOUR_KEYS:
                     arr[i, :n, : value.shape[1]] = value[:n]
                     continue
                 if value.shape[1:] != first.shape[1:]:

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from deepexplore.policy.batch import CRITIC_KEYS, NODE_KEYS, OBS_KEYS, collate, num_real_nodes
+from deepexplore.policy.batch import CRITIC_KEYS, NEIGHBOUR_KEYS, NODE_KEYS, OBS_KEYS, collate, num_real_nodes
 
 GRAPH_FIELDS: tuple[str, ...] = ("obs", "critic_obs", "next_obs", "next_critic_obs")
 # Keys of a stored record (node_mask is implied by the record's length).
@@ -264,7 +264,7 @@ def pack_records(recs: list[dict]) -> dict[str, Any]:
         "n_nodes": torch.tensor([r["node_features"].shape[0] for r in recs], dtype=torch.int64),
     }
     for k in keys:
-        if k in ("neighbors", "neighbor_mask"):
+        if k in NEIGHBOUR_KEYS:
             # Sparse graphs differ in neighbour width from graph to graph: pad with masked slots.
             width = max(r[k].shape[1] for r in recs)
             arr = np.concatenate([_pad_slots(r[k].astype(_widest(recs, k), copy=False), width) for r in recs], axis=0)

@@ -24,6 +24,19 @@ SHARD_FORMAT = "deepexplore-dagger-shard-v1"
 _SHARD_NAME = re.compile(r"iter-(\d+)\.pt$")
 
 
+def shard_files(directory: Path) -> list[tuple[int, Path]]:
+    """``(iteration, path)`` of the DAgger shards in ``directory``, oldest first (none if absent)."""
+    if not directory.is_dir():
+        return []
+    return sorted((int(m.group(1)), f) for f in directory.iterdir() if (m := _SHARD_NAME.search(f.name)))
+
+
+def read_shard(path: Path) -> list[tuple[dict, int]]:
+    """The (observation, teacher slot) samples of one shard."""
+    shard = load_checkpoint(path, SHARD_FORMAT)
+    return list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True))
+
+
 class ImitationDataset:
     """FIFO of (observation, teacher slot) pairs.
 
@@ -63,21 +76,17 @@ class ImitationDataset:
         if self.directory is None or not self.directory.is_dir():
             return 0
         shards = []
-        for f in self.directory.iterdir():
-            m = _SHARD_NAME.search(f.name)
-            if m is None:
-                continue
-            if int(m.group(1)) >= iterations:
+        for it, f in shard_files(self.directory):
+            if it >= iterations:
                 f.unlink()
             else:
-                shards.append((int(m.group(1)), f))
+                shards.append((it, f))
         kept, total = [], 0
         for _, f in sorted(shards, reverse=True):  # newest first, until the FIFO is full
             if total >= self.capacity:
                 f.unlink()  # older than everything the FIFO keeps
                 continue
-            shard = load_checkpoint(f, SHARD_FORMAT)
-            samples = list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True))
+            samples = read_shard(f)
             kept.append((f, samples))
             total += len(samples)
         self.items.clear()
@@ -148,16 +157,15 @@ def load_shards(directories, max_samples: int) -> ImitationDataset:
     dirs = [Path(directories)] if isinstance(directories, (str, Path)) else [Path(d) for d in directories]
     out = ImitationDataset(max_samples * len(dirs))
     for directory in dirs:
-        found = sorted((int(m.group(1)), f) for f in (directory.iterdir() if directory.is_dir() else [])
-                       if (m := _SHARD_NAME.search(f.name)))
+        found = shard_files(directory)
         if not found:
             raise FileNotFoundError(f"no DAgger shards (iter-NNNNN.pt) in {directory}; point --rehearsal-data "
                                     "at runs' dagger_data directories")
-        chunks = []
+        chunks, total = [], 0
         for _, f in reversed(found):  # newest first, until full
-            shard = load_checkpoint(f, SHARD_FORMAT)
-            chunks.append(list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True)))
-            if sum(map(len, chunks)) >= max_samples:
+            chunks.append(read_shard(f))
+            total += len(chunks[-1])
+            if total >= max_samples:
                 break
         for chunk in reversed(chunks):
             out.items.extend(chunk)

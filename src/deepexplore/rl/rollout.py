@@ -139,12 +139,12 @@ class RolloutWorker:
         is taken and nothing is recorded.
         """
         cfg = self.config
+        goal_of = getattr(teacher, "goal_node", None)
         samples, agree = [], 0
         while not sim.done and sim.steps < self.max_steps:
             step = teacher.plan(sim)
             if step is None:
                 break
-            goal_of = getattr(teacher, "goal_node", None)
             goal = goal_of(sim) if goal_of is not None else None
             goal = step if goal is None or goal == sim.current else goal
             obs, sg = sparse_observation(sim)
