@@ -362,3 +362,32 @@ def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
         blend_policies(tmp_path / "a.pt", tmp_path / "d.pt", 0.5, tmp_path / "e.pt")
     with pytest.raises(ValueError, match="alpha"):
         blend_policies(tmp_path / "a.pt", tmp_path / "b.pt", 1.5, tmp_path / "e.pt")
+
+
+def test_eval_spec_plays_the_benchmark_and_snapshots_keep_every_checkpoint(tmp_path):
+    """``eval_spec`` evaluates on another map set, in the profile's motion, against the same
+    nearest baseline ``deepexplore benchmark`` reports; ``snapshots`` keeps each checkpoint's policy."""
+    from deepexplore.bench.runner import run_benchmark
+    from deepexplore.config import LARGE
+    spec = "office:1003:width_m=50,height_m=40"
+    run = train(tiny_config(tmp_path, profile="large", maps="office:1000-1002:width_m=50,height_m=40", holdout=1,
+                            dagger_iterations=2, teacher="nearest", dagger_max_steps=40, eval_spec=spec,
+                            snapshots=True, checkpoint_minutes=0.0))
+    base = json.loads((run / "eval_baseline.json").read_text())
+    bench = run_benchmark(["nearest"], [spec], config=LARGE, progress=False)[0]
+    assert base["specs"] == [spec] and base["motion"] == "continuous"
+    assert base["nearest"] == [pytest.approx(bench["distance_m"], abs=0.01)]  # metres, as the table
+    assert (run / "eval.csv").read_text().strip().endswith(f"{base['nearest'][0]:.1f}")
+    snaps = sorted(p.name for p in (run / "snapshots").iterdir())
+    assert snaps == ["policy-0000002.pt", "policy-0000004.pt"]
+    last = load_checkpoint(run / "snapshots" / snaps[-1])
+    for k, v in load_checkpoint(run / "policy.pt")["policy"].items():
+        assert torch.equal(v, last["policy"][k]), k
+    make_planner("drl", checkpoint=str(run / "snapshots" / snaps[0]))
+    # Resumed with another evaluation set, the baseline is measured again for it.
+    other = "office:1004:width_m=50,height_m=40"
+    train(tiny_config(tmp_path, profile="large", maps="office:1000-1002:width_m=50,height_m=40", holdout=1,
+                      dagger_iterations=2, eval_spec=other), resume=True, overrides={"eval_spec"})
+    assert json.loads((run / "eval_baseline.json").read_text())["specs"] == [other]
+    with pytest.raises(ValueError, match="--eval-spec"):
+        tiny_config(tmp_path, eval_spec="office:9-3").validate()

@@ -29,6 +29,14 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     eval_minutes: float = 10.0
     eval_maps: int = 20              # validation maps (held out) for the greedy evaluation
+    # A map set to evaluate on instead (e.g. "office:300-309"), played as `deepexplore benchmark`
+    # plays it (the profile's motion). For stages whose training maps differ from the maps the
+    # model is meant for: on small office floors the held-out floors' score stayed flat while
+    # full-size floors got 20 % shorter.
+    eval_spec: str | None = None
+    # Keep the policy of every checkpoint as snapshots/policy-UPDATES.pt, to pick one later by
+    # an evaluation the training loop does not run (each is ~6 MB).
+    snapshots: bool = False
     # --- warm start by imitation (DAgger); 0 iterations = SAC only ---
     dagger_iterations: int = 0
     teacher: str = "oracle"          # planner spec, e.g. "utility:potential_scale=1.0"
@@ -113,6 +121,12 @@ class TrainConfig:
             if not Path(d).is_dir():
                 raise ValueError(f"--rehearsal-data {d!r} is not a directory; pass runs' dagger_data "
                                  "directories (e.g. runs/NAME/dagger_data), comma-separated")
+        if self.eval_spec is not None:
+            from deepexplore.maps import MapError, list_map_specs
+            try:
+                list_map_specs(self.eval_spec)
+            except MapError as e:
+                raise ValueError(f"--eval-spec {self.eval_spec!r}: {e}") from e
         if self.n_step < 1:
             raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:

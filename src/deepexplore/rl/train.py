@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from deepexplore.config import PROFILES
+from deepexplore.maps import list_map_specs
 from deepexplore.rl.checkpoint import POLICY_FORMAT, RUN_FORMAT, load_checkpoint, save_atomic
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.mappool import MapPool
@@ -50,30 +51,39 @@ def git_revision() -> str:
         return "unknown"
 
 
-def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
-    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get)."""
+def _episode(spec: str, profile: str, planner):
+    """One episode of ``planner`` on ``spec`` as ``deepexplore benchmark`` runs it: in the
+    profile's motion, so that a run's evaluation and a benchmark report the same numbers."""
     from deepexplore.maps import load_map
     from deepexplore.planners import run_episode
-    from deepexplore.planners.drl import DRLPlanner
     from deepexplore.sim import Explorer
+    from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+
+    config = PROFILES[profile]
+    if config.motion == "continuous":
+        return run_continuous_episode(ContinuousExplorer(load_map(spec), config), planner)
+    return run_episode(Explorer(load_map(spec), config), planner)
+
+
+def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
+    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get)."""
+    from deepexplore.planners.drl import DRLPlanner
 
     planner = DRLPlanner.from_policy(actor)
     was_training = actor.training
     actor.eval()
-    res = [run_episode(Explorer(load_map(s), PROFILES[profile]), planner) for s in specs]
+    res = [_episode(s, profile, planner) for s in specs]
     actor.train(was_training)
     return {"distance": float(np.mean([r.distance for r in res])),
             "success": float(np.mean([r.success for r in res])),
             "explored": float(np.mean([r.explored for r in res])),
-            "steps": float(np.mean([r.steps for r in res])),
+            "steps": float(np.mean([getattr(r, "steps", getattr(r, "replans", 0)) for r in res])),
             "per_map": [r.distance for r in res]}
 
 
 def baseline_distances(specs: list[str], profile: str, planner: str = "nearest") -> list[float]:
-    from deepexplore.maps import load_map
-    from deepexplore.planners import make_planner, run_episode
-    from deepexplore.sim import Explorer
-    return [run_episode(Explorer(load_map(s), PROFILES[profile]), make_planner(planner)).distance for s in specs]
+    from deepexplore.planners import make_planner
+    return [_episode(s, profile, make_planner(planner)).distance for s in specs]
 
 
 @dataclasses.dataclass
@@ -90,7 +100,7 @@ class Counters:
 
 # ---------------------------------------------------------------------------------- train
 RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes", "eval_minutes",
-                      "checkpoint_minutes", "learner_threads")
+                      "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
 
 
 def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: set[str] | None = None) -> Path:
@@ -185,12 +195,18 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     writer = SummaryWriter(str(run / "tb"))
     writer.add_text("config", "```\n" + json.dumps(dataclasses.asdict(cfg), indent=1) + "\n```", 0)
     pool = MapPool(cfg.maps, cfg.holdout)
-    eval_specs = pool.heldout_specs("validation", cfg.eval_maps)
+    eval_specs = (list_map_specs(cfg.eval_spec) if cfg.eval_spec
+                  else pool.heldout_specs("validation", cfg.eval_maps))
+    eval_motion = PROFILES[cfg.profile].motion
     base_file = run / "eval_baseline.json"
-    if base_file.exists():
-        baseline = json.loads(base_file.read_text())
-    else:
-        baseline = {"specs": eval_specs, "nearest": baseline_distances(eval_specs, cfg.profile)}
+    baseline = json.loads(base_file.read_text()) if base_file.exists() else {}
+    # Recomputed when the evaluation changed: another map set, or a file from before the
+    # evaluation followed the profile's motion (those were all discrete).
+    if baseline.get("specs") != eval_specs or baseline.get("motion", "discrete") != eval_motion:
+        if baseline:
+            log.info("evaluation changed (%d maps, %s motion): new nearest baseline", len(eval_specs), eval_motion)
+        baseline = {"specs": eval_specs, "motion": eval_motion,
+                    "nearest": baseline_distances(eval_specs, cfg.profile)}
         base_file.write_text(json.dumps(baseline))
     nearest_mean = float(np.mean(baseline["nearest"]))
 
@@ -216,8 +232,11 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         save_atomic(state, ckpt_path)
         if buffer is not None and len(buffer):
             save_atomic({"format": "deepexplore-buffer-v1", "buffer": buffer.state_dict()}, buffer_path)
-        save_atomic({"format": POLICY_FORMAT, "net_config": net_config.to_dict(), "policy": actor.state_dict(),
-                     "meta": meta}, run / "policy.pt")
+        policy = {"format": POLICY_FORMAT, "net_config": net_config.to_dict(), "policy": actor.state_dict(),
+                  "meta": meta}
+        save_atomic(policy, run / "policy.pt")
+        if cfg.snapshots:
+            save_atomic(policy, run / "snapshots" / f"policy-{counters.bc_updates + counters.sac_updates:07d}.pt")
 
     def maybe_eval(force: bool = False) -> None:
         nonlocal last_eval
