@@ -354,6 +354,25 @@ def test_utility_brute_force(explored_states):
     assert nonzero > 0
 
 
+def test_utility_brute_force_on_one_cell_frontiers():
+    """The large profile's per-cell frontiers (block 1), incremental along a walk, match the
+    brute force too, including partial row sets and a map edge in the disk."""
+    from deepexplore.config import LARGE
+    from deepexplore.maps import load_map
+    sim = Explorer(load_map("office:1003:width_m=50,height_m=40"), LARGE)
+    rng = np.random.default_rng(3)
+    checked = nonzero = 0
+    for _ in range(4):
+        random_walk(sim, rng, 6)
+        g = sim.graph
+        util, vis = brute_force_utility(g, sim.belief, sim.frontiers, LARGE)
+        assert g.utility[: g.n].tolist() == util
+        assert g.visible_frontiers[: g.n].tolist() == vis
+        checked += g.n
+        nonzero += sum(u > 0 for u in util)
+    assert checked > 100 and nonzero > 0
+
+
 def test_utility_threshold_zeroes_small_counts():
     gm = generate_dungeon(8)
     sim = Explorer(gm, SMALL)

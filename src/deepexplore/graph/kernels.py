@@ -52,11 +52,46 @@ def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radi
     code): the robot has scanned from there, and what it still "sees" from there are frontiers
     in lidar shadow that this viewpoint can never resolve. ``visible`` receives the count
     before thresholding, for planners that must finish off the last small frontiers.
+
+    Why the frontier list: with the large profile's one-cell frontier blocks the disk around
+    a node is ~90 x 90 blocks, of which a few dozen are frontiers; scanning the disk per node
+    was most of the cost (the rollout teacher spent ~40 % of its time here). The frontier
+    blocks of the rows' common window are listed once, by block row, and each node walks only
+    the rows its disk meets.
     """
     hb, wb = frontier.shape
+    m = rows.shape[0]
+    if m == 0:
+        return
     r2 = radius * radius
     reach = int(np.ceil(radius / block)) + 1
-    for r in range(rows.shape[0]):
+    # The common window of the rows' disks, in blocks.
+    by_lo, by_hi, bx_lo, bx_hi = hb, -1, wb, -1
+    for r in range(m):
+        i = rows[r]
+        by_lo = min(by_lo, coords[i, 1] // block - reach)
+        by_hi = max(by_hi, coords[i, 1] // block + reach)
+        bx_lo = min(bx_lo, coords[i, 0] // block - reach)
+        bx_hi = max(bx_hi, coords[i, 0] // block + reach)
+    by_lo, bx_lo = max(0, by_lo), max(0, bx_lo)
+    by_hi, bx_hi = min(hb - 1, by_hi), min(wb - 1, bx_hi)
+    # Frontier blocks of the window, CSR by block row: columns of row by at ptr[by - by_lo] ...
+    height = max(0, by_hi - by_lo + 1)
+    ptr = np.zeros(height + 1, dtype=np.int64)
+    for by in range(by_lo, by_hi + 1):
+        c = 0
+        for bx in range(bx_lo, bx_hi + 1):
+            if frontier[by, bx]:
+                c += 1
+        ptr[by - by_lo + 1] = ptr[by - by_lo] + c
+    cols = np.empty(ptr[height], dtype=np.int64)
+    t = 0
+    for by in range(by_lo, by_hi + 1):
+        for bx in range(bx_lo, bx_hi + 1):
+            if frontier[by, bx]:
+                cols[t] = bx
+                t += 1
+    for r in range(m):
         i = rows[r]
         if visited_keys[keys[i]]:
             utility[i] = 0
@@ -64,17 +99,16 @@ def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radi
             continue
         x = coords[i, 0]
         y = coords[i, 1]
-        bx_c = x // block
         by_c = y // block
         count = 0
-        for by in range(max(0, by_c - reach), min(hb, by_c + reach + 1)):
+        for by in range(max(by_lo, by_c - reach), min(by_hi, by_c + reach) + 1):
             fy = by * block
-            for bx in range(max(0, bx_c - reach), min(wb, bx_c + reach + 1)):
-                if not frontier[by, bx]:
-                    continue
-                fx = bx * block
-                d2 = (fx - x) * (fx - x) + (fy - y) * (fy - y)
-                if d2 >= r2:
+            dy2 = (fy - y) * (fy - y)
+            if dy2 >= r2:
+                continue
+            for t in range(ptr[by - by_lo], ptr[by - by_lo + 1]):
+                fx = cols[t] * block
+                if (fx - x) * (fx - x) + dy2 >= r2:
                     continue
                 if segment_clear(belief, x, y, fx, fy):
                     count += 1
