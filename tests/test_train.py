@@ -362,6 +362,18 @@ def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
         blend_policies(tmp_path / "a.pt", tmp_path / "d.pt", 0.5, tmp_path / "e.pt")
     with pytest.raises(ValueError, match="alpha"):
         blend_policies(tmp_path / "a.pt", tmp_path / "b.pt", 1.5, tmp_path / "e.pt")
+    # Averaging: the mean of the weights, lineage kept; one checkpoint or another net refused.
+    from deepexplore.rl.checkpoint import average_policies
+    out = average_policies([tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"], tmp_path / "avg.pt")
+    avg = load_checkpoint(out, POLICY_FORMAT)
+    for k, v in avg["policy"].items():
+        torch.testing.assert_close(v, (nets[0][k] + nets[1][k] + c["policy"][k]) / 3)
+    assert avg["meta"]["average_of"] == [str(tmp_path / n) for n in ("a.pt", "b.pt", "c.pt")]
+    make_planner("drl", checkpoint=str(out))
+    with pytest.raises(ValueError, match="at least two"):
+        average_policies([tmp_path / "a.pt"], tmp_path / "e.pt")
+    with pytest.raises(CheckpointError, match="networks differ"):
+        average_policies([tmp_path / "a.pt", tmp_path / "d.pt"], tmp_path / "e.pt")
 
 
 def test_eval_spec_plays_the_benchmark_and_snapshots_keep_every_checkpoint(tmp_path):

@@ -66,6 +66,22 @@ def default_policy_path() -> Path:
     return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"
 
 
+def _load_same_networks(paths: list[str | os.PathLike], hint: str) -> list[dict]:
+    cks = [load_checkpoint(p, POLICY_FORMAT) for p in paths]
+    for p, c in zip(paths[1:], cks[1:]):
+        if c["net_config"] != cks[0]["net_config"] or c["policy"].keys() != cks[0]["policy"].keys():
+            raise CheckpointError(f"cannot combine {paths[0]} and {p}: their networks differ "
+                                  f"({cks[0]['net_config']} vs {c['net_config']}); {hint}")
+    return cks
+
+
+def _weighted_policy(cks: list[dict], weights: list[float]) -> dict:
+    """``sum_i w_i * weights_i / sum_i w_i`` of the floating-point tensors; integer buffers from the last."""
+    first, total = cks[0]["policy"], float(sum(weights))
+    return {k: (sum(w * c["policy"][k].float() for w, c in zip(weights, cks)) / total).to(first[k].dtype)
+            if first[k].is_floating_point() else cks[-1]["policy"][k] for k in first}
+
+
 def blend_policies(base: str | os.PathLike, finetuned: str | os.PathLike, alpha: float,
                    out: str | os.PathLike) -> Path:
     """Write ``(1 - alpha) * base + alpha * finetuned`` (weight interpolation, "WiSE-FT") as a
@@ -78,12 +94,27 @@ def blend_policies(base: str | os.PathLike, finetuned: str | os.PathLike, alpha:
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    a, b = load_checkpoint(base, POLICY_FORMAT), load_checkpoint(finetuned, POLICY_FORMAT)
-    if a["net_config"] != b["net_config"] or a["policy"].keys() != b["policy"].keys():
-        raise CheckpointError(f"cannot blend {base} and {finetuned}: their networks differ "
-                              f"({a['net_config']} vs {b['net_config']}); blend a model with its own fine-tuning")
-    state = {k: torch.lerp(a["policy"][k].float(), b["policy"][k].float(), alpha).to(a["policy"][k].dtype)
-             if a["policy"][k].is_floating_point() else b["policy"][k] for k in a["policy"]}
+    a, b = _load_same_networks([base, finetuned], "blend a model with its own fine-tuning")
     meta = {"wise_ft": {"alpha": alpha, "base": str(base), "base_meta": a.get("meta", {}),
                         "finetuned": str(finetuned), "finetuned_meta": b.get("meta", {})}}
-    return save_atomic({"format": POLICY_FORMAT, "net_config": b["net_config"], "policy": state, "meta": meta}, out)
+    return save_atomic({"format": POLICY_FORMAT, "net_config": b["net_config"],
+                        "policy": _weighted_policy([a, b], [1.0 - alpha, alpha]), "meta": meta}, out)
+
+
+def average_policies(paths: list[str | os.PathLike], out: str | os.PathLike) -> Path:
+    """Write the uniform weight average of policy checkpoints (stochastic weight averaging)
+    and return its path.
+
+    The checkpoints should be snapshots of one training run (``--snapshots true``) some
+    updates apart: single snapshots of an imitation stage differ by up to 9 % in mean path on
+    full-size offices, and their average is better than most of them on both the offices and
+    the small maps (docs/results.md, "Session 8"). Every source's path and counters go into ``meta``.
+    """
+    if len(paths) < 2:
+        raise ValueError(f"average_policies needs at least two checkpoints, got {len(paths)}")
+    cks = _load_same_networks(list(paths), "average snapshots of one training run")
+    meta = {"average_of": [str(p) for p in paths],
+            "sources_meta": [{"counters": c.get("meta", {}).get("counters"), "init_policy": c.get("meta", {}).get("init_policy")}
+                             for c in cks]}
+    return save_atomic({"format": POLICY_FORMAT, "net_config": cks[0]["net_config"],
+                        "policy": _weighted_policy(cks, [1.0] * len(cks)), "meta": meta}, out)
