@@ -206,3 +206,28 @@ def test_reversible_route_drives_one_way_edges_backwards(tiny):
     route = sim.escape_route()  # from any node: steps are edges one way or the other
     assert route and all(g.is_neighbour(u, v) or g.is_neighbour(v, u)
                          for u, v in zip([sim.current] + route[:-1], route))
+
+
+def test_escape_route_is_followed_to_its_end(tiny, monkeypatch):
+    """Once the loop escapes a one-way region along reversed edges, it drives that route to its
+    end before asking the planner again: a planner routing on the directed graph would pull the
+    robot straight back (drl-dense shuttled between two nodes on office:103 until the time cap)."""
+    asked = []
+
+    class Stubborn:
+        name = "stubborn"
+
+        def reset(self, sim):
+            pass
+
+        def plan(self, sim):
+            asked.append(bool(sim.route_reversible and sim.route))
+            return sim.current
+
+    # No directed route exists anywhere, so every decision has to escape.
+    monkeypatch.setattr(ContinuousExplorer, "route_from_pose", lambda self, target: None)
+    sim = ContinuousExplorer(tiny, PROFILES["large"])
+    res = run_continuous_episode(sim, Stubborn(), max_decisions=25)
+    assert res.escapes > 0 and sim.travel_distance > 0
+    assert len(asked) < res.replans + 1 and not any(asked)
+    check_motions(sim)

@@ -173,12 +173,15 @@ def test_drl_loop_guard_rescues_a_looping_policy():
     res = run_episode(sim, planner)
     assert res.success and planner.guard_fired > 0
 
-    class Unguarded(DRLPlanner):  # the same policy without the guard never finishes
+    class Unguarded(DRLPlanner):  # the same policy with no rescue to fall back on never finishes
         def _start_rescue(self, sim):
             return None
 
     bare = Unguarded.from_policy(_GreedyUtilityPolicy())
-    assert not run_episode(sim, bare).success
+    stuck = run_episode(sim, bare)
+    # At the first loop it hands back None (the continuous simulator then escapes along
+    # reversed edges) instead of repeating the loop until the step cap.
+    assert not stuck.success and stuck.end_reason == "no_target" and bare.guard_fired == 1
 
 
 def test_drl_loop_guard_on_the_sparse_graph_in_the_discrete_sim():

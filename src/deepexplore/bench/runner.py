@@ -153,7 +153,8 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
     Discrete records: mean ± std path length, success rate, steps, planning ms, setup time.
     Continuous records (Table II): mean ± std over episodes of distance (m), makespan (s),
     m^2/m and m^2/s; per-step planning time pooled over every step of every episode (mean,
-    std, median, p95, in ms); guard firings per episode. ``vs_<baseline>``: paired gain in
+    std, median, p95, in ms); guard firings per episode (the simulator's oscillation guard
+    plus the planner's own loop guard, e.g. drl's). ``vs_<baseline>``: paired gain in
     distance (and, continuous, in makespan) against the baseline planner.
     """
     planners = list(dict.fromkeys(r["planner"] for r in records))
@@ -173,7 +174,8 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
             row.update(planning_ms_mean=float(steps.mean()), planning_ms_std=float(steps.std()),
                        planning_ms_median=float(np.median(steps)),
                        planning_ms_p95=float(np.percentile(steps, 95)), steps=int(steps.size),
-                       guard_fired_mean=float(np.mean([r["guard_fired"] for r in rs])))
+                       guard_fired_mean=float(np.mean([r["guard_fired"] + r.get("planner_guard_fired", 0)
+                                                        for r in rs])))
             gains = {"": "distance_m", "_makespan": "makespan_s"}
         else:
             d = np.array([r["distance"] for r in rs])

@@ -219,7 +219,14 @@ class DRLPlanner:
             self.guard_fired += 1
             self._goal = None
             fb = self._start_rescue(sim)
-            target = fb if fb is not None else target
+            if fb is None:
+                # No frontier is reachable on the directed graph from here: repeating the loop
+                # would gain nothing, so hand back to the simulator, which routes out of a
+                # one-way region (``escape_route``) or ends the episode. Re-issuing the looping
+                # waypoint instead shuttled the dense planner between two nodes 5 cells apart
+                # for 5,775 decisions on office:103, until the time cap at 69 % explored.
+                return None
+            target = fb
         self._known_when_left[int(sim.graph.keys[sim.current])] = sim.known_reachable
         return target
 

@@ -414,10 +414,11 @@ class ContinuousResult:
     success: bool
     replans: int  # decisions taken (planner calls and guard fallbacks)
     waypoint_changes: int  # decisions that changed the waypoint before it was reached
-    guard_fired: int
+    guard_fired: int  # the two-waypoint oscillation guard of this loop
     end_reason: str
     reroutes: int = 0  # see ContinuousExplorer.reroutes
     escapes: int = 0  # routes over reversed edges out of a one-way region (escape_route)
+    planner_guard_fired: int = 0  # the planner's own loop guard, where it has one (drl)
     planning_s: list[float] = field(repr=False, default_factory=list)
     trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
 
@@ -448,7 +449,8 @@ class ContinuousResult:
             "planning_ms_median": round(1e3 * self.planning_s_median, 3),
             "planning_ms_p95": round(1e3 * self.planning_s_p95, 3),
             "replans": self.replans, "waypoint_changes": self.waypoint_changes,
-            "guard_fired": self.guard_fired, "reroutes": self.reroutes, "escapes": self.escapes,
+            "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
+            "reroutes": self.reroutes, "escapes": self.escapes,
             "end_reason": self.end_reason,
         }
 
@@ -497,62 +499,69 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
             reason = "max_decisions"
             break
         # ---------------------------------------------------------------- decide
-        t0 = time.perf_counter()
-        g = sim.graph
-        target: int | None = None
-        if fallback is not None:
-            idx = int(g.index_of_key[fallback])
-            if idx == sim.current and sim.at_node or not (g.utility[idx] > 0 or g.visible_frontiers[idx] > 0):
-                fallback = None
-            else:
-                target = idx
-        if target is None:
-            w = planner.plan(sim)
-            if w is not None:
-                w = int(w)
-                if not history or history[-1][1] != w:
-                    if sim.waypoint is not None and w != sim.waypoint:
-                        changes += 1
-                    history.append((replans, w))
-                    h = history[-4:]
-                    if (len(h) == 4 and h[0][1] == h[2][1] and h[1][1] == h[3][1] and h[0][1] != h[1][1]
-                            and h[3][0] - h[0][0] <= guard_window):
-                        fired += 1
-                        history.clear()
-                        fb = fallback_target()
-                        if fb is not None:
-                            fallback = int(g.keys[fb])
-                            w = fb
-                target = w
-            else:
-                target = fallback_target()
-        route = None if target is None else sim.route_from_pose(target)
-        escaping = False
-        if route is None and target is not None:
-            # The planner's waypoint is out of reach: go to the nearest frontier instead.
-            target = fallback_target()
+        if sim.route_reversible and sim.route:
+            # An escape route (edges driven backwards, see ``escape_route``) is followed to its
+            # end without asking the planner: it routes on the directed graph and would pull the
+            # robot straight back into the one-way region it is leaving (drl-dense on office:103
+            # shuttled between two nodes for 5,775 decisions and stopped at 69 % explored).
+            pass
+        else:
+            t0 = time.perf_counter()
+            g = sim.graph
+            target: int | None = None
+            if fallback is not None:
+                idx = int(g.index_of_key[fallback])
+                if idx == sim.current and sim.at_node or not (g.utility[idx] > 0 or g.visible_frontiers[idx] > 0):
+                    fallback = None
+                else:
+                    target = idx
+            if target is None:
+                w = planner.plan(sim)
+                if w is not None:
+                    w = int(w)
+                    if not history or history[-1][1] != w:
+                        if sim.waypoint is not None and w != sim.waypoint:
+                            changes += 1
+                        history.append((replans, w))
+                        h = history[-4:]
+                        if (len(h) == 4 and h[0][1] == h[2][1] and h[1][1] == h[3][1] and h[0][1] != h[1][1]
+                                and h[3][0] - h[0][0] <= guard_window):
+                            fired += 1
+                            history.clear()
+                            fb = fallback_target()
+                            if fb is not None:
+                                fallback = int(g.keys[fb])
+                                w = fb
+                    target = w
+                else:
+                    target = fallback_target()
             route = None if target is None else sim.route_from_pose(target)
-        replans += 1
-        think = time.perf_counter() - t0 + sim.sense_s
-        sim.sense_s = 0.0
-        planning.append(think)
-        sim.clock += think
-        sim.think_time += think
-        if route is None and sim.at_node:
-            # Nothing reachable on the directed graph: leave along reversed edges if that helps.
-            route = sim.escape_route()
-            if route is not None:
-                escapes += 1
-                escaping = True
+            escaping = False
+            if route is None and target is not None:
+                # The planner's waypoint is out of reach: go to the nearest frontier instead.
+                target = fallback_target()
+                route = None if target is None else sim.route_from_pose(target)
+            replans += 1
+            think = time.perf_counter() - t0 + sim.sense_s
+            sim.sense_s = 0.0
+            planning.append(think)
+            sim.clock += think
+            sim.think_time += think
+            if route is None and sim.at_node:
+                # Nothing reachable on the directed graph: leave along reversed edges if that helps.
+                route = sim.escape_route()
+                if route is not None:
+                    escapes += 1
+                    escaping = True
+                    target = route[-1]
+            if route is None:
+                if sim.at_node:
+                    reason = "no_target"
+                    break
+                route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
                 target = route[-1]
-        if route is None:
-            if sim.at_node:
-                reason = "no_target"
-                break
-            route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
-            target = route[-1]
-        sim.waypoint = target
-        sim.set_route(route, reversible=escaping)
+            sim.waypoint = target
+            sim.set_route(route, reversible=escaping)
         # ---------------------------------------------------------------- drive
         budget = min(period, max(0.0, max_time_s - sim.clock)) * speed
         if budget < 1e-9:
@@ -579,5 +588,6 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
         distance=cfg.metres(sim.travel_distance), makespan=sim.clock, drive_time=sim.drive_time,
         think_time=sim.think_time, explored_area=area, explored=sim.explored_ratio,
         success=sim.done, replans=replans, waypoint_changes=changes, guard_fired=fired,
-        end_reason=reason, reroutes=sim.reroutes, escapes=escapes, planning_s=planning, trajectory=list(sim.trajectory),
+        end_reason=reason, reroutes=sim.reroutes, escapes=escapes,
+        planner_guard_fired=int(getattr(planner, "guard_fired", 0)), planning_s=planning, trajectory=list(sim.trajectory),
     )
