@@ -82,7 +82,7 @@ class ImitationDataset:
             else:
                 shards.append((it, f))
         kept, total = [], 0
-        for _, f in sorted(shards, reverse=True):  # newest first, until the FIFO is full
+        for _, f in reversed(shards):  # newest first (shard_files sorts), until the FIFO is full
             if total >= self.capacity:
                 f.unlink()  # older than everything the FIFO keeps
                 continue

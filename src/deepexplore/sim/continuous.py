@@ -499,13 +499,11 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
             reason = "max_decisions"
             break
         # ---------------------------------------------------------------- decide
-        if sim.route_reversible and sim.route:
-            # An escape route (edges driven backwards, see ``escape_route``) is followed to its
-            # end without asking the planner: it routes on the directed graph and would pull the
-            # robot straight back into the one-way region it is leaving (drl-dense on office:103
-            # shuttled between two nodes for 5,775 decisions and stopped at 69 % explored).
-            pass
-        else:
+        # An escape route (edges driven backwards, see ``escape_route``) is followed to its end
+        # without asking the planner: it routes on the directed graph and would pull the robot
+        # straight back into the one-way region it is leaving (drl-dense on office:103 shuttled
+        # between two nodes for 5,775 decisions and stopped at 69 % explored).
+        if not (sim.route_reversible and sim.route):
             t0 = time.perf_counter()
             g = sim.graph
             target: int | None = None
