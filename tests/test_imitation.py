@@ -31,7 +31,7 @@ def test_shards_restore_the_fifo_exactly(tmp_path):
     back = ImitationDataset(10, tmp_path)
     assert back.restore(iterations=3) == 10
     assert all(_same(a, b) for a, b in zip(data.items, back.items, strict=True))
-    batch, labels = back.sample(6, np.random.default_rng(0))
+    [(batch, labels)] = back.sample(6, np.random.default_rng(0))
     assert batch["node_features"].shape[0] == 6 and labels.shape == (6,)
 
 
@@ -102,11 +102,12 @@ def test_rehearsal_draws_its_share_from_an_earlier_runs_shards(tmp_path):
 
     new = ImitationDataset(10)
     new.extend([_sample(j, k=3) for j in range(4)])
-    batch, labels = new.sample(8, np.random.default_rng(0), rehearsal, rehearsal_fraction=0.25)
-    # 6 new graphs (width 3) and 2 old ones (width 7) in one batch, padded to width 7.
-    assert batch["neighbors"].shape[0] == 8 and batch["neighbors"].shape[2] == 7
-    widths = batch["neighbor_mask"].any(dim=1).sum(dim=1)  # used slots per graph
-    assert (widths[:6] <= 3).all() and (widths[6:] > 3).any()
+    (batch, labels), (old_batch, old_labels) = new.sample(8, np.random.default_rng(0), rehearsal,
+                                                          rehearsal_fraction=0.25)
+    # 6 new graphs (width 3) and 2 old ones (width 7), each part padded only to its own width.
+    assert batch["neighbors"].shape[:3:2] == (6, 3) and labels.shape == (6,)
+    assert old_batch["neighbors"].shape[:3:2] == (2, 7) and old_labels.shape == (2,)
+    assert (old_batch["neighbor_mask"].any(dim=1).sum(dim=1) > 3).any()
     with pytest.raises(FileNotFoundError, match="no DAgger shards"):
         load_shards(tmp_path / "nothing", 8)
 
@@ -139,3 +140,35 @@ def test_rehearsal_from_several_runs(tmp_path):
         ImitationDataset(100, tmp_path / name).extend([_sample(base + j) for j in range(3)], iteration=0)
     both = load_shards([tmp_path / "a", tmp_path / "b"], max_samples=10)
     assert len(both) == 6
+
+
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+def test_bc_update_over_parts_equals_one_mixed_batch():
+    """Collating the rehearsed part apart (less padding) must not change the step."""
+    import copy
+
+    import torch
+
+    from deepexplore.policy.batch import OBS_KEYS, collate
+    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.rl.imitation import bc_update
+
+    def sample(i, n_nodes, k):
+        obs, label = _sample(i, n_nodes, k)
+        obs["neighbor_mask"][:] = True  # every slot valid, so every label is a legal action
+        return obs, label
+
+    small = [sample(i, 4, 3) for i in range(5)]
+    large = [sample(10 + i, 30, 7) for i in range(3)]
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(embed_dim=32, n_heads=4, n_layers=2, ff_dim=64))
+    twin = copy.deepcopy(net)
+    parts = [(collate([o for o, _ in group], OBS_KEYS), torch.tensor([y for _, y in group])) for group in (small, large)]
+    mixed = [(collate([o for o, _ in small + large], OBS_KEYS), torch.tensor([y for _, y in small + large]))]
+    a = bc_update(net, torch.optim.SGD(net.parameters(), lr=0.1), parts, grad_clip=1e9)
+    b = bc_update(twin, torch.optim.SGD(twin.parameters(), lr=0.1), mixed, grad_clip=1e9)
+    for key in ("bc/loss", "bc/accuracy", "bc/entropy", "bc/grad_norm"):
+        assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    for p, q in zip(net.parameters(), twin.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert a["bc/loss"] > 0.0

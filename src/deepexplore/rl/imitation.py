@@ -114,17 +114,25 @@ class ImitationDataset:
         return [self.items[i][0] for i in idx], [self.items[i][1] for i in idx]
 
     def sample(self, batch_size: int, rng: np.random.Generator, rehearsal: "ImitationDataset | None" = None,
-               rehearsal_fraction: float = 0.0, shift: bool = False):
-        """A collated batch and its labels; with ``rehearsal``, that share of it comes from there;
-        with ``shift``, every graph is translated at random (``shifted``)."""
+               rehearsal_fraction: float = 0.0, shift: bool = False) -> list[tuple[dict, torch.Tensor]]:
+        """A batch as ``[(collated graphs, labels), ...]``: this dataset's part, then, with
+        ``rehearsal``, that share of ``batch_size`` drawn from there; with ``shift``, every
+        graph is translated at random (``shifted``).
+
+        The parts are collated apart because a batch is padded to its largest graph: a
+        large-profile sparse graph has ~20 nodes, a rehearsed small-map graph ~250, and one
+        mixed batch would pay the attention cost of 250 nodes for all of them.
+        """
         n_old = int(round(batch_size * rehearsal_fraction)) if rehearsal is not None and len(rehearsal) else 0
-        obs, labels = self.draw(batch_size - n_old, rng)
-        if n_old:
-            old_obs, old_labels = rehearsal.draw(n_old, rng)
-            obs, labels = obs + old_obs, labels + old_labels
-        if shift:
-            obs = [shifted(o, rng) for o in obs]
-        return collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)
+        parts = []
+        for source, n in ((self, batch_size - n_old), (rehearsal, n_old)):
+            if n == 0:
+                continue
+            obs, labels = source.draw(n, rng)
+            if shift:
+                obs = [shifted(o, rng) for o in obs]
+            parts.append((collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)))
+        return parts
 
 
 #: The coordinate box of the small profile's 640 x 480 maps in feature units (x / 640, y / 640).
@@ -172,17 +180,23 @@ def load_shards(directories, max_samples: int) -> ImitationDataset:
     return out
 
 
-def bc_update(policy, optimizer, batch: dict, labels: torch.Tensor, grad_clip: float) -> dict[str, float]:
-    """One cross-entropy step of the actor towards the teacher's slots."""
-    logits = policy(batch)
-    loss = F.cross_entropy(logits.float(), labels)
+def bc_update(policy, optimizer, parts: list[tuple[dict, torch.Tensor]], grad_clip: float) -> dict[str, float]:
+    """One cross-entropy step of the actor towards the teacher's slots, over a batch given as
+    separately collated parts (``ImitationDataset.sample``): the loss is the mean over all
+    samples, exactly as if they had been one batch."""
+    total = sum(len(labels) for _, labels in parts)
+    loss = torch.zeros(())
+    correct = entropy = 0.0
+    for batch, labels in parts:
+        logits = policy(batch).float()
+        loss = loss + F.cross_entropy(logits, labels, reduction="sum") / total
+        with torch.no_grad():
+            correct += float((logits.argmax(-1) == labels).sum())
+            p = torch.softmax(logits, -1)
+            entropy += float(-(p * torch.log(p.clamp_min(1e-12))).sum())
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
     optimizer.step()
-    with torch.no_grad():
-        acc = (logits.argmax(-1) == labels).float().mean()
-        p = torch.softmax(logits.float(), -1)
-        entropy = -(p * torch.log(p.clamp_min(1e-12))).sum(-1).mean()
-    return {"bc/loss": float(loss.detach()), "bc/accuracy": float(acc), "bc/entropy": float(entropy),
+    return {"bc/loss": float(loss.detach()), "bc/accuracy": correct / total, "bc/entropy": entropy / total,
             "bc/grad_norm": float(norm)}

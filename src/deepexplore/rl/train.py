@@ -295,9 +295,8 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
             actor.train()
             stats: dict[str, list[float]] = {}
             for _ in range(cfg.dagger_updates):
-                batch, labels = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction,
-                                               shift=cfg.augment_shift)
-                for k, v in bc_update(actor, bc_opt, batch, labels, cfg.bc_grad_clip).items():
+                parts = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
+                for k, v in bc_update(actor, bc_opt, parts, cfg.bc_grad_clip).items():
                     stats.setdefault(k, []).append(v)
                 counters.bc_updates += 1
             version += 1
