@@ -216,3 +216,24 @@ def test_deferred_utilities_change_nothing(monkeypatch):
     np.testing.assert_array_equal(ta, tb)
     np.testing.assert_array_equal(ua, ub)
     assert da == db and ea == eb and da > 0
+
+
+def test_play_episode_runs_the_motion_asked_for(small_run):
+    """``play_episode`` (benchmark and training's evaluation) plays the same episodes as the
+    two loops it dispatches to, and refuses an unknown motion by name."""
+    from deepexplore.planners import play_episode, run_episode
+    from deepexplore.sim.continuous import ContinuousResult
+    from deepexplore.sim.explorer import Explorer
+
+    def untimed(result) -> dict:  # the makespan includes the measured planning time
+        return {k: v for k, v in result.record().items() if not k.endswith(("_ms", "_s")) and "ms_" not in k}
+
+    _, direct = small_run
+    cont = play_episode(small_map(), SPACED.with_(motion="continuous"), NearestFrontierPlanner())
+    assert isinstance(cont, ContinuousResult) and untimed(cont) == untimed(direct)
+    assert cont.distance == direct.distance and cont.replans == direct.replans
+    disc = play_episode(small_map(), SPACED, NearestFrontierPlanner(), motion="discrete", max_steps=7)
+    ref = run_episode(Explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
+    assert untimed(disc) == untimed(ref) and disc.steps == 7 and disc.end_reason == "max_steps"
+    with pytest.raises(ValueError, match="motion must be one of discrete, continuous"):
+        play_episode(small_map(), SPACED, NearestFrontierPlanner(), motion="teleport")

@@ -21,9 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from deepexplore.config import MOTIONS, SMALL, SimConfig
-from deepexplore.planners import make_planner, run_episode
-from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
-from deepexplore.sim.explorer import Explorer, check_profile_fits
+from deepexplore.planners import make_planner, play_episode
+from deepexplore.sim.explorer import check_profile_fits
 
 # Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
 # of thousands of points) and, unless asked for (``per_step``), the per-step planning times
@@ -58,27 +57,17 @@ def _run_job(job: Job) -> list[dict]:
     gridmap = load_map(job.map_spec)
     kwargs = dict(job.planner_kwargs)
     out = []
-    if job.motion == "continuous":
-        # The continuous episode's time cap is max_steps edges' worth of driving.
-        cfg = job.config if job.max_steps is None else job.config.with_(max_steps=job.max_steps)
-        csim = ContinuousExplorer(gridmap, cfg)
-        for name in job.planners:
-            res = run_continuous_episode(csim, make_planner(name, **kwargs.get(name, {})))
-            rec = res.record()
-            rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
-            rec["planning_ms"] = [round(1e3 * t, 3) for t in res.planning_s]
-            if job.keep_trajectory:
-                rec["trajectory"] = res.trajectory
-            out.append(rec)
-        return out
-    sim = Explorer(gridmap, job.config)
     for name in job.planners:
-        result = run_episode(sim, make_planner(name, **kwargs.get(name, {})), job.max_steps)
+        result = play_episode(gridmap, job.config, make_planner(name, **kwargs.get(name, {})), job.motion,
+                              job.max_steps)
         rec = result.record()
-        rec["map"], rec["planner"] = job.map_spec, name
-        rec["planning_ms_p95"] = round(result.planning_ms_p95, 4)
-        rec["setup_ms"] = round(result.setup_ms, 2)
-        rec["end_reason"] = result.end_reason
+        rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
+        if job.motion == "continuous":
+            rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
+        else:
+            rec["planning_ms_p95"] = round(result.planning_ms_p95, 4)
+            rec["setup_ms"] = round(result.setup_ms, 2)
+            rec["end_reason"] = result.end_reason
         if job.keep_trajectory:
             rec["trajectory"] = result.trajectory
         out.append(rec)

@@ -52,17 +52,11 @@ def git_revision() -> str:
 
 
 def _episode(spec: str, profile: str, planner):
-    """One episode of ``planner`` on ``spec`` as ``deepexplore benchmark`` runs it: in the
-    profile's motion, so that a run's evaluation and a benchmark report the same numbers."""
+    """One episode of ``planner`` on ``spec`` in the profile's motion (``play_episode``)."""
     from deepexplore.maps import load_map
-    from deepexplore.planners import run_episode
-    from deepexplore.sim import Explorer
-    from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+    from deepexplore.planners import play_episode
 
-    config = PROFILES[profile]
-    if config.motion == "continuous":
-        return run_continuous_episode(ContinuousExplorer(load_map(spec), config), planner)
-    return run_episode(Explorer(load_map(spec), config), planner)
+    return play_episode(load_map(spec), PROFILES[profile], planner)
 
 
 def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
