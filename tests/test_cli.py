@@ -39,6 +39,31 @@ def test_explore_max_steps_not_done(capsys):
     assert "NOT done" in out and "max_steps" in out
 
 
+def test_explore_large_profile_drives_continuously(tmp_path, capsys):
+    """``--profile large`` explores in its own motion (Table II units), like ``benchmark``;
+    ``--motion discrete`` still decides on arrival."""
+    office = "office:5:width_m=40,height_m=30"
+    gif = tmp_path / "run.gif"
+    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--gif", str(gif)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "motion        continuous (2 m/s, replanning every 0.8 s)" in out
+    fields = {line[:14].strip(): line[14:] for line in out.splitlines()}
+    metres, seconds = float(fields["path length"].split()[0]), float(fields["makespan"].split()[0])
+    assert fields["path length"].endswith(" m") and "m²" in fields["explored"] and "(done)" in fields["explored"]
+    assert seconds >= metres / 2.0  # at 2 m/s, plus waiting for plans
+    replans = int(fields["replans"].split()[0])
+    with Image.open(gif) as im:
+        # The start, then a frame per replanning tick (the GIF writer merges identical ones).
+        assert replans > 20 and replans // 2 < im.n_frames <= replans + 2
+
+    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--max-steps", "3"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "NOT done: max_time" in out
+    rc = main(["explore", "--profile", "large", "--motion", "discrete", "--map", office, "--planner", "nearest"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "steps" in out and "cells (" in out and "makespan" not in out
+
+
 def test_benchmark_outputs(tmp_path, capsys):
     c, j, p = tmp_path / "r.csv", tmp_path / "r.json", tmp_path / "r.png"
     rc = main(["benchmark", "--maps", "generated", "--n", "2", "--planners", "nearest,utility",

@@ -219,9 +219,9 @@ def test_deferred_utilities_change_nothing(monkeypatch):
 
 
 def test_play_episode_runs_the_motion_asked_for(small_run):
-    """``play_episode`` (benchmark and training's evaluation) plays the same episodes as the
-    two loops it dispatches to, and refuses an unknown motion by name."""
-    from deepexplore.planners import play_episode, run_episode
+    """``make_explorer`` + ``play_episode`` (explore, benchmark, training's evaluation) play the
+    same episodes as the two loops they dispatch to, and an unknown motion is refused by name."""
+    from deepexplore.planners import make_explorer, play_episode, run_episode
     from deepexplore.sim.continuous import ContinuousResult
     from deepexplore.sim.explorer import Explorer
 
@@ -229,11 +229,16 @@ def test_play_episode_runs_the_motion_asked_for(small_run):
         return {k: v for k, v in result.record().items() if not k.endswith(("_ms", "_s")) and "ms_" not in k}
 
     _, direct = small_run
-    cont = play_episode(small_map(), SPACED.with_(motion="continuous"), NearestFrontierPlanner())
-    assert isinstance(cont, ContinuousResult) and untimed(cont) == untimed(direct)
-    assert cont.distance == direct.distance and cont.replans == direct.replans
-    disc = play_episode(small_map(), SPACED, NearestFrontierPlanner(), motion="discrete", max_steps=7)
+    sim = make_explorer(small_map(), SPACED.with_(motion="continuous"))
+    ticks = []
+    cont = play_episode(sim, NearestFrontierPlanner(), on_step=lambda s: ticks.append(s.clock))
+    assert isinstance(sim, ContinuousExplorer) and isinstance(cont, ContinuousResult)
+    assert untimed(cont) == untimed(direct) and cont.distance == direct.distance
+    assert len(ticks) >= cont.replans > 0 and ticks == sorted(ticks)  # one call per tick
+    capped = play_episode(make_explorer(small_map(), SPACED, "continuous"), NearestFrontierPlanner(), max_steps=3)
+    assert capped.end_reason == "max_time" and capped.makespan < cont.makespan
+    disc = play_episode(make_explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
     ref = run_episode(Explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
     assert untimed(disc) == untimed(ref) and disc.steps == 7 and disc.end_reason == "max_steps"
     with pytest.raises(ValueError, match="motion must be one of discrete, continuous"):
-        play_episode(small_map(), SPACED, NearestFrontierPlanner(), motion="teleport")
+        make_explorer(small_map(), SPACED, motion="teleport")

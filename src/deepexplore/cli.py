@@ -40,8 +40,7 @@ def _default_planner() -> str:
 
 def cmd_explore(args) -> int:
     from deepexplore.maps import MapError, load_map
-    from deepexplore.planners import make_planner, run_episode
-    from deepexplore.sim import Explorer
+    from deepexplore.planners import make_explorer, make_planner, play_episode
     from deepexplore.viz import render_frame, save_gif, save_png
 
     config = PROFILES[args.profile]
@@ -57,23 +56,34 @@ def cmd_explore(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        sim = Explorer(gridmap, config)
+        sim = make_explorer(gridmap, config, args.motion)
     except MapError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    continuous = (args.motion or config.motion) == "continuous"
     frames: list[np.ndarray] = []
     on_step = (lambda s: frames.append(render_frame(s))) if args.gif else None
     if args.gif:
         frames.append(render_frame(sim))
-    result = run_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
+    result = play_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
     print(f"planner       {planner.name}")
-    metres = f" ({result.distance * gridmap.resolution:.1f} m)" if gridmap.resolution != 1.0 else ""
-    print(f"path length   {result.distance:.1f} cells{metres}")
-    print(f"steps         {result.steps}")
-    print(f"explored      {100 * result.explored:.2f} % of reachable free space "
-          f"({'done' if result.success else 'NOT done: ' + result.end_reason})")
-    print(f"planning ms   median {result.planning_ms_median:.2f}, p95 {result.planning_ms_p95:.2f}")
+    ending = "done" if result.success else "NOT done: " + result.end_reason
+    if continuous:
+        print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
+        print(f"path length   {result.distance:.1f} m")
+        print(f"makespan      {result.makespan:.1f} s (planning {result.think_time:.1f} s)")
+        print(f"replans       {result.replans} (oscillation guard fired {result.guard_fired + result.planner_guard_fired}"
+              " times)")
+        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_area:.0f} m² "
+              f"({ending})")
+        print(f"planning ms   median {1e3 * result.planning_s_median:.2f}, p95 {1e3 * result.planning_s_p95:.2f}")
+    else:
+        metres = f" ({result.distance * gridmap.resolution:.1f} m)" if gridmap.resolution != 1.0 else ""
+        print(f"path length   {result.distance:.1f} cells{metres}")
+        print(f"steps         {result.steps}")
+        print(f"explored      {100 * result.explored:.2f} % of reachable free space ({ending})")
+        print(f"planning ms   median {result.planning_ms_median:.2f}, p95 {result.planning_ms_p95:.2f}")
     if args.png:
         save_png(render_frame(sim), args.png)
         print(f"wrote {args.png}")
@@ -142,9 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
     e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
     e.add_argument("--profile", default="small", choices=sorted(PROFILES),
-                   help="simulator settings; explore always decides on arrival at each node (discrete "
-                        "motion), `benchmark --profile large` drives continuously")
-    e.add_argument("--max-steps", type=int, default=None, help="decision cap (default: the profile's)")
+                   help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
+                        "rarefaction)")
+    e.add_argument("--motion", default=None, choices=["discrete", "continuous"],
+                   help="discrete: decide on arrival at each node; continuous: drive and replan every "
+                        "replan_period_s, reporting metres and seconds (default: the profile's, continuous "
+                        "for large)")
+    e.add_argument("--max-steps", type=int, default=None,
+                   help="cap: decisions (discrete) or this many edges' worth of driving time (continuous); "
+                        "default: the profile's")
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
     e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")

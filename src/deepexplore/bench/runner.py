@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from deepexplore.config import MOTIONS, SMALL, SimConfig
-from deepexplore.planners import make_planner, play_episode
+from deepexplore.planners import make_explorer, make_planner, play_episode
 from deepexplore.sim.explorer import check_profile_fits
 
 # Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
@@ -57,9 +57,9 @@ def _run_job(job: Job) -> list[dict]:
     gridmap = load_map(job.map_spec)
     kwargs = dict(job.planner_kwargs)
     out = []
-    for name in job.planners:
-        result = play_episode(gridmap, job.config, make_planner(name, **kwargs.get(name, {})), job.motion,
-                              job.max_steps)
+    sim = make_explorer(gridmap, job.config, job.motion)
+    for name in job.planners:  # play_episode resets the simulator for each
+        result = play_episode(sim, make_planner(name, **kwargs.get(name, {})), job.max_steps)
         rec = result.record()
         rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
         if job.motion == "continuous":

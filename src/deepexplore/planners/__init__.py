@@ -7,7 +7,7 @@ import inspect
 from functools import partial
 from typing import Callable
 
-from deepexplore.planners.base import EpisodeResult, Planner, play_episode, run_episode
+from deepexplore.planners.base import EpisodeResult, Planner, make_explorer, play_episode, run_episode
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.hierarchical import HierarchicalPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
@@ -65,4 +65,4 @@ def make_planner(name: str, **kwargs) -> Planner:
 
 
 __all__ = ["DRLPlanner", "PLANNERS", "RolloutPlanner", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
-           "make_planner", "parse_planner_spec", "play_episode", "run_episode"]
+           "make_explorer", "make_planner", "parse_planner_spec", "play_episode", "run_episode"]

@@ -97,25 +97,32 @@ def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
     )
 
 
-def play_episode(gridmap, config, planner: Planner, motion: str | None = None, max_steps: int | None = None):
-    """One episode of ``planner`` on ``gridmap`` in ``motion`` (default: ``config.motion``), as
-    ``deepexplore benchmark`` plays it, so that training's evaluation and a benchmark agree.
-
-    ``"discrete"``: a decision on arrival at each node (``run_episode``, at most ``max_steps``
-    decisions) -> ``EpisodeResult``. ``"continuous"``: driving with replanning every
-    ``replan_period_s`` (``run_continuous_episode``; ``max_steps`` edges' worth of driving time)
-    -> ``ContinuousResult``. Both default to ``config.max_steps``.
-    """
+def make_explorer(gridmap, config, motion: str | None = None) -> Explorer:
+    """The simulator for ``motion`` (default: ``config.motion``): an ``Explorer`` that decides
+    on arrival at each node, or a ``ContinuousExplorer`` that drives and replans on a clock."""
     from deepexplore.config import MOTIONS
-    from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode  # it imports planners
+    from deepexplore.sim.continuous import ContinuousExplorer  # it imports planners
 
     motion = config.motion if motion is None else motion
     if motion not in MOTIONS:
         raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {motion!r}")
-    if motion == "continuous":
-        cfg = config if max_steps is None else config.with_(max_steps=max_steps)
-        return run_continuous_episode(ContinuousExplorer(gridmap, cfg), planner)
-    return run_episode(Explorer(gridmap, config), planner, max_steps)
+    return ContinuousExplorer(gridmap, config) if motion == "continuous" else Explorer(gridmap, config)
+
+
+def play_episode(sim: Explorer, planner: Planner, max_steps: int | None = None, on_step=None):
+    """One episode of ``planner`` in ``sim``'s motion (build it with ``make_explorer``), as
+    ``deepexplore explore`` and ``benchmark`` and training's evaluation all play it.
+
+    An ``Explorer``: ``run_episode``, at most ``max_steps`` decisions -> ``EpisodeResult``. A
+    ``ContinuousExplorer``: ``run_continuous_episode``, ``max_steps`` edges' worth of driving
+    time -> ``ContinuousResult``. Both default to ``config.max_steps``; ``on_step(sim)`` is
+    called after each decision (discrete) or replanning tick (continuous).
+    """
+    from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+
+    if isinstance(sim, ContinuousExplorer):
+        return run_continuous_episode(sim, planner, max_steps=max_steps, on_step=on_step)
+    return run_episode(sim, planner, max_steps, on_step=on_step)
 
 
 def first_step_towards(pred: np.ndarray, source: int, target: int) -> int:

@@ -54,9 +54,9 @@ def git_revision() -> str:
 def _episode(spec: str, profile: str, planner):
     """One episode of ``planner`` on ``spec`` in the profile's motion (``play_episode``)."""
     from deepexplore.maps import load_map
-    from deepexplore.planners import play_episode
+    from deepexplore.planners import make_explorer, play_episode
 
-    return play_episode(load_map(spec), PROFILES[profile], planner)
+    return play_episode(make_explorer(load_map(spec), PROFILES[profile]), planner)
 
 
 def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:

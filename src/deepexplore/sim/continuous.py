@@ -465,17 +465,19 @@ def _edge_seconds(config: SimConfig, shape) -> float:
 
 
 def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float | None = None,
-                           guard_window: int = 8, max_decisions: int | None = None) -> ContinuousResult:
+                           guard_window: int = 8, max_decisions: int | None = None,
+                           max_steps: int | None = None, on_step=None) -> ContinuousResult:
     """Explore with continuous motion until done, until nothing is left, or for ``max_time_s``.
 
-    ``max_time_s`` (simulated seconds, planning included) defaults to ``config.max_steps``
-    edges' worth of driving. ``max_decisions`` optionally caps the number of decisions.
-    ``guard_window`` is the oscillation guard's window in decisions (0 disables the guard).
-    See the module docstring for the time and guard semantics.
+    ``max_time_s`` (simulated seconds, planning included) defaults to ``max_steps`` (default
+    ``config.max_steps``) edges' worth of driving. ``max_decisions`` optionally caps the number
+    of decisions. ``guard_window`` is the oscillation guard's window in decisions (0 disables
+    the guard). ``on_step(sim)``, if given, is called after every replanning tick's drive (e.g.
+    to draw a frame). See the module docstring for the time and guard semantics.
     """
     cfg = sim.config
     if max_time_s is None:
-        max_time_s = cfg.max_steps * _edge_seconds(cfg, sim.map.shape)
+        max_time_s = (cfg.max_steps if max_steps is None else max_steps) * _edge_seconds(cfg, sim.map.shape)
     speed = cfg.speed_cells
     period = cfg.replan_period_s
     sim.reset()
@@ -579,6 +581,8 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float |
                 idle = min(period, max(0.0, max_time_s - sim.clock))
                 sim.clock += max(idle, 1e-6)
                 sim.idle_time += idle
+        if on_step is not None:
+            on_step(sim)
 
     area = sim.known_reachable * cfg.resolution ** 2
     return ContinuousResult(
