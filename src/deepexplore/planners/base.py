@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from deepexplore.config import SimConfig
+from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.explorer import Explorer
+
+if TYPE_CHECKING:
+    from deepexplore.sim.continuous import ContinuousResult
 
 
 @runtime_checkable
@@ -97,7 +102,7 @@ def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
     )
 
 
-def make_explorer(gridmap, config, motion: str | None = None) -> Explorer:
+def make_explorer(gridmap: GridMap, config: SimConfig, motion: str | None = None) -> Explorer:
     """The simulator for ``motion`` (default: ``config.motion``): an ``Explorer`` that decides
     on arrival at each node, or a ``ContinuousExplorer`` that drives and replans on a clock."""
     from deepexplore.config import MOTIONS
@@ -109,7 +114,8 @@ def make_explorer(gridmap, config, motion: str | None = None) -> Explorer:
     return ContinuousExplorer(gridmap, config) if motion == "continuous" else Explorer(gridmap, config)
 
 
-def play_episode(sim: Explorer, planner: Planner, max_steps: int | None = None, on_step=None):
+def play_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
+                 on_step: Callable[[Explorer], None] | None = None) -> "EpisodeResult | ContinuousResult":
     """One episode of ``planner`` in ``sim``'s motion (build it with ``make_explorer``), as
     ``deepexplore explore`` and ``benchmark`` and training's evaluation all play it.
 
