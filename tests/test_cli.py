@@ -53,12 +53,19 @@ def test_explore_large_profile_drives_continuously(tmp_path, capsys):
     assert seconds >= metres / 2.0  # at 2 m/s, plus waiting for plans
     replans = int(fields["replans"].split()[0])
     with Image.open(gif) as im:
+        assert im.size == (400, 300)  # 100 x 75 cells drawn at the default scale, 4
         # The start, then a frame per replanning tick (the GIF writer merges identical ones).
         assert replans > 20 and replans // 2 < im.n_frames <= replans + 2
 
-    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--max-steps", "3"])
+    png = tmp_path / "run.png"
+    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--max-steps", "3",
+               "--png", str(png), "--scale", "2"])
     out = capsys.readouterr().out
     assert rc == 1 and "NOT done: max_time" in out
+    with Image.open(png) as im:
+        assert im.size == (200, 150)
+    assert main(["explore", "--map", office, "--profile", "large", "--planner", "nearest", "--scale", "0"]) == 2
+    assert "--scale must be a positive integer" in capsys.readouterr().err
     rc = main(["explore", "--profile", "large", "--motion", "discrete", "--map", office, "--planner", "nearest"])
     out = capsys.readouterr().out
     assert rc == 0 and "steps" in out and "cells (" in out and "makespan" not in out

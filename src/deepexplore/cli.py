@@ -61,10 +61,15 @@ def cmd_explore(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     continuous = (args.motion or config.motion) == "continuous"
+    # Pictures at least ~640 px wide: a 130 m office at 0.4 m cells is only 325 cells wide.
+    scale = args.scale if args.scale is not None else min(4, -(-640 // gridmap.width))
+    if scale < 1:
+        print(f"error: --scale must be a positive integer, got {scale}", file=sys.stderr)
+        return 2
     frames: list[np.ndarray] = []
-    on_step = (lambda s: frames.append(render_frame(s))) if args.gif else None
+    on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
     if args.gif:
-        frames.append(render_frame(sim))
+        frames.append(render_frame(sim, scale))
     result = play_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
     print(f"planner       {planner.name}")
@@ -85,7 +90,7 @@ def cmd_explore(args) -> int:
         print(f"explored      {100 * result.explored:.2f} % of reachable free space ({ending})")
         print(f"planning ms   median {result.planning_ms_median:.2f}, p95 {result.planning_ms_p95:.2f}")
     if args.png:
-        save_png(render_frame(sim), args.png)
+        save_png(render_frame(sim, scale), args.png)
         print(f"wrote {args.png}")
     if args.gif:
         save_gif(frames, args.gif)
@@ -164,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
     e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")
+    e.add_argument("--scale", type=int, default=None,
+                   help="pixels per cell in the PNG / GIF (default: enough for ~640 px across, at most 4)")
     e.set_defaults(func=cmd_explore)
 
     b = sub.add_parser("benchmark", help="run several planners on the same maps and print a table")
