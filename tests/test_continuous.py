@@ -242,3 +242,13 @@ def test_play_episode_runs_the_motion_asked_for(small_run):
     assert untimed(disc) == untimed(ref) and disc.steps == 7 and disc.end_reason == "max_steps"
     with pytest.raises(ValueError, match="motion must be one of discrete, continuous"):
         make_explorer(small_map(), SPACED, motion="teleport")
+
+
+def test_bad_motion_is_refused_by_name_everywhere():
+    """The benchmark (before any worker starts) and the settings refuse an unknown motion."""
+    from deepexplore.bench import run_benchmark
+
+    with pytest.raises(ValueError, match="motion must be one of discrete, continuous, not 'teleport'"):
+        run_benchmark(["nearest"], ["generated:1"], motion="teleport", progress=False)
+    with pytest.raises(ValueError, match="motion must be one of discrete, continuous, not 'warp'"):
+        SMALL.with_(motion="warp")

@@ -41,6 +41,7 @@ def _default_planner() -> str:
 def cmd_explore(args) -> int:
     from deepexplore.maps import MapError, load_map
     from deepexplore.planners import make_explorer, make_planner, play_episode
+    from deepexplore.sim.continuous import ContinuousResult
     from deepexplore.viz import render_frame, save_gif, save_png
 
     config = PROFILES[args.profile]
@@ -60,7 +61,6 @@ def cmd_explore(args) -> int:
     except MapError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    continuous = (args.motion or config.motion) == "continuous"
     # Pictures at least ~640 px wide: a 130 m office at 0.4 m cells is only 325 cells wide.
     scale = args.scale if args.scale is not None else min(4, -(-640 // gridmap.width))
     if scale < 1:
@@ -71,6 +71,7 @@ def cmd_explore(args) -> int:
     if args.gif:
         frames.append(render_frame(sim, scale))
     result = play_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
+    continuous = isinstance(result, ContinuousResult)
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
     print(f"planner       {planner.name}")
     ending = "done" if result.success else "NOT done: " + result.end_reason

@@ -8,6 +8,13 @@ from dataclasses import asdict, dataclass, replace
 MOTIONS = ("discrete", "continuous")
 
 
+def check_motion(motion: str) -> str:
+    """``motion`` if it is one of ``MOTIONS``, else a ValueError that names them."""
+    if motion not in MOTIONS:
+        raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {motion!r}")
+    return motion
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Every knob of the simulator and the informative graph (lengths in cells).
@@ -124,8 +131,7 @@ class SimConfig:
     rarefaction: bool = False
 
     def __post_init__(self) -> None:
-        if self.motion not in MOTIONS:
-            raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {self.motion!r}")
+        check_motion(self.motion)
 
     @property
     def utility_range(self) -> float:

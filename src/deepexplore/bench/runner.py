@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deepexplore.config import MOTIONS, SMALL, SimConfig
+from deepexplore.config import SMALL, SimConfig, check_motion
 from deepexplore.planners import make_explorer, make_planner, play_episode
 from deepexplore.sim.explorer import check_profile_fits
 
@@ -90,9 +90,7 @@ def run_benchmark(
     ``motion``: ``"discrete"`` or ``"continuous"`` (default: the profile's ``motion``).
     ``trajectories``: keep the robot's path (``record["trajectory"]``) on the first this many maps.
     """
-    motion = config.motion if motion is None else motion
-    if motion not in MOTIONS:
-        raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {motion!r}")
+    motion = config.motion if motion is None else check_motion(motion)  # before spawning anything
     for name in planners:  # fail fast on a typo, before spawning anything
         make_planner(name, **(planner_kwargs or {}).get(name, {}))
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)

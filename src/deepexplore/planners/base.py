@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from deepexplore.config import SimConfig
+from deepexplore.config import SimConfig, check_motion
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.explorer import Explorer
 
@@ -105,12 +105,9 @@ def run_episode(sim: Explorer, planner: Planner, max_steps: int | None = None,
 def make_explorer(gridmap: GridMap, config: SimConfig, motion: str | None = None) -> Explorer:
     """The simulator for ``motion`` (default: ``config.motion``): an ``Explorer`` that decides
     on arrival at each node, or a ``ContinuousExplorer`` that drives and replans on a clock."""
-    from deepexplore.config import MOTIONS
     from deepexplore.sim.continuous import ContinuousExplorer  # it imports planners
 
-    motion = config.motion if motion is None else motion
-    if motion not in MOTIONS:
-        raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, not {motion!r}")
+    motion = config.motion if motion is None else check_motion(motion)
     return ContinuousExplorer(gridmap, config) if motion == "continuous" else Explorer(gridmap, config)
 
 
