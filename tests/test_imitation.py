@@ -113,7 +113,8 @@ def test_rehearsal_draws_its_share_from_an_earlier_runs_shards(tmp_path):
 
 
 def test_shift_moves_coordinates_only_and_stays_in_the_box():
-    from deepexplore.rl.imitation import SHIFT_BOX, shifted
+    from deepexplore.graph.informative import COORD_BOX
+    from deepexplore.rl.imitation import shifted
     obs, _ = _sample(3, n_nodes=6)
     obs["node_features"][:, :2] *= 0.3  # a small floor near the origin
     rng = np.random.default_rng(0)
@@ -121,7 +122,7 @@ def test_shift_moves_coordinates_only_and_stays_in_the_box():
     for _ in range(50):
         out = shifted(obs, rng)
         xy = out["node_features"][:, :2]
-        assert (xy >= -1e-6).all() and (xy <= np.asarray(SHIFT_BOX) + 1e-6).all()
+        assert (xy >= -1e-6).all() and (xy <= np.asarray(COORD_BOX) + 1e-6).all()
         delta = xy - obs["node_features"][:, :2]
         assert np.allclose(delta, delta[0], atol=1e-6)  # one rigid translation
         np.testing.assert_array_equal(out["node_features"][:, 2:], obs["node_features"][:, 2:])

@@ -231,3 +231,82 @@ def test_escape_route_is_followed_to_its_end(tiny, monkeypatch):
     assert res.escapes > 0 and sim.travel_distance > 0
     assert len(asked) < res.replans + 1 and not any(asked)
     check_motions(sim)
+
+
+# --------------------------------------------------------------------------- shift ensemble
+def _sparse_obs(gridmap, steps=15):
+    from deepexplore.planners.drl import sparse_observation
+    sim = Explorer(gridmap, LARGE)
+    run_episode(sim, make_planner("nearest"), max_steps=steps)
+    return sparse_observation(sim)[0]
+
+
+def test_shift_offsets_stay_in_the_box_and_are_the_same_every_time(tiny):
+    from deepexplore.graph.informative import COORD_BOX
+    from deepexplore.planners.drl import shift_offsets
+    xy = _sparse_obs(tiny)["node_features"][:, :2]
+    off = shift_offsets(xy, 8)
+    assert off.shape == (8, 2) and off.dtype == np.float32
+    np.testing.assert_array_equal(off[0], 0.0)  # the first copy is the graph where it is
+    assert len(np.unique(off.round(6), axis=0)) == 8  # distinct views
+    for o in off:
+        moved = xy + o
+        assert (moved >= -1e-6).all() and (moved <= np.asarray(COORD_BOX) + 1e-6).all()
+    np.testing.assert_array_equal(off, shift_offsets(xy, 8))  # a pure function of the graph
+    np.testing.assert_array_equal(off[:4], shift_offsets(xy, 4))  # fewer copies: a prefix
+    with pytest.raises(ValueError, match="at least 1"):
+        shift_offsets(xy, 0)
+
+
+def test_ensemble_is_the_mean_log_probability_of_the_shifted_views(tiny):
+    import torch
+    from deepexplore.planners.drl import ensemble_logits, load_policy, shift_offsets
+    from deepexplore.policy.batch import to_tensors
+    obs = _sparse_obs(tiny)
+    policy, _ = load_policy(None)
+    t = to_tensors(obs)
+    with torch.inference_mode():
+        plain = torch.log_softmax(policy(t)[0].float(), -1)
+        one = ensemble_logits(policy, t, np.zeros((1, 2), np.float32))
+        off = shift_offsets(obs["node_features"][:, :2], 5)
+        mean = ensemble_logits(policy, t, off)
+        views = []
+        for o in off:  # each view by itself, through the same network
+            moved = dict(obs, node_features=obs["node_features"].copy())
+            moved["node_features"][:, :2] += o
+            views.append(torch.log_softmax(policy(to_tensors(moved))[0].float(), -1))
+    valid = torch.isfinite(plain)
+    assert valid.sum() >= 2 and torch.equal(torch.isfinite(mean), valid)
+    torch.testing.assert_close(one[valid], plain[valid], atol=1e-5, rtol=0)
+    torch.testing.assert_close(mean[valid], torch.stack(views)[:, valid].mean(0), atol=1e-4, rtol=0)
+    assert not torch.allclose(views[0][valid], views[1][valid], atol=1e-4)  # the views differ
+
+
+def test_shift_count_defaults_to_the_policy_alone_and_bad_counts_are_refused():
+    assert make_planner("drl").shifts == 1 and make_planner("drl:shifts=3").shifts == 3
+    assert make_planner("drl-dense", shifts=2).shifts == 2
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="shifts must be a whole number >= 1"):
+            make_planner("drl", shifts=bad)
+
+
+def test_policy_shifts_flag_reaches_the_planner_and_is_checked(tmp_path, capsys):
+    j = tmp_path / "r.json"
+
+    def distance(*argv):  # whole runs (~1 s each): a time cap would end on wall-clock planning time
+        assert main(["benchmark", "--profile", "large", "--maps", f"office:1-2:{KNOBS}", "--n", "1",
+                     "--json", str(j), *argv]) == 0
+        return json.loads(j.read_text())["episodes"][0]["distance_m"]
+
+    assert distance("--planners", "drl", "--policy-shifts", "8") == distance("--planners", "drl:shifts=8")
+    assert distance("--planners", "drl", "--policy-shifts", "1") == distance("--planners", "drl")
+    import argparse
+    from deepexplore.cli import _planner_kwargs
+    assert _planner_kwargs(argparse.Namespace(checkpoint=None, policy_shifts=3)) == {
+        "drl": {"shifts": 3}, "drl-dense": {"shifts": 3}}
+    capsys.readouterr()
+    for bad in ("0", "two"):
+        with pytest.raises(SystemExit) as e:
+            main(["benchmark", "--profile", "large", "--policy-shifts", bad])
+        assert e.value.code == 2
+        assert "--policy-shifts: must be a whole number >= 1" in capsys.readouterr().err

@@ -25,11 +25,23 @@ def _parse_start(text: str | None) -> tuple[int, int] | None:
     return x, y
 
 
+def _shift_count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 (1: the policy alone), got {text!r}")
+    return value
+
+
 def _planner_kwargs(args) -> dict[str, dict]:
     kwargs: dict[str, dict] = {}
-    if getattr(args, "checkpoint", None):
-        for name in ("drl", "drl-dense"):
-            kwargs[name] = {"checkpoint": args.checkpoint}
+    for name in ("drl", "drl-dense"):
+        if getattr(args, "checkpoint", None):
+            kwargs.setdefault(name, {})["checkpoint"] = args.checkpoint
+        if getattr(args, "policy_shifts", None) is not None:
+            kwargs.setdefault(name, {})["shifts"] = args.policy_shifts
     return kwargs
 
 
@@ -168,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap: decisions (discrete) or this many edges' worth of driving time (continuous); "
                         "default: the profile's")
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
+    e.add_argument("--policy-shifts", type=_shift_count, default=None, metavar="K",
+                   help="the drl planner averages its policy over this many copies of each observation with the "
+                        "node coordinates translated (default 1: the policy alone; see DRLPlanner, 'Shift ensemble')")
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
     e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")
     e.add_argument("--scale", type=int, default=None,
@@ -195,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
                         "(continuous); default: the profile's max_steps")
     b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
+    b.add_argument("--policy-shifts", type=_shift_count, default=None, metavar="K",
+                   help="the drl planner averages its policy over this many copies of each observation with the "
+                        "node coordinates translated (default 1: the policy alone; see DRLPlanner, 'Shift ensemble')")
     b.add_argument("--csv", default=None, help="per-episode records as CSV")
     b.add_argument("--json", default=None, help="summary and per-episode records as JSON")
     b.add_argument("--json-steps", action="store_true",

@@ -20,6 +20,21 @@ NODE_FEATURES: tuple[str, ...] = ("x", "y", "utility", "guidepost", "path_distan
 #: Path lengths are divided by ``coord_scale`` like the coordinates and capped here (4 map
 #: widths); nodes the robot cannot reach get the cap.
 PATH_DISTANCE_CAP = 4.0
+#: The coordinate box of the small profile's 640 x 480 maps in feature units (x / 640,
+#: y / 640). The large profile's 130 m x 100 m floors (325 x 250 cells / 400) fit inside it.
+COORD_BOX: tuple[float, float] = (1.0, 0.75)
+
+
+def shift_range(xy: np.ndarray, box: tuple[float, float] = COORD_BOX) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` (each (2,)): the translations of the feature coordinates ``xy`` (N, 2)
+    that keep every node inside ``box``; both are 0 along an axis the graph already spans.
+
+    Training (``--augment-shift``) draws offsets from this range, so that a model that only
+    ever saw small floors near the origin has seen every part of the box; the ``drl``
+    planner's shift ensemble averages over offsets from it.
+    """
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    return -np.maximum(lo, 0.0), np.maximum(np.asarray(box, dtype=np.float64) - hi, 0.0)
 
 
 def node_features(coords: np.ndarray, utility: np.ndarray, visited: np.ndarray, path_length: np.ndarray,

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deepexplore.graph.informative import shift_range
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
@@ -64,6 +65,43 @@ def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[dict[
     return sg.observation(g, cfg), sg
 
 
+# The R2 low-discrepancy sequence (Roberts 2018): fractions of the offset range that cover
+# it evenly for any count, and are the same for every decision, so the planner stays a pure
+# function of its observation.
+_R2 = 1.0 / np.array([1.32471795724474602596, 1.32471795724474602596 ** 2])
+
+
+def shift_offsets(xy: np.ndarray, count: int) -> np.ndarray:
+    """(count, 2) float32 translations of the feature coordinates ``xy`` (N, 2) for the shift
+    ensemble: the first is 0 (the graph where it is), the others spread over
+    :func:`~deepexplore.graph.informative.shift_range`."""
+    if count < 1:
+        raise ValueError(f"the shift ensemble needs at least 1 member, got {count}")
+    low, high = shift_range(xy)
+    frac = np.mod(np.arange(1, count)[:, None] * _R2[None, :], 1.0)
+    return np.concatenate([np.zeros((1, 2)), low + frac * (high - low)]).astype(np.float32)
+
+
+def ensemble_logits(policy, obs: dict[str, torch.Tensor], offsets: np.ndarray) -> torch.Tensor:
+    """(W,) mean log-probabilities over the robot's neighbour slots of ``policy`` on copies of
+    the batch-of-1 ``obs`` whose node coordinates are moved by each row of ``offsets``
+    (K, 2); -inf where the slot is invalid.
+
+    One batched forward pass. With a single zero offset this is the plain policy's
+    log-softmax, whose argmax is the plain policy's.
+    """
+    k = len(offsets)
+    batch = {key: value.expand(k, *value.shape[1:]) for key, value in obs.items()}
+    feats = obs["node_features"].repeat(k, 1, 1)
+    feats[:, :, :2] += torch.from_numpy(offsets)[:, None, :]
+    batch["node_features"] = feats
+    logits = policy(batch).float()
+    valid = torch.isfinite(logits[0])
+    logp = torch.log_softmax(logits, dim=-1)
+    mean = torch.where(valid, logp, torch.zeros_like(logp)).mean(dim=0)
+    return mean.masked_fill(~valid, float("-inf"))
+
+
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
@@ -101,6 +139,19 @@ class DRLPlanner:
     between, the planner returns it without running the network. In the discrete sim the
     dense waypoint is always reached before the next decision, so nothing changes there.
 
+    **Shift ensemble.** ``shifts`` > 1 averages the policy's log-probabilities over that
+    many copies of the observation with the node coordinates translated (the graph itself
+    unchanged; ``shift_offsets``: the first copy in place, the others spread over the box the
+    training floors covered) and takes the best slot of the average, in one batched forward
+    pass (~6 ms per copy at 140 sparse nodes). The shipped model was trained with that
+    translation as augmentation (``--augment-shift``), so each copy is a valid view of the
+    same state, and where two slots are nearly tied a single view's choice hangs on rounding
+    (on office:300-309 the same weights drove 2828 m on the CPU of sessions 8-9 and 3038 m on
+    session 10's AMD EPYC, whose torch kernels are AVX2). Measured with the shipped model
+    (docs/results.md, session 10): 8 shifts drove 2.7 % less than 1 on the validation floors
+    office:300-319 but 1.3 % more on the test offices and 2.5 % more in the test forests,
+    whose p95 step went from 44 to 161 ms; so the default is 1 (the policy alone).
+
     **Precision.** ``precision="int8"`` runs each encoder layer's q/k/v projections and
     feed-forward block in int8 (:mod:`deepexplore.policy.int8`, per-row dynamic activation
     scales): ~1.3 ms less per decision at 200-260 nodes, logits within ~1 % of fp32, the same
@@ -114,22 +165,26 @@ class DRLPlanner:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, greedy: bool = True, seed: int = 0,
                  threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False,
-                 precision: str = "auto"):
+                 precision: str = "auto", shifts: int = 1):
         if threads is not None:
             torch.set_num_threads(threads)
         self.policy, self.meta = load_policy(checkpoint)
-        self._setup(greedy, seed, rarefaction, keep_covered, precision)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts)
 
     @classmethod
     def from_policy(cls, policy, greedy: bool = True, seed: int = 0, rarefaction: bool | None = None,
-                    keep_covered: bool = False, precision: str = "fp32") -> "DRLPlanner":
+                    keep_covered: bool = False, precision: str = "fp32", shifts: int = 1) -> "DRLPlanner":
         """Wrap an in-memory ``PolicyNet`` (used by training's evaluation)."""
         self = cls.__new__(cls)
         self.policy, self.meta = policy, {}
-        self._setup(greedy, seed, rarefaction, keep_covered, precision)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts)
         return self
 
-    def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str) -> None:
+    def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str,
+               shifts: int) -> None:
+        if isinstance(shifts, bool) or not isinstance(shifts, (int, np.integer)) or shifts < 1:
+            raise ValueError(f"shifts must be a whole number >= 1 (1: no shift ensemble), got {shifts!r}")
+        self.shifts = int(shifts)
         self.precision = resolve_inference_precision(precision)
         self.policy.inference_int8 = self.precision == "int8"
         self.greedy = greedy
@@ -197,7 +252,11 @@ class DRLPlanner:
             # no utility left, only frontiers below the threshold): the fallback finishes off.
             return self._fallback.plan(sim)
         from deepexplore.policy.batch import to_tensors
-        logits = self.policy(to_tensors(obs))[0].float().clone()
+        tensors = to_tensors(obs)
+        if self.shifts > 1:
+            logits = ensemble_logits(self.policy, tensors, shift_offsets(obs["node_features"][:, :2], self.shifts))
+        else:
+            logits = self.policy(tensors)[0].float().clone()
         self.last_timing = (t1 - t0, time.perf_counter() - t1)
         logits[torch.from_numpy(nbrs == cur)] = float("-inf")
         if self.greedy:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from deepexplore.graph.informative import COORD_BOX, shift_range
 from deepexplore.policy.batch import OBS_KEYS, collate
 from deepexplore.rl.buffer import pack_records, unpack_records
 from deepexplore.rl.checkpoint import load_checkpoint, save_atomic
@@ -135,19 +136,12 @@ class ImitationDataset:
         return parts
 
 
-#: The coordinate box of the small profile's 640 x 480 maps in feature units (x / 640, y / 640).
-SHIFT_BOX = (1.0, 0.75)
-
-
-def shifted(obs: dict, rng: np.random.Generator, box: tuple[float, float] = SHIFT_BOX) -> dict:
+def shifted(obs: dict, rng: np.random.Generator, box: tuple[float, float] = COORD_BOX) -> dict:
     """``obs`` with its node coordinates (features 0, 1) moved by one random offset that keeps
     them inside ``box`` (a graph already spanning the box stays put). Labels stay valid: only
     positions move, not the graph, the utilities or the path lengths."""
     feats = obs["node_features"]
-    lo, hi = feats[:, :2].min(axis=0), feats[:, :2].max(axis=0)
-    room = np.maximum(np.asarray(box, dtype=np.float64) - hi, 0.0)
-    back = np.maximum(lo, 0.0)
-    offset = rng.uniform(-back, room).astype(np.float32)
+    offset = rng.uniform(*shift_range(feats[:, :2], box)).astype(np.float32)
     out = dict(obs)
     out["node_features"] = feats.copy()
     out["node_features"][:, :2] += offset
