@@ -95,7 +95,7 @@ def main() -> None:
         print(f"{name:>8} {len(sel):>7} {np.median(sel[:, 1]):>10.2f} {np.median(drl_ms):>16.2f} "
               f"{np.percentile(drl_ms, 95):>7.2f} {np.median(near_ms):>20.2f} "
               f"{np.median(drl_ms) / np.median(near_ms):>12.1f}")
-    print("target: DRL decision median <= 8 ms at 201-260 nodes (authors' code: ~145 ms on this machine)")
+    print("target: DRL decision median <= 8 ms at 201-260 nodes (authors' code: ~145 ms on the Ice Lake machine of docs/results.md)")
     print()
     print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
     print(f"{'nodes':>8} {'states':>7} {'reference ms':>13} {'packed fp32 ms':>15} {'packed int8 ms':>15} "
