@@ -145,9 +145,9 @@ class DRLPlanner:
     training floors covered) and takes the best slot of the average, in one batched forward
     pass (~6 ms per copy at 140 sparse nodes). The shipped model was trained with that
     translation as augmentation (``--augment-shift``), so each copy is a valid view of the
-    same state, and where two slots are nearly tied a single view's choice hangs on rounding
-    (on office:300-309 the same weights drove 2828 m on the CPU of sessions 8-9 and 3038 m on
-    session 10's AMD EPYC, whose torch kernels are AVX2). Measured with the shipped model
+    same state, and where two slots are nearly tied a single view's choice hangs on small
+    perturbations (on office:300-309 the same weights drove 2828 m in int8 and 3038 m in
+    fp32, which take the same greedy action at ~99 % of states). Measured with the shipped model
     (docs/results.md, session 10): 8 shifts drove 2.7 % less than 1 on the validation floors
     office:300-319 but 1.3 % more on the test offices and 2.5 % more in the test forests,
     whose p95 step went from 44 to 161 ms; so the default is 1 (the policy alone).
