@@ -35,6 +35,14 @@ def _shift_count(text: str) -> int:
     return value
 
 
+def _add_policy_shifts(parser: argparse.ArgumentParser) -> None:
+    """``--policy-shifts``, shared by ``explore`` and ``benchmark``."""
+    parser.add_argument("--policy-shifts", type=_shift_count, default=None, metavar="K",
+                        help="the drl planner averages its policy over this many copies of each observation with "
+                             "the node coordinates translated (default 1: the policy alone; see DRLPlanner, "
+                             "'Shift ensemble')")
+
+
 def _planner_kwargs(args) -> dict[str, dict]:
     kwargs: dict[str, dict] = {}
     for name in ("drl", "drl-dense"):
@@ -180,9 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap: decisions (discrete) or this many edges' worth of driving time (continuous); "
                         "default: the profile's")
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
-    e.add_argument("--policy-shifts", type=_shift_count, default=None, metavar="K",
-                   help="the drl planner averages its policy over this many copies of each observation with the "
-                        "node coordinates translated (default 1: the policy alone; see DRLPlanner, 'Shift ensemble')")
+    _add_policy_shifts(e)
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
     e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")
     e.add_argument("--scale", type=int, default=None,
@@ -210,9 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
                         "(continuous); default: the profile's max_steps")
     b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
-    b.add_argument("--policy-shifts", type=_shift_count, default=None, metavar="K",
-                   help="the drl planner averages its policy over this many copies of each observation with the "
-                        "node coordinates translated (default 1: the policy alone; see DRLPlanner, 'Shift ensemble')")
+    _add_policy_shifts(b)
     b.add_argument("--csv", default=None, help="per-episode records as CSV")
     b.add_argument("--json", default=None, help="summary and per-episode records as JSON")
     b.add_argument("--json-steps", action="store_true",
