@@ -35,7 +35,7 @@ import torch  # noqa: E402
 from deepexplore.maps import generate_dungeon  # noqa: E402
 from deepexplore.planners import NearestFrontierPlanner  # noqa: E402
 from deepexplore.planners.drl import DRLPlanner  # noqa: E402
-from deepexplore.policy.batch import to_tensors  # noqa: E402
+from deepexplore.graph.observation import to_tensors  # noqa: E402
 from deepexplore.policy.network import PolicyNet  # noqa: E402
 from deepexplore.sim import Explorer  # noqa: E402
 

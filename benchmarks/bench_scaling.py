@@ -88,8 +88,9 @@ def run_scale(scale: float, seed: int, decisions: int, cpu: int | None) -> dict:
     torch.set_num_threads(1)
     from deepexplore.config import PROFILES
     from deepexplore.maps import load_map
-    from deepexplore.planners import make_planner
-    from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+    from deepexplore.planners import NearestFrontierPlanner, make_planner
+    from deepexplore.sim.continuous import ContinuousExplorer
+    from deepexplore.sim.episode import run_continuous_episode
 
     cfg = PROFILES["large"]
     gridmap = load_map(f"office:{seed}:area_scale={scale:g}")
@@ -98,14 +99,14 @@ def run_scale(scale: float, seed: int, decisions: int, cpu: int | None) -> dict:
     rss0 = _current_rss_mb()
     t0 = time.perf_counter()
     # The time cap only has to outlast the decision cap; the floor's own size sets the need.
-    res = run_continuous_episode(sim, probe, max_time_s=1e9, max_decisions=decisions)
+    res = run_continuous_episode(sim, probe, fallback=NearestFrontierPlanner(), max_time_s=1e9, max_decisions=decisions)
     wall = time.perf_counter() - t0
     free_m2 = sim.num_reachable * cfg.resolution ** 2
     return {
         "scale": scale, "shape": gridmap.shape, "size_m": (gridmap.width * cfg.resolution,
                                                            gridmap.height * cfg.resolution),
-        "free_m2": free_m2, "explored_m2": res.explored_area, "explored": res.explored,
-        "done": res.success, "end": res.end_reason, "decisions": res.replans, "wall_s": wall,
+        "free_m2": free_m2, "explored_m2": res.explored_m2, "explored": res.explored,
+        "done": res.success, "end": res.end_reason, "decisions": res.decisions, "wall_s": wall,
         "dense_n": sim.graph.n, "steps_ms": 1e3 * np.asarray(res.planning_s),
         "probe": np.asarray(probe.rows, dtype=float), "rss_before_mb": rss0, "peak_rss_mb": _rss_mb(),
     }

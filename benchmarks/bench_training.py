@@ -15,7 +15,7 @@ import argparse
 import tempfile
 import time
 
-from deepexplore.rl.checkpoint import load_checkpoint
+from deepexplore.policy.checkpoint import load_checkpoint
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.train import train
 

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from deepexplore.maps import load_dungeon_png
-from deepexplore.planners import make_planner, run_episode
+from deepexplore.planners import make_planner
+from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.sim import Explorer
 
 
@@ -42,8 +43,8 @@ def main() -> int:
         d, done = [], 0
         for n in names:
             m = load_dungeon_png(shared / "maps" / "dungeon-train" / n, marker_rule=rule)
-            r = run_episode(Explorer(m), make_planner("nearest"))
-            d.append(r.distance)
+            r = run_discrete_episode(Explorer(m), make_planner("nearest"))
+            d.append(r.distance_cells)
             done += r.success
         d = np.array(d)
         ratio = d / np.array([ref[n] for n in names])

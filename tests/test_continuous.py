@@ -11,8 +11,8 @@ from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
 from deepexplore.sensing.belief import FREE, OCCUPIED
 from deepexplore.sensing.raycast import segment_clear
-from deepexplore.sim.continuous import (ContinuousExplorer, bresenham_cells,
-                                        run_continuous_episode)
+from deepexplore.sim.continuous import ContinuousExplorer, bresenham_cells
+from deepexplore.sim.episode import make_explorer, play_episode, run_continuous_episode, run_discrete_episode
 
 LARGE = PROFILES["large"]
 # A small Dungeon with a spaced lattice (the large profile's style of graph) and a fast robot.
@@ -26,14 +26,14 @@ def small_map():
 @pytest.fixture(scope="module")
 def office_run():
     sim = ContinuousExplorer(load_map("office:0"), LARGE)
-    res = run_continuous_episode(sim, NearestFrontierPlanner(), max_time_s=60.0)
+    res = run_continuous_episode(sim, NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), max_time_s=60.0)
     return sim, res
 
 
 @pytest.fixture(scope="module")
 def small_run():
     sim = ContinuousExplorer(small_map(), SPACED)
-    res = run_continuous_episode(sim, NearestFrontierPlanner())
+    res = run_continuous_episode(sim, NearestFrontierPlanner(), fallback=NearestFrontierPlanner())
     return sim, res
 
 
@@ -70,7 +70,7 @@ def test_office_makes_progress_and_is_collision_free(office_run):
     sim, res = office_run
     assert res.end_reason == "max_time"
     assert res.explored > 0.08  # 60 s of driving on a 130 m x 100 m floor
-    assert res.distance > 60.0  # metres: most of the 60 s is spent driving at 2 m/s
+    assert res.distance_m > 60.0  # metres: most of the 60 s is spent driving at 2 m/s
     assert check_motions(sim) > 20
     # at least one scan per cell entered: scans >= cells driven / sqrt(2)
     assert sim.scans >= sim.travel_distance / np.sqrt(2)
@@ -87,21 +87,21 @@ def test_metrics_consistent(which, office_run, small_run):
     sim, res = office_run if which == "office" else small_run
     cfg = sim.config
     speed_m = cfg.robot_speed
-    assert res.makespan >= res.distance / speed_m - 1e-9
-    assert res.makespan == pytest.approx(res.drive_time + res.think_time + sim.idle_time, rel=1e-9)
-    assert res.drive_time == pytest.approx(res.distance / speed_m, rel=1e-6)
-    assert res.think_time == pytest.approx(sum(res.planning_s), rel=1e-9)
-    assert res.distance == pytest.approx(cfg.metres(sim.travel_distance))
-    assert res.explored_area == pytest.approx(sim.known_reachable * cfg.resolution ** 2)
-    assert res.efficiency_per_m == pytest.approx(res.explored_area / res.distance)
-    assert res.efficiency_per_s == pytest.approx(res.explored_area / res.makespan)
-    assert len(res.planning_s) == res.replans > 0
+    assert res.makespan_s >= res.distance_m / speed_m - 1e-9
+    assert res.makespan_s == pytest.approx(res.drive_s + res.think_s + sim.idle_time, rel=1e-9)
+    assert res.drive_s == pytest.approx(res.distance_m / speed_m, rel=1e-6)
+    assert res.think_s == pytest.approx(sum(res.planning_s), rel=1e-9)
+    assert res.distance_m == pytest.approx(cfg.metres(sim.travel_distance))
+    assert res.explored_m2 == pytest.approx(sim.known_reachable * cfg.resolution ** 2)
+    assert res.efficiency_per_m == pytest.approx(res.explored_m2 / res.distance_m)
+    assert res.efficiency_per_s == pytest.approx(res.explored_m2 / res.makespan_s)
+    assert len(res.planning_s) == res.decisions > 0
     assert res.planning_s_median <= res.planning_s_p95
     assert res.trajectory[0] == (float(sim.map.start[0]), float(sim.map.start[1]))
     # decisions are at most one replan period of driving apart
-    assert res.replans >= res.drive_time / cfg.replan_period_s - 1
+    assert res.decisions >= res.drive_s / cfg.replan_period_s - 1
     rec = res.record()
-    assert rec["success"] == res.success and rec["replans"] == res.replans
+    assert rec["success"] == res.success and rec["replans"] == res.decisions
 
 
 class TrapPlanner:
@@ -126,13 +126,13 @@ class TrapPlanner:
 
 def test_oscillation_guard_fires_and_episode_progresses():
     sim = ContinuousExplorer(small_map(), SPACED)
-    res = run_continuous_episode(sim, TrapPlanner(), max_time_s=40.0)
+    res = run_continuous_episode(sim, TrapPlanner(), fallback=NearestFrontierPlanner(), max_time_s=40.0)
     assert res.guard_fired >= 1
     assert res.waypoint_changes >= 3
     assert res.explored > 0.5, res.record()
     check_motions(sim)
     # Control: the same trap with the guard off wastes the time shuttling between the two.
-    off = run_continuous_episode(ContinuousExplorer(small_map(), SPACED), TrapPlanner(),
+    off = run_continuous_episode(ContinuousExplorer(small_map(), SPACED), TrapPlanner(), fallback=NearestFrontierPlanner(),
                                  max_time_s=40.0, guard_window=0)
     assert off.guard_fired == 0
     assert off.explored < res.explored - 0.1, (off.record(), res.record())
@@ -142,7 +142,7 @@ def test_guard_quiet_and_other_planners_run(small_run):
     _, res = small_run
     assert res.guard_fired == 0
     sim = ContinuousExplorer(small_map(), SPACED)
-    res2 = run_continuous_episode(sim, UtilityFrontierPlanner(), max_time_s=60.0)
+    res2 = run_continuous_episode(sim, UtilityFrontierPlanner(), fallback=NearestFrontierPlanner(), max_time_s=60.0)
     assert res2.explored > 0.5
     check_motions(sim)
 
@@ -198,7 +198,7 @@ def test_incremental_sensing_equals_rebuild(defer, monkeypatch):
     monkeypatch.setattr(ContinuousExplorer, "defer_utility", defer)
     sim = ContinuousExplorer(small_map(), SPACED)
     planner = CheckingPlanner()
-    res = run_continuous_episode(sim, planner, max_time_s=60.0)
+    res = run_continuous_episode(sim, planner, fallback=NearestFrontierPlanner(), max_time_s=60.0)
     assert planner.checked >= 5 and res.explored > 0.5
     check_motions(sim)
 
@@ -210,8 +210,8 @@ def test_deferred_utilities_change_nothing(monkeypatch):
         monkeypatch.setattr(ContinuousExplorer, "defer_utility", defer)
         sim = ContinuousExplorer(load_map("office:0"), LARGE)
         # A decision cap, not a time cap: the makespan includes measured planning time.
-        res = run_continuous_episode(sim, UtilityFrontierPlanner(), max_time_s=1e6, max_decisions=40)
-        runs.append((np.asarray(sim.trajectory), res.distance, res.explored, sim.graph.utility[: sim.graph.n].copy()))
+        res = run_continuous_episode(sim, UtilityFrontierPlanner(), fallback=NearestFrontierPlanner(), max_time_s=1e6, max_decisions=40)
+        runs.append((np.asarray(sim.trajectory), res.distance_m, res.explored, sim.graph.utility[: sim.graph.n].copy()))
     (ta, da, ea, ua), (tb, db, eb, ub) = runs
     np.testing.assert_array_equal(ta, tb)
     np.testing.assert_array_equal(ua, ub)
@@ -221,8 +221,6 @@ def test_deferred_utilities_change_nothing(monkeypatch):
 def test_play_episode_runs_the_motion_asked_for(small_run):
     """``make_explorer`` + ``play_episode`` (explore, benchmark, training's evaluation) play the
     same episodes as the two loops they dispatch to, and an unknown motion is refused by name."""
-    from deepexplore.planners import make_explorer, play_episode, run_episode
-    from deepexplore.sim.continuous import ContinuousResult
     from deepexplore.sim.explorer import Explorer
 
     def untimed(result) -> dict:  # the makespan includes the measured planning time
@@ -231,14 +229,14 @@ def test_play_episode_runs_the_motion_asked_for(small_run):
     _, direct = small_run
     sim = make_explorer(small_map(), SPACED.with_(motion="continuous"))
     ticks = []
-    cont = play_episode(sim, NearestFrontierPlanner(), on_step=lambda s: ticks.append(s.clock))
-    assert isinstance(sim, ContinuousExplorer) and isinstance(cont, ContinuousResult)
-    assert untimed(cont) == untimed(direct) and cont.distance == direct.distance
-    assert len(ticks) >= cont.replans > 0 and ticks == sorted(ticks)  # one call per tick
-    capped = play_episode(make_explorer(small_map(), SPACED, "continuous"), NearestFrontierPlanner(), max_steps=3)
-    assert capped.end_reason == "max_time" and capped.makespan < cont.makespan
-    disc = play_episode(make_explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
-    ref = run_episode(Explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
+    cont = play_episode(sim, NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), on_step=lambda s: ticks.append(s.clock))
+    assert isinstance(sim, ContinuousExplorer) and cont.continuous
+    assert untimed(cont) == untimed(direct) and cont.distance_m == direct.distance_m
+    assert len(ticks) >= cont.decisions > 0 and ticks == sorted(ticks)  # one call per tick
+    capped = play_episode(make_explorer(small_map(), SPACED, "continuous"), NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), max_steps=3)
+    assert capped.end_reason == "max_time" and capped.makespan_s < cont.makespan_s
+    disc = play_episode(make_explorer(small_map(), SPACED), NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), max_steps=7)
+    ref = run_discrete_episode(Explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
     assert untimed(disc) == untimed(ref) and disc.steps == 7 and disc.end_reason == "max_steps"
     with pytest.raises(ValueError, match="motion must be one of discrete, continuous"):
         make_explorer(small_map(), SPACED, motion="teleport")

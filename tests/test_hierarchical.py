@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from deepexplore.maps import generate_dungeon
-from deepexplore.planners import PLANNERS, NearestFrontierPlanner, UtilityFrontierPlanner, make_planner, run_episode
-from deepexplore.planners.hierarchical import HierarchicalPlanner, open_tour
+from deepexplore.planners import PLANNERS, NearestFrontierPlanner, UtilityFrontierPlanner, make_planner
+from deepexplore.sim.episode import run_discrete_episode
+from deepexplore.planners.hierarchical import HierarchicalPlanner
+from deepexplore.planners.tsp import open_tour
 from deepexplore.sim import Explorer
 
 
@@ -68,11 +70,11 @@ def test_path_length_vs_nearest_and_utility(capsys):
         m = generate_dungeon(seed)
         for name, planner in (("nearest", NearestFrontierPlanner()), ("utility", UtilityFrontierPlanner()),
                               ("hierarchical", HierarchicalPlanner())):
-            r = run_episode(Explorer(m), planner)
+            r = run_discrete_episode(Explorer(m), planner)
             assert r.success or name != "hierarchical", f"hierarchical failed on generated:{seed}"
-            dist[name].append(r.distance)
+            dist[name].append(r.distance_cells)
             if name == "hierarchical":
-                ms += r.planning_ms
+                ms += r.planning_s
     mean = {k: float(np.mean(v)) for k, v in dist.items()}
     with capsys.disabled():
         print("\nmean path on generated:0-9 (px): "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepexplore.rl.checkpoint import CheckpointError
+from deepexplore.policy.checkpoint import CheckpointError
 from deepexplore.rl.imitation import ImitationDataset
 
 
@@ -150,7 +150,8 @@ def test_bc_update_over_parts_equals_one_mixed_batch():
 
     import torch
 
-    from deepexplore.policy.batch import OBS_KEYS, collate
+    from deepexplore.graph.observation import OBS_KEYS
+    from deepexplore.policy.batch import collate
     from deepexplore.policy.network import NetConfig, PolicyNet
     from deepexplore.rl.imitation import bc_update
 

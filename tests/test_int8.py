@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from deepexplore.policy import int8
-from deepexplore.policy.batch import collate, random_observation, to_tensors
+from deepexplore.graph.observation import to_tensors
+from deepexplore.policy.batch import collate, random_observation
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 
 pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
@@ -122,9 +123,10 @@ def test_shipped_model_int8_decisions_agree_with_fp32() -> None:
 
 def test_planner_precision_option() -> None:
     from deepexplore.planners import make_planner
-    from deepexplore.planners.drl import DRLPlanner, resolve_inference_precision
+    from deepexplore.planners.drl import DRLPlanner
+    from deepexplore.policy.precision import resolve_precision
 
-    assert resolve_inference_precision("auto") in ("int8", "fp32")
+    assert resolve_precision("auto", inference=True) in ("int8", "fp32")
     assert make_planner("drl:precision='fp32'").policy.inference_int8 is False
     planner = make_planner("drl:precision='int8'")
     assert planner.precision == "int8" and planner.policy.inference_int8 is True

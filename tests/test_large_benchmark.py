@@ -15,9 +15,10 @@ from deepexplore.bench.runner import format_table
 from deepexplore.cli import main
 from deepexplore.config import PROFILES
 from deepexplore.maps import MapError, load_map
-from deepexplore.planners import make_planner, run_episode
+from deepexplore.planners import NearestFrontierPlanner, make_planner
 from deepexplore.sim import Explorer
-from deepexplore.sim.continuous import ContinuousExplorer, run_continuous_episode
+from deepexplore.sim.continuous import ContinuousExplorer
+from deepexplore.sim.episode import run_continuous_episode, run_discrete_episode
 from test_continuous import check_motions
 
 LARGE = PROFILES["large"]
@@ -57,9 +58,9 @@ class Recorder:
 def test_drl_on_sparse_graph_moves_validly(tiny):
     sim = ContinuousExplorer(tiny, LARGE)
     rec = Recorder(make_planner("drl"))
-    res = run_continuous_episode(sim, rec, max_time_s=60.0)
+    res = run_continuous_episode(sim, rec, fallback=NearestFrontierPlanner(), max_time_s=60.0)
     assert rec.inner.sparse and rec.name == "drl"
-    assert res.explored > 0.3 and res.distance > 30.0, res.record()
+    assert res.explored > 0.3 and res.distance_m > 30.0, res.record()
     check_motions(sim)  # every motion on a known-free, truly free edge
     assert len(rec.calls) >= 3
     for w, cur, sg in rec.calls:
@@ -76,10 +77,10 @@ def test_drl_on_sparse_graph_moves_validly(tiny):
 def test_drl_without_rarefaction_runs(tiny):
     sim = ContinuousExplorer(tiny, LARGE)
     planner = make_planner("drl-dense")
-    res = run_continuous_episode(sim, planner, max_time_s=30.0)
+    res = run_continuous_episode(sim, planner, fallback=NearestFrontierPlanner(), max_time_s=30.0)
     assert planner.name == "drl-dense" and res.planner == "drl-dense"
     assert not planner.sparse and planner.last_sparse is None
-    assert res.explored > 0.2 and res.replans > 10
+    assert res.explored > 0.2 and res.decisions > 10
     check_motions(sim)
 
 
@@ -88,9 +89,9 @@ def test_sparse_drl_in_discrete_sim_steps_along_dense_edges(tiny):
     (move_to raises on anything else)."""
     sim = Explorer(tiny, LARGE)
     planner = make_planner("drl")
-    res = run_episode(sim, planner, max_steps=40)
+    res = run_discrete_episode(sim, planner, max_steps=40)
     assert planner.sparse and res.steps == 40 or res.success
-    assert res.distance >= 5.0 * res.steps - 1e-6  # one 2 m (5-cell) lattice edge per step at least
+    assert res.distance_cells >= 5.0 * res.steps - 1e-6  # one 2 m (5-cell) lattice edge per step at least
 
 
 def test_office_area_scale_knob():
@@ -167,7 +168,7 @@ def test_reversible_route_drives_one_way_edges_backwards(tiny):
     """escape_route's routes may take an edge b -> a that only exists as a -> b (the dense graph
     is directed): the robot drives it backwards over the forward edge's own cells."""
     sim = ContinuousExplorer(tiny, LARGE)
-    run_continuous_episode(sim, make_planner("nearest"), max_time_s=40.0)
+    run_continuous_episode(sim, make_planner("nearest"), fallback=NearestFrontierPlanner(), max_time_s=40.0)
     g = sim.graph
 
     def drive_until_arrived():
@@ -227,9 +228,9 @@ def test_escape_route_is_followed_to_its_end(tiny, monkeypatch):
     # No directed route exists anywhere, so every decision has to escape.
     monkeypatch.setattr(ContinuousExplorer, "route_from_pose", lambda self, target: None)
     sim = ContinuousExplorer(tiny, PROFILES["large"])
-    res = run_continuous_episode(sim, Stubborn(), max_decisions=25)
+    res = run_continuous_episode(sim, Stubborn(), fallback=NearestFrontierPlanner(), max_decisions=25)
     assert res.escapes > 0 and sim.travel_distance > 0
-    assert len(asked) < res.replans + 1 and not any(asked)
+    assert len(asked) < res.decisions + 1 and not any(asked)
     check_motions(sim)
 
 
@@ -237,7 +238,7 @@ def test_escape_route_is_followed_to_its_end(tiny, monkeypatch):
 def _sparse_obs(gridmap, steps=15):
     from deepexplore.planners.drl import sparse_observation
     sim = Explorer(gridmap, LARGE)
-    run_episode(sim, make_planner("nearest"), max_steps=steps)
+    run_discrete_episode(sim, make_planner("nearest"), max_steps=steps)
     return sparse_observation(sim)[0]
 
 
@@ -261,7 +262,7 @@ def test_shift_offsets_stay_in_the_box_and_are_the_same_every_time(tiny):
 def test_ensemble_is_the_mean_log_probability_of_the_shifted_views(tiny):
     import torch
     from deepexplore.planners.drl import ensemble_logits, load_policy, shift_offsets
-    from deepexplore.policy.batch import to_tensors
+    from deepexplore.graph.observation import to_tensors
     obs = _sparse_obs(tiny)
     policy, _ = load_policy(None)
     t = to_tensors(obs)

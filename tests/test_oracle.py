@@ -9,19 +9,13 @@ import pytest
 
 from deepexplore.config import SMALL
 from deepexplore.maps import GridMap, generate_dungeon
-from deepexplore.planners import PLANNERS, Planner, make_planner, run_episode
-from deepexplore.planners.oracle import (
-    CoverageModel,
-    OraclePlanner,
-    _held_karp_open,
-    _ortools_open_path,
-    pack_bits,
-    path_length,
-    plan_cover_tour,
-    popcount,
-    solve_open_tsp,
-    tour_lower_bound,
-)
+from deepexplore.planners import PLANNERS, Planner, make_planner
+from deepexplore.sim.episode import run_discrete_episode
+from deepexplore.planners.cover_tour import plan_cover_tour
+from deepexplore.planners.coverage_model import CoverageModel, pack_bits, popcount
+from deepexplore.planners.oracle import OraclePlanner
+from deepexplore.planners.tour_bound import tour_lower_bound
+from deepexplore.planners.tsp import held_karp_open, ortools_open_path, path_length, solve_open_tsp
 from deepexplore.sensing.belief import FREE, new_belief
 from deepexplore.sensing.lidar import scan
 from deepexplore.sim import Explorer
@@ -52,8 +46,8 @@ def episodes():
     for seed in SEEDS:
         m = generate_dungeon(seed)
         planner = OraclePlanner(**FAST)
-        oracle = run_episode(Explorer(m, SMALL), planner)
-        nearest = run_episode(Explorer(m, SMALL), make_planner("nearest"))
+        oracle = run_discrete_episode(Explorer(m, SMALL), planner)
+        nearest = run_discrete_episode(Explorer(m, SMALL), make_planner("nearest"))
         out[seed] = (oracle, nearest, planner.stats)
     return out
 
@@ -71,7 +65,7 @@ def test_oracle_completes_generated_map(episodes, seed):
     assert oracle.success and oracle.end_reason == "done", (seed, oracle.explored, oracle.end_reason)
     assert oracle.steps < 256
     # The executed tour is the planned one up to small deviations of the informative graph.
-    assert oracle.distance <= stats["planned_length"] * 1.1 + 1e-6
+    assert oracle.distance_cells <= stats["planned_length"] * 1.1 + 1e-6
     assert stats["frontier_steps"] == 0
 
 
@@ -82,17 +76,17 @@ def test_every_move_is_a_valid_neighbour():
 
 
 def test_oracle_shorter_than_nearest(episodes):
-    o = np.mean([episodes[s][0].distance for s in SEEDS])
-    n = np.mean([episodes[s][1].distance for s in SEEDS])
+    o = np.mean([episodes[s][0].distance_cells for s in SEEDS])
+    n = np.mean([episodes[s][1].distance_cells for s in SEEDS])
     assert o < 0.9 * n, (o, n)
-    assert all(episodes[s][0].distance < episodes[s][1].distance for s in SEEDS)
+    assert all(episodes[s][0].distance_cells < episodes[s][1].distance_cells for s in SEEDS)
 
 
 def test_deterministic(episodes):
     seed = SEEDS[1]
-    again = run_episode(Explorer(generate_dungeon(seed), SMALL), OraclePlanner(**FAST))
+    again = run_discrete_episode(Explorer(generate_dungeon(seed), SMALL), OraclePlanner(**FAST))
     first = episodes[seed][0]
-    assert again.distance == first.distance
+    assert again.distance_cells == first.distance_cells
     assert again.trajectory == first.trajectory
 
 
@@ -121,10 +115,10 @@ def test_hand_made_rooms():
     free[55:70, 80:120] = True     # corridor
     free[30:40, 40:50] = False     # a pillar
     m = GridMap(free, (20, 20), name="rooms")
-    oracle = run_episode(Explorer(m, SMALL), OraclePlanner(**FAST))
-    nearest = run_episode(Explorer(m, SMALL), make_planner("nearest"))
+    oracle = run_discrete_episode(Explorer(m, SMALL), OraclePlanner(**FAST))
+    nearest = run_discrete_episode(Explorer(m, SMALL), make_planner("nearest"))
     assert oracle.success and nearest.success
-    assert oracle.distance <= nearest.distance + 1e-6
+    assert oracle.distance_cells <= nearest.distance_cells + 1e-6
 
 
 def test_start_sees_everything():
@@ -132,7 +126,7 @@ def test_start_sees_everything():
     free[20:40, 20:40] = True
     sim = Explorer(GridMap(free, (30, 30)), SMALL)
     planner = OraclePlanner(**FAST)
-    res = run_episode(sim, planner)
+    res = run_discrete_episode(sim, planner)
     assert res.success and res.steps == 0 and planner.tour == []
 
 
@@ -180,8 +174,8 @@ def test_open_tsp_exact_and_ortools():
     def length(o):
         return cost[0, o[0]] + sum(cost[a, b] for a, b in zip(o[:-1], o[1:]))
 
-    assert abs(length(list(_held_karp_open(cost))) - length(brute)) < 1e-9
-    assert length(list(_ortools_open_path(cost, 0.3))) <= length(brute) * 1.02
+    assert abs(length(list(held_karp_open(cost))) - length(brute)) < 1e-9
+    assert length(list(ortools_open_path(cost, 0.3))) <= length(brute) * 1.02
     # solve_open_tsp maps back to node ids and skips the start.
     D = cost.copy()
     order = solve_open_tsp(D, 0, [3, 1, 0, 2])
@@ -194,5 +188,5 @@ def test_lower_bound_below_tour(episodes):
     model = CoverageModel(sim)
     start = model.gt_index(int(sim.graph.keys[sim.current]))
     lb = tour_lower_bound(sim, model, start)
-    assert 0 < lb["lower_bound"] <= episodes[seed][0].distance + 1e-6
-    assert lb["lower_bound"] <= episodes[seed][1].distance
+    assert 0 < lb["lower_bound"] <= episodes[seed][0].distance_cells + 1e-6
+    assert lb["lower_bound"] <= episodes[seed][1].distance_cells

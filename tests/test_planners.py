@@ -14,15 +14,14 @@ from deepexplore.config import SMALL
 from deepexplore.maps import generate_dungeon, load_map
 from deepexplore.planners import (
     PLANNERS,
-    EpisodeResult,
     NearestFrontierPlanner,
     Planner,
     UtilityFrontierPlanner,
     make_planner,
     parse_planner_spec,
-    run_episode,
 )
 from deepexplore.sim import Explorer
+from deepexplore.sim.episode import EpisodeResult, run_discrete_episode
 
 SHARED = Path(os.environ.get("DEEPEXPLORE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 DUNGEON = SHARED / "maps" / "dungeon-train"
@@ -149,31 +148,32 @@ def test_utility_goal_trades_gain_against_distance():
 # --------------------------------------------------------------------------- run_episode
 def test_run_episode_records():
     sim = Explorer(generate_dungeon(25), SMALL)
-    result = run_episode(sim, make_planner("nearest"))
+    result = run_discrete_episode(sim, make_planner("nearest"))
     assert isinstance(result, EpisodeResult)
     assert result.success and result.end_reason == "done"
     assert result.steps == sim.steps == len(result.trajectory) - 1
     assert result.trajectory[0] == sim.map.start and result.trajectory[-1] == sim.position
     segs = np.diff(np.array(result.trajectory, dtype=float), axis=0)
-    assert result.distance == pytest.approx(np.hypot(segs[:, 0], segs[:, 1]).sum())
+    assert result.distance_cells == pytest.approx(np.hypot(segs[:, 0], segs[:, 1]).sum())
     assert result.explored == sim.explored_ratio
-    assert len(result.planning_ms) == result.steps
-    assert all(t >= 0 for t in result.planning_ms)
-    assert result.planning_ms_median == pytest.approx(float(np.median(result.planning_ms)))
-    assert result.planning_ms_p95 >= result.planning_ms_median
+    assert len(result.planning_s) == result.steps
+    assert all(t >= 0 for t in result.planning_s)
+    assert result.planning_s_median == pytest.approx(float(np.median(result.planning_s)))
+    assert result.planning_s_p95 >= result.planning_s_median
     rec = result.record()
-    assert list(rec) == ["map", "planner", "distance", "steps", "explored", "success", "planning_ms_median"]
+    assert list(rec) == ["map", "planner", "distance", "steps", "explored", "success", "planning_ms_median",
+                         "planning_ms_p95", "setup_ms", "end_reason"]
     assert rec["planner"] == "nearest" and rec["map"] == sim.map.name
     assert rec["steps"] == result.steps and rec["success"] is True
-    assert rec["distance"] == pytest.approx(result.distance, abs=0.01)
+    assert rec["distance"] == pytest.approx(result.distance_cells, abs=0.01)
     # run_episode resets the sim: a second run is the same episode.
-    again = run_episode(sim, make_planner("nearest"))
-    assert again.trajectory == result.trajectory and again.distance == result.distance
+    again = run_discrete_episode(sim, make_planner("nearest"))
+    assert again.trajectory == result.trajectory and again.distance_cells == result.distance_cells
 
 
 def test_run_episode_max_steps_and_no_target():
     sim = Explorer(generate_dungeon(25), SMALL)
-    result = run_episode(sim, make_planner("utility"), max_steps=5)
+    result = run_discrete_episode(sim, make_planner("utility"), max_steps=5)
     assert result.steps == 5 and not result.success and result.end_reason == "max_steps"
 
     class GiveUp:
@@ -185,15 +185,15 @@ def test_run_episode_max_steps_and_no_target():
         def plan(self, sim):
             return None
 
-    result = run_episode(sim, GiveUp())
+    result = run_discrete_episode(sim, GiveUp())
     assert result.steps == 0 and result.end_reason == "no_target" and not result.success
-    assert result.distance == 0.0 and len(result.planning_ms) == 1
+    assert result.distance_cells == 0.0 and len(result.planning_s) == 1
 
 
 def test_run_episode_on_step_callback():
     sim = Explorer(generate_dungeon(26), SMALL)
     seen = []
-    result = run_episode(sim, make_planner("nearest"), max_steps=7, on_step=lambda s: seen.append(s.steps))
+    result = run_discrete_episode(sim, make_planner("nearest"), max_steps=7, on_step=lambda s: seen.append(s.steps))
     assert seen == list(range(1, result.steps + 1))
 
 
@@ -243,10 +243,10 @@ def test_nearest_fidelity_on_training_maps():
     for i in range(1, 6):
         name = f"{i}.png"
         sim = Explorer(load_map(DUNGEON / name), SMALL)
-        result = run_episode(sim, make_planner("nearest"))
+        result = run_discrete_episode(sim, make_planner("nearest"))
         want = float(ref[name]["distance_px"])
         assert result.success, f"{name}: not completed ({result.end_reason}, {result.explored:.3f})"
-        assert abs(result.distance - want) <= 0.25 * want, f"{name}: {result.distance:.1f} vs reference {want:.1f}"
-        ours.append(result.distance)
+        assert abs(result.distance_cells - want) <= 0.25 * want, f"{name}: {result.distance_cells:.1f} vs reference {want:.1f}"
+        ours.append(result.distance_cells)
         theirs.append(want)
     assert abs(np.mean(ours) / np.mean(theirs) - 1) < 0.10

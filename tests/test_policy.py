@@ -8,24 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from deepexplore.policy.batch import (
-    CRITIC_KEYS,
-    belief_critic_observation,
-    collate,
-    random_observation,
-    to_tensors,
-    trim,
-)
-from deepexplore.policy.network import (
-    NetConfig,
+from deepexplore.graph.observation import CRITIC_KEYS, to_tensors, trim
+from deepexplore.policy.batch import belief_critic_observation, collate, random_observation
+from deepexplore.policy.attention import (
     NeighbourAttention,
     NeighbourIndex,
-    PolicyNet,
-    QNet,
     dense_masked_attention,
     neighbour_attention,
-    widen_input,
 )
+from deepexplore.policy.network import NetConfig, PolicyNet, QNet, widen_input
 
 pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
               pytest.mark.usefixtures("one_thread")]  # tests/conftest.py

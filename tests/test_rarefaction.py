@@ -14,7 +14,7 @@ from deepexplore.graph import InformativeGraph
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
-from deepexplore.policy.batch import to_tensors
+from deepexplore.graph.observation import to_tensors
 from deepexplore.policy.network import PolicyNet
 from deepexplore.sensing import FREE, OCCUPIED, FrontierMap, segment_clear
 from deepexplore.sim import Explorer

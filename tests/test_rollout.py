@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from deepexplore.maps import generate_dungeon
-from deepexplore.planners import make_planner, run_episode
+from deepexplore.planners import make_planner
+from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.sim import Explorer
 
 
@@ -14,21 +15,21 @@ def _small(seed: int):
 
 
 def test_one_candidate_is_the_utility_planner() -> None:
-    a = run_episode(Explorer(_small(1)), make_planner("utility:potential_scale=1.0"))
-    b = run_episode(Explorer(_small(1)), make_planner("rollout:candidates=1"))
-    assert a.trajectory == b.trajectory and a.distance == b.distance
+    a = run_discrete_episode(Explorer(_small(1)), make_planner("utility:potential_scale=1.0"))
+    b = run_discrete_episode(Explorer(_small(1)), make_planner("rollout:candidates=1"))
+    assert a.trajectory == b.trajectory and a.distance_cells == b.distance_cells
 
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_rollouts_shorten_the_base_planners_path(seed) -> None:
-    base = run_episode(Explorer(_small(seed)), make_planner("utility:potential_scale=1.0"))
+    base = run_discrete_episode(Explorer(_small(seed)), make_planner("utility:potential_scale=1.0"))
     planner = make_planner("rollout:candidates=3")
-    improved = run_episode(Explorer(_small(seed)), planner)
+    improved = run_discrete_episode(Explorer(_small(seed)), planner)
     assert improved.success and base.success
     assert planner.rollouts > 0
     # Each decision keeps the base planner's own step unless a rollout of another one is
     # strictly shorter, so the episode should not get longer (deterministic maps).
-    assert improved.distance <= base.distance + 1e-9
+    assert improved.distance_cells <= base.distance_cells + 1e-9
 
 
 def test_bad_settings_are_refused() -> None:

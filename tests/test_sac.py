@@ -297,7 +297,7 @@ def test_critic_target_bootstraps_with_gamma_to_the_steps() -> None:
         targets.append(clone.update({**batch, "steps": torch.full((3,), steps)})["target_q_mean"])
     with torch.no_grad():
         probs = torch.softmax(sac.actor(batch["next_obs"]), -1)
-        from deepexplore.policy.network import NeighbourIndex
+        from deepexplore.policy.attention import NeighbourIndex
         idx = NeighbourIndex.from_obs(batch["next_critic_obs"], sac.net_config.n_heads)
         tq = torch.min(sac.target1(batch["next_critic_obs"], idx), sac.target2(batch["next_critic_obs"], idx))
         logp = torch.log(probs.clamp_min(1e-30))

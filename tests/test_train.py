@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from deepexplore.cli import main as cli_main
-from deepexplore.planners import make_planner, run_episode
-from deepexplore.rl.checkpoint import CheckpointError, load_checkpoint, save_atomic
+from deepexplore.planners import make_planner
+from deepexplore.sim.episode import run_discrete_episode
+from deepexplore.policy.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.train import train
 from deepexplore.sim import Explorer
@@ -116,8 +117,8 @@ def test_drl_planner_from_checkpoint_moves_validly(tmp_path):
     run = train(tiny_config(tmp_path, sac_episodes=1))
     planner = make_planner("drl", checkpoint=run / "policy.pt")
     sim = Explorer(generate_dungeon(3))
-    res = run_episode(sim, planner, max_steps=30)  # move_to raises on an invalid waypoint
-    assert res.steps > 0 and res.distance > 0
+    res = run_discrete_episode(sim, planner, max_steps=30)  # move_to raises on an invalid waypoint
+    assert res.steps > 0 and res.distance_cells > 0
     # the no-stay rule: the robot never "moves" to its own node
     assert all(a != b for a, b in zip(res.trajectory, res.trajectory[1:]))
 
@@ -170,7 +171,7 @@ def test_drl_loop_guard_rescues_a_looping_policy():
     from deepexplore.planners.drl import DRLPlanner
     planner = DRLPlanner.from_policy(_GreedyUtilityPolicy())
     sim = Explorer(generate_dungeon(4))
-    res = run_episode(sim, planner)
+    res = run_discrete_episode(sim, planner)
     assert res.success and planner.guard_fired > 0
 
     class Unguarded(DRLPlanner):  # the same policy with no rescue to fall back on never finishes
@@ -178,7 +179,7 @@ def test_drl_loop_guard_rescues_a_looping_policy():
             return None
 
     bare = Unguarded.from_policy(_GreedyUtilityPolicy())
-    stuck = run_episode(sim, bare)
+    stuck = run_discrete_episode(sim, bare)
     # At the first loop it hands back None (the continuous simulator then escapes along
     # reversed edges) instead of repeating the loop until the step cap.
     assert not stuck.success and stuck.end_reason == "no_target" and bare.guard_fired == 1
@@ -199,18 +200,18 @@ def test_drl_loop_guard_on_the_sparse_graph_in_the_discrete_sim():
 
     sim = Explorer(load_map("office:1003:width_m=50,height_m=40"), LARGE)
     planner = DRLPlanner.from_policy(LowestIndex(), rarefaction=True)
-    res = run_episode(sim, planner, max_steps=1500)
+    res = run_discrete_episode(sim, planner, max_steps=1500)
     assert res.success and planner.guard_fired > 0
 
 
 def test_shipped_model_loads_and_explores():
     from deepexplore.planners.drl import DRLPlanner
-    from deepexplore.rl.checkpoint import POLICY_FORMAT, default_policy_path
+    from deepexplore.policy.checkpoint import POLICY_FORMAT, default_policy_path
     ckpt = load_checkpoint(default_policy_path(), POLICY_FORMAT)
     for key in ("command", "data", "training_seconds", "git_revision"):
         assert key in ckpt["meta"], key
     planner = DRLPlanner()  # the default checkpoint
-    res = run_episode(Explorer(generate_dungeon(11)), planner)
+    res = run_discrete_episode(Explorer(generate_dungeon(11)), planner)
     assert res.success
 
 
@@ -264,8 +265,8 @@ def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
     third = train(tiny_config(tmp_path / "c", init_policy=str(first / "policy.pt"), net={"input_dim": 5}))
     old, new = make_planner("drl", checkpoint=first / "policy.pt"), make_planner("drl", checkpoint=third / "policy.pt")
     assert new.policy.cfg.input_dim == 5
-    a, b = run_episode(Explorer(generate_dungeon(2)), old), run_episode(Explorer(generate_dungeon(2)), new)
-    assert a.distance == b.distance and a.steps == b.steps
+    a, b = run_discrete_episode(Explorer(generate_dungeon(2)), old), run_discrete_episode(Explorer(generate_dungeon(2)), new)
+    assert a.distance_cells == b.distance_cells and a.steps == b.steps
     with pytest.raises(ValueError, match="cannot narrow the node embedding from 5 to 4"):
         train(tiny_config(tmp_path / "d", init_policy=str(third / "policy.pt"), net={"input_dim": 4}))
 
@@ -295,23 +296,28 @@ def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
 
 def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
     """With a rarefying profile, DAgger labels the policy's own observation (the sparse graph)
-    and drives to sparse waypoints along the dense graph, as the drl planner does."""
+    and drives to sparse waypoints in continuous motion, as the drl planner does."""
     from deepexplore.config import LARGE
+    from deepexplore.planners import NearestFrontierPlanner
     from deepexplore.policy.network import NetConfig
     from deepexplore.rl.mappool import MapPool
     from deepexplore.rl.rollout import RolloutWorker
+    from deepexplore.sim.episode import make_explorer, play_episode
     pool = MapPool("office:1003:width_m=50,height_m=40", holdout=0)
     worker = RolloutWorker(pool, LARGE, NetConfig(precision="fp32", **TINY_NET).to_dict(), "hierarchical",
                            seed=0, max_steps=1500)
     ep = worker.dagger_episode(beta=1.0)  # the teacher's labels drive
-    teacher = run_episode(Explorer(pool.sample(np.random.default_rng(0)), LARGE), make_planner("hierarchical"))
+    teacher = play_episode(make_explorer(pool.sample(np.random.default_rng(0)), LARGE), make_planner("hierarchical"),
+                           fallback=NearestFrontierPlanner())
     assert ep["success"] and ep["samples"]
-    # Executed on the sparse graph the teacher is no worse than on its own dense steps.
-    assert ep["distance"] <= 1.05 * teacher.distance
+    # Executed on the sparse graph, with the planner's commitment to each sparse waypoint, the
+    # teacher's labels drive within 30 % of the teacher itself (24 % longer on this floor: the
+    # teacher replans every tick, the committed planner only on arrival).
+    assert ep["distance"] <= 1.3 * teacher.distance_m
     for obs, label in ep["samples"]:
         cur = int(obs["current"])
         assert obs["neighbor_mask"][cur, label] and obs["neighbors"][cur, label] != cur
-    # Several nodes per decision: the waypoints are sparse-graph neighbours, not dense edges.
+    # Several replanning ticks per decision: the planner keeps its sparse waypoint until reached.
     assert ep["steps"] > 1.5 * len(ep["samples"])
 
 
@@ -343,7 +349,7 @@ def test_rehearsal_run_mixes_profiles(tmp_path):
 
 def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
     from deepexplore.policy.network import NetConfig, PolicyNet
-    from deepexplore.rl.checkpoint import POLICY_FORMAT, blend_policies
+    from deepexplore.policy.checkpoint import POLICY_FORMAT, blend_policies
     cfg = NetConfig(precision="fp32", **TINY_NET)
     nets = []
     for seed, name in ((0, "a.pt"), (1, "b.pt")):
@@ -366,7 +372,7 @@ def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
     with pytest.raises(ValueError, match="alpha"):
         blend_policies(tmp_path / "a.pt", tmp_path / "b.pt", 1.5, tmp_path / "e.pt")
     # Averaging: the mean of the weights, lineage kept; one checkpoint or another net refused.
-    from deepexplore.rl.checkpoint import average_policies
+    from deepexplore.policy.checkpoint import average_policies
     out = average_policies([tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"], tmp_path / "avg.pt")
     avg = load_checkpoint(out, POLICY_FORMAT)
     for k, v in avg["policy"].items():

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from deepexplore.config import PROFILES
+from deepexplore.runtime import configure_allocator
+from deepexplore.specs import split_specs
 
 
 def _parse_start(text: str | None) -> tuple[int, int] | None:
@@ -54,14 +56,14 @@ def _planner_kwargs(args) -> dict[str, dict]:
 
 
 def _default_planner() -> str:
-    from deepexplore.rl.checkpoint import default_policy_path
+    from deepexplore.policy.checkpoint import default_policy_path
     return "drl" if default_policy_path().is_file() else "nearest"
 
 
 def cmd_explore(args) -> int:
     from deepexplore.maps import MapError, load_map
-    from deepexplore.planners import make_explorer, make_planner, play_episode
-    from deepexplore.sim.continuous import ContinuousResult
+    from deepexplore.planners import make_planner
+    from deepexplore.sim.episode import make_explorer, play_episode
     from deepexplore.viz import render_frame, save_gif, save_png
 
     config = PROFILES[args.profile]
@@ -90,26 +92,24 @@ def cmd_explore(args) -> int:
     on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
     if args.gif:
         frames.append(render_frame(sim, scale))
-    result = play_episode(sim, planner, max_steps=args.max_steps, on_step=on_step)
-    continuous = isinstance(result, ContinuousResult)
+    result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps, on_step=on_step)
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
     print(f"planner       {planner.name}")
     ending = "done" if result.success else "NOT done: " + result.end_reason
-    if continuous:
+    if result.continuous:
         print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
-        print(f"path length   {result.distance:.1f} m")
-        print(f"makespan      {result.makespan:.1f} s (planning {result.think_time:.1f} s)")
-        print(f"replans       {result.replans} (oscillation guard fired {result.guard_fired + result.planner_guard_fired}"
+        print(f"path length   {result.distance_m:.1f} m")
+        print(f"makespan      {result.makespan_s:.1f} s (planning {result.think_s:.1f} s)")
+        print(f"replans       {result.decisions} (oscillation guard fired {result.guard_fired + result.planner_guard_fired}"
               " times)")
-        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_area:.0f} m² "
+        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m² "
               f"({ending})")
-        print(f"planning ms   median {1e3 * result.planning_s_median:.2f}, p95 {1e3 * result.planning_s_p95:.2f}")
     else:
-        metres = f" ({result.distance * gridmap.resolution:.1f} m)" if gridmap.resolution != 1.0 else ""
-        print(f"path length   {result.distance:.1f} cells{metres}")
+        metres = f" ({result.distance_m:.1f} m)" if gridmap.resolution != 1.0 else ""
+        print(f"path length   {result.distance_cells:.1f} cells{metres}")
         print(f"steps         {result.steps}")
         print(f"explored      {100 * result.explored:.2f} % of reachable free space ({ending})")
-        print(f"planning ms   median {result.planning_ms_median:.2f}, p95 {result.planning_ms_p95:.2f}")
+    print(f"planning ms   median {1e3 * result.planning_s_median:.2f}, p95 {1e3 * result.planning_s_p95:.2f}")
     if args.png:
         save_png(render_frame(sim, scale), args.png)
         print(f"wrote {args.png}")
@@ -124,7 +124,7 @@ def cmd_benchmark(args) -> int:
     from deepexplore.maps import MapError, list_map_specs, load_map
     from deepexplore.viz import plot_trajectories
 
-    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    planners = split_specs(args.planners)
     config = PROFILES[args.profile]
     motion = args.motion or config.motion
     try:
@@ -241,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_allocator()  # the networks' activations reuse warm memory (see deepexplore.runtime)
     return int(args.func(args) or 0)
 
 

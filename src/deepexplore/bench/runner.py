@@ -21,7 +21,9 @@ import numpy as np
 from tqdm import tqdm
 
 from deepexplore.config import SMALL, SimConfig, check_motion
-from deepexplore.planners import make_explorer, make_planner, play_episode
+from deepexplore.planners import make_planner
+from deepexplore.runtime import configure_allocator
+from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import check_profile_fits
 
 # Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
@@ -45,6 +47,7 @@ class Job:
 def _init_worker() -> None:
     # One core per worker: planning-time figures are per-core, and workers must not fight.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    configure_allocator()
     try:
         import torch
         torch.set_num_threads(1)
@@ -59,15 +62,12 @@ def _run_job(job: Job) -> list[dict]:
     out = []
     sim = make_explorer(gridmap, job.config, job.motion)
     for name in job.planners:  # play_episode resets the simulator for each
-        result = play_episode(sim, make_planner(name, **kwargs.get(name, {})), job.max_steps)
+        result = play_episode(sim, make_planner(name, **kwargs.get(name, {})), fallback=make_planner("nearest"),
+                              max_steps=job.max_steps)
         rec = result.record()
         rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
-        if job.motion == "continuous":
+        if result.continuous:
             rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
-        else:
-            rec["planning_ms_p95"] = round(result.planning_ms_p95, 4)
-            rec["setup_ms"] = round(result.setup_ms, 2)
-            rec["end_reason"] = result.end_reason
         if job.keep_trajectory:
             rec["trajectory"] = result.trajectory
         out.append(rec)

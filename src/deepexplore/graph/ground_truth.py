@@ -7,6 +7,7 @@ import numpy as np
 from deepexplore.config import SimConfig
 from deepexplore.graph.informative import InformativeGraph
 from deepexplore.graph.lattice import LatticeGraph
+from deepexplore.graph.observation import GraphObs
 from deepexplore.sensing.belief import ground_truth_belief
 
 
@@ -36,7 +37,7 @@ class GroundTruthGraph:
         return self.graph.n
 
     def observation(self, informative: InformativeGraph, current: int, inf_neighbors: np.ndarray,
-                    inf_mask: np.ndarray) -> dict[str, np.ndarray]:
+                    inf_mask: np.ndarray) -> GraphObs:
         """Critic observation for the robot at informative node ``current``."""
         g = self.graph
         n = g.n
@@ -49,12 +50,7 @@ class GroundTruthGraph:
         explored[gt_index] = 1.0
         feats = np.concatenate([self.xy, utility[:, None], explored[:, None]], axis=1)
         slots = inf_neighbors[current]
-        return {
-            "node_features": feats,
-            "node_mask": np.ones(n, dtype=np.bool_),
-            "neighbors": self.neighbors.copy(),
-            "neighbor_mask": self.neighbor_mask.copy(),
-            "current": np.int64(gt_index[current]),
-            "action_nodes": np.where(inf_mask[current], gt_index[slots], 0).astype(np.int64),
-            "action_mask": inf_mask[current].copy(),
-        }
+        return GraphObs(node_features=feats, neighbors=self.neighbors.copy(), neighbor_mask=self.neighbor_mask.copy(),
+                        current=gt_index[current],
+                        action_nodes=np.where(inf_mask[current], gt_index[slots], 0).astype(np.int64),
+                        action_mask=inf_mask[current].copy())

@@ -53,6 +53,7 @@ from scipy.spatial import cKDTree
 
 from deepexplore.config import SimConfig
 from deepexplore.graph.informative import InformativeGraph, node_features
+from deepexplore.graph.observation import GraphObs
 from deepexplore.sensing.raycast import segment_clear, segments_clear
 
 # ---------------------------------------------------------------------------------- kernels
@@ -332,8 +333,8 @@ class SparseGraph:
         keep = rows != j
         return np.stack([rows[keep], j[keep]], axis=1)
 
-    def observation(self, graph: InformativeGraph, config: SimConfig | None = None) -> dict[str, np.ndarray]:
-        """The same dict contract as ``Explorer.observation()``, over the sparse nodes.
+    def observation(self, graph: InformativeGraph, config: SimConfig | None = None) -> GraphObs:
+        """The same observation as ``Explorer.observation()``, over the sparse nodes.
 
         Features come from the dense graph the sparse one was built from: coordinates,
         utility, guidepost and dense-graph path length of the kept nodes, normalised as in the
@@ -343,13 +344,8 @@ class SparseGraph:
         idx = self.nodes
         feats = node_features(graph.coords[idx], graph.utility[idx], graph.visited_keys[graph.keys[idx]],
                               self.dense_dist[idx], cfg)
-        return {
-            "node_features": feats,
-            "node_mask": np.ones(len(idx), dtype=np.bool_),
-            "neighbors": self.neighbors,
-            "neighbor_mask": self.neighbor_mask,
-            "current": np.int64(self.current),
-        }
+        return GraphObs(node_features=feats, neighbors=self.neighbors, neighbor_mask=self.neighbor_mask,
+                        current=self.current)
 
     def dense_path_to(self, sparse_index: int) -> np.ndarray:
         """Dense node indices from the robot's node to sparse node ``sparse_index`` (both included).

@@ -16,43 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap, MapError
-
-
-def _as_range(value: int | tuple[int, int] | list[int], name: str, lo: int = 0) -> tuple[int, int]:
-    """Knobs accept a single value or an inclusive (min, max) range."""
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        a = b = int(value)
-    else:
-        try:
-            a, b = (int(v) for v in value)  # type: ignore[union-attr]
-        except (TypeError, ValueError):
-            raise MapError(f"generator knob {name}={value!r} must be an int or a (min, max) pair") from None
-    if a > b or a < lo:
-        raise MapError(f"generator knob {name}={value!r} must satisfy {lo} <= min <= max")
-    return a, b
-
-
-def _as_frange(value: float | tuple[float, float], name: str) -> tuple[float, float]:
-    try:
-        if isinstance(value, (int, float)):
-            a = b = float(value)
-        else:
-            a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise MapError(f"generator knob {name}={value!r} must be a number or a (min, max) pair") from None
-    if not (0.0 <= a <= b <= 1.0):
-        raise MapError(f"generator knob {name}={value!r} must satisfy 0 <= min <= max <= 1")
-    return a, b
-
-
-def _as_prob(value: float, name: str) -> float:
-    try:
-        p = float(value)
-    except (TypeError, ValueError):
-        raise MapError(f"generator knob {name}={value!r} must be a probability") from None
-    if not 0.0 <= p <= 1.0:
-        raise MapError(f"generator knob {name}={value!r} must lie in [0, 1]")
-    return p
+from deepexplore.maps.knobs import fraction_range, generator_seed, int_range, probability
 
 
 def _even_size(rng: np.random.Generator, lo: int, hi: int) -> int:
@@ -189,9 +153,7 @@ def generate_dungeon(
     ``scipy.ndimage.label``); the start is the centre pixel of a random free block, like the
     real maps' marker.
     """
-    seed = int(seed)
-    if seed < 0:
-        raise MapError(f"generator seed {seed} must be >= 0")
+    seed = generator_seed(seed)
     width, height, block = int(width), int(height), int(block)
     if block < 1:
         raise MapError(f"generator knob block={block} must be >= 1")
@@ -204,12 +166,12 @@ def generate_dungeon(
             f"generator: a {width} x {height} map with block={block} and margin={margin} has "
             "no room inside; use a larger map or a smaller block/margin"
         )
-    rc = _as_range(room_count, "room_count", lo=1)
-    rs = _as_range(room_size, "room_size", lo=1)
-    cwr = _as_range(corridor_width, "corridor_width", lo=1)
-    ff = _as_frange(free_fraction, "free_fraction")
-    lp = _as_prob(loop_prob, "loop_prob")
-    cl = _as_prob(clutter, "clutter")
+    rc = int_range(room_count, "room_count", lo=1)
+    rs = int_range(room_size, "room_size", lo=1)
+    cwr = int_range(corridor_width, "corridor_width", lo=1)
+    ff = fraction_range(free_fraction, "free_fraction")
+    lp = probability(loop_prob, "loop_prob")
+    cl = probability(clutter, "clutter")
 
     rng = np.random.default_rng(seed)
     total = float(width * height)

@@ -9,7 +9,8 @@ Both generators are deterministic per (seed, knobs), use only numpy/scipy, and r
 uses) containing the start: anything cut off is filled in, so every free cell can be seen by a
 lidar that walks 4-connected rays.
 
-Spec strings: ``office:SEED``, ``forest:SEED``, with knobs ``office:3:clutter=0.2,loop_prob=1``.
+Spec strings: ``office:SEED``, ``forest:SEED``, with knobs ``office:3:clutter=0.2,loop_prob=1``
+(how knobs are written and checked: :mod:`deepexplore.maps.knobs`).
 """
 
 from __future__ import annotations
@@ -19,58 +20,13 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from deepexplore.maps.generator import _as_frange, _as_prob, _as_range
 from deepexplore.maps.gridmap import GridMap, MapError
+from deepexplore.maps.knobs import (fraction_range, int_range, metre_range, metric_grid, non_negative,
+                                    probability)
 
 Rect = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
 
 _CROSS = ndimage.generate_binary_structure(2, 1)
-
-
-# --------------------------------------------------------------------------------------------
-# knob helpers
-
-
-def _as_mrange(value, name: str, lo: float = 0.0) -> tuple[float, float]:
-    """A length in metres or an inclusive (min, max) range of them."""
-    try:
-        if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
-            a = b = float(value)
-        else:
-            a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise MapError(
-            f"generator knob {name}={value!r} must be a length in metres or a (min, max) pair"
-        ) from None
-    if not (lo <= a <= b) or not math.isfinite(b):
-        raise MapError(f"generator knob {name}={value!r} must satisfy {lo} <= min <= max")
-    return a, b
-
-
-def _as_nonneg(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise MapError(f"generator knob {name}={value!r} must be a number") from None
-    if not (v >= 0.0) or not math.isfinite(v):
-        raise MapError(f"generator knob {name}={value!r} must be >= 0")
-    return v
-
-
-def _check_common(seed, width_m, height_m, resolution, min_side_m: float) -> tuple[int, int, int, float]:
-    seed = int(seed)
-    if seed < 0:
-        raise MapError(f"generator seed {seed} must be >= 0")
-    res = _as_nonneg(resolution, "resolution")
-    if res <= 0:
-        raise MapError(f"generator knob resolution={resolution!r} must be > 0 (metres per cell)")
-    wm, hm = _as_nonneg(width_m, "width_m"), _as_nonneg(height_m, "height_m")
-    if wm < min_side_m or hm < min_side_m:
-        raise MapError(f"generator: a {wm} m x {hm} m map is too small; give at least {min_side_m} m a side")
-    w, h = int(round(wm / res)), int(round(hm / res))
-    if w * h > 25_000_000:
-        raise MapError(f"generator: {w} x {h} cells is too many; use a coarser resolution or a smaller map")
-    return seed, w, h, res
 
 
 def _cells(metres: float, res: float, lo: int = 1) -> int:
@@ -607,25 +563,25 @@ def generate_office(
     as inclusive (x0, x1, y0, y1) cell rectangles, and counts of cores, sealed rooms and
     furniture.
     """
-    scale = _as_nonneg(area_scale, "area_scale")
+    scale = non_negative(area_scale, "area_scale")
     if scale <= 0:
         raise MapError(f"generator knob area_scale={area_scale!r} must be > 0")
     side = math.sqrt(scale)
-    width_m, height_m = _as_nonneg(width_m, "width_m") * side, _as_nonneg(height_m, "height_m") * side
-    seed, w, h, res = _check_common(seed, width_m, height_m, resolution, 10.0)
-    nxr = tuple(max(1, round(v * side)) for v in _as_range(corridors_x, "corridors_x", lo=1))
-    nyr = tuple(max(1, round(v * side)) for v in _as_range(corridors_y, "corridors_y", lo=1))
-    cwm = _as_mrange(corridor_width, "corridor_width", lo=res)
-    rsm = _as_mrange(room_size, "room_size", lo=2 * res)
-    dwm = _as_mrange(door_width, "door_width", lo=res)
-    owm = _as_mrange(open_width, "open_width", lo=res)
-    ff = _as_frange(free_fraction, "free_fraction")
-    probs = {name: _as_prob(v, name) for name, v in (
+    width_m, height_m = non_negative(width_m, "width_m") * side, non_negative(height_m, "height_m") * side
+    seed, w, h, res = metric_grid(seed, width_m, height_m, resolution, 10.0)
+    nxr = tuple(max(1, round(v * side)) for v in int_range(corridors_x, "corridors_x", lo=1))
+    nyr = tuple(max(1, round(v * side)) for v in int_range(corridors_y, "corridors_y", lo=1))
+    cwm = metre_range(corridor_width, "corridor_width", lo=res)
+    rsm = metre_range(room_size, "room_size", lo=2 * res)
+    dwm = metre_range(door_width, "door_width", lo=res)
+    owm = metre_range(open_width, "open_width", lo=res)
+    ff = fraction_range(free_fraction, "free_fraction")
+    probs = {name: probability(v, name) for name, v in (
         ("loop_prob", loop_prob), ("stub_prob", stub_prob), ("extra_door_prob", extra_door_prob),
         ("open_plan_prob", open_plan_prob), ("core_prob", core_prob), ("cutout_prob", cutout_prob),
         ("store_prob", store_prob))}
-    clutter = _as_nonneg(clutter, "clutter")
-    lattice_m = _as_nonneg(door_lattice, "door_lattice")
+    clutter = non_negative(clutter, "clutter")
+    lattice_m = non_negative(door_lattice, "door_lattice")
     cw = (_cells(cwm[0], res), _cells(cwm[1], res))
     room_cells = (_cells(rsm[0], res, lo=3), _cells(rsm[1], res, lo=3))
     door_cells = (_cells(dwm[0], res), _cells(dwm[1], res))
@@ -747,15 +703,15 @@ def generate_forest(
     obstacle, on a node of a ``start_lattice`` m node lattice (the ``large`` profile's 2 m,
     under either rounding of it; 0 = anywhere) when such a cell exists.
     """
-    seed, w, h, res = _check_common(seed, width_m, height_m, resolution, 10.0)
-    td = _as_nonneg(tree_density, "tree_density")
-    bd = _as_nonneg(bush_density, "bush_density")
-    tdm = _as_mrange(trunk_diameter, "trunk_diameter", lo=0.0)
-    bsm = _as_mrange(bush_size, "bush_size", lo=0.0)
-    patch = _as_prob(patchiness, "patchiness")
-    psize = _as_nonneg(patch_size, "patch_size")
-    clear_m = _as_nonneg(start_clearance, "start_clearance")
-    lattice = _as_nonneg(start_lattice, "start_lattice") / res
+    seed, w, h, res = metric_grid(seed, width_m, height_m, resolution, 10.0)
+    td = non_negative(tree_density, "tree_density")
+    bd = non_negative(bush_density, "bush_density")
+    tdm = metre_range(trunk_diameter, "trunk_diameter", lo=0.0)
+    bsm = metre_range(bush_size, "bush_size", lo=0.0)
+    patch = probability(patchiness, "patchiness")
+    psize = non_negative(patch_size, "patch_size")
+    clear_m = non_negative(start_clearance, "start_clearance")
+    lattice = non_negative(start_lattice, "start_lattice") / res
     rng = np.random.default_rng(seed)
 
     area = (w * res) * (h * res)

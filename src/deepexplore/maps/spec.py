@@ -9,6 +9,9 @@ Command lines and configs pass strings, so every way to get a map goes through h
 
 Sets (:func:`list_map_specs`): ``generated`` (needs n), ``generated:A-B`` (inclusive range),
 a directory of maps. Further generators register in :data:`GENERATORS` under their prefix.
+
+A generator spec follows the grammar of :mod:`deepexplore.specs` (the seed is its one plain
+item, knobs are KEY=VALUE); knob values are read and checked by :mod:`deepexplore.maps.knobs`.
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ import yaml
 
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap, MapError
+from deepexplore.maps.knobs import parse_knob
 from deepexplore.maps.large import generate_forest, generate_office
 from deepexplore.maps.loaders import load_dungeon_png, load_ros_map
+from deepexplore.specs import Spec, SpecError, parse_spec, spec_name
 
 # Spec prefix -> generator. A generator is called as ``fn(seed, **knobs)`` and must return a
 # GridMap that depends only on its arguments. Further generators register the same way:
@@ -36,10 +41,9 @@ GENERATORS: dict[str, Callable[..., GridMap]] = {
 }
 
 MAP_SUFFIXES = (".png", ".yaml", ".yml")
-_RANGE = re.compile(r"^(\d+)-(\d+)$")
-_NUM = re.compile(r"^[+-]?\d+$")
-_FLOAT = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
-_NUM_RANGE = re.compile(r"^(\d+\.?\d*|\.\d+)-(\d+\.?\d*|\.\d+)$")
+# Seeds are plain integers; a set's seed range has no signs (A-B, A <= B).
+_SEED = re.compile(r"^[+-]?\d+$")
+_SEED_RANGE = re.compile(r"^(\d+)-(\d+)$")
 
 
 def _accepted_forms() -> str:
@@ -47,58 +51,61 @@ def _accepted_forms() -> str:
     return f"{gens}, a .png Dungeon map, or a .yaml/.yml ROS map_server map"
 
 
-def _parse_value(text: str) -> Any:
-    """Knob values: ints, floats, true/false, and ``A-B`` for an inclusive (A, B) range."""
-    t = text.strip()
-    low = t.lower()
-    if low in ("true", "yes", "on"):
-        return True
-    if low in ("false", "no", "off"):
-        return False
-    if _NUM.match(t):
-        return int(t)
-    if _FLOAT.match(t):
-        return float(t)
-    m = _NUM_RANGE.match(t)
-    if m:
-        a, b = (_parse_value(g) for g in m.groups())
-        return (a, b)
-    return t
+def _parse(s: str) -> Spec:
+    try:
+        return parse_spec(s, what="map spec", form=_accepted_forms())
+    except SpecError as exc:
+        raise MapError(str(exc)) from None
 
 
-def _parse_knobs(text: str, spec: str, fn: Callable[..., GridMap]) -> dict[str, Any]:
-    knobs: dict[str, Any] = {}
-    if not text:
-        return knobs
+def _knob_names(fn: Callable[..., GridMap]) -> tuple[list[str], bool]:
+    """(keyword arguments after the seed, whether fn takes **kwargs)."""
     try:
         params = inspect.signature(fn).parameters
-        allowed = [n for n, p in list(params.items())[1:]
-                   if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-        has_var_kw = any(p.kind == p.VAR_KEYWORD for p in params.values())
     except (TypeError, ValueError):
-        allowed, has_var_kw = [], True
-    for item in text.split(","):
-        if not item.strip():
-            continue
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise MapError(f"map spec {spec!r}: knob {item!r} is not key=value")
+        return [], True
+    allowed = [n for n, p in list(params.items())[1:]
+               if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    return allowed, any(p.kind == p.VAR_KEYWORD for p in params.values())
+
+
+def _knobs(spec: Spec, fn: Callable[..., GridMap]) -> dict[str, Any]:
+    """The KEY=VALUE items of a generator spec as fn's keyword arguments."""
+    if len(spec.args) > 1:  # args[0] is the seed
+        raise MapError(f"map spec {spec.text!r}: knob {spec.args[1]!r} is not key=value")
+    if not spec.settings:
+        return {}
+    allowed, has_var_kw = _knob_names(fn)
+    for key in spec.settings:
         if key not in allowed and not has_var_kw:
             raise MapError(
-                f"map spec {spec!r}: unknown knob {key!r}; known knobs: {', '.join(allowed)}"
+                f"map spec {spec.text!r}: unknown knob {key!r}; known knobs: {', '.join(allowed)}"
             )
-        knobs[key] = _parse_value(value)
-    return knobs
+    return {key: parse_knob(raw) for key, raw in spec.settings.items()}
 
 
-def _split_generator_spec(spec: str) -> tuple[str, str, str] | None:
-    """(prefix, seed part, knob part) for a registered generator prefix, else None."""
-    prefix, sep, rest = spec.partition(":")
-    if not sep or prefix not in GENERATORS:
-        return None
-    seed, _, knobs = rest.partition(":")
-    return prefix, seed.strip(), knobs.strip()
+def _generate(spec: Spec) -> GridMap:
+    """The map of a generator spec ``prefix:SEED[:knobs]``."""
+    s, prefix = spec.text, spec.name
+    seed_text = spec.items[0].strip() if spec.items else ""
+    if not _SEED.match(seed_text):
+        raise MapError(
+            f"map spec {s!r}: seed {seed_text!r} is not an integer; write {prefix}:SEED "
+            f"(e.g. {prefix}:42) or {prefix}:SEED:key=value,..."
+        )
+    fn = GENERATORS[prefix]
+    knobs = _knobs(spec, fn)
+    try:
+        m = fn(int(seed_text), **knobs)
+    except MapError as exc:
+        raise MapError(f"map spec {s!r}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise MapError(f"map spec {s!r}: bad knob value ({exc})") from None
+    # A map with knobs is named by its whole spec, so results tell it from the default map.
+    if ":".join(spec.items[1:]).strip():
+        m = GridMap(free=m.free, start=m.start, resolution=m.resolution, origin=m.origin,
+                    name=s, meta=m.meta)
+    return m
 
 
 def _with_start(m: GridMap, start: tuple[int, int] | None) -> GridMap:
@@ -111,26 +118,8 @@ def _with_start(m: GridMap, start: tuple[int, int] | None) -> GridMap:
 def load_map(spec: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:
     """Turn one map spec into a GridMap; ``start`` (x, y) overrides the map's own start."""
     s = os.fspath(spec)
-    gen = _split_generator_spec(s) if isinstance(s, str) else None
-    if gen is not None:
-        prefix, seed_text, knob_text = gen
-        if not _NUM.match(seed_text):
-            raise MapError(
-                f"map spec {s!r}: seed {seed_text!r} is not an integer; write {prefix}:SEED "
-                f"(e.g. {prefix}:42) or {prefix}:SEED:key=value,..."
-            )
-        fn = GENERATORS[prefix]
-        knobs = _parse_knobs(knob_text, s, fn)
-        try:
-            m = fn(int(seed_text), **knobs)
-        except MapError as exc:
-            raise MapError(f"map spec {s!r}: {exc}") from None
-        except (TypeError, ValueError) as exc:
-            raise MapError(f"map spec {s!r}: bad knob value ({exc})") from None
-        if knob_text:
-            m = GridMap(free=m.free, start=m.start, resolution=m.resolution, origin=m.origin,
-                        name=s, meta=m.meta)
-        return _with_start(m, start)
+    if isinstance(s, str) and ":" in s and spec_name(s) in GENERATORS:
+        return _with_start(_generate(_parse(s)), start)
 
     path = Path(s)
     suffix = path.suffix.lower()
@@ -169,6 +158,50 @@ def _yaml_images(yaml_files: list[Path]) -> set[str]:
     return used
 
 
+def _generator_set(spec: Spec, n: int | None) -> list[str]:
+    """``prefix``, ``prefix:SEED[:knobs]`` or ``prefix:A-B[:knobs]`` as single-map specs."""
+    s, prefix = spec.text, spec.name
+    if not ":".join(spec.items).strip():
+        if n is None:
+            raise MapError(
+                f"map set {s!r} is unbounded; give a number of maps (e.g. --num-maps 100) "
+                f"or a seed range {prefix}:A-B (e.g. {prefix}:10000-10099)"
+            )
+        return [f"{prefix}:{i}" for i in range(int(n))]
+    seed_text = spec.items[0].strip()
+    knob_text = ":".join(spec.items[1:])  # passed on verbatim: each map is named by its spec
+    tail = f":{knob_text}" if knob_text else ""
+    m = _SEED_RANGE.match(seed_text)
+    if m:
+        a, b = int(m.group(1)), int(m.group(2))
+        if a > b:
+            raise MapError(f"map set {s!r}: range {a}-{b} is empty; write {prefix}:LOW-HIGH")
+        stop = b + 1 if n is None else min(b + 1, a + int(n))
+        return [f"{prefix}:{i}{tail}" for i in range(a, stop)]
+    if _SEED.match(seed_text):
+        return [f"{prefix}:{seed_text}{tail}"]
+    raise MapError(
+        f"map set {s!r}: {seed_text!r} is not a seed or a range; write {prefix}, "
+        f"{prefix}:SEED or {prefix}:A-B (e.g. {prefix}:10000-10099)"
+    )
+
+
+def _directory_set(path: Path, s: str, n: int | None) -> list[str]:
+    """The map files of a directory in natural order, less PNGs that are a YAML's image."""
+    files = [p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MAP_SUFFIXES]
+    used = _yaml_images([p for p in files if p.suffix.lower() in (".yaml", ".yml")])
+    files = [p for p in files if os.path.normpath(str(p)) not in used]
+    if not files:
+        raise MapError(
+            f"map directory {s!r} holds no .png/.yaml/.yml map; point --maps at a directory "
+            f"of maps or use {', '.join(f'{p}:A-B' for p in GENERATORS)}"
+        )
+    files.sort(key=lambda p: _natural_key(p.name))
+    if n is not None:
+        files = files[: int(n)]
+    return [str(p) for p in files]
+
+
 def list_map_specs(maps: str | os.PathLike, n: int | None = None) -> list[str]:
     """Expand a map-set spec into individual map specs (first ``n`` when given).
 
@@ -180,46 +213,12 @@ def list_map_specs(maps: str | os.PathLike, n: int | None = None) -> list[str]:
     if n is not None and (isinstance(n, bool) or int(n) < 1):
         raise MapError(f"number of maps n={n!r} must be a positive integer (or None for all)")
     s = os.fspath(maps)
-    prefix, sep, rest = s.partition(":")
-    if prefix in GENERATORS:
-        if not sep or not rest.strip():
-            if n is None:
-                raise MapError(
-                    f"map set {s!r} is unbounded; give a number of maps (e.g. --num-maps 100) "
-                    f"or a seed range {prefix}:A-B (e.g. {prefix}:10000-10099)"
-                )
-            return [f"{prefix}:{i}" for i in range(int(n))]
-        seed_text, _, knob_text = rest.partition(":")
-        seed_text = seed_text.strip()
-        tail = f":{knob_text}" if knob_text else ""
-        m = _RANGE.match(seed_text)
-        if m:
-            a, b = int(m.group(1)), int(m.group(2))
-            if a > b:
-                raise MapError(f"map set {s!r}: range {a}-{b} is empty; write {prefix}:LOW-HIGH")
-            stop = b + 1 if n is None else min(b + 1, a + int(n))
-            return [f"{prefix}:{i}{tail}" for i in range(a, stop)]
-        if _NUM.match(seed_text):
-            return [f"{prefix}:{seed_text}{tail}"]
-        raise MapError(
-            f"map set {s!r}: {seed_text!r} is not a seed or a range; write {prefix}, "
-            f"{prefix}:SEED or {prefix}:A-B (e.g. {prefix}:10000-10099)"
-        )
+    if spec_name(s) in GENERATORS:
+        return _generator_set(_parse(s), n)
 
     path = Path(s)
     if path.is_dir():
-        files = [p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MAP_SUFFIXES]
-        used = _yaml_images([p for p in files if p.suffix.lower() in (".yaml", ".yml")])
-        files = [p for p in files if os.path.normpath(str(p)) not in used]
-        if not files:
-            raise MapError(
-                f"map directory {s!r} holds no .png/.yaml/.yml map; point --maps at a directory "
-                f"of maps or use {', '.join(f'{p}:A-B' for p in GENERATORS)}"
-            )
-        files.sort(key=lambda p: _natural_key(p.name))
-        if n is not None:
-            files = files[: int(n)]
-        return [str(p) for p in files]
+        return _directory_set(path, s, n)
     if path.is_file() and path.suffix.lower() in MAP_SUFFIXES:
         return [str(path)]
     raise MapError(

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-import ast
 import inspect
 from functools import partial
 from typing import Callable
 
-from deepexplore.planners.base import EpisodeResult, Planner, make_explorer, play_episode, run_episode
+from deepexplore.planners.base import Planner
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.hierarchical import HierarchicalPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.oracle import OraclePlanner
 from deepexplore.planners.rollout import RolloutPlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
+from deepexplore.specs import Spec, SpecError, param_kind, parse_literal, parse_spec, parse_value
 
 PLANNERS: dict[str, Callable[..., Planner]] = {
     "nearest": NearestFrontierPlanner,
@@ -26,43 +26,62 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
 }
 
 
+# The planner form of the grammar in deepexplore.specs: settings only, no plain values.
+PLANNER_FORM = "NAME:KEY=VALUE[,KEY=VALUE...][:KEY=VALUE...] (or NAME alone)"
+
+
+def _planner_spec(spec: str) -> Spec:
+    parsed = parse_spec(spec, what="planner spec", form=PLANNER_FORM)
+    if parsed.args:
+        raise SpecError(parsed.args[0], "is not KEY=VALUE", spec, PLANNER_FORM, "planner spec")
+    return parsed
+
+
 def parse_planner_spec(spec: str) -> tuple[str, dict]:
     """``"utility:potential_scale=1.5:patience=3"`` -> ``("utility", {...})``.
 
-    A spec is a planner name optionally followed by ``:key=value`` settings of its constructor
-    (values are Python literals: numbers, True/False, quoted strings; anything else is kept as
-    a string), so that e.g. a DAgger teacher can be tuned from the command line.
+    A spec is a planner name optionally followed by ``key=value`` settings of its constructor,
+    separated by ``:`` or ``,`` (the grammar of :mod:`deepexplore.specs`), so that e.g. a DAgger
+    teacher can be tuned from the command line. Values are Python literals (numbers,
+    True/False, quoted strings; anything else is kept as a string); :func:`make_planner`
+    also checks them against the constructor.
     """
-    name, *settings = spec.split(":")
-    kwargs = {}
-    for item in settings:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"bad planner setting {item!r} in {spec!r}; write NAME:KEY=VALUE[:KEY=VALUE...]")
-        try:
-            kwargs[key] = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            kwargs[key] = raw
-    return name, kwargs
+    parsed = _planner_spec(spec)
+    return parsed.name, {key: parse_literal(raw) for key, raw in parsed.settings.items()}
+
+
+def _constructor_params(factory: Callable[..., Planner]) -> dict[str, inspect.Parameter]:
+    target = factory.func if isinstance(factory, partial) else factory
+    return {n: p for n, p in inspect.signature(target).parameters.items() if n != "self"}
 
 
 def make_planner(name: str, **kwargs) -> Planner:
     """Build a planner by name or spec (see ``parse_planner_spec``); unknown names or settings
-    are reported with the available ones."""
-    name, settings = parse_planner_spec(name)
+    are reported with the available ones.
+
+    A spec's settings are read as the constructor's annotation or default says (see
+    :func:`deepexplore.specs.param_kind`): a bool setting takes true/false (``7`` is refused,
+    not taken as true), an int one a whole number, a float one any number; others any
+    literal. Keyword arguments are passed as they are and override the spec's settings.
+    """
+    spec = _planner_spec(name)
     try:
-        factory = PLANNERS[name]
+        factory = PLANNERS[spec.name]
     except KeyError:
-        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(sorted(PLANNERS))}") from None
-    settings.update(kwargs)
-    target = factory.func if isinstance(factory, partial) else factory
-    accepted = [p for p in inspect.signature(target).parameters if p != "self"]
-    unknown = sorted(set(settings) - set(accepted))
+        raise ValueError(f"unknown planner {spec.name!r}; choose one of {', '.join(sorted(PLANNERS))}") from None
+    params = _constructor_params(factory)
+    unknown = sorted((set(spec.settings) | set(kwargs)) - set(params))
     if unknown:
-        raise ValueError(f"planner {name!r} has no setting {', '.join(unknown)}; "
-                         f"its settings are: {', '.join(accepted) or '(none)'}")
+        raise ValueError(f"planner {spec.name!r} has no setting {', '.join(unknown)}; "
+                         f"its settings are: {', '.join(params) or '(none)'}")
+    settings = {}
+    for key, raw in spec.settings.items():
+        kind, optional = param_kind(params[key])
+        settings[key] = parse_value(raw, kind, key, optional=optional, spec=name,
+                                    what="planner spec")
+    settings.update(kwargs)
     return factory(**settings)
 
 
-__all__ = ["DRLPlanner", "PLANNERS", "RolloutPlanner", "EpisodeResult", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
-           "make_explorer", "make_planner", "parse_planner_spec", "play_episode", "run_episode"]
+__all__ = ["DRLPlanner", "PLANNERS", "RolloutPlanner", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
+           "make_planner", "parse_planner_spec"]

@@ -1,65 +1,34 @@
-"""The learned planner: the attention policy choosing the next neighbour node."""
+"""The learned planner: the attention policy choosing the next waypoint, and its acting rules.
+
+:class:`DRLPlanner` is the one place where the trained policy acts. The benchmark, ``explore``,
+training's evaluation, its DAgger rollouts and its SAC rollouts all run
+:meth:`DRLPlanner.plan`; training only swaps the choice of slot (:class:`Decision`,
+``chooser``), never the rules around it.
+"""
 
 from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from deepexplore.graph.informative import shift_range
+from deepexplore.graph.observation import GraphObs
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.policy.checkpoint import load_policy
+from deepexplore.policy.precision import resolve_precision
 from deepexplore.sim.explorer import Explorer
 
 
-def load_policy(checkpoint: str | os.PathLike | None = None):
-    """A ``PolicyNet`` (eval mode) and its metadata from a policy or run checkpoint."""
-    from deepexplore.policy.network import NetConfig, PolicyNet
-    from deepexplore.rl.checkpoint import POLICY_FORMAT, RUN_FORMAT, CheckpointError, default_policy_path, \
-        load_checkpoint
-
-    path = Path(checkpoint) if checkpoint is not None else default_policy_path()
-    if checkpoint is None and not path.is_file():
-        raise FileNotFoundError(f"no shipped model at {path}; train one with `deepexplore train` and pass "
-                                "--checkpoint runs/NAME/policy.pt")
-    ckpt = load_checkpoint(path)
-    if ckpt["format"] == POLICY_FORMAT:
-        state, net_cfg = ckpt["policy"], ckpt["net_config"]
-    elif ckpt["format"] == RUN_FORMAT:
-        state, net_cfg = ckpt["actor"], ckpt["net_config"]
-    else:
-        raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
-    net = PolicyNet(NetConfig(**net_cfg))
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not match the policy network: {e}") from e
-    net.eval()
-    return net, ckpt.get("meta", {})
-
-
-def resolve_inference_precision(precision: str) -> str:
-    """``"auto"`` -> ``"int8"`` where the CPU has VNNI (int8 matmuls ~3.5x fp32), else ``"fp32"``."""
-    if precision == "auto":
-        try:
-            vnni = bool(torch.cpu._is_vnni_supported())  # type: ignore[attr-defined]
-        except Exception:  # pragma: no cover - builds without the probe
-            vnni = False
-        return "int8" if vnni else "fp32"
-    if precision not in ("int8", "fp32"):
-        raise ValueError(f"DRL planner precision must be 'auto', 'int8' or 'fp32', not {precision!r} "
-                         "(e.g. drl:precision=fp32)")
-    return precision
-
-
-def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[dict[str, np.ndarray], SparseGraph]:
+def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[GraphObs, SparseGraph]:
     """The rarefied graph around the robot and the policy's observation of it, as the ``drl``
-    planner builds them (training on a rarefying profile uses this too, so that it sees the
-    same graphs): ``keep_covered=False`` keeps the group centres of the utility nodes only."""
+    planner builds them: ``keep_covered=False`` keeps the group centres of the utility nodes only."""
     g, cfg = sim.graph, sim.config
     sg = rarefy(g, sim.belief, sim.current, cfg.sparse_radius, cfg.k_sparse, keep_covered=keep_covered)
     return sg.observation(g, cfg), sg
@@ -102,6 +71,35 @@ def ensemble_logits(policy, obs: dict[str, torch.Tensor], offsets: np.ndarray) -
     return mean.masked_fill(~valid, float("-inf"))
 
 
+@dataclass
+class Decision:
+    """One run of the policy at one state: what it saw, its scores and the slot acted on.
+
+    ``logits`` (K,) are the policy's scores over the robot's neighbour slots with the
+    invalid slots and "stay" at -inf; ``slot`` is the greedy (or sampled) slot, or the one a
+    ``chooser`` picked instead (a DAgger teacher's label, say).
+    """
+
+    obs: GraphObs
+    sparse: SparseGraph | None
+    logits: torch.Tensor
+    greedy_slot: int
+    slot: int
+
+    def node(self, slot: int | None = None) -> int:
+        """The node of the policy's graph that ``slot`` (default: the chosen one) leads to."""
+        return int(self.obs.neighbors[int(self.obs.current), self.slot if slot is None else slot])
+
+
+class Chooser(Protocol):
+    """Training's hook: ``chooser(sim, decision) -> slot`` replaces the policy's choice at
+    every fresh decision; ``reset(sim)`` is called with the planner's."""
+
+    def reset(self, sim: Explorer) -> None: ...
+
+    def __call__(self, sim: Explorer, decision: Decision) -> int: ...
+
+
 class DRLPlanner:
     """Greedy (or sampled) decisions of a trained policy on the informative graph.
 
@@ -111,53 +109,53 @@ class DRLPlanner:
     ``rarefaction`` flag (on in ``large``, off in ``small``), so the same model runs on both
     without retraining. A sparse neighbour can be up to ``sparse_radius`` away, so the chosen
     node is handed back as a far waypoint where the simulator routes to any node
-    (``sim.far_waypoints``: the continuous sim drives there along the dense graph, i.e.
-    ``SparseGraph.dense_path_to``) and as the first edge of that dense path otherwise.
-    ``keep_covered`` is passed to ``rarefy``: False (the default) keeps one node per group
-    of utility nodes (the centres) rather than every one of them (Alg. 1's ``V_s <- U``).
-    The large profile's per-cell frontiers give many more utility nodes than the small maps
-    the policy was trained on, and a policy shown every one of them wandered: on the 40-60 m
-    offices office:1-2 (tuning floors, not reported ones) the centres alone gave 45 % and
-    29 % shorter paths, at a third of the inference time. On office:0 (130 m x 100 m) the
-    planner without this and without the commitment below drove 7.4 km and stopped at 94 %
-    explored at the time cap; with both it finished in 5.1 km.
+    (``sim.far_waypoints``: the continuous sim drives there along the dense graph) and as the
+    first edge of that dense path otherwise. ``keep_covered`` is passed to ``rarefy``: False
+    (the default) keeps one node per group of utility nodes (the centres) rather than every
+    one of them (Alg. 1's ``V_s <- U``): the large profile's per-cell frontiers give many more
+    utility nodes than the small maps the policy was trained on, and a policy shown every one
+    of them wanders between them.
 
-    **Guards.** Two guards keep a learned policy from wasting an episode, and the second is
-    counted in ``guard_fired``: "stay" (the self-loop) is never chosen, since a second scan
-    from the same spot sees nothing new; and a loop -- returning to a node with exactly the
-    knowledge the robot had when it last left it, so the cycle gained nothing -- hands control
-    to the nearest-frontier planner until the robot reaches the frontier node it chose (as the
-    authors' ROS planner does). Walking back through visited nodes towards new frontiers does
-    not trigger it: the map has grown since those nodes were last left.
+    **Acting rules** (:meth:`plan`, in order):
 
-    **Commitment.** The policy was trained to decide on arrival at its waypoint. The continuous
-    sim asks every ``replan_period_s``, mid-edge, and a policy asked there changes its mind
-    (on small offices at the large profile, office:1-2 at 40-60 m: 130 waypoint changes per
-    run and the oscillation guard firing 6-13 times, against 6-11 changes and no firing with
-    commitment, and 9-25 % shorter paths). So the chosen node is kept until the robot
-    reaches it or, if it was chosen for its utility, until its utility is gone; asked in
-    between, the planner returns it without running the network. In the discrete sim the
-    dense waypoint is always reached before the next decision, so nothing changes there.
+    1. *Done*: no node has utility and none sees a frontier -> None.
+    2. *Rescue*: while the nearest-frontier fallback drives to the node it chose, it keeps
+       control until the robot gets there or that node has nothing left to see.
+    3. *Commitment*: the policy was trained to decide on arrival at its waypoint, but the
+       continuous sim asks every ``replan_period_s``, mid-edge, and a policy asked there
+       changes its mind. So the chosen node is kept until the robot reaches it or, if it was
+       chosen for its utility, until its utility is gone; asked in between, the planner returns
+       it without running the network. In the discrete sim a dense waypoint is always reached
+       before the next decision, so this changes nothing there.
+    4. *Decide* (:meth:`decide`): the network scores the robot's neighbour slots; "stay" (the
+       self-loop) is never chosen, since a second scan from the same spot sees nothing new.
+       Where "stay" is the only slot the fallback planner moves instead.
+    5. *Loop guard* (counted in ``guard_fired``): returning to a node with exactly the
+       knowledge the robot had when it last left it -- the cycle gained nothing -- hands
+       control to the nearest-frontier planner (rule 2), as the authors' ROS planner does.
+       Walking back through visited nodes towards new frontiers does not trigger it: the map
+       has grown since those nodes were last left. With no reachable frontier on the directed
+       graph it returns None, so that the simulator can route out of a one-way region.
 
     **Shift ensemble.** ``shifts`` > 1 averages the policy's log-probabilities over that
     many copies of the observation with the node coordinates translated (the graph itself
     unchanged; ``shift_offsets``: the first copy in place, the others spread over the box the
     training floors covered) and takes the best slot of the average, in one batched forward
-    pass (~6 ms per copy at 140 sparse nodes). The shipped model was trained with that
-    translation as augmentation (``--augment-shift``), so each copy is a valid view of the
-    same state, and where two slots are nearly tied a single view's choice hangs on small
-    perturbations (on office:300-309 the same weights drove 2828 m in int8 and 3038 m in
-    fp32, which take the same greedy action at ~99 % of states). Measured with the shipped model
-    (docs/results.md, session 10): 8 shifts drove 2.7 % less than 1 on the validation floors
-    office:300-319 but 1.3 % more on the test offices and 2.5 % more in the test forests,
-    whose p95 step went from 44 to 161 ms; so the default is 1 (the policy alone).
+    pass. A model trained with that translation as augmentation (``--augment-shift``) sees each
+    copy as a valid view of the same state; where two slots are nearly tied, a single view's
+    choice hangs on small perturbations, which the average smooths. The default is 1 (the
+    policy alone): docs/results.md has what it measured.
 
     **Precision.** ``precision="int8"`` runs each encoder layer's q/k/v projections and
     feed-forward block in int8 (:mod:`deepexplore.policy.int8`, per-row dynamic activation
-    scales): ~1.3 ms less per decision at 200-260 nodes, logits within ~1 % of fp32, the same
-    greedy action at ~99 % of states. ``"auto"`` (the default) picks int8 where the CPU has VNNI int8 dot products and
-    fp32 elsewhere; ``"fp32"`` forces the exact path. ``from_policy`` defaults to fp32: it
-    wraps a network that training keeps using.
+    scales; logits within ~1 % of fp32, the same greedy action at ~99 % of states);
+    ``"auto"`` (the default) is :func:`~deepexplore.policy.precision.resolve_precision`'s
+    choice for inference on this CPU; ``"fp32"`` forces the exact path. ``from_policy``
+    defaults to fp32: it wraps a network that training keeps using.
+
+    **Training's hook.** ``chooser(sim, decision) -> slot``, if given, picks the slot acted on
+    at every fresh decision (rule 4) instead of the policy; every other rule stays, so a
+    DAgger rollout acts as the shipped planner does wherever the teacher is not asked.
 
     After each decision ``last_sparse`` is the sparse graph it used (None on the dense graph)
     and ``last_timing`` its ``(rarefaction s, inference s)``, for benchmarks.
@@ -169,28 +167,30 @@ class DRLPlanner:
         if threads is not None:
             torch.set_num_threads(threads)
         self.policy, self.meta = load_policy(checkpoint)
-        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, None)
 
     @classmethod
     def from_policy(cls, policy, greedy: bool = True, seed: int = 0, rarefaction: bool | None = None,
-                    keep_covered: bool = False, precision: str = "fp32", shifts: int = 1) -> "DRLPlanner":
-        """Wrap an in-memory ``PolicyNet`` (used by training's evaluation)."""
+                    keep_covered: bool = False, precision: str = "fp32", shifts: int = 1,
+                    chooser: Chooser | None = None) -> "DRLPlanner":
+        """Wrap an in-memory ``PolicyNet`` (training's evaluation and rollouts)."""
         self = cls.__new__(cls)
         self.policy, self.meta = policy, {}
-        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts)
+        self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, chooser)
         return self
 
     def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str,
-               shifts: int) -> None:
+               shifts: int, chooser: Chooser | None) -> None:
         if isinstance(shifts, bool) or not isinstance(shifts, (int, np.integer)) or shifts < 1:
             raise ValueError(f"shifts must be a whole number >= 1 (1: no shift ensemble), got {shifts!r}")
         self.shifts = int(shifts)
-        self.precision = resolve_inference_precision(precision)
+        self.precision = resolve_precision(precision, inference=True)
         self.policy.inference_int8 = self.precision == "int8"
         self.greedy = greedy
         self.rng = np.random.default_rng(seed)
         self.rarefaction = rarefaction
         self.keep_covered = keep_covered
+        self.chooser = chooser
         # "drl" is the planner as the profile runs it; "drl-dense" the forced no-rarefaction
         # ablation, named apart so that both can sit in one benchmark table.
         self.name = "drl-dense" if rarefaction is False else "drl"
@@ -204,6 +204,56 @@ class DRLPlanner:
         self.sparse = sim.config.rarefaction if self.rarefaction is None else bool(self.rarefaction)
         self.last_sparse: SparseGraph | None = None
         self.last_timing = (0.0, 0.0)
+        if self.chooser is not None:
+            self.chooser.reset(sim)
+
+    # ------------------------------------------------------------------ acting rules
+    @torch.inference_mode()
+    def plan(self, sim: Explorer) -> int | None:
+        """The next waypoint by the acting rules (class docstring), or None when done."""
+        if sim.exhausted and not (sim.graph.visible_frontiers[: sim.graph.n] > 0).any():
+            return None
+        if self._rescue_key is not None:
+            step = self._continue_rescue(sim)
+            if step is not None:
+                return step
+        kept = self._kept_goal(sim)
+        if kept is not None:
+            return kept
+        decision = self.decide(sim)
+        if decision is None:
+            # Nothing but "stay" to choose from (e.g. a sparse graph that is the robot alone:
+            # no utility left, only frontiers below the threshold): the fallback finishes off.
+            return self._fallback.plan(sim)
+        target, goal = self._waypoint(sim, decision)
+        self._goal = (int(sim.graph.keys[goal]), bool(sim.graph.utility[goal] > 0))
+        # The loop test is on the waypoint, where the next decision will be made: in the
+        # discrete sim ``target`` is only the first edge towards it, a node no decision left.
+        if self._known_when_left.get(int(sim.graph.keys[goal])) == sim.known_reachable:
+            self.guard_fired += 1
+            self._goal = None
+            target = self._start_rescue(sim)
+            if target is None:
+                # No frontier is reachable on the directed graph from here: repeating the loop
+                # would gain nothing, so hand back to the simulator, which routes out of a
+                # one-way region (``escape_route``) or ends the episode.
+                return None
+        self._known_when_left[int(sim.graph.keys[sim.current])] = sim.known_reachable
+        return target
+
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The dense node the planner is committed to, or None."""
+        return None if self._goal is None else int(sim.graph.index_of_key[self._goal[0]])
+
+    @staticmethod
+    def _waypoint(sim: Explorer, decision: Decision) -> tuple[int, int]:
+        """(node to hand back, dense node the decision heads for) for a decision."""
+        chosen = decision.node()
+        sg = decision.sparse
+        if sg is None:
+            return chosen, chosen
+        goal = int(sg.nodes[chosen])
+        return (goal if sim.far_waypoints else int(sg.dense_path_to(chosen)[1])), goal
 
     def _continue_rescue(self, sim: Explorer) -> int | None:
         """The next fallback step towards the kept frontier node, or None once it is over."""
@@ -224,71 +274,6 @@ class DRLPlanner:
         self._rescue_key = int(sim.graph.keys[target])
         return first_step_towards(pred, sim.current, target)
 
-    def _observe(self, sim: Explorer) -> tuple[dict[str, np.ndarray], SparseGraph | None]:
-        """The policy's observation: the dense graph's, or the rarefied graph's around the robot."""
-        if not self.sparse:
-            return sim.observation(), None
-        return sparse_observation(sim, self.keep_covered)
-
-    @torch.inference_mode()
-    def plan(self, sim: Explorer) -> int | None:
-        if sim.exhausted and not (sim.graph.visible_frontiers[: sim.graph.n] > 0).any():
-            return None
-        if self._rescue_key is not None:
-            step = self._continue_rescue(sim)
-            if step is not None:
-                return step
-        kept = self._kept_goal(sim)
-        if kept is not None:
-            return kept
-        t0 = time.perf_counter()
-        obs, sg = self._observe(sim)
-        t1 = time.perf_counter()
-        cur = int(obs["current"])
-        nbrs = obs["neighbors"][cur]
-        self.last_sparse, self.last_timing = sg, (t1 - t0, 0.0)
-        if not (obs["neighbor_mask"][cur] & (nbrs != cur)).any():
-            # Nothing but "stay" to choose from (e.g. a sparse graph that is the robot alone:
-            # no utility left, only frontiers below the threshold): the fallback finishes off.
-            return self._fallback.plan(sim)
-        from deepexplore.policy.batch import to_tensors
-        tensors = to_tensors(obs)
-        if self.shifts > 1:
-            logits = ensemble_logits(self.policy, tensors, shift_offsets(obs["node_features"][:, :2], self.shifts))
-        else:
-            logits = self.policy(tensors)[0].float().clone()
-        self.last_timing = (t1 - t0, time.perf_counter() - t1)
-        logits[torch.from_numpy(nbrs == cur)] = float("-inf")
-        if self.greedy:
-            slot = int(torch.argmax(logits))
-        else:
-            p = torch.softmax(logits, -1).double().numpy()
-            slot = int(self.rng.choice(len(p), p=p / p.sum()))
-        if sg is None:
-            target = int(nbrs[slot])
-        elif sim.far_waypoints:
-            target = int(sg.nodes[nbrs[slot]])
-        else:
-            target = int(sg.dense_path_to(int(nbrs[slot]))[1])
-        goal = target if sg is None or sim.far_waypoints else int(sg.nodes[nbrs[slot]])
-        self._goal = (int(sim.graph.keys[goal]), bool(sim.graph.utility[goal] > 0))
-        # The loop test is on the waypoint, where the next decision will be made: in the
-        # discrete sim ``target`` is only the first edge towards it, a node no decision left.
-        if self._known_when_left.get(int(sim.graph.keys[goal])) == sim.known_reachable:
-            self.guard_fired += 1
-            self._goal = None
-            fb = self._start_rescue(sim)
-            if fb is None:
-                # No frontier is reachable on the directed graph from here: repeating the loop
-                # would gain nothing, so hand back to the simulator, which routes out of a
-                # one-way region (``escape_route``) or ends the episode. Re-issuing the looping
-                # waypoint instead shuttled the dense planner between two nodes 5 cells apart
-                # for 5,775 decisions on office:103, until the time cap at 69 % explored.
-                return None
-            target = fb
-        self._known_when_left[int(sim.graph.keys[sim.current])] = sim.known_reachable
-        return target
-
     def _kept_goal(self, sim: Explorer) -> int | None:
         """The committed waypoint (or, in the discrete sim, the next step to it), if still wanted."""
         if self._goal is None:
@@ -307,3 +292,39 @@ class DRLPlanner:
             self._goal = None
             return None
         return first_step_towards(pred, sim.current, idx)
+
+    # ------------------------------------------------------------------ the network's part
+    def observe(self, sim: Explorer) -> tuple[GraphObs, SparseGraph | None]:
+        """The policy's observation: the dense graph's, or the rarefied graph's around the robot."""
+        if not self.sparse:
+            return sim.observation(), None
+        return sparse_observation(sim, self.keep_covered)
+
+    @torch.inference_mode()
+    def decide(self, sim: Explorer) -> Decision | None:
+        """Run the policy on the current state (rule 4); None when "stay" is the only slot."""
+        t0 = time.perf_counter()
+        obs, sg = self.observe(sim)
+        t1 = time.perf_counter()
+        cur = int(obs.current)
+        nbrs = obs.neighbors[cur]
+        self.last_sparse, self.last_timing = sg, (t1 - t0, 0.0)
+        if not (obs.neighbor_mask[cur] & (nbrs != cur)).any():
+            return None
+        tensors = obs.to_tensors()
+        if self.shifts > 1:
+            logits = ensemble_logits(self.policy, tensors, shift_offsets(obs.node_features[:, :2], self.shifts))
+        else:
+            logits = self.policy(tensors)[0].float().clone()
+        self.last_timing = (t1 - t0, time.perf_counter() - t1)
+        logits[torch.from_numpy(nbrs == cur)] = float("-inf")
+        greedy = int(torch.argmax(logits))
+        if self.greedy:
+            slot = greedy
+        else:
+            p = torch.softmax(logits, -1).double().numpy()
+            slot = int(self.rng.choice(len(p), p=p / p.sum()))
+        decision = Decision(obs, sg, logits, greedy, slot)
+        if self.chooser is not None:
+            decision.slot = int(self.chooser(sim, decision))
+        return decision

@@ -14,11 +14,11 @@ Two levels, both re-solved at every decision (the robot moves one graph edge per
   sight (the same Bresenham test as node utility) are its frontier set; a greedy set cover
   picks up to ``max_viewpoints`` of them, best ``new points / (graph distance + lam sensor
   ranges)`` first (``lam=None``: most new points first), ties to the nearer node, until no
-  pick adds more than the utility threshold. Pure coverage sends the robot to far "best"
-  viewpoints that the scans on the way make pointless: on 20 generated maps it was 2.5 %
-  longer than lam = 0.5, on office:2-3 (large profile) 9 % longer. The viewpoints are
-  ordered by an exact open TSP from the robot that *ends at the global goal* (TARE's local
-  path joins the global path), or is free-ended when no global cluster exists.
+  pick adds more than the utility threshold. The distance term is there because pure
+  coverage sends the robot to far "best" viewpoints that the scans on the way make
+  pointless, which lengthens the tours. The viewpoints are ordered by an exact open TSP
+  from the robot that *ends at the global goal* (TARE's local path joins the global path),
+  or is free-ended when no global cluster exists.
 
 The first viewpoint of the local tour (else the global goal) becomes the target; the planner
 returns the first node on the graph's shortest path to it. The target is kept (``commit``)
@@ -36,8 +36,7 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 from deepexplore.planners.base import first_step_towards
-from deepexplore.planners.nearest import frontier_candidates
-from deepexplore.planners.oracle import _held_karp_open, path_length
+from deepexplore.planners.tsp import open_tour
 from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sim.explorer import Explorer
 
@@ -59,61 +58,6 @@ def _visibility(belief, nodes_xy, pts, radius):
                 continue
             out[i, j] = segment_clear(belief, x, y, pts[j, 0], pts[j, 1])
     return out
-
-
-def _two_opt_open(cost: np.ndarray, max_rounds: int = 50) -> list[int]:
-    """Open path from node 0 through all nodes: nearest neighbour, then 2-opt (deterministic)."""
-    n = cost.shape[0]
-    c = np.where(np.isfinite(cost), cost, 1e9)
-    left = list(range(1, n))
-    route = [0]
-    while left:
-        last = route[-1]
-        k = min(left, key=lambda v: (c[last, v], v))
-        route.append(k)
-        left.remove(k)
-    r = np.array(route)
-    for _ in range(max_rounds):
-        improved = False
-        for i in range(1, n - 1):
-            for j in range(i + 1, n):
-                a, b = r[i - 1], r[i]
-                d = r[j]
-                e = r[j + 1] if j + 1 < n else None
-                # Reverse r[i..j]; costs may be asymmetric, so compare the full segment.
-                seg = r[i:j + 1]
-                old = c[a, b] + (c[d, e] if e is not None else 0.0) + c[seg[:-1], seg[1:]].sum()
-                rev = seg[::-1]
-                new = c[a, rev[0]] + (c[rev[-1], e] if e is not None else 0.0) + c[rev[:-1], rev[1:]].sum()
-                if new < old - 1e-9:
-                    r[i:j + 1] = rev
-                    improved = True
-        if not improved:
-            break
-    return [int(v) for v in r[1:]]
-
-
-def open_tour(cost: np.ndarray, exact_max: int, end_fixed: bool = False) -> list[int]:
-    """Order nodes 1..m-1 of ``cost`` into a short open path from node 0.
-
-    ``end_fixed``: the last node (m-1) must come last (the path ends there).
-    """
-    m = cost.shape[0]
-    if m <= 1:
-        return []
-    if m == 2:
-        return [1]
-    cost = np.where(np.isfinite(cost), cost, 1e9)
-    if end_fixed:
-        cost = cost.copy()
-        cost[m - 1, :] = 1e12  # leaving the end is (practically) forbidden
-        cost[m - 1, m - 1] = 0.0
-    if m - 1 <= exact_max:
-        return [int(v) for v in _held_karp_open(np.ascontiguousarray(cost, dtype=np.float64))]
-    order = _two_opt_open(cost)
-    if end_fixed and order[-1] != m - 1:
-        order = [v for v in order if v != m - 1] + [m - 1]
-    return order
 
 
 class HierarchicalPlanner:
@@ -239,7 +183,7 @@ class HierarchicalPlanner:
         g = sim.graph
         adj = g.adjacency()
         dist, pred = dijkstra(adj, directed=True, indices=sim.current, return_predecessors=True)
-        cand = frontier_candidates(sim, np.isfinite(dist))
+        cand = sim.frontier_candidates(np.isfinite(dist))
         if len(cand) == 0:
             return None
         self.stats["decisions"] += 1

@@ -8,23 +8,6 @@ from deepexplore.planners.base import first_step_towards
 from deepexplore.sim.explorer import Explorer
 
 
-def frontier_candidates(sim: Explorer, reachable: np.ndarray | None = None) -> np.ndarray:
-    """Nodes worth going to: utility > 0, else (to finish off) any node still seeing a frontier.
-
-    The fallback matters only at the very end, when the last few unknown pockets are seen by
-    fewer frontier blocks than the utility threshold but the done criterion is not yet met.
-    ``reachable`` (a node mask) restricts both tiers, so that unreachable utility never hides
-    reachable frontiers.
-    """
-    g = sim.graph
-    ok = np.ones(g.n, dtype=bool) if reachable is None else reachable.copy()
-    ok[sim.current] = False
-    cand = ok & (g.utility[: g.n] > 0)
-    if not cand.any():
-        cand = ok & (g.visible_frontiers[: g.n] > 0)
-    return np.nonzero(cand)[0]
-
-
 class NearestFrontierPlanner:
     """Go to the candidate node with the shortest graph path, one edge at a time.
 
@@ -41,7 +24,7 @@ class NearestFrontierPlanner:
     def target(self, sim: Explorer) -> tuple[int, np.ndarray] | None:
         """The nearest candidate node and the shortest-path predecessors, or None."""
         dist, pred = sim.graph.shortest_paths(sim.current)
-        cand = frontier_candidates(sim, np.isfinite(dist))
+        cand = sim.frontier_candidates(np.isfinite(dist))
         if len(cand) == 0:
             return None
         return int(cand[np.argmin(dist[cand])]), pred

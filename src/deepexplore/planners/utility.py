@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from deepexplore.planners.base import first_step_towards
-from deepexplore.planners.nearest import frontier_candidates
 from deepexplore.sim.explorer import Explorer
 
 
@@ -37,7 +36,7 @@ class UtilityFrontierPlanner:
         dist, pred = g.shortest_paths(sim.current)
         # Unreachable goals are skipped, not blacklisted: the graph may connect them later.
         allowed = np.isfinite(dist) & ~np.isin(g.keys[: g.n], list(self.blacklist))
-        cand = frontier_candidates(sim, allowed)
+        cand = sim.frontier_candidates(allowed)
         gain = np.where(g.utility[cand] > 0, g.utility[cand], g.visible_frontiers[cand])
         cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
         return cand[np.argsort(cost, kind="stable")], dist, pred

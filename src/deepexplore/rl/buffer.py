@@ -2,7 +2,7 @@
 
 A transition is a mapping with keys ``obs``, ``critic_obs``, ``action`` (int slot),
 ``reward`` (float), ``next_obs``, ``next_critic_obs``, ``done`` (bool); the four graphs
-follow the observation contract of :mod:`deepexplore.policy.batch`.
+are :class:`~deepexplore.graph.observation.GraphObs` (or their stored records).
 
 With ``n_step > 1``, :meth:`ReplayBuffer.add_episode` stores n-step transitions instead: the
 reward is the discounted sum of the next n rewards (fewer at the episode's end), the next
@@ -34,7 +34,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from deepexplore.policy.batch import CRITIC_KEYS, NEIGHBOUR_KEYS, NODE_KEYS, OBS_KEYS, collate, num_real_nodes
+from deepexplore.graph.observation import (CRITIC_KEYS, NEIGHBOUR_KEYS, NODE_KEYS, OBS_KEYS, compact_record, index_dtype,
+                                           num_real_nodes)
+from deepexplore.policy.batch import collate
 
 GRAPH_FIELDS: tuple[str, ...] = ("obs", "critic_obs", "next_obs", "next_critic_obs")
 # Keys of a stored record (node_mask is implied by the record's length).
@@ -42,36 +44,6 @@ _RECORD_KEYS: tuple[str, ...] = (
     "node_features", "neighbors", "neighbor_mask", "current", "action_nodes", "action_mask",
 )
 _STATE_VERSION = 2  # 2 added ``steps`` (n-step transitions); version 1 states load as 1-step
-
-
-def _index_dtype(n_nodes: int) -> type:
-    return np.int16 if n_nodes < 2**15 else np.int32
-
-
-def compact_graph(
-    obs: Mapping[str, np.ndarray],
-    like: tuple[Mapping[str, np.ndarray], dict[str, np.ndarray]] | None = None,
-) -> dict[str, np.ndarray]:
-    """A trimmed, compact copy of a graph observation (a buffer record).
-
-    ``like = (other_obs, other_record)``: node arrays that are the very same objects in
-    ``obs`` and ``other_obs`` (a belief critic observation shares them with the policy's) are
-    taken from ``other_record`` instead of being copied again.
-    """
-    n = num_real_nodes(obs)
-    itype = _index_dtype(n)
-    dtypes = {"node_features": np.float32, "neighbors": itype, "neighbor_mask": bool}
-    rec: dict[str, np.ndarray] = {}
-    for key, dtype in dtypes.items():
-        if like is not None and obs[key] is like[0].get(key) and key in like[1]:
-            rec[key] = like[1][key]
-        else:
-            rec[key] = np.array(np.asarray(obs[key])[:n], dtype=dtype)
-    rec["current"] = np.asarray(obs["current"], dtype=np.int64).reshape(())
-    if "action_nodes" in obs:
-        rec["action_nodes"] = np.array(obs["action_nodes"], dtype=itype)
-        rec["action_mask"] = np.array(obs["action_mask"], dtype=bool)
-    return rec
 
 
 def _same_graph(rec: dict[str, np.ndarray], obs: Mapping[str, np.ndarray]) -> bool:
@@ -128,15 +100,15 @@ class ReplayBuffer:
             source, rec = self._prev[prev_field]
             if obs is source or _same_graph(rec, obs):
                 return rec
-        return compact_graph(obs, like)
+        return compact_record(obs, like)
 
     def _compact(self, transition: Mapping[str, Any]) -> _Transition:
         """The stored form of a 1-step transition (graphs compacted, shared with the previous one's)."""
         obs, nxt = transition["obs"], transition["next_obs"]
         recs = {"obs": self._record("obs", obs)}
         recs["critic_obs"] = self._record("critic_obs", transition["critic_obs"], (obs, recs["obs"]))
-        recs["next_obs"] = compact_graph(nxt)
-        recs["next_critic_obs"] = compact_graph(transition["next_critic_obs"], (nxt, recs["next_obs"]))
+        recs["next_obs"] = compact_record(nxt)
+        recs["next_critic_obs"] = compact_record(transition["next_critic_obs"], (nxt, recs["next_obs"]))
         self._prev = {
             "next_obs": (transition["next_obs"], recs["next_obs"]),
             "next_critic_obs": (transition["next_critic_obs"], recs["next_critic_obs"]),
@@ -283,7 +255,7 @@ def unpack_records(pool: Mapping[str, Any]) -> list[dict]:
     arrays = {k: pool[k].numpy() for k in pool["keys"]}
     recs = []
     for i, n in enumerate(sizes):
-        itype = _index_dtype(int(n))
+        itype = index_dtype(int(n))
         rec = {}
         for k, arr in arrays.items():
             v = arr[starts[i] : starts[i + 1]] if k in NODE_KEYS else arr[i]

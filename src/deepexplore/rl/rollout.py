@@ -14,16 +14,21 @@ import torch
 from scipy.sparse.csgraph import dijkstra
 
 from deepexplore.config import SimConfig
+from deepexplore.graph.observation import GraphObs, compact_record
 from deepexplore.graph.rarefaction import SparseGraph
-from deepexplore.planners.drl import sparse_observation
-from deepexplore.policy.batch import to_tensors
-from deepexplore.rl.buffer import compact_graph as compact
+from deepexplore.planners import make_planner
+from deepexplore.planners.drl import Decision, DRLPlanner
+from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.policy.batch import belief_critic_observation
+from deepexplore.policy.network import NetConfig, PolicyNet
 from deepexplore.rl.mappool import MapPool
+from deepexplore.runtime import configure_allocator
 from deepexplore.sim.env import ExplorationEnv
+from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import Explorer
 
 
-def slot_of(obs: dict[str, np.ndarray], node: int) -> int | None:
+def slot_of(obs: GraphObs, node: int) -> int | None:
     """The action slot leading to ``node`` from the current node, or None."""
     cur = int(obs["current"])
     hit = np.nonzero((obs["neighbors"][cur] == node) & obs["neighbor_mask"][cur])[0]
@@ -59,27 +64,58 @@ def sparse_teacher_slot(graph, sg: SparseGraph, goal: int, tolerance: float) -> 
     return int(slots[best])
 
 
-def policy_slot(policy, obs: dict[str, np.ndarray], greedy: bool, rng: np.random.Generator,
-                forbid_stay: bool = True) -> int:
-    """The policy's action slot; "stay" (the self-loop) is excluded as in the DRL planner."""
-    cur = int(obs["current"])
-    with torch.inference_mode():
-        logits = policy(to_tensors(obs))[0].float()
-        if forbid_stay:
-            stay = torch.from_numpy(obs["neighbors"][cur] == cur) & torch.isfinite(logits)
-            if (torch.isfinite(logits) & ~stay).any():
-                logits = logits.masked_fill(stay, float("-inf"))
-    if greedy:
-        return int(torch.argmax(logits))
-    p = torch.softmax(logits, -1).double().numpy()
-    return int(rng.choice(len(p), p=p / p.sum()))
+class DaggerChooser:
+    """The DAgger hook of :class:`~deepexplore.planners.drl.DRLPlanner`: at every fresh
+    decision the teacher labels the state and, with probability ``beta``, its label is acted
+    on instead of the policy's greedy slot (DAgger's mixture policy).
+
+    The label is the slot leading to the teacher's next node on the dense graph, or on a
+    rarefied graph the sparse neighbour most on the way to the teacher's goal
+    (:func:`sparse_teacher_slot`; the goal is the teacher's ``goal_node`` where it has one,
+    else its next step). Where no label exists (the teacher sees nothing left, or no sparse
+    neighbour is closer to its goal) the policy acts and nothing is recorded.
+    """
+
+    def __init__(self, teacher, beta: float, rng: np.random.Generator, tolerance: float):
+        self.teacher = teacher
+        self.beta = beta
+        self.rng = rng
+        self.tolerance = tolerance
+        self.samples: list[tuple[dict, int]] = []
+        self.agree = 0
+
+    def reset(self, sim: Explorer) -> None:
+        """A new episode: the planner resets its chooser, which resets the teacher."""
+        self.teacher.reset(sim)
+
+    def label(self, sim: Explorer, decision: Decision) -> int | None:
+        step = self.teacher.plan(sim)
+        if step is None:
+            return None
+        if decision.sparse is None:
+            label = slot_of(decision.obs, step)
+            if label is None:  # cannot happen for planners honouring the interface
+                raise RuntimeError(f"teacher {self.teacher.name} chose node {step}, not a neighbour")
+            return label
+        goal_of = getattr(self.teacher, "goal_node", None)
+        goal = goal_of(sim) if goal_of is not None else None
+        goal = step if goal is None or goal == sim.current else goal
+        return sparse_teacher_slot(sim.graph, decision.sparse, goal, self.tolerance)
+
+    def __call__(self, sim: Explorer, decision: Decision) -> int:
+        label = self.label(sim, decision)
+        if label is None:
+            return decision.slot
+        self.agree += decision.greedy_slot == label
+        self.samples.append((decision.obs.compact(), label))
+        return label if self.rng.random() < self.beta else decision.greedy_slot
 
 
 class RolloutWorker:
     def __init__(self, pool: MapPool, sim_config: SimConfig, net_config: dict, teacher: str | None,
                  seed: int, max_steps: int, env_kwargs: dict | None = None, threads: int = 1):
-        from deepexplore.policy.network import NetConfig, PolicyNet
         torch.set_num_threads(threads)
+        configure_allocator()  # a Ray actor is its own process
         self.pool = pool
         self.specs = pool.specs()
         self.config = sim_config
@@ -95,99 +131,51 @@ class RolloutWorker:
         self.version = version
 
     def _teacher(self):
-        from deepexplore.planners import make_planner
-        return make_planner(self.teacher_name) if self.teacher_name else None
+        if not self.teacher_name:
+            raise ValueError("DAgger needs a teacher planner (--teacher)")
+        return make_planner(self.teacher_name)
 
     def dagger_episode(self, beta: float) -> dict[str, Any]:
-        """One episode driven by the teacher with probability ``beta`` per step, else by the
-        greedy policy; every visited state is labelled with the teacher's choice (DAgger)."""
+        """One DAgger episode: the ``drl`` planner with this worker's policy, played as the
+        benchmark plays it (the profile's motion, every acting rule), with the teacher's label
+        acted on with probability ``beta`` at each decision (:class:`DaggerChooser`); every
+        labelled state is a sample."""
         t0 = time.perf_counter()
-        sim = Explorer(self.pool.sample(self.rng, self.specs), self.config)
-        teacher = self._teacher()
-        teacher.reset(sim)
-        if self.config.rarefaction:
-            return self._sparse_dagger_episode(sim, teacher, beta, t0)
-        samples, agree = [], 0
-        while not sim.done and sim.steps < self.max_steps:
-            obs = sim.observation()
-            node = teacher.plan(sim)
-            if node is None:
-                break
-            label = slot_of(obs, node)
-            if label is None:  # cannot happen for planners honouring the interface
-                raise RuntimeError(f"teacher {self.teacher_name} chose node {node}, not a neighbour")
-            mine = policy_slot(self.policy, obs, greedy=True, rng=self.rng)
-            agree += mine == label
-            samples.append((compact(obs), label))
-            slot = label if self.rng.random() < beta else mine
-            sim.move_to(int(obs["neighbors"][int(obs["current"]), slot]))
-        return {"samples": samples, "distance": sim.travel_distance, "steps": sim.steps,
-                "explored": sim.explored_ratio, "success": sim.done,
-                "agreement": agree / max(1, len(samples)), "seconds": time.perf_counter() - t0,
-                "version": self.version}
-
-    def _sparse_dagger_episode(self, sim: Explorer, teacher, beta: float, t0: float) -> dict[str, Any]:
-        """DAgger on the rarefied graph, as the ``drl`` planner of a rarefying profile acts.
-
-        At each decision the policy sees the sparse graph around the robot; the label is the
-        sparse neighbour most on the way to the teacher's goal (``sparse_teacher_slot``; the
-        goal is the teacher's ``goal_node`` where it has one, else its next step). The chosen
-        waypoint (the label with probability ``beta``, else the policy's) is then driven to
-        along the dense graph, scanning at every node, and kept until reached or, if it was
-        chosen for its utility, until that is gone -- the planner's commitment rule. Where no
-        label exists (no sparse neighbour, or none closer to the goal) the teacher's own step
-        is taken and nothing is recorded.
-        """
-        cfg = self.config
-        goal_of = getattr(teacher, "goal_node", None)
-        samples, agree = [], 0
-        while not sim.done and sim.steps < self.max_steps:
-            step = teacher.plan(sim)
-            if step is None:
-                break
-            goal = goal_of(sim) if goal_of is not None else None
-            goal = step if goal is None or goal == sim.current else goal
-            obs, sg = sparse_observation(sim)
-            label = sparse_teacher_slot(sim.graph, sg, goal, tolerance=cfg.node_spacing or 0.0)
-            if label is None:
-                sim.move_to(step)
-                continue
-            mine = policy_slot(self.policy, obs, greedy=True, rng=self.rng)
-            agree += mine == label
-            samples.append((compact(obs), label))
-            slot = label if self.rng.random() < beta else mine
-            waypoint = int(sg.nodes[sg.neighbors[sg.current, slot]])
-            for_utility = bool(sim.graph.utility[waypoint] > 0)
-            for node in sg.dense_path_to(int(sg.neighbors[sg.current, slot]))[1:]:
-                if not sim.graph.is_neighbour(sim.current, int(node)):
-                    break  # cannot happen while known free space only grows; re-decide
-                sim.move_to(int(node))
-                if sim.done or sim.steps >= self.max_steps or (for_utility and not sim.graph.utility[waypoint] > 0):
-                    break
-        return {"samples": samples, "distance": sim.travel_distance, "steps": sim.steps,
-                "explored": sim.explored_ratio, "success": sim.done,
-                "agreement": agree / max(1, len(samples)), "seconds": time.perf_counter() - t0,
+        sim = make_explorer(self.pool.sample(self.rng, self.specs), self.config)
+        chooser = DaggerChooser(self._teacher(), beta, self.rng, tolerance=self.config.node_spacing or 0.0)
+        planner = DRLPlanner.from_policy(self.policy, chooser=chooser)
+        result = play_episode(sim, planner, fallback=NearestFrontierPlanner(), max_steps=self.max_steps)
+        return {"samples": chooser.samples, "distance": result.distance_m, "steps": result.decisions,
+                "explored": result.explored, "success": result.success,
+                "agreement": chooser.agree / max(1, len(chooser.samples)), "seconds": time.perf_counter() - t0,
                 "version": self.version}
 
     def sac_episode(self, critic: str) -> dict[str, Any]:
-        """One SAC episode with the stochastic policy; transitions carry the critic's view."""
-        from deepexplore.policy.batch import belief_critic_observation
+        """One SAC episode: the ``drl`` planner with this worker's policy, sampling its slots,
+        steps the env (every acting rule applies; the transition's action is the slot of the
+        node the planner moved to); transitions carry the critic's view."""
         t0 = time.perf_counter()
         gridmap = self.pool.sample(self.rng, self.specs)
         env = ExplorationEnv(gridmap=gridmap, config=self.config, max_steps=self.max_steps,
                              critic_info=(critic == "ground_truth"), **self.env_kwargs)
         _, info = env.reset(seed=int(self.rng.integers(2**31)))
+        planner = DRLPlanner.from_policy(self.policy, greedy=False, seed=int(self.rng.integers(2**31)),
+                                         rarefaction=False)
+        planner.reset(env.sim)
         obs = info["compact_observation"]
         cobs = info["critic_observation"] if critic == "ground_truth" else belief_critic_observation(obs)
         transitions, ret = [], 0.0
         terminated = truncated = False
         while not (terminated or truncated):
-            slot = policy_slot(self.policy, obs, greedy=False, rng=self.rng, forbid_stay=False)
+            node = planner.plan(env.sim)
+            if node is None:  # the planner sees nothing left: the episode ends here
+                break
+            slot = slot_of(obs, node)
             _, reward, terminated, truncated, info = env.step(slot)
             nobs = info["compact_observation"]
             ncobs = info["critic_observation"] if critic == "ground_truth" else belief_critic_observation(nobs)
-            transitions.append({"obs": compact(obs), "critic_obs": compact(cobs), "action": slot,
-                                "reward": reward, "next_obs": compact(nobs), "next_critic_obs": compact(ncobs),
+            transitions.append({"obs": obs.compact(), "critic_obs": compact_record(cobs), "action": slot,
+                                "reward": reward, "next_obs": nobs.compact(), "next_critic_obs": compact_record(ncobs),
                                 "done": bool(terminated)})
             ret += reward
             obs, cobs = nobs, ncobs

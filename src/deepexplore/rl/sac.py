@@ -31,9 +31,11 @@ import torch
 from torch import Tensor
 
 from deepexplore.policy.batch import belief_critic_observation
-from deepexplore.policy.network import NeighbourIndex, NetConfig, PolicyNet, Precision, QNet, configure_allocator
+from deepexplore.policy.attention import NeighbourIndex
+from deepexplore.policy.network import NetConfig, PolicyNet, QNet
+from deepexplore.policy.precision import Precision
 
-__all__ = ["SACConfig", "SAC", "belief_critic_observation", "configure_allocator"]
+__all__ = ["SACConfig", "SAC", "belief_critic_observation"]
 
 
 @dataclass
@@ -53,11 +55,11 @@ class SACConfig:
       ``grad_clip``, when set, replaces both bounds with one value.
     - Network sizes: d 128, 8 heads, 6 layers, feed-forward 512.
     - ``precision``: "fp32" (default) or "bf16" for the big Linear layers (see
-      :mod:`deepexplore.policy.network`; bf16 pays only on CPUs with AMX), or "auto".
+      :mod:`deepexplore.policy.precision`; bf16 pays only on CPUs with AMX), or "auto".
 
-    Building the networks also switches glibc malloc to keep freed memory (see
-    :func:`~deepexplore.policy.network.configure_allocator`, opt out with
-    ``DEEPEXPLORE_NO_MALLOPT=1``), which removes the page faults of large activations.
+    The processes that run a learner should call
+    :func:`deepexplore.runtime.configure_allocator` once (the CLI and training do), which
+    removes the page faults of large activations.
     """
 
     batch_size: int = 64

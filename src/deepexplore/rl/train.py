@@ -1,8 +1,35 @@
 """``deepexplore train``: DAgger warm start (optional), then discrete SAC with a privileged critic.
 
-Read top to bottom: set up the run, (resume), the imitation phase, the SAC phase, and the
-book-keeping they share (evaluation, checkpoints, TensorBoard). Every hyper-parameter lives in
-``TrainConfig`` and is saved as ``RUN_DIR/config.json``.
+One invocation is a :class:`TrainingRun`, whose methods are the phases, in the order
+:func:`train` calls them:
+
+1. open (``TrainingRun(...)``): the config (on ``--resume`` the saved one, with only the
+   ``RESUME_OVERRIDABLE`` fields taken from the flags), seeds, the actor (new, from
+   ``--init-policy`` or restored), the imitation optimiser, counters and RNG states, the
+   TensorBoard writer, and the evaluation maps with the nearest-frontier baseline on them;
+2. ``dagger()``: imitation iterations. Rollout workers play episodes in which the teacher labels
+   every decision and its label is acted on with a decaying probability ``beta``; the actor takes
+   behaviour-cloning updates on a FIFO dataset of those labels (plus rehearsal data, if any);
+3. ``sac()``: discrete SAC. Workers play the current actor, episodes go into the replay buffer,
+   the learner updates actor, critics and temperature (the critics read the ground-truth graph
+   unless ``critic="belief"``) and the new weights go back to the workers;
+4. ``evaluate()``: greedy episodes on the evaluation maps every ``eval_minutes`` and at the end
+   of each phase; the shortest mean path at (nearly) full success is kept as ``best.pt``;
+5. ``save()``: every ``checkpoint_minutes``, after the imitation phase and at the end.
+
+Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``) holds::
+
+    config.json          the run's TrainConfig (written at every start)
+    checkpoint.pt        RUN_FORMAT: all that --resume restores (actor, learner, optimiser, counters, RNG)
+    buffer.pt            the SAC replay buffer, once it holds transitions
+    policy.pt            POLICY_FORMAT: the latest actor (`deepexplore explore --checkpoint`)
+    best.pt              POLICY_FORMAT: the actor of the shortest evaluation distance at success >= 99 %
+    snapshots/           policy-UPDATES.pt at every save, with --snapshots true
+    dagger_data/         the imitation dataset, one shard per iteration (iter-NNNNN.pt)
+    tb/                  TensorBoard events
+    eval.csv             one line per evaluation: seconds, bc updates, sac updates, distance, success, nearest
+    eval_baseline.json   the evaluation maps, their motion and the nearest planner's distances on them
+    init_policy.json     the --init-policy path and its meta (the lineage), written once
 """
 
 from __future__ import annotations
@@ -22,18 +49,30 @@ import torch
 from tqdm import tqdm
 
 from deepexplore.config import PROFILES
-from deepexplore.maps import list_map_specs
-from deepexplore.rl.checkpoint import POLICY_FORMAT, RUN_FORMAT, load_checkpoint, save_atomic
+from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
+from deepexplore.maps import list_map_specs, load_map
+from deepexplore.planners import make_planner
+from deepexplore.planners.drl import DRLPlanner
+from deepexplore.policy.checkpoint import (POLICY_FORMAT, RUN_FORMAT, load_checkpoint, policy_checkpoint,
+                                           run_checkpoint, save_atomic)
+from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
+from deepexplore.rl.buffer import ReplayBuffer
+from deepexplore.rl.collector import LocalCollector, RayCollector
 from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
+from deepexplore.runtime import configure_allocator
+from deepexplore.rl.rollout import RolloutWorker
+from deepexplore.rl.sac import SAC, SACConfig
+from deepexplore.sim.episode import EpisodeResult, make_explorer, play_episode
+from deepexplore.specs import SpecError, parse_bool
 
 log = logging.getLogger("deepexplore.train")
 
 
 # ---------------------------------------------------------------------------------- helpers
 def _make_worker(index: int, cfg: TrainConfig, net_config: dict, teacher: str | None, max_steps: int,
-                 generation: int = 0):
-    from deepexplore.rl.rollout import RolloutWorker
+                 generation: int = 0) -> RolloutWorker:
     env_kwargs = {"reward_distance_scale": cfg.reward_distance_scale,
                   "reward_frontier_scale": cfg.reward_frontier_scale, "reward_finish": cfg.reward_finish}
     return RolloutWorker(MapPool(cfg.maps, cfg.holdout), PROFILES[cfg.profile], net_config, teacher,
@@ -51,33 +90,28 @@ def git_revision() -> str:
         return "unknown"
 
 
-def _episode(spec: str, profile: str, planner):
-    """One episode of ``planner`` on ``spec`` in the profile's motion (``play_episode``)."""
-    from deepexplore.maps import load_map
-    from deepexplore.planners import make_explorer, play_episode
-
-    return play_episode(make_explorer(load_map(spec), PROFILES[profile]), planner)
+def _episode(spec: str, profile: str, planner) -> EpisodeResult:
+    """One episode of ``planner`` on ``spec`` in the profile's motion, as the benchmark plays it."""
+    return play_episode(make_explorer(load_map(spec), PROFILES[profile]), planner, fallback=make_planner("nearest"))
 
 
 def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
-    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get)."""
-    from deepexplore.planners.drl import DRLPlanner
-
+    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get); distances in
+    metres (pixels on the small maps)."""
     planner = DRLPlanner.from_policy(actor)
     was_training = actor.training
     actor.eval()
     res = [_episode(s, profile, planner) for s in specs]
     actor.train(was_training)
-    return {"distance": float(np.mean([r.distance for r in res])),
+    return {"distance": float(np.mean([r.distance_m for r in res])),
             "success": float(np.mean([r.success for r in res])),
             "explored": float(np.mean([r.explored for r in res])),
-            "steps": float(np.mean([getattr(r, "steps", getattr(r, "replans", 0)) for r in res])),
-            "per_map": [r.distance for r in res]}
+            "steps": float(np.mean([r.decisions for r in res])),
+            "per_map": [r.distance_m for r in res]}
 
 
 def baseline_distances(specs: list[str], profile: str, planner: str = "nearest") -> list[float]:
-    from deepexplore.planners import make_planner
-    return [_episode(s, profile, make_planner(planner)).distance for s in specs]
+    return [_episode(s, profile, make_planner(planner)).distance_m for s in specs]
 
 
 @dataclasses.dataclass
@@ -92,52 +126,83 @@ class Counters:
     evals: int = 0
 
 
-# ---------------------------------------------------------------------------------- train
+# ---------------------------------------------------------------------------------- the run
 RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes", "eval_minutes",
                       "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
 
 
-def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: set[str] | None = None) -> Path:
-    """Run (or, with ``resume``, continue) training as configured; returns the run directory.
+def _resumed_config(cfg: TrainConfig, saved: dict, overrides: set[str] | None) -> TrainConfig:
+    """The run's saved config, with the ``RESUME_OVERRIDABLE`` fields named in ``overrides``
+    (default: all of them) taken from ``cfg``."""
+    resumed = TrainConfig(**saved)
+    names = RESUME_OVERRIDABLE if overrides is None else [n for n in RESUME_OVERRIDABLE if n in overrides]
+    for name in names:
+        setattr(resumed, name, getattr(cfg, name))
+    return resumed
 
-    On resume the saved config is used; only the fields named in ``overrides`` (default: all
-    of ``RESUME_OVERRIDABLE``) are taken from ``cfg``, so budgets can be extended while
-    everything that shapes learning stays as it was.
-    """
+
+def _summary_writer(log_dir: Path):
+    # Imported here, not at the top: the CLI imports this module to build every command's parser
+    # (`deepexplore --help`, `explore`, `benchmark`), and tensorboard adds about half a second.
     from torch.utils.tensorboard import SummaryWriter
+    return SummaryWriter(str(log_dir))
 
-    from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
-    from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
-    from deepexplore.rl.collector import LocalCollector, RayCollector
-    from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 
-    run = Path(cfg.run_dir)
-    ckpt_path, buffer_path = run / "checkpoint.pt", run / "buffer.pt"
-    if resume:
-        ckpt = load_checkpoint(ckpt_path, RUN_FORMAT)
-        saved = TrainConfig(**ckpt["config"])
-        names = RESUME_OVERRIDABLE if overrides is None else [n for n in RESUME_OVERRIDABLE if n in overrides]
-        for name in names:
-            setattr(saved, name, getattr(cfg, name))
-        cfg = saved
-    elif ckpt_path.exists():
-        raise SystemExit(f"error: {run} already holds a run; pass --resume to continue it or choose another --run-dir")
-    cfg.validate()
-    run.mkdir(parents=True, exist_ok=True)
-    cfg.save(run / "config.json")
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    torch.set_num_threads(cfg.learner_threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+class TrainingRun:
+    """One invocation of ``deepexplore train``: opened by the constructor, then ``dagger()``,
+    ``sac()``, ``save(final=True)`` and ``close()``. Each phase picks up where the counters
+    say the run stands, so a resumed run skips what it has done."""
 
-    if resume:
-        # The shape the run was built with (from its --init-policy, possibly widened), not the
-        # flags': a run started from a 5-feature model has no "net" settings of its own.
-        net_config = NetConfig(**{**ckpt["net_config"], "precision": cfg.precision})
-    else:
-        net_config = NetConfig(precision=cfg.precision, **cfg.net)
-    init = None
-    if cfg.init_policy and not resume:
+    def __init__(self, cfg: TrainConfig, resume: bool = False, command: str = "",
+                 overrides: set[str] | None = None) -> None:
+        self.run_dir = run = Path(cfg.run_dir)
+        self.ckpt_path, self.buffer_path = run / "checkpoint.pt", run / "buffer.pt"
+        self.resume, self.command = resume, command
+        ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
+        if ckpt is not None:
+            cfg = _resumed_config(cfg, ckpt["config"], overrides)
+        elif self.ckpt_path.exists():
+            raise SystemExit(f"error: {run} already holds a run; pass --resume to continue it or choose another "
+                             "--run-dir")
+        self.cfg = cfg
+        cfg.validate()
+        run.mkdir(parents=True, exist_ok=True)
+        cfg.save(run / "config.json")
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+        torch.set_num_threads(cfg.learner_threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+
+        self.net_config, init = self._net_config(ckpt)
+        self.actor = PolicyNet(self.net_config)
+        self.lineage = self._start_from(init)
+        self.bc_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.bc_lr)
+        self.learner: SAC | None = None  # built when the SAC phase starts (it owns the actor from then on)
+        self.buffer: ReplayBuffer | None = None
+        self.counters = Counters()
+        if ckpt is not None:
+            self._restore(ckpt)
+
+        self.writer = _summary_writer(run / "tb")
+        self.writer.add_text("config", "```\n" + json.dumps(dataclasses.asdict(cfg), indent=1) + "\n```", 0)
+        self.eval_specs, self.nearest_mean = self._evaluation_baseline()
+
+        self.started = time.time()
+        self.deadline = self.started + cfg.max_hours * 3600
+        self.last_ckpt = self.last_eval = time.time()
+        self.version = 0  # of the weights last broadcast to the workers
+
+    # ------------------------------------------------------------ opening
+    def _net_config(self, ckpt: dict | None) -> tuple[NetConfig, dict | None]:
+        """The actor's shape, and the --init-policy checkpoint it starts from (if any)."""
+        cfg = self.cfg
+        if ckpt is not None:
+            # The shape the run was built with (from its --init-policy, possibly widened), not the
+            # flags': a run started from a 5-feature model has no "net" settings of its own.
+            return NetConfig(**{**ckpt["net_config"], "precision": cfg.precision}), None
+        net_config = NetConfig(precision=cfg.precision, **cfg.net)  # checks --net even if replaced below
+        if not cfg.init_policy:
+            return net_config, None
         init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
         # The network's shape comes from the checkpoint; only the run's precision is kept, and
         # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
@@ -147,130 +212,93 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         if input_dim != init_dim:
             init["policy"] = widen_input(init["policy"], input_dim)  # narrowing is refused there
             log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
-    actor = PolicyNet(net_config)
-    init_file = run / "init_policy.json"
-    if init is not None:
-        actor.load_state_dict(init["policy"])
-        # Recorded once, so the lineage survives even if the file at init_policy changes later.
-        init_file.write_text(json.dumps({"path": cfg.init_policy, "meta": init.get("meta", {})}, default=str))
-        log.info("actor initialised from %s", cfg.init_policy)
-    lineage = json.loads(init_file.read_text()) if init_file.exists() else None
-    bc_opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
-    learner = buffer = None  # built when the SAC phase starts (it owns the actor from then on)
-    counters = Counters()
+        return net_config, init
 
-    def make_learner():
-        from deepexplore.rl.buffer import ReplayBuffer
-        from deepexplore.rl.sac import SAC, SACConfig
+    def _start_from(self, init: dict | None) -> dict | None:
+        """Load ``init`` (an --init-policy checkpoint) into the actor; the run's lineage."""
+        init_file = self.run_dir / "init_policy.json"
+        if init is not None:
+            self.actor.load_state_dict(init["policy"])
+            # Recorded once, so the lineage survives even if the file at init_policy changes later.
+            init_file.write_text(json.dumps({"path": self.cfg.init_policy, "meta": init.get("meta", {})},
+                                            default=str))
+            log.info("actor initialised from %s", self.cfg.init_policy)
+        return json.loads(init_file.read_text()) if init_file.exists() else None
+
+    def _build_learner(self) -> None:
+        cfg = self.cfg
         # Every SACConfig field that TrainConfig also names comes from the run's config.
         shared = {f.name for f in dataclasses.fields(SACConfig)} & {f.name for f in dataclasses.fields(cfg)}
         sac_cfg = SACConfig(**{name: getattr(cfg, name) for name in shared})
         # The privileged critic reads the ground-truth graph's features; the ARiADNE ablation's
         # critic reads the actor's observation, so it gets the actor's input width.
-        critic_net = (net_config.with_(input_dim=GROUND_TRUTH_FEATURES) if cfg.critic == "ground_truth"
-                      else net_config)
-        sac = SAC(sac_cfg, net_config, actor=actor, k=PROFILES[cfg.profile].k_neighbors,
-                  critic_net_config=critic_net)
-        return sac, ReplayBuffer(cfg.buffer_size, n_step=cfg.n_step, gamma=cfg.gamma)
+        critic_net = (self.net_config.with_(input_dim=GROUND_TRUTH_FEATURES) if cfg.critic == "ground_truth"
+                      else self.net_config)
+        self.learner = SAC(sac_cfg, self.net_config, actor=self.actor, k=PROFILES[cfg.profile].k_neighbors,
+                           critic_net_config=critic_net)
+        self.buffer = ReplayBuffer(cfg.buffer_size, n_step=cfg.n_step, gamma=cfg.gamma)
 
-    if resume:
-        actor.load_state_dict(ckpt["actor"])
-        bc_opt.load_state_dict(ckpt["bc_optimizer"])
+    def _restore(self, ckpt: dict) -> None:
+        """Weights, optimisers, buffer, counters and RNG states as ``save`` left them."""
+        self.actor.load_state_dict(ckpt["actor"])
+        self.bc_opt.load_state_dict(ckpt["bc_optimizer"])
         if ckpt.get("learner"):
-            learner, buffer = make_learner()
-            learner.load_state_dict(ckpt["learner"])
-            if buffer_path.exists():
-                buffer.load_state_dict(load_checkpoint(buffer_path)["buffer"])
-        counters = Counters(**ckpt["counters"])
-        rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
+            self._build_learner()
+            self.learner.load_state_dict(ckpt["learner"])
+            if self.buffer_path.exists():
+                self.buffer.load_state_dict(load_checkpoint(self.buffer_path)["buffer"])
+        self.counters = Counters(**ckpt["counters"])
+        self.rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        log.info("resumed %s at %s", run, dataclasses.asdict(counters))
+        log.info("resumed %s at %s", self.run_dir, dataclasses.asdict(self.counters))
 
-    writer = SummaryWriter(str(run / "tb"))
-    writer.add_text("config", "```\n" + json.dumps(dataclasses.asdict(cfg), indent=1) + "\n```", 0)
-    pool = MapPool(cfg.maps, cfg.holdout)
-    eval_specs = (list_map_specs(cfg.eval_spec) if cfg.eval_spec
-                  else pool.heldout_specs("validation", cfg.eval_maps))
-    eval_motion = PROFILES[cfg.profile].motion
-    base_file = run / "eval_baseline.json"
-    baseline = json.loads(base_file.read_text()) if base_file.exists() else {}
-    # Recomputed when the evaluation changed: another map set, or a file from before the
-    # evaluation followed the profile's motion (those were all discrete).
-    if baseline.get("specs") != eval_specs or baseline.get("motion", "discrete") != eval_motion:
-        if baseline:
-            log.info("evaluation changed (%d maps, %s motion): new nearest baseline", len(eval_specs), eval_motion)
-        baseline = {"specs": eval_specs, "motion": eval_motion,
-                    "nearest": baseline_distances(eval_specs, cfg.profile)}
-        base_file.write_text(json.dumps(baseline))
-    nearest_mean = float(np.mean(baseline["nearest"]))
+    def _evaluation_baseline(self) -> tuple[list[str], float]:
+        """The evaluation maps and the nearest planner's mean distance on them (eval_baseline.json)."""
+        cfg = self.cfg
+        pool = MapPool(cfg.maps, cfg.holdout)
+        eval_specs = (list_map_specs(cfg.eval_spec) if cfg.eval_spec
+                      else pool.heldout_specs("validation", cfg.eval_maps))
+        eval_motion = PROFILES[cfg.profile].motion
+        base_file = self.run_dir / "eval_baseline.json"
+        baseline = json.loads(base_file.read_text()) if base_file.exists() else {}
+        # Recomputed when the evaluation changed: another map set, or a file from before the
+        # evaluation followed the profile's motion (those were all discrete).
+        if baseline.get("specs") != eval_specs or baseline.get("motion", "discrete") != eval_motion:
+            if baseline:
+                log.info("evaluation changed (%d maps, %s motion): new nearest baseline", len(eval_specs),
+                         eval_motion)
+            baseline = {"specs": eval_specs, "motion": eval_motion,
+                        "nearest": baseline_distances(eval_specs, cfg.profile)}
+            base_file.write_text(json.dumps(baseline))
+        return eval_specs, float(np.mean(baseline["nearest"]))
 
-    started = time.time()
-    deadline = started + cfg.max_hours * 3600
-    last_ckpt = last_eval = time.time()
-    version = 0
+    # ------------------------------------------------------------ shared by the phases
+    def elapsed(self) -> float:
+        """Training seconds over all invocations of the run."""
+        return self.counters.train_seconds + (time.time() - self.started)
 
-    def elapsed() -> float:
-        return counters.train_seconds + (time.time() - started)
+    def _collector(self, teacher: str | None, max_steps: int, generation: int) -> LocalCollector | RayCollector:
+        cfg = self.cfg
+        make = functools.partial(_make_worker, cfg=cfg, net_config=self.net_config.to_dict(), teacher=teacher,
+                                 max_steps=max_steps, generation=generation)
+        return LocalCollector(make) if cfg.workers == 0 else RayCollector(make, cfg.workers, cfg.address)
 
-    def save(final: bool = False) -> None:
-        now = elapsed()
-        meta = {"command": command, "data": cfg.maps, "init_policy": lineage, "profile": cfg.profile, "critic": cfg.critic,
-                "teacher": cfg.teacher if cfg.dagger_iterations else None, "training_seconds": now,
-                "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
-        state = {"format": RUN_FORMAT, "config": dataclasses.asdict(cfg), "net_config": net_config.to_dict(),
-                 "actor": actor.state_dict(), "learner": learner.state_dict() if learner is not None else {},
-                 "bc_optimizer": bc_opt.state_dict(),
-                 "counters": {**dataclasses.asdict(counters), "train_seconds": now},
-                 "rng": {"numpy": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()},
-                 "meta": meta}
-        save_atomic(state, ckpt_path)
-        if buffer is not None and len(buffer):
-            save_atomic({"format": "deepexplore-buffer-v1", "buffer": buffer.state_dict()}, buffer_path)
-        policy = {"format": POLICY_FORMAT, "net_config": net_config.to_dict(), "policy": actor.state_dict(),
-                  "meta": meta}
-        save_atomic(policy, run / "policy.pt")
-        if cfg.snapshots:
-            save_atomic(policy, run / "snapshots" / f"policy-{counters.bc_updates + counters.sac_updates:07d}.pt")
+    def _broadcast(self, collector: LocalCollector | RayCollector) -> None:
+        collector.broadcast({k: v.clone() for k, v in self.actor.state_dict().items()}, self.version)
 
-    def maybe_eval(force: bool = False) -> None:
-        nonlocal last_eval
-        if not force and time.time() - last_eval < cfg.eval_minutes * 60:
-            return
-        last_eval = time.time()
-        res = evaluate(actor, eval_specs, cfg.profile)
-        counters.evals += 1
-        step = counters.bc_updates + counters.sac_updates
-        rel = res["distance"] / nearest_mean - 1
-        for key in ("distance", "success", "explored", "steps"):
-            writer.add_scalar(f"eval/{key}", res[key], step)
-        writer.add_scalar("eval/vs_nearest", rel, step)
-        writer.add_scalar("eval/distance_vs_hours", res["distance"], int(elapsed()))
-        with open(run / "eval.csv", "a") as f:
-            f.write(f"{elapsed():.0f},{counters.bc_updates},{counters.sac_updates},{res['distance']:.1f},"
-                    f"{res['success']:.3f},{nearest_mean:.1f}\n")
-        log.info("eval: distance %.1f (nearest %.1f, %+.1f %%), success %.0f %%", res["distance"], nearest_mean,
-                 100 * rel, 100 * res["success"])
-        if res["success"] >= 0.99 and res["distance"] < counters.best_eval_distance:
-            counters.best_eval_distance = res["distance"]
-            save_atomic({"format": POLICY_FORMAT, "net_config": net_config.to_dict(), "policy": actor.state_dict(),
-                         "meta": {"eval_distance": res["distance"], "eval_vs_nearest": rel,
-                                  "training_seconds": elapsed(), "counters": dataclasses.asdict(counters),
-                                  "command": command, "data": cfg.maps, "git_revision": git_revision()}},
-                        run / "best.pt")
-
-    def maybe_checkpoint() -> None:
-        nonlocal last_ckpt
-        if time.time() - last_ckpt >= cfg.checkpoint_minutes * 60:
-            save()
-            last_ckpt = time.time()
+    def _log_means(self, stats: dict[str, list[float]], step: int) -> None:
+        for k, v in stats.items():
+            self.writer.add_scalar(k, float(np.mean(v)), step)
 
     # ------------------------------------------------------------ phase 1: DAgger warm start
-    if counters.dagger_iterations < cfg.dagger_iterations:
-        make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=cfg.teacher,
-                                 max_steps=cfg.dagger_max_steps, generation=counters.dagger_iterations)
-        collector = LocalCollector(make) if cfg.workers == 0 else RayCollector(make, cfg.workers, cfg.address)
-        dataset = ImitationDataset(cfg.dagger_dataset, run / "dagger_data")
-        if resume:
+    def dagger(self) -> None:
+        """Imitation iterations until ``dagger_iterations`` or the deadline; then evaluate and save."""
+        cfg, counters = self.cfg, self.counters
+        if counters.dagger_iterations >= cfg.dagger_iterations:
+            return
+        collector = self._collector(cfg.teacher, cfg.dagger_max_steps, generation=counters.dagger_iterations)
+        dataset = ImitationDataset(cfg.dagger_dataset, self.run_dir / "dagger_data")
+        if self.resume:
             log.info("DAgger dataset: %d samples restored from %s", dataset.restore(counters.dagger_iterations),
                      dataset.directory)
         rehearsal = None
@@ -279,102 +307,194 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
             log.info("rehearsal: %d samples from %s, %.0f %% of every batch", len(rehearsal), cfg.rehearsal_data,
                      100 * cfg.rehearsal_fraction)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
-        while counters.dagger_iterations < cfg.dagger_iterations and time.time() < deadline:
-            it = counters.dagger_iterations
-            beta = cfg.dagger_beta0 * cfg.dagger_beta_decay ** it
-            collector.broadcast({k: v.clone() for k, v in actor.state_dict().items()}, version)
-            episodes = collector.run([("dagger_episode", (beta,))] * cfg.dagger_episodes)
-            dataset.extend([s for ep in episodes for s in ep["samples"]], iteration=it)
-            counters.env_steps += sum(ep["steps"] for ep in episodes)
-            actor.train()
-            stats: dict[str, list[float]] = {}
-            for _ in range(cfg.dagger_updates):
-                parts = dataset.sample(cfg.bc_batch, rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
-                for k, v in bc_update(actor, bc_opt, parts, cfg.bc_grad_clip).items():
-                    stats.setdefault(k, []).append(v)
-                counters.bc_updates += 1
-            version += 1
-            counters.dagger_iterations += 1
-            step = counters.bc_updates
-            for k, v in stats.items():
-                writer.add_scalar(k, float(np.mean(v)), step)
-            writer.add_scalar("dagger/beta", beta, step)
-            writer.add_scalar("dagger/agreement", float(np.mean([e["agreement"] for e in episodes])), step)
-            writer.add_scalar("dagger/dataset", len(dataset), step)
-            writer.add_scalar("rollout/distance", float(np.mean([e["distance"] for e in episodes])), step)
-            writer.add_scalar("rollout/success", float(np.mean([e["success"] for e in episodes])), step)
-            bar.update(1)
-            bar.set_postfix(loss=f"{np.mean(stats['bc/loss']):.3f}", acc=f"{np.mean(stats['bc/accuracy']):.2f}",
-                            beta=f"{beta:.2f}", data=len(dataset))
-            maybe_eval()
-            maybe_checkpoint()
+        while counters.dagger_iterations < cfg.dagger_iterations and time.time() < self.deadline:
+            self._dagger_iteration(collector, dataset, rehearsal, bar)
+            self.evaluate()
+            self.maybe_checkpoint()
         bar.close()
         collector.close()
-        maybe_eval(force=True)
-        save()
+        self.evaluate(force=True)
+        self.save()
+
+    def _dagger_iteration(self, collector, dataset: ImitationDataset, rehearsal, bar: tqdm) -> None:
+        """Collect ``dagger_episodes`` labelled episodes, then ``dagger_updates`` BC updates."""
+        cfg, counters = self.cfg, self.counters
+        it = counters.dagger_iterations
+        beta = cfg.dagger_beta0 * cfg.dagger_beta_decay ** it
+        self._broadcast(collector)
+        episodes = collector.run([("dagger_episode", (beta,))] * cfg.dagger_episodes)
+        dataset.extend([s for ep in episodes for s in ep["samples"]], iteration=it)
+        counters.env_steps += sum(ep["steps"] for ep in episodes)
+        self.actor.train()
+        stats: dict[str, list[float]] = {}
+        for _ in range(cfg.dagger_updates):
+            parts = dataset.sample(cfg.bc_batch, self.rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
+            for k, v in bc_update(self.actor, self.bc_opt, parts, cfg.bc_grad_clip).items():
+                stats.setdefault(k, []).append(v)
+            counters.bc_updates += 1
+        self.version += 1
+        counters.dagger_iterations += 1
+        step = counters.bc_updates
+        self._log_means(stats, step)
+        self.writer.add_scalar("dagger/beta", beta, step)
+        self.writer.add_scalar("dagger/agreement", float(np.mean([e["agreement"] for e in episodes])), step)
+        self.writer.add_scalar("dagger/dataset", len(dataset), step)
+        self.writer.add_scalar("rollout/distance", float(np.mean([e["distance"] for e in episodes])), step)
+        self.writer.add_scalar("rollout/success", float(np.mean([e["success"] for e in episodes])), step)
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(stats['bc/loss']):.3f}", acc=f"{np.mean(stats['bc/accuracy']):.2f}",
+                        beta=f"{beta:.2f}", data=len(dataset))
 
     # ------------------------------------------------------------ phase 2: SAC
-    if counters.sac_episodes < cfg.sac_episodes and time.time() < deadline:
-        if learner is None:
-            learner, buffer = make_learner()
-        make = functools.partial(_make_worker, cfg=cfg, net_config=net_config.to_dict(), teacher=None,
-                                 max_steps=cfg.episode_steps, generation=1_000_000 + counters.sac_episodes)
+    def sac(self) -> None:
+        """SAC episodes until ``sac_episodes`` or the deadline; then evaluate."""
+        cfg, counters = self.cfg, self.counters
+        if counters.sac_episodes >= cfg.sac_episodes or time.time() >= self.deadline:
+            return
+        if self.learner is None:
+            self._build_learner()
+        collector = self._collector(None, cfg.episode_steps, generation=1_000_000 + counters.sac_episodes)
         local = cfg.workers == 0
-        collector = LocalCollector(make) if local else RayCollector(make, cfg.workers, cfg.address)
-        collector.broadcast({k: v.clone() for k, v in actor.state_dict().items()}, version)
-        if not local:
+        self._broadcast(collector)
+        if not local:  # every Ray worker plays one episode ahead of the learner
             for w in range(collector.num_workers):
                 collector.submit("sac_episode", (cfg.critic,), worker=w)
         bar = tqdm(total=cfg.sac_episodes, initial=counters.sac_episodes, desc="sac", unit="episode")
-        while counters.sac_episodes < cfg.sac_episodes and time.time() < deadline:
-            if local:
-                worker, ep = 0, collector.run([("sac_episode", (cfg.critic,))])[0]
-            else:
-                worker, ep = collector.wait_one()
-            buffer.add_episode(ep["transitions"])
-            counters.sac_episodes += 1
-            counters.env_steps += ep["steps"]
-            stats = {}
-            if len(buffer) >= cfg.learning_starts:
-                for _ in range(cfg.updates_per_episode):
-                    freeze_actor = counters.sac_updates < cfg.critic_warmup_updates
-                    batch = buffer.sample(cfg.batch_size, rng)
-                    for k, v in learner.update(batch, update_actor=not freeze_actor).items():
-                        stats.setdefault(k, []).append(v)
-                    counters.sac_updates += 1
-                version += 1
-                collector.broadcast({k: v.clone() for k, v in actor.state_dict().items()}, version)
-            if not local:
-                collector.submit("sac_episode", (cfg.critic,), worker=worker)
-            step = counters.sac_updates
-            for k, v in stats.items():
-                writer.add_scalar(k, float(np.mean(v)), step)
-            writer.add_scalar("rollout/return", ep["return"], counters.sac_episodes)
-            writer.add_scalar("rollout/distance", ep["distance"], counters.sac_episodes)
-            writer.add_scalar("rollout/success", float(ep["success"]), counters.sac_episodes)
-            writer.add_scalar("rollout/explored", ep["explored"], counters.sac_episodes)
-            writer.add_scalar("rollout/buffer", len(buffer), counters.sac_episodes)
-            writer.add_scalar("rollout/workers_replaced", collector.replaced, counters.sac_episodes)
-            bar.update(1)
-            bar.set_postfix(ret=f"{ep['return']:.1f}", buf=len(buffer), upd=counters.sac_updates)
-            maybe_eval()
-            maybe_checkpoint()
+        while counters.sac_episodes < cfg.sac_episodes and time.time() < self.deadline:
+            self._sac_episode(collector, local, bar)
+            self.evaluate()
+            self.maybe_checkpoint()
         bar.close()
         collector.close()
-        maybe_eval(force=True)
-    save(final=True)
-    writer.close()
-    log.info("run %s saved after %.0f s of training: %s", run, elapsed(),
-             {k: v for k, v in dataclasses.asdict(counters).items() if k != "train_seconds"})
-    return run
+        self.evaluate(force=True)
+
+    def _sac_episode(self, collector, local: bool, bar: tqdm) -> None:
+        """One finished episode into the buffer, then (past ``learning_starts``) the updates."""
+        cfg, counters = self.cfg, self.counters
+        if local:
+            worker, ep = 0, collector.run([("sac_episode", (cfg.critic,))])[0]
+        else:
+            worker, ep = collector.wait_one()
+        self.buffer.add_episode(ep["transitions"])
+        counters.sac_episodes += 1
+        counters.env_steps += ep["steps"]
+        stats: dict[str, list[float]] = {}
+        if len(self.buffer) >= cfg.learning_starts:
+            stats = self._sac_updates()
+            self.version += 1
+            self._broadcast(collector)
+        if not local:
+            collector.submit("sac_episode", (cfg.critic,), worker=worker)
+        self._log_means(stats, counters.sac_updates)
+        episode = counters.sac_episodes
+        self.writer.add_scalar("rollout/return", ep["return"], episode)
+        self.writer.add_scalar("rollout/distance", ep["distance"], episode)
+        self.writer.add_scalar("rollout/success", float(ep["success"]), episode)
+        self.writer.add_scalar("rollout/explored", ep["explored"], episode)
+        self.writer.add_scalar("rollout/buffer", len(self.buffer), episode)
+        self.writer.add_scalar("rollout/workers_replaced", collector.replaced, episode)
+        bar.update(1)
+        bar.set_postfix(ret=f"{ep['return']:.1f}", buf=len(self.buffer), upd=counters.sac_updates)
+
+    def _sac_updates(self) -> dict[str, list[float]]:
+        """``updates_per_episode`` learner updates (the actor frozen for ``critic_warmup_updates``)."""
+        cfg, counters = self.cfg, self.counters
+        stats: dict[str, list[float]] = {}
+        for _ in range(cfg.updates_per_episode):
+            freeze_actor = counters.sac_updates < cfg.critic_warmup_updates
+            batch = self.buffer.sample(cfg.batch_size, self.rng)
+            for k, v in self.learner.update(batch, update_actor=not freeze_actor).items():
+                stats.setdefault(k, []).append(v)
+            counters.sac_updates += 1
+        return stats
+
+    # ------------------------------------------------------------ evaluation
+    def evaluate(self, force: bool = False) -> None:
+        """Greedy evaluation, if ``eval_minutes`` have passed since the last one (or ``force``):
+        TensorBoard, eval.csv, the log, and best.pt when it is the best so far."""
+        cfg, counters = self.cfg, self.counters
+        if not force and time.time() - self.last_eval < cfg.eval_minutes * 60:
+            return
+        self.last_eval = time.time()
+        res = evaluate(self.actor, self.eval_specs, cfg.profile)  # the module's function, not this method
+        counters.evals += 1
+        step = counters.bc_updates + counters.sac_updates
+        rel = res["distance"] / self.nearest_mean - 1
+        for key in ("distance", "success", "explored", "steps"):
+            self.writer.add_scalar(f"eval/{key}", res[key], step)
+        self.writer.add_scalar("eval/vs_nearest", rel, step)
+        self.writer.add_scalar("eval/distance_vs_hours", res["distance"], int(self.elapsed()))
+        with open(self.run_dir / "eval.csv", "a") as f:
+            f.write(f"{self.elapsed():.0f},{counters.bc_updates},{counters.sac_updates},{res['distance']:.1f},"
+                    f"{res['success']:.3f},{self.nearest_mean:.1f}\n")
+        log.info("eval: distance %.1f (nearest %.1f, %+.1f %%), success %.0f %%", res["distance"], self.nearest_mean,
+                 100 * rel, 100 * res["success"])
+        if res["success"] >= 0.99 and res["distance"] < counters.best_eval_distance:
+            counters.best_eval_distance = res["distance"]
+            meta = {"eval_distance": res["distance"], "eval_vs_nearest": rel, "training_seconds": self.elapsed(),
+                    "counters": dataclasses.asdict(counters), "command": self.command, "data": cfg.maps,
+                    "git_revision": git_revision()}
+            save_atomic(policy_checkpoint(self.net_config.to_dict(), self.actor.state_dict(), meta),
+                        self.run_dir / "best.pt")
+
+    # ------------------------------------------------------------ checkpoints
+    def maybe_checkpoint(self) -> None:
+        """``save()`` if ``checkpoint_minutes`` have passed since the last one."""
+        if time.time() - self.last_ckpt >= self.cfg.checkpoint_minutes * 60:
+            self.save()
+            self.last_ckpt = time.time()
+
+    def save(self, final: bool = False) -> None:
+        """checkpoint.pt, buffer.pt (if it holds anything), policy.pt and, with ``snapshots``, a
+        snapshot. ``final`` marks the end-of-run save in :func:`train`; it writes the same files."""
+        cfg, counters = self.cfg, self.counters
+        now = self.elapsed()
+        meta = {"command": self.command, "data": cfg.maps, "init_policy": self.lineage, "profile": cfg.profile,
+                "critic": cfg.critic, "teacher": cfg.teacher if cfg.dagger_iterations else None,
+                "training_seconds": now, "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
+        state = run_checkpoint(
+            config=dataclasses.asdict(cfg), net_config=self.net_config.to_dict(), actor=self.actor.state_dict(),
+            learner=self.learner.state_dict() if self.learner is not None else {},
+            bc_optimizer=self.bc_opt.state_dict(), counters={**dataclasses.asdict(counters), "train_seconds": now},
+            rng={"numpy": json.dumps(self.rng.bit_generator.state), "torch": torch.get_rng_state()}, meta=meta)
+        save_atomic(state, self.ckpt_path)
+        if self.buffer is not None and len(self.buffer):
+            save_atomic({"format": "deepexplore-buffer-v1", "buffer": self.buffer.state_dict()}, self.buffer_path)
+        policy = policy_checkpoint(self.net_config.to_dict(), self.actor.state_dict(), meta)
+        save_atomic(policy, self.run_dir / "policy.pt")
+        if cfg.snapshots:
+            save_atomic(policy, self.run_dir / "snapshots" / f"policy-{counters.bc_updates + counters.sac_updates:07d}.pt")
+
+    def close(self) -> None:
+        """Flush TensorBoard and log the totals."""
+        self.writer.close()
+        log.info("run %s saved after %.0f s of training: %s", self.run_dir, self.elapsed(),
+                 {k: v for k, v in dataclasses.asdict(self.counters).items() if k != "train_seconds"})
+
+
+def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: set[str] | None = None) -> Path:
+    """Run (or, with ``resume``, continue) training as configured; returns the run directory.
+
+    On resume the saved config is used; only the fields named in ``overrides`` (default: all
+    of ``RESUME_OVERRIDABLE``) are taken from ``cfg``, so budgets can be extended while
+    everything that shapes learning stays as it was.
+    """
+    configure_allocator()  # the learner's activations reuse warm memory (see deepexplore.runtime)
+    run = TrainingRun(cfg, resume=resume, command=command, overrides=overrides)
+    run.dagger()
+    run.sac()
+    run.save(final=True)
+    run.close()
+    return run.run_dir
 
 
 # ---------------------------------------------------------------------------------- CLI
 def _flag_value(text: str) -> bool:
-    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}.get(text.lower())
-    if value is None:
-        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return value
+    """``parse_bool`` for argparse (its message, as an ArgumentTypeError)."""
+    try:
+        return parse_bool(text)
+    except SpecError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:

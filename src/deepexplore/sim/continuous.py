@@ -3,8 +3,9 @@
 The discrete :class:`~deepexplore.sim.explorer.Explorer` teleports the robot from node to node
 and decides on arrival. :class:`ContinuousExplorer` keeps the same belief, frontiers and
 informative graph but gives the robot a float position that moves at ``config.speed_cells``
-cells per second along straight graph edges, and :func:`run_continuous_episode` asks the
-planner again every ``config.replan_period_s`` seconds of simulated time, wherever the robot is.
+cells per second along straight graph edges, and :func:`deepexplore.sim.episode.run_continuous_episode`
+asks the planner again every ``config.replan_period_s`` seconds of simulated time, wherever
+the robot is.
 
 Design choices (all documented here, once):
 
@@ -37,42 +38,29 @@ Design choices (all documented here, once):
   edge, i.e. at least once per cell along the edge's major axis -- at most sqrt(2) cells of
   motion on a diagonal), which includes the cell of the node it arrives at; frontiers and
   graph are updated incrementally after each scan (the discrete sim's ``_sense``).
-- **Time.** Driving takes distance / speed. Each decision (planner call, routing and the
-  oscillation guard) is timed with the wall clock, and that time plus the sensing updates
-  done since the previous decision -- the paper's per-step planning time (frontiers + graph
-  update + inference) -- is added to the simulated clock while the robot stands still, as a
-  real robot that stops to think. The planner is asked every ``replan_period_s`` of driving
-  after the previous decision, and at once when the robot reaches its waypoint (so it never
-  idles with nothing to do); a planner that answers "stay" (the node the robot stands on)
-  idles the robot until the next tick.
-- **Oscillation guard.** The planner's distinct waypoints since the robot last reached one
-  are kept; when the last four read A, B, A, B within ``guard_window`` decisions, the guard
-  fires (counted), and the robot drives to the nearest-frontier target (the nearest node with
-  utility, as :class:`~deepexplore.planners.nearest.NearestFrontierPlanner` picks it) without
-  asking the planner until it gets there or that node has nothing left to see.
+- **Time.** Driving takes distance / speed; the sensing updates' wall time is kept in
+  ``sense_s`` until the episode loop charges it, with the next decision, to the simulated
+  clock (the paper's per-step planning time: frontiers + graph update + inference). The
+  loop, its clock and its oscillation guard live in :mod:`deepexplore.sim.episode`.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from deepexplore.config import SimConfig
-from deepexplore.graph.lattice import lattice_axes
-from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.sensing.belief import UNKNOWN
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
 from deepexplore.sensing.raycast import line_cells, segment_clear
 from deepexplore.sim.explorer import Explorer
 
-__all__ = ["ContinuousExplorer", "ContinuousResult", "Motion", "UnsafeMotionError", "bresenham_cells",
-           "run_continuous_episode"]
+__all__ = ["ContinuousExplorer", "Motion", "UnsafeMotionError", "bresenham_cells"]
 
 NEVER = np.iinfo(np.int32).max
 
@@ -199,7 +187,7 @@ class ContinuousExplorer(Explorer):
         return observed
 
     def move_to(self, node: int):  # pragma: no cover - guard against mixing the two sims
-        raise NotImplementedError("ContinuousExplorer drives with drive(); use run_continuous_episode")
+        raise NotImplementedError("ContinuousExplorer drives with drive(); use sim.episode.run_continuous_episode")
 
     def belief_at(self, scans: int) -> np.ndarray:
         """The belief as it was after the first ``scans`` scans (cells never change once known)."""
@@ -312,12 +300,10 @@ class ContinuousExplorer(Explorer):
         stopped at 57 % explored). Driving an edge backwards retraces the forward edge's own
         cells, known free, so the symmetrised graph is safe to drive on.
         """
-        from deepexplore.planners.nearest import frontier_candidates
-
         g = self.graph
         adj = g.adjacency()
         dist, pred = dijkstra(adj.maximum(adj.T), directed=True, indices=self.current, return_predecessors=True)
-        cand = frontier_candidates(self, np.isfinite(dist[: g.n]))
+        cand = self.frontier_candidates(np.isfinite(dist[: g.n]))
         if len(cand) == 0:
             return None
         path = [int(cand[np.argmin(dist[cand])])]
@@ -399,197 +385,3 @@ class ContinuousExplorer(Explorer):
         self.graph.flush_utility()
         self.sense_s += time.perf_counter() - t0
         return driven, (self.edge is None and not self.route)
-
-
-@dataclass
-class ContinuousResult:
-    map: str
-    planner: str
-    distance: float  # metres
-    makespan: float  # seconds: driving + idle + planning
-    drive_time: float
-    think_time: float
-    explored_area: float  # m^2 of reachable free space known
-    explored: float  # ratio
-    success: bool
-    replans: int  # decisions taken (planner calls and guard fallbacks)
-    waypoint_changes: int  # decisions that changed the waypoint before it was reached
-    guard_fired: int  # the two-waypoint oscillation guard of this loop
-    end_reason: str
-    reroutes: int = 0  # see ContinuousExplorer.reroutes
-    escapes: int = 0  # routes over reversed edges out of a one-way region (escape_route)
-    planner_guard_fired: int = 0  # the planner's own loop guard, where it has one (drl)
-    planning_s: list[float] = field(repr=False, default_factory=list)
-    trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
-
-    @property
-    def planning_s_median(self) -> float:
-        return float(np.median(self.planning_s)) if self.planning_s else 0.0
-
-    @property
-    def planning_s_p95(self) -> float:
-        return float(np.percentile(self.planning_s, 95)) if self.planning_s else 0.0
-
-    @property
-    def efficiency_per_m(self) -> float:
-        """m^2 explored per metre travelled (Table II)."""
-        return self.explored_area / self.distance if self.distance > 0 else 0.0
-
-    @property
-    def efficiency_per_s(self) -> float:
-        """m^2 explored per second of makespan (Table II)."""
-        return self.explored_area / self.makespan if self.makespan > 0 else 0.0
-
-    def record(self) -> dict:
-        return {
-            "map": self.map, "planner": self.planner, "distance_m": round(self.distance, 2),
-            "makespan_s": round(self.makespan, 2), "explored_m2": round(self.explored_area, 1),
-            "explored": round(self.explored, 5), "success": self.success,
-            "m2_per_m": round(self.efficiency_per_m, 3), "m2_per_s": round(self.efficiency_per_s, 3),
-            "planning_ms_median": round(1e3 * self.planning_s_median, 3),
-            "planning_ms_p95": round(1e3 * self.planning_s_p95, 3),
-            "replans": self.replans, "waypoint_changes": self.waypoint_changes,
-            "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
-            "reroutes": self.reroutes, "escapes": self.escapes,
-            "end_reason": self.end_reason,
-        }
-
-
-def _edge_seconds(config: SimConfig, shape) -> float:
-    if config.node_spacing is not None:
-        spacing = float(config.node_spacing)
-    else:
-        xs, _ = lattice_axes(shape, config)
-        spacing = float(np.diff(xs).mean()) if len(xs) > 1 else 1.0
-    return spacing / config.speed_cells
-
-
-def run_continuous_episode(sim: ContinuousExplorer, planner, max_time_s: float | None = None,
-                           guard_window: int = 8, max_decisions: int | None = None,
-                           max_steps: int | None = None, on_step=None) -> ContinuousResult:
-    """Explore with continuous motion until done, until nothing is left, or for ``max_time_s``.
-
-    ``max_time_s`` (simulated seconds, planning included) defaults to ``max_steps`` (default
-    ``config.max_steps``) edges' worth of driving. ``max_decisions`` optionally caps the number
-    of decisions. ``guard_window`` is the oscillation guard's window in decisions (0 disables
-    the guard). ``on_step(sim)``, if given, is called after every replanning tick's drive (e.g.
-    to draw a frame). See the module docstring for the time and guard semantics.
-    """
-    cfg = sim.config
-    if max_time_s is None:
-        max_time_s = (cfg.max_steps if max_steps is None else max_steps) * _edge_seconds(cfg, sim.map.shape)
-    speed = cfg.speed_cells
-    period = cfg.replan_period_s
-    sim.reset()
-    planner.reset(sim)
-    nearest = NearestFrontierPlanner()
-    planning: list[float] = []
-    replans = changes = fired = escapes = 0
-    history: list[tuple[int, int]] = []  # (decision index, planner waypoint) since last reached
-    fallback: int | None = None  # key of the nearest-frontier node the guard drives to
-    reason = "done"
-
-    def fallback_target() -> int | None:
-        found = nearest.target(sim)
-        return None if found is None else int(found[0])
-
-    while not sim.done:
-        if sim.clock >= max_time_s:
-            reason = "max_time"
-            break
-        if max_decisions is not None and replans >= max_decisions:
-            reason = "max_decisions"
-            break
-        # ---------------------------------------------------------------- decide
-        # An escape route (edges driven backwards, see ``escape_route``) is followed to its end
-        # without asking the planner: it routes on the directed graph and would pull the robot
-        # straight back into the one-way region it is leaving (drl-dense on office:103 shuttled
-        # between two nodes for 5,775 decisions and stopped at 69 % explored).
-        if not (sim.route_reversible and sim.route):
-            t0 = time.perf_counter()
-            g = sim.graph
-            target: int | None = None
-            if fallback is not None:
-                idx = int(g.index_of_key[fallback])
-                if idx == sim.current and sim.at_node or not (g.utility[idx] > 0 or g.visible_frontiers[idx] > 0):
-                    fallback = None
-                else:
-                    target = idx
-            if target is None:
-                w = planner.plan(sim)
-                if w is not None:
-                    w = int(w)
-                    if not history or history[-1][1] != w:
-                        if sim.waypoint is not None and w != sim.waypoint:
-                            changes += 1
-                        history.append((replans, w))
-                        h = history[-4:]
-                        if (len(h) == 4 and h[0][1] == h[2][1] and h[1][1] == h[3][1] and h[0][1] != h[1][1]
-                                and h[3][0] - h[0][0] <= guard_window):
-                            fired += 1
-                            history.clear()
-                            fb = fallback_target()
-                            if fb is not None:
-                                fallback = int(g.keys[fb])
-                                w = fb
-                    target = w
-                else:
-                    target = fallback_target()
-            route = None if target is None else sim.route_from_pose(target)
-            escaping = False
-            if route is None and target is not None:
-                # The planner's waypoint is out of reach: go to the nearest frontier instead.
-                target = fallback_target()
-                route = None if target is None else sim.route_from_pose(target)
-            replans += 1
-            think = time.perf_counter() - t0 + sim.sense_s
-            sim.sense_s = 0.0
-            planning.append(think)
-            sim.clock += think
-            sim.think_time += think
-            if route is None and sim.at_node:
-                # Nothing reachable on the directed graph: leave along reversed edges if that helps.
-                route = sim.escape_route()
-                if route is not None:
-                    escapes += 1
-                    escaping = True
-                    target = route[-1]
-            if route is None:
-                if sim.at_node:
-                    reason = "no_target"
-                    break
-                route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
-                target = route[-1]
-            sim.waypoint = target
-            sim.set_route(route, reversible=escaping)
-        # ---------------------------------------------------------------- drive
-        budget = min(period, max(0.0, max_time_s - sim.clock)) * speed
-        if budget < 1e-9:
-            sim.clock = max(sim.clock, max_time_s)  # out of time (only planning time was left)
-            continue
-        driven, arrived = sim.drive(budget)
-        dt = driven / speed
-        sim.clock += dt
-        sim.drive_time += dt
-        if arrived:
-            history.clear()
-            sim.waypoint = None
-            if fallback is not None and sim.current == int(g.index_of_key[fallback]):
-                fallback = None
-            if driven == 0.0:
-                # "Stay": nothing to drive to; wait for the next tick.
-                idle = min(period, max(0.0, max_time_s - sim.clock))
-                sim.clock += max(idle, 1e-6)
-                sim.idle_time += idle
-        if on_step is not None:
-            on_step(sim)
-
-    area = sim.known_reachable * cfg.resolution ** 2
-    return ContinuousResult(
-        map=sim.map.name, planner=getattr(planner, "name", type(planner).__name__),
-        distance=cfg.metres(sim.travel_distance), makespan=sim.clock, drive_time=sim.drive_time,
-        think_time=sim.think_time, explored_area=area, explored=sim.explored_ratio,
-        success=sim.done, replans=replans, waypoint_changes=changes, guard_fired=fired,
-        end_reason=reason, reroutes=sim.reroutes, escapes=escapes,
-        planner_guard_fired=int(getattr(planner, "guard_fired", 0)), planning_s=planning, trajectory=list(sim.trajectory),
-    )

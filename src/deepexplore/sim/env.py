@@ -18,21 +18,6 @@ class InvalidActionError(ValueError):
     """An action that is not a valid neighbour slot of the robot's node."""
 
 
-def pad_observation(obs: dict[str, np.ndarray], max_nodes: int) -> dict[str, np.ndarray]:
-    """Pad a compact graph observation to ``max_nodes`` rows (real nodes first)."""
-    n = obs["node_features"].shape[0]
-    if n > max_nodes:
-        raise ValueError(f"graph has {n} nodes, more than the observation space's {max_nodes}")
-    out = {}
-    for key in ("node_features", "node_mask", "neighbors", "neighbor_mask"):
-        a = obs[key]
-        padded = np.zeros((max_nodes,) + a.shape[1:], dtype=a.dtype)
-        padded[:n] = a
-        out[key] = padded
-    out["current"] = np.int64(obs["current"])
-    return out
-
-
 class ExplorationEnv(gym.Env):
     """Explore one map per episode; the action picks a neighbour of the robot's node.
 
@@ -115,8 +100,8 @@ class ExplorationEnv(gym.Env):
         }
         if self.critic_info:
             info["critic_observation"] = sim.critic_observation(compact)
-        obs = pad_observation(compact, self.max_nodes)
-        obs["node_mask"] = obs["node_mask"].astype(np.int8)
+        obs = compact.pad(self.max_nodes).as_dict()
+        obs["node_mask"] = obs["node_mask"].astype(np.int8)  # the gym space's MultiBinary dtype
         obs["neighbor_mask"] = obs["neighbor_mask"].astype(np.int8)
         return obs, info
 

@@ -15,6 +15,7 @@ from scipy import ndimage
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph, node_features
+from deepexplore.graph.observation import GraphObs
 from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.sensing.belief import FREE, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
@@ -149,6 +150,28 @@ class Explorer:
         """No node has utility left: nothing more can be learned by moving on the graph."""
         return not bool(self.graph.utility[: self.graph.n].any())
 
+    @property
+    def cell_size_m(self) -> float:
+        """Metres per cell: the metric profile's, or the map's own in the small profile (which
+        counts in cells of any map; 1 for Dungeon PNGs and generated maps, i.e. pixels)."""
+        return self.config.resolution if self.config.resolution != 1.0 else float(self.map.resolution)
+
+    def frontier_candidates(self, reachable: np.ndarray | None = None) -> np.ndarray:
+        """Nodes worth going to: utility > 0, else (to finish off) any node still seeing a frontier.
+
+        The fallback matters only at the very end, when the last few unknown pockets are seen by
+        fewer frontier blocks than the utility threshold but the done criterion is not yet met.
+        ``reachable`` (a node mask) restricts both tiers, so that unreachable utility never hides
+        reachable frontiers. The robot's own node is never a candidate.
+        """
+        g = self.graph
+        ok = np.ones(g.n, dtype=bool) if reachable is None else reachable.copy()
+        ok[self.current] = False
+        cand = ok & (g.utility[: g.n] > 0)
+        if not cand.any():
+            cand = ok & (g.visible_frontiers[: g.n] > 0)
+        return np.nonzero(cand)[0]
+
     def neighbour_nodes(self) -> np.ndarray:
         """Node indices of the collision-free neighbours of the robot's node (itself included)."""
         g = self.graph
@@ -157,21 +180,15 @@ class Explorer:
         return g.knn[i, : g.knn_count[i]][slots]
 
     # ------------------------------------------------------------------ observations
-    def observation(self) -> dict[str, np.ndarray]:
-        """The informative graph as compact arrays (N = number of nodes, no padding)."""
+    def observation(self) -> GraphObs:
+        """The informative graph as the policy reads it (N = number of nodes, no padding)."""
         g = self.graph
         n = g.n
         cfg = self.config
         neighbors, mask = g.neighbour_arrays()
         path_length, _ = g.shortest_paths(self.current)
         feats = node_features(g.coords[:n], g.utility[:n], g.visited, path_length, cfg)
-        return {
-            "node_features": feats,
-            "node_mask": np.ones(n, dtype=np.bool_),
-            "neighbors": neighbors,
-            "neighbor_mask": mask,
-            "current": np.int64(self.current),
-        }
+        return GraphObs(node_features=feats, neighbors=neighbors, neighbor_mask=mask, current=self.current)
 
     @property
     def ground_truth_graph(self) -> GroundTruthGraph:
@@ -179,7 +196,7 @@ class Explorer:
             self._gt_graph = GroundTruthGraph(self.reachable, self.map.start, self.config)
         return self._gt_graph
 
-    def critic_observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def critic_observation(self, obs: GraphObs) -> GraphObs:
         """The ground-truth graph observation matching informative observation ``obs``."""
         return self.ground_truth_graph.observation(self.graph, int(obs["current"]), obs["neighbors"],
                                                    obs["neighbor_mask"])

@@ -1,4 +1,17 @@
-"""Checkpoints: written atomically, read with ``weights_only=True``, with errors that say what to do."""
+"""Checkpoint formats: the one module that writes and reads model files.
+
+Deployment (the ``drl`` planner, the CLI) and training both import this module. Two formats,
+each a plain dict tagged with ``format``:
+
+- ``deepexplore-policy-v1`` (:func:`policy_checkpoint`): a policy network's ``net_config``,
+  its ``policy`` state dict and a ``meta`` dict (lineage, counters, command). The shipped model
+  and ``runs/NAME/policy.pt`` are such files.
+- ``deepexplore-run-v1`` (:func:`run_checkpoint`): a whole training run (actor, learner,
+  optimiser, counters, RNG states, config), for ``deepexplore train --resume``.
+
+Files are written atomically (a crash leaves the previous file intact) and read with
+``torch.load(weights_only=True)``, so a checkpoint can never run code; errors say what to do.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from deepexplore.policy.network import NetConfig, PolicyNet
 
 POLICY_FORMAT = "deepexplore-policy-v1"
 RUN_FORMAT = "deepexplore-run-v1"
@@ -66,6 +81,41 @@ def default_policy_path() -> Path:
     return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"
 
 
+def policy_checkpoint(net_config: dict, policy_state: dict, meta: dict) -> dict:
+    """A policy checkpoint (``POLICY_FORMAT``), ready for :func:`save_atomic`."""
+    return {"format": POLICY_FORMAT, "net_config": net_config, "policy": policy_state, "meta": meta}
+
+
+def run_checkpoint(*, config: dict, net_config: dict, actor: dict, learner: dict, bc_optimizer: dict,
+                   counters: dict, rng: dict, meta: dict) -> dict:
+    """A training-run checkpoint (``RUN_FORMAT``): everything ``train --resume`` restores."""
+    return {"format": RUN_FORMAT, "config": config, "net_config": net_config, "actor": actor, "learner": learner,
+            "bc_optimizer": bc_optimizer, "counters": counters, "rng": rng, "meta": meta}
+
+
+def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet, dict]:
+    """A ``PolicyNet`` (eval mode) and its metadata from a policy or run checkpoint
+    (default: the shipped model)."""
+    path = Path(checkpoint) if checkpoint is not None else default_policy_path()
+    if checkpoint is None and not path.is_file():
+        raise FileNotFoundError(f"no shipped model at {path}; train one with `deepexplore train` and pass "
+                                "--checkpoint runs/NAME/policy.pt")
+    ckpt = load_checkpoint(path)
+    if ckpt["format"] == POLICY_FORMAT:
+        state, net_cfg = ckpt["policy"], ckpt["net_config"]
+    elif ckpt["format"] == RUN_FORMAT:
+        state, net_cfg = ckpt["actor"], ckpt["net_config"]
+    else:
+        raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
+    net = PolicyNet(NetConfig(**net_cfg))
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path} does not match the policy network: {e}") from e
+    net.eval()
+    return net, ckpt.get("meta", {})
+
+
 def _load_same_networks(paths: list[str | os.PathLike], hint: str) -> list[dict]:
     cks = [load_checkpoint(p, POLICY_FORMAT) for p in paths]
     for p, c in zip(paths[1:], cks[1:]):
@@ -97,8 +147,7 @@ def blend_policies(base: str | os.PathLike, finetuned: str | os.PathLike, alpha:
     a, b = _load_same_networks([base, finetuned], "blend a model with its own fine-tuning")
     meta = {"wise_ft": {"alpha": alpha, "base": str(base), "base_meta": a.get("meta", {}),
                         "finetuned": str(finetuned), "finetuned_meta": b.get("meta", {})}}
-    return save_atomic({"format": POLICY_FORMAT, "net_config": b["net_config"],
-                        "policy": _weighted_policy([a, b], [1.0 - alpha, alpha]), "meta": meta}, out)
+    return save_atomic(policy_checkpoint(b["net_config"], _weighted_policy([a, b], [1.0 - alpha, alpha]), meta), out)
 
 
 def average_policies(paths: list[str | os.PathLike], out: str | os.PathLike) -> Path:
@@ -116,5 +165,4 @@ def average_policies(paths: list[str | os.PathLike], out: str | os.PathLike) -> 
     meta = {"average_of": [str(p) for p in paths],
             "sources_meta": [{"counters": c.get("meta", {}).get("counters"), "init_policy": c.get("meta", {}).get("init_policy")}
                              for c in cks]}
-    return save_atomic({"format": POLICY_FORMAT, "net_config": cks[0]["net_config"],
-                        "policy": _weighted_policy(cks, [1.0] * len(cks)), "meta": meta}, out)
+    return save_atomic(policy_checkpoint(cks[0]["net_config"], _weighted_policy(cks, [1.0] * len(cks)), meta), out)
