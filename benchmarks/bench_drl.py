@@ -32,10 +32,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from deepexplore.graph.observation import to_tensors  # noqa: E402
 from deepexplore.maps import generate_dungeon  # noqa: E402
 from deepexplore.planners import NearestFrontierPlanner  # noqa: E402
 from deepexplore.planners.drl import DRLPlanner  # noqa: E402
-from deepexplore.graph.observation import to_tensors  # noqa: E402
 from deepexplore.policy.network import PolicyNet  # noqa: E402
 from deepexplore.sim import Explorer  # noqa: E402
 
@@ -95,7 +95,8 @@ def main() -> None:
         print(f"{name:>8} {len(sel):>7} {np.median(sel[:, 1]):>10.2f} {np.median(drl_ms):>16.2f} "
               f"{np.percentile(drl_ms, 95):>7.2f} {np.median(near_ms):>20.2f} "
               f"{np.median(drl_ms) / np.median(near_ms):>12.1f}")
-    print("target: DRL decision median <= 8 ms at 201-260 nodes (authors' code: ~145 ms on the Ice Lake machine of docs/results.md)")
+    print("target: DRL decision median <= 8 ms at 201-260 nodes "
+          "(authors' code: ~145 ms on the Ice Lake machine of docs/results.md)")
     print()
     print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
     print(f"{'nodes':>8} {'states':>7} {'reference ms':>13} {'packed fp32 ms':>15} {'packed int8 ms':>15} "

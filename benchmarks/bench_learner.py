@@ -27,8 +27,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from deepexplore.policy.batch import belief_critic_observation, collate, random_observation  # noqa: E402
-from deepexplore.runtime import configure_allocator  # noqa: E402
 from deepexplore.rl.sac import SAC, SACConfig  # noqa: E402
+from deepexplore.runtime import configure_allocator  # noqa: E402
 
 K = 20
 N_MAX = 360
@@ -102,11 +102,11 @@ def main() -> None:
         for _ in range(args.reps):
             for p in args.precisions:
                 sac.set_precision(p)
-                upd[p] += timed(lambda: sac.update(batch), 1)
+                upd[p] += timed(lambda batch=batch: sac.update(batch), 1)
         for _ in range(max(args.act_reps // 10, 1)):
             for p in args.precisions:
                 sac.set_precision(p)
-                act[p] += timed(lambda: sac.actor.act(obs), 10)
+                act[p] += timed(lambda obs=obs: sac.actor.act(obs), 10)
         for p in args.precisions:
             rows.append((n, p, min(upd[p]), float(np.median(upd[p])), min(act[p]), float(np.median(act[p]))))
     sac.set_precision("fp32")

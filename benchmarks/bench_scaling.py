@@ -156,7 +156,7 @@ def main() -> None:
           "rarefaction + inference ms where the policy ran (median / p95) |")
     print("|---|---|---|---|---|")
     p = np.concatenate([r["probe"] for r in results])
-    for lo, hi in zip(AREA_BINS_M2[:-1], AREA_BINS_M2[1:]):
+    for lo, hi in zip(AREA_BINS_M2[:-1], AREA_BINS_M2[1:], strict=True):
         sel = (p[:, 0] >= lo) & (p[:, 0] < hi)
         if sel.sum() < 10:
             continue

@@ -19,8 +19,8 @@ import numpy as np
 
 from deepexplore.maps import load_dungeon_png
 from deepexplore.planners import make_planner
-from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.sim import Explorer
+from deepexplore.sim.episode import run_discrete_episode
 
 
 def main() -> int:

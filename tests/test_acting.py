@@ -8,8 +8,8 @@ import pytest
 
 from deepexplore.bench import run_benchmark
 from deepexplore.config import SMALL
-from deepexplore.policy.checkpoint import POLICY_FORMAT, default_policy_path, load_checkpoint
 from deepexplore.maps import load_map
+from deepexplore.policy.checkpoint import POLICY_FORMAT, default_policy_path, load_checkpoint
 from deepexplore.rl.rollout import RolloutWorker
 
 MAP = "generated:5"

@@ -162,8 +162,9 @@ def test_explore_start_in_wall(capsys):
 
 
 def test_explore_start_override(capsys):
-    from deepexplore.maps import generate_dungeon
     import numpy as np
+
+    from deepexplore.maps import generate_dungeon
 
     gm = generate_dungeon(1)
     ys, xs = np.nonzero(gm.free)

@@ -132,8 +132,8 @@ def test_oscillation_guard_fires_and_episode_progresses():
     assert res.explored > 0.5, res.record()
     check_motions(sim)
     # Control: the same trap with the guard off wastes the time shuttling between the two.
-    off = run_continuous_episode(ContinuousExplorer(small_map(), SPACED), TrapPlanner(), fallback=NearestFrontierPlanner(),
-                                 max_time_s=40.0, guard_window=0)
+    off = run_continuous_episode(ContinuousExplorer(small_map(), SPACED), TrapPlanner(),
+                                 fallback=NearestFrontierPlanner(), max_time_s=40.0, guard_window=0)
     assert off.guard_fired == 0
     assert off.explored < res.explored - 0.1, (off.record(), res.record())
 
@@ -210,7 +210,8 @@ def test_deferred_utilities_change_nothing(monkeypatch):
         monkeypatch.setattr(ContinuousExplorer, "defer_utility", defer)
         sim = ContinuousExplorer(load_map("office:0"), LARGE)
         # A decision cap, not a time cap: the makespan includes measured planning time.
-        res = run_continuous_episode(sim, UtilityFrontierPlanner(), fallback=NearestFrontierPlanner(), max_time_s=1e6, max_decisions=40)
+        res = run_continuous_episode(sim, UtilityFrontierPlanner(), fallback=NearestFrontierPlanner(),
+                                     max_time_s=1e6, max_decisions=40)
         runs.append((np.asarray(sim.trajectory), res.distance_m, res.explored, sim.graph.utility[: sim.graph.n].copy()))
     (ta, da, ea, ua), (tb, db, eb, ub) = runs
     np.testing.assert_array_equal(ta, tb)
@@ -229,13 +230,16 @@ def test_play_episode_runs_the_motion_asked_for(small_run):
     _, direct = small_run
     sim = make_explorer(small_map(), SPACED.with_(motion="continuous"))
     ticks = []
-    cont = play_episode(sim, NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), on_step=lambda s: ticks.append(s.clock))
+    cont = play_episode(sim, NearestFrontierPlanner(), fallback=NearestFrontierPlanner(),
+                        on_step=lambda s: ticks.append(s.clock))
     assert isinstance(sim, ContinuousExplorer) and cont.continuous
     assert untimed(cont) == untimed(direct) and cont.distance_m == direct.distance_m
     assert len(ticks) >= cont.decisions > 0 and ticks == sorted(ticks)  # one call per tick
-    capped = play_episode(make_explorer(small_map(), SPACED, "continuous"), NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), max_steps=3)
+    capped = play_episode(make_explorer(small_map(), SPACED, "continuous"), NearestFrontierPlanner(),
+                          fallback=NearestFrontierPlanner(), max_steps=3)
     assert capped.end_reason == "max_time" and capped.makespan_s < cont.makespan_s
-    disc = play_episode(make_explorer(small_map(), SPACED), NearestFrontierPlanner(), fallback=NearestFrontierPlanner(), max_steps=7)
+    disc = play_episode(make_explorer(small_map(), SPACED), NearestFrontierPlanner(),
+                        fallback=NearestFrontierPlanner(), max_steps=7)
     ref = run_discrete_episode(Explorer(small_map(), SPACED), NearestFrontierPlanner(), max_steps=7)
     assert untimed(disc) == untimed(ref) and disc.steps == 7 and disc.end_reason == "max_steps"
     with pytest.raises(ValueError, match="motion must be one of discrete, continuous"):

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from _reference import bresenham_cells as walk_cells
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph import GroundTruthGraph, InformativeGraph, LatticeGraph, lattice_axes
 from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
 from deepexplore.maps import GridMap, generate_dungeon
 from deepexplore.sensing import FREE, OCCUPIED, FrontierMap, segment_clear
 from deepexplore.sim import Explorer
-from _reference import bresenham_cells as walk_cells
 
 CUSTOM = SimConfig(node_spacing=12, k_neighbors=8, sensor_range=50.0)
 
@@ -89,7 +89,7 @@ def check_nodes(g: LatticeGraph, belief: np.ndarray, start: tuple[int, int], con
     assert len(got) == len(set(got)), "duplicate nodes"
     assert set(got) == want
     # Keys are lattice indices (row-major), the start has its own key when off the lattice.
-    for (x, y), key in zip(got, g.keys[: g.n].tolist()):
+    for (x, y), key in zip(got, g.keys[: g.n].tolist(), strict=True):
         if (x, y) == tuple(start) and key == g.num_lattice:
             assert g.key_of(x, y) == -1
             continue
@@ -263,7 +263,7 @@ def _frozen_graph(belief, start, snap) -> InformativeGraph:
 
 
 def test_snapshots_match_rebuild(explored_states):
-    for seed, belief, fm, _, start, state, snap in explored_states:
+    for seed, belief, _fm, _, start, state, snap in explored_states:
         g = _frozen_graph(belief, start, snap)
         assert_same_state(state, g.state_by_key(), f"snapshot seed {seed}")
 
@@ -337,7 +337,7 @@ def test_start_node_selectable():
 
 def test_utility_brute_force(explored_states):
     nonzero = 0
-    for seed, belief, fm, _, start, _, snap in explored_states:
+    for _seed, belief, fm, _, start, _, snap in explored_states:
         g = _frozen_graph(belief, start, snap)
         util, vis = brute_force_utility(g, belief, fm, SMALL)
         assert g.utility[: g.n].tolist() == util
@@ -453,7 +453,7 @@ def test_ground_truth_graph(seed, config):
     gt_belief = np.where(sim.reachable, FREE, 1).astype(np.uint8)
     check_edges_clear(gt.graph, gt_belief)
     rng = np.random.default_rng(seed)
-    for step in range(8):
+    for _step in range(8):
         obs = sim.observation()
         crit = sim.critic_observation(obs)
         g = sim.graph

@@ -7,10 +7,10 @@ import pytest
 
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners import PLANNERS, NearestFrontierPlanner, UtilityFrontierPlanner, make_planner
-from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.planners.hierarchical import HierarchicalPlanner
 from deepexplore.planners.tsp import open_tour
 from deepexplore.sim import Explorer
+from deepexplore.sim.episode import run_discrete_episode
 
 
 def explore_checked(sim: Explorer, planner, max_steps: int = 256) -> list[int]:

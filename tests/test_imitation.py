@@ -165,7 +165,8 @@ def test_bc_update_over_parts_equals_one_mixed_batch():
     torch.manual_seed(0)
     net = PolicyNet(NetConfig(embed_dim=32, n_heads=4, n_layers=2, ff_dim=64))
     twin = copy.deepcopy(net)
-    parts = [(collate([o for o, _ in group], OBS_KEYS), torch.tensor([y for _, y in group])) for group in (small, large)]
+    parts = [(collate([o for o, _ in group], OBS_KEYS), torch.tensor([y for _, y in group]))
+             for group in (small, large)]
     mixed = [(collate([o for o, _ in small + large], OBS_KEYS), torch.tensor([y for _, y in small + large]))]
     a = bc_update(net, torch.optim.SGD(net.parameters(), lr=0.1), parts, grad_clip=1e9)
     b = bc_update(twin, torch.optim.SGD(twin.parameters(), lr=0.1), mixed, grad_clip=1e9)

@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from deepexplore.policy import int8
 from deepexplore.graph.observation import to_tensors
+from deepexplore.policy import int8
 from deepexplore.policy.batch import collate, random_observation
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 
@@ -66,7 +66,7 @@ def test_int8_blocks_match_fp32() -> None:
         parts = int8.norm_projections(x, ln, int8.QuantizedLinear.from_linear(q, k, v), 3)
         h = F.layer_norm(x, (d,), *ln[:2], eps=ln[2])
         assert parts.shape == (3, n, d) and all(p.is_contiguous() for p in parts)
-        for got, lin in zip(parts, (q, k, v)):
+        for got, lin in zip(parts, (q, k, v), strict=True):
             assert _relerr(got, lin(h)) < 0.02
 
 

@@ -206,7 +206,7 @@ def test_reversible_route_drives_one_way_edges_backwards(tiny):
     check_motions(sim)
     route = sim.escape_route()  # from any node: steps are edges one way or the other
     assert route and all(g.is_neighbour(u, v) or g.is_neighbour(v, u)
-                         for u, v in zip([sim.current] + route[:-1], route))
+                         for u, v in zip([sim.current] + route[:-1], route, strict=True))
 
 
 def test_escape_route_is_followed_to_its_end(tiny, monkeypatch):
@@ -261,8 +261,9 @@ def test_shift_offsets_stay_in_the_box_and_are_the_same_every_time(tiny):
 
 def test_ensemble_is_the_mean_log_probability_of_the_shifted_views(tiny):
     import torch
-    from deepexplore.planners.drl import ensemble_logits, load_policy, shift_offsets
+
     from deepexplore.graph.observation import to_tensors
+    from deepexplore.planners.drl import ensemble_logits, load_policy, shift_offsets
     obs = _sparse_obs(tiny)
     policy, _ = load_policy(None)
     t = to_tensors(obs)
@@ -302,6 +303,7 @@ def test_policy_shifts_flag_reaches_the_planner_and_is_checked(tmp_path, capsys)
     assert distance("--planners", "drl", "--policy-shifts", "8") == distance("--planners", "drl:shifts=8")
     assert distance("--planners", "drl", "--policy-shifts", "1") == distance("--planners", "drl")
     import argparse
+
     from deepexplore.cli import _planner_kwargs
     assert _planner_kwargs(argparse.Namespace(checkpoint=None, policy_shifts=3)) == {
         "drl": {"shifts": 3}, "drl-dense": {"shifts": 3}}

@@ -183,7 +183,8 @@ def test_ros_default_start_largest_component(tmp_path):
     x, y = m.start
     assert 2 <= y < 10 and m.free[y, x]
     assert m.meta["start_source"] == "default"
-    s = load_ros_map(write_yaml(tmp_path / "s.yaml", "image: c.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nstart: [19, 19]\n"))
+    s = load_ros_map(write_yaml(tmp_path / "s.yaml",
+                                "image: c.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nstart: [19, 19]\n"))
     assert s.start == (19, 19)
 
 
@@ -215,7 +216,8 @@ def test_bad_inputs(tmp_path):
     write_pgm(tmp_path / "ok.pgm", np.full((16, 16), 254))
     for res in ("0", "-0.05"):
         raises("resolution", load_ros_map, write_yaml(tmp_path / "res.yaml", f"image: ok.pgm\nresolution: {res}\n"))
-    raises("free_thresh", load_ros_map, write_yaml(tmp_path / "th.yaml", "image: ok.pgm\nresolution: 1\nfree_thresh: 0.9\noccupied_thresh: 0.1\n"))
+    raises("free_thresh", load_ros_map,
+           write_yaml(tmp_path / "th.yaml", "image: ok.pgm\nresolution: 1\nfree_thresh: 0.9\noccupied_thresh: 0.1\n"))
     raises("mode", load_ros_map, write_yaml(tmp_path / "mo.yaml", "image: ok.pgm\nresolution: 1\nmode: fancy\n"))
     # no free cell
     write_pgm(tmp_path / "black.pgm", np.zeros((16, 16)))

@@ -10,7 +10,6 @@ import pytest
 from deepexplore.config import SMALL
 from deepexplore.maps import GridMap, generate_dungeon
 from deepexplore.planners import PLANNERS, Planner, make_planner
-from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.planners.cover_tour import plan_cover_tour
 from deepexplore.planners.coverage_model import CoverageModel, pack_bits, popcount
 from deepexplore.planners.oracle import OraclePlanner
@@ -19,6 +18,7 @@ from deepexplore.planners.tsp import held_karp_open, ortools_open_path, path_len
 from deepexplore.sensing.belief import FREE, new_belief
 from deepexplore.sensing.lidar import scan
 from deepexplore.sim import Explorer
+from deepexplore.sim.episode import run_discrete_episode
 
 SEEDS = [30, 31, 32, 33]
 FAST = {"lns_iters": 20}  # keeps the tests quick; the default (100) is for benchmarks
@@ -153,7 +153,7 @@ def test_planned_route_covers_and_replays():
     assert plan["unseen"] <= SMALL.done_unknown_cells
     b = sim.belief.copy()
     route = [start] + plan["order"]
-    nodes = [start] + [v for a, c in zip(route[:-1], route[1:]) for v in model.path_nodes(a, c)[1:]]
+    nodes = [start] + [v for a, c in zip(route[:-1], route[1:], strict=True) for v in model.path_nodes(a, c)[1:]]
     cfg = sim.config
     for v in nodes:
         scan(b, sim.map.free, sim.reachable, tuple(int(x) for x in model.gt.coords[v]),
@@ -169,10 +169,10 @@ def test_open_tsp_exact_and_ortools():
     cost = np.hypot(*(pts[:, None] - pts[None]).transpose(2, 0, 1))
     cost[2, 5] += 30.0  # asymmetric
     brute = min(itertools.permutations(range(1, 8)),
-                key=lambda o: cost[0, o[0]] + sum(cost[a, b] for a, b in zip(o[:-1], o[1:])))
+                key=lambda o: cost[0, o[0]] + sum(cost[a, b] for a, b in zip(o[:-1], o[1:], strict=True)))
 
     def length(o):
-        return cost[0, o[0]] + sum(cost[a, b] for a, b in zip(o[:-1], o[1:]))
+        return cost[0, o[0]] + sum(cost[a, b] for a, b in zip(o[:-1], o[1:], strict=True))
 
     assert abs(length(list(held_karp_open(cost))) - length(brute)) < 1e-9
     assert length(list(ortools_open_path(cost, 0.3))) <= length(brute) * 1.02

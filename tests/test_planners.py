@@ -246,7 +246,8 @@ def test_nearest_fidelity_on_training_maps():
         result = run_discrete_episode(sim, make_planner("nearest"))
         want = float(ref[name]["distance_px"])
         assert result.success, f"{name}: not completed ({result.end_reason}, {result.explored:.3f})"
-        assert abs(result.distance_cells - want) <= 0.25 * want, f"{name}: {result.distance_cells:.1f} vs reference {want:.1f}"
+        assert abs(result.distance_cells - want) <= 0.25 * want, \
+            f"{name}: {result.distance_cells:.1f} vs reference {want:.1f}"
         ours.append(result.distance_cells)
         theirs.append(want)
     assert abs(np.mean(ours) / np.mean(theirs) - 1) < 0.10

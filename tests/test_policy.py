@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from deepexplore.graph.observation import CRITIC_KEYS, to_tensors, trim
-from deepexplore.policy.batch import belief_critic_observation, collate, random_observation
 from deepexplore.policy.attention import (
     NeighbourAttention,
     NeighbourIndex,
     dense_masked_attention,
     neighbour_attention,
 )
+from deepexplore.policy.batch import belief_critic_observation, collate, random_observation
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet, widen_input
 
 pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
@@ -56,13 +56,14 @@ def test_sparse_attention_equals_dense_forward_and_backward(seed: int) -> None:
     index = NeighbourIndex(nb, mask, h)
     q, kk, v = (torch.randn(b * n * h, dh, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
     out = neighbour_attention(q, kk, v, index)
-    ref = dense_masked_attention(_heads(q, b, n, h), _heads(kk, b, n, h), _heads(v, b, n, h), _adjacency(nb, mask).unsqueeze(1))
+    ref = dense_masked_attention(_heads(q, b, n, h), _heads(kk, b, n, h), _heads(v, b, n, h),
+                                 _adjacency(nb, mask).unsqueeze(1))
     ref = ref.permute(0, 2, 1, 3).reshape(b * n * h, dh)
     torch.testing.assert_close(out, ref)
     g = torch.randn(out.shape, generator=gen, dtype=torch.float64)
     grads = torch.autograd.grad(out, (q, kk, v), g)
     grads_ref = torch.autograd.grad(ref, (q, kk, v), g)
-    for a, r in zip(grads, grads_ref):
+    for a, r in zip(grads, grads_ref, strict=True):
         torch.testing.assert_close(a, r)
 
 
@@ -233,7 +234,8 @@ def test_bf16_precision_is_close_to_fp32_and_weights_stay_fp32() -> None:
     net.set_precision("bf16")
     loss = torch.nan_to_num(net(batch), neginf=0.0).sum()
     loss.backward()
-    assert all(p.grad is None or (p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all()) for p in net.parameters())
+    assert all(p.grad is None or (p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all())
+               for p in net.parameters())
 
 
 def test_full_size_network_shapes() -> None:

@@ -11,10 +11,10 @@ import torch
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph import InformativeGraph
+from deepexplore.graph.observation import to_tensors
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
-from deepexplore.graph.observation import to_tensors
 from deepexplore.policy.network import PolicyNet
 from deepexplore.sensing import FREE, OCCUPIED, FrontierMap, segment_clear
 from deepexplore.sim import Explorer
@@ -167,7 +167,7 @@ def test_dense_path_to(states, sparse):
         for i in range(len(sg)):
             path = sg.dense_path_to(i)
             assert path[0] == cur and path[-1] == sg.nodes[i]
-            for a, b in zip(path[:-1].tolist(), path[1:].tolist()):
+            for a, b in zip(path[:-1].tolist(), path[1:].tolist(), strict=True):
                 assert g.is_neighbour(a, b), f"{where}: {a}->{b} on the path to {i} is no dense edge"
         assert sg.index_of(cur) == sg.current
 
@@ -244,17 +244,17 @@ def test_break_points_follow_alg1_around_a_corner():
         assert sorted(on_path) == sorted(sg.nodes.tolist()), "every kept node lies on the one path"
         assert on_path[0] == 0 and on_path[-1] == t and len(on_path) >= 3  # the corner breaks sight
         c = g.coords
-        for a, b in zip(on_path[:-1], on_path[1:]):
+        for a, b in zip(on_path[:-1], on_path[1:], strict=True):
             # Chain segment: clear and shorter than the radius, and it is a sparse edge.
             assert segment_clear(belief, *c[a], *c[b]) and np.hypot(*(c[b] - c[a])) < radius
             assert sg.index_of(b) in sg.neighbors[sg.index_of(a)][sg.neighbor_mask[sg.index_of(a)]]
-        for a, b in zip(on_path[:-2], on_path[1:-1]):
+        for a, b in zip(on_path[:-2], on_path[1:-1], strict=True):
             # Greedy: b was kept because the segment from a to the node after b fails.
             nxt = c[path[path.index(b) + 1]]
             assert not (segment_clear(belief, *c[a], *nxt) and np.hypot(*(nxt - c[a])) < radius)
         if radius < 1000:
             # Every segment is shorter than the radius, so there are more than length / radius.
-            length = sum(np.hypot(*(c[b] - c[a])) for a, b in zip(on_path[:-1], on_path[1:]))
+            length = sum(np.hypot(*(c[b] - c[a])) for a, b in zip(on_path[:-1], on_path[1:], strict=True))
             assert len(on_path) - 1 > length / radius and len(on_path) > 5
 
 
@@ -286,7 +286,7 @@ def test_sparse_teacher_label_is_the_neighbour_furthest_along_the_way():
     cur = sg.current
     chosen = int(sg.nodes[sg.neighbors[cur, slot]])
     on_path = set(sg.dense_path_to(sg.index_of(t)).tolist())
-    nbrs = [int(sg.nodes[j]) for j, ok in zip(sg.neighbors[cur], sg.neighbor_mask[cur]) if ok and j != cur]
+    nbrs = [int(sg.nodes[j]) for j, ok in zip(sg.neighbors[cur], sg.neighbor_mask[cur], strict=True) if ok and j != cur]
     assert chosen in on_path  # no detour in a corridor
     # Of the neighbours on the way, the one that leaves the least still to drive.
     left = {v: sg.dense_dist[t] - sg.dense_dist[v] for v in nbrs if v in on_path}

@@ -6,8 +6,8 @@ import pytest
 
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
-from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.sim import Explorer
+from deepexplore.sim.episode import run_discrete_episode
 
 
 def _small(seed: int):

@@ -127,7 +127,7 @@ def test_update_reports_and_target_schedule() -> None:
     for i in range(1, 5):
         info = sac.update(buf.sample(16, rng))
         assert keys <= set(info)
-        same = all(torch.equal(a, b) for a, b in zip(sac.critic1.parameters(), sac.target1.parameters()))
+        same = all(torch.equal(a, b) for a, b in zip(sac.critic1.parameters(), sac.target1.parameters(), strict=True))
         assert same == (i == 4), i  # hard copy exactly every 4 updates
     assert sac.updates == 4
     assert 0.0 <= info["entropy"] <= math.log(4) + 1e-6
@@ -179,11 +179,11 @@ def test_state_dict_roundtrip_resumes_exactly() -> None:
     buf2 = ReplayBuffer(1)
     buf2.load_state_dict(state["buffer"])
     assert sac2.updates == sac.updates and len(buf2) == len(buf) and buf2.capacity == buf.capacity
-    for a, b in zip(sac.actor.parameters(), sac2.actor.parameters()):
+    for a, b in zip(sac.actor.parameters(), sac2.actor.parameters(), strict=True):
         assert torch.equal(a, b)
     policy = PolicyNet(sac.net_config)
     policy.load_state_dict(state["policy"])
-    for a, b in zip(policy.state_dict().values(), sac2.actor.state_dict().values()):
+    for a, b in zip(policy.state_dict().values(), sac2.actor.state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
     # Same samples from both buffers, same update results: an exact resume.
@@ -197,7 +197,7 @@ def test_state_dict_roundtrip_resumes_exactly() -> None:
     for _ in range(6):  # crosses a target refresh
         i1, i2 = sac.update(b1), sac2.update(b2)
         assert i1 == i2
-    for a, b in zip(sac.target2.parameters(), sac2.target2.parameters()):
+    for a, b in zip(sac.target2.parameters(), sac2.target2.parameters(), strict=True):
         assert torch.equal(a, b)
 
 
@@ -233,7 +233,7 @@ def test_buffer_fifo_compact_and_shared() -> None:
     buf2.load_state_dict(state)
     items2 = list(buf2._items)
     assert items2[1].obs is items2[0].next_obs  # sharing survives the round trip
-    for t1, t2 in zip(buf._items, buf2._items):
+    for t1, t2 in zip(buf._items, buf2._items, strict=True):
         for f in ("obs", "critic_obs", "next_obs", "next_critic_obs"):
             r1, r2 = getattr(t1, f), getattr(t2, f)
             assert r1.keys() == r2.keys()
@@ -347,9 +347,9 @@ def test_frozen_actor_warmup_and_external_actor() -> None:
     critic_before = [p.detach().clone() for p in sac.critic1.parameters()]
     alpha = sac.alpha
     info = sac.update(batch, update_actor=False)
-    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
     assert sac.alpha == alpha and info["actor_grad_norm"] == 0.0
-    assert not all(torch.equal(a, b) for a, b in zip(critic_before, sac.critic1.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(critic_before, sac.critic1.parameters(), strict=True))
     sac.update(batch)
-    assert not all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
     assert sac.alpha != alpha

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from _reference import bresenham_cells
 from deepexplore.maps import generate_dungeon
 from deepexplore.sensing import (
     FREE,
@@ -18,8 +19,6 @@ from deepexplore.sensing import (
     segments_clear,
 )
 from deepexplore.sensing.lidar import scan_bounds
-from _reference import bresenham_cells
-
 
 # --------------------------------------------------------------------------- helpers
 
@@ -230,7 +229,7 @@ class TestSegmentClear:
             ends = np.stack([rng.integers(0, w, 200), rng.integers(0, h, 200)], axis=1)
             got = segments_clear(b, pts.astype(np.int64), ends.astype(np.int64))
             clear_count = 0
-            for (x0, y0), (x1, y1), g in zip(pts, ends, got):
+            for (x0, y0), (x1, y1), g in zip(pts, ends, got, strict=True):
                 cells = bresenham_cells(int(x0), int(y0), int(x1), int(y1))
                 want = all(b[y, x] == FREE for x, y in cells[:-1])
                 assert g == want, (trial, x0, y0, x1, y1)

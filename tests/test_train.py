@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from deepexplore.cli import main as cli_main
+from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
-from deepexplore.sim.episode import run_discrete_episode
 from deepexplore.policy.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.train import train
 from deepexplore.sim import Explorer
-from deepexplore.maps import generate_dungeon
+from deepexplore.sim.episode import run_discrete_episode
 
 TINY_NET = {"n_layers": 1, "embed_dim": 16, "n_heads": 2, "ff_dim": 32}
 
@@ -120,7 +120,7 @@ def test_drl_planner_from_checkpoint_moves_validly(tmp_path):
     res = run_discrete_episode(sim, planner, max_steps=30)  # move_to raises on an invalid waypoint
     assert res.steps > 0 and res.distance_cells > 0
     # the no-stay rule: the robot never "moves" to its own node
-    assert all(a != b for a, b in zip(res.trajectory, res.trajectory[1:]))
+    assert all(a != b for a, b in zip(res.trajectory, res.trajectory[1:], strict=False))
 
 
 def test_config_rejects_bad_values(tmp_path):
@@ -265,7 +265,8 @@ def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
     third = train(tiny_config(tmp_path / "c", init_policy=str(first / "policy.pt"), net={"input_dim": 5}))
     old, new = make_planner("drl", checkpoint=first / "policy.pt"), make_planner("drl", checkpoint=third / "policy.pt")
     assert new.policy.cfg.input_dim == 5
-    a, b = run_discrete_episode(Explorer(generate_dungeon(2)), old), run_discrete_episode(Explorer(generate_dungeon(2)), new)
+    a = run_discrete_episode(Explorer(generate_dungeon(2)), old)
+    b = run_discrete_episode(Explorer(generate_dungeon(2)), new)
     assert a.distance_cells == b.distance_cells and a.steps == b.steps
     with pytest.raises(ValueError, match="cannot narrow the node embedding from 5 to 4"):
         train(tiny_config(tmp_path / "d", init_policy=str(third / "policy.pt"), net={"input_dim": 4}))
@@ -335,7 +336,8 @@ def test_rehearsal_run_mixes_profiles(tmp_path):
     assert cli_main(["train", "--run-dir", str(tmp_path / "c"), "--workers", "0", "--eval-maps", "1",
                      "--profile", "large", "--maps", "office:1000-1003:width_m=50,height_m=40", "--holdout", "2",
                      "--dagger-iterations", "1", "--dagger-episodes", "1", "--dagger-updates", "2",
-                     "--dagger-max-steps", "40", "--bc-batch", "4", "--teacher", "nearest", "--net", json.dumps(TINY_NET),
+                     "--dagger-max-steps", "40", "--bc-batch", "4", "--teacher", "nearest",
+                     "--net", json.dumps(TINY_NET),
                      "--rehearsal-data", data, "--augment-shift", "true", "--precision", "fp32"]) == 0
     saved = json.loads((tmp_path / "c" / "config.json").read_text())
     assert saved["augment_shift"] is True and saved["rehearsal_data"] == data
@@ -348,8 +350,8 @@ def test_rehearsal_run_mixes_profiles(tmp_path):
 
 
 def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
-    from deepexplore.policy.network import NetConfig, PolicyNet
     from deepexplore.policy.checkpoint import POLICY_FORMAT, blend_policies
+    from deepexplore.policy.network import NetConfig, PolicyNet
     cfg = NetConfig(precision="fp32", **TINY_NET)
     nets = []
     for seed, name in ((0, "a.pt"), (1, "b.pt")):

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -100,8 +98,8 @@ def cmd_explore(args) -> int:
         print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
         print(f"path length   {result.distance_m:.1f} m")
         print(f"makespan      {result.makespan_s:.1f} s (planning {result.think_s:.1f} s)")
-        print(f"replans       {result.decisions} (oscillation guard fired {result.guard_fired + result.planner_guard_fired}"
-              " times)")
+        guard = result.guard_fired + result.planner_guard_fired
+        print(f"replans       {result.decisions} (oscillation guard fired {guard} times)")
         print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m² "
               f"({ending})")
     else:

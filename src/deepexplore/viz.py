@@ -50,7 +50,7 @@ def render_frame(sim: Explorer, scale: int = 1, draw_edges: bool = True) -> np.n
     colours = _viridis(util / max(1.0, util.max()))
     visited = g.visited
     r = max(2, 2 * s)
-    for (x, y), c, v in zip(coords, colours, visited):
+    for (x, y), c, v in zip(coords, colours, visited, strict=True):
         box = [x * s - r, y * s - r, x * s + r, y * s + r]
         if v:
             draw.ellipse(box, outline=tuple(int(t) for t in c), width=1)
@@ -101,7 +101,7 @@ def plot_trajectories(gridmap, records: list[dict], path: str | Path, title: str
     for ax in axes.flat[len(runs):]:
         ax.set_axis_off()
     floor = np.where(gridmap.free, 1.0, 0.25)
-    for ax, r in zip(axes.flat, runs):
+    for ax, r in zip(axes.flat, runs, strict=False):
         ax.imshow(floor, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
         pts = np.asarray(r["trajectory"], dtype=float)
         seg = np.stack([pts[:-1], pts[1:]], axis=1)

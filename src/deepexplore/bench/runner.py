@@ -18,9 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from deepexplore.config import SMALL, SimConfig, check_motion
+from deepexplore.maps import load_map
 from deepexplore.planners import make_planner
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer, play_episode
@@ -48,15 +50,10 @@ def _init_worker() -> None:
     # One core per worker: planning-time figures are per-core, and workers must not fight.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     configure_allocator()
-    try:
-        import torch
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency, but the harness does not need it
-        pass
+    torch.set_num_threads(1)
 
 
 def _run_job(job: Job) -> list[dict]:
-    from deepexplore.maps import load_map
     gridmap = load_map(job.map_spec)
     kwargs = dict(job.planner_kwargs)
     out = []
@@ -94,7 +91,6 @@ def run_benchmark(
     for name in planners:  # fail fast on a typo, before spawning anything
         make_planner(name, **(planner_kwargs or {}).get(name, {}))
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)
-        from deepexplore.maps import load_map
         check_profile_fits(load_map(map_specs[0]), config)
     jobs = [Job(spec, tuple(planners), config, tuple((planner_kwargs or {}).items()), max_steps, motion,
                 i < trajectories)
@@ -222,7 +218,7 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
                  f"{r['planning_ms_p95']:.1f}", pm(r, "m2_per_m", ".2f"), pm(r, "m2_per_s", ".2f"),
                  f"{r['guard_fired_mean']:.1f}", vs]
         lines.append(" ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}"
-                              for i, (c, (_, w)) in enumerate(zip(cells, cols))))
+                              for i, (c, (_, w)) in enumerate(zip(cells, cols, strict=True))))
     return "\n".join(lines)
 
 

@@ -10,7 +10,6 @@ from deepexplore.graph.lattice import LatticeGraph
 from deepexplore.graph.observation import GraphObs
 from deepexplore.sensing.belief import ground_truth_belief
 
-
 #: Node features of a critic observation: x, y, utility (-1 where unexplored), explored flag.
 GROUND_TRUTH_FEATURES = 4
 

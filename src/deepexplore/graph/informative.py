@@ -9,7 +9,6 @@ from deepexplore.graph import kernels
 from deepexplore.graph.lattice import Box, LatticeGraph
 from deepexplore.sensing.frontiers import FrontierMap
 
-
 #: Columns of a policy observation's ``node_features``. The first four are the paper's node
 #: (x, y, utility u, guidepost g); the fifth, the graph path length from the robot's node, is
 #: ours. A network reads the first ``NetConfig.input_dim`` of them, so models trained on the
@@ -151,8 +150,8 @@ class InformativeGraph(LatticeGraph):
         """A canonical, order-free view (for comparing an incremental graph with a rebuild)."""
         n = self.n
         return {
-            "nodes": dict(zip(self.keys[:n].tolist(), map(tuple, self.coords[:n].tolist()))),
+            "nodes": dict(zip(self.keys[:n].tolist(), map(tuple, self.coords[:n].tolist()), strict=True)),
             "edges": self.edge_set_by_key(),
-            "utility": dict(zip(self.keys[:n].tolist(), self.utility[:n].tolist())),
-            "visible": dict(zip(self.keys[:n].tolist(), self.visible_frontiers[:n].tolist())),
+            "utility": dict(zip(self.keys[:n].tolist(), self.utility[:n].tolist(), strict=True)),
+            "visible": dict(zip(self.keys[:n].tolist(), self.visible_frontiers[:n].tolist(), strict=True)),
         }

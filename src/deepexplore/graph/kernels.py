@@ -43,31 +43,11 @@ def recheck_blocked(belief, coords, knn, knn_count, edge_ok, n, x0, x1, y0, y1):
 
 
 @nb.njit(cache=True, nogil=True)
-def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radius, threshold,
-                 utility, visible):
-    """Frontiers within ``radius`` (strictly) in line of sight of each row's node.
-
-    Counts ``<= threshold`` are zeroed: a handful of frontier blocks is sensor noise at a
-    corner, not information worth a detour. Visited nodes have zero utility (as in the paper's
-    code): the robot has scanned from there, and what it still "sees" from there are frontiers
-    in lidar shadow that this viewpoint can never resolve. ``visible`` receives the count
-    before thresholding, for planners that must finish off the last small frontiers.
-
-    Why the frontier list: with the large profile's one-cell frontier blocks the disk around
-    a node is ~90 x 90 blocks, of which a few dozen are frontiers; scanning the disk per node
-    was most of the cost (the rollout teacher spent ~40 % of its time here). The frontier
-    blocks of the rows' common window are listed once, by block row, and each node walks only
-    the rows its disk meets.
-    """
+def _frontier_window(frontier, block, coords, rows, reach):
+    """The common window of the rows' disks, in blocks: (by_lo, by_hi, bx_lo, bx_hi), clipped."""
     hb, wb = frontier.shape
-    m = rows.shape[0]
-    if m == 0:
-        return
-    r2 = radius * radius
-    reach = int(np.ceil(radius / block)) + 1
-    # The common window of the rows' disks, in blocks.
     by_lo, by_hi, bx_lo, bx_hi = hb, -1, wb, -1
-    for r in range(m):
+    for r in range(rows.shape[0]):
         i = rows[r]
         by_lo = min(by_lo, coords[i, 1] // block - reach)
         by_hi = max(by_hi, coords[i, 1] // block + reach)
@@ -75,7 +55,12 @@ def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radi
         bx_hi = max(bx_hi, coords[i, 0] // block + reach)
     by_lo, bx_lo = max(0, by_lo), max(0, bx_lo)
     by_hi, bx_hi = min(hb - 1, by_hi), min(wb - 1, bx_hi)
-    # Frontier blocks of the window, CSR by block row: columns of row by at ptr[by - by_lo] ...
+    return by_lo, by_hi, bx_lo, bx_hi
+
+
+@nb.njit(cache=True, nogil=True)
+def _frontier_rows(frontier, by_lo, by_hi, bx_lo, bx_hi):
+    """Frontier blocks of the window, CSR by block row: columns of row by at ptr[by - by_lo] ..."""
     height = max(0, by_hi - by_lo + 1)
     ptr = np.zeros(height + 1, dtype=np.int64)
     for by in range(by_lo, by_hi + 1):
@@ -91,6 +76,33 @@ def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radi
             if frontier[by, bx]:
                 cols[t] = bx
                 t += 1
+    return ptr, cols
+
+
+@nb.njit(cache=True, nogil=True)
+def node_utility(belief, frontier, block, coords, keys, visited_keys, rows, radius, threshold,
+                 utility, visible):
+    """Frontiers within ``radius`` (strictly) in line of sight of each row's node.
+
+    Counts ``<= threshold`` are zeroed: a handful of frontier blocks is sensor noise at a
+    corner, not information worth a detour. Visited nodes have zero utility (as in the paper's
+    code): the robot has scanned from there, and what it still "sees" from there are frontiers
+    in lidar shadow that this viewpoint can never resolve. ``visible`` receives the count
+    before thresholding, for planners that must finish off the last small frontiers.
+
+    Why the frontier list: with the large profile's one-cell frontier blocks the disk around
+    a node is ~90 x 90 blocks, of which a few dozen are frontiers; scanning the disk per node
+    was most of the cost (the rollout teacher spent ~40 % of its time here). The frontier
+    blocks of the rows' common window are listed once, by block row (``_frontier_window``,
+    ``_frontier_rows``), and each node walks only the rows its disk meets.
+    """
+    m = rows.shape[0]
+    if m == 0:
+        return
+    r2 = radius * radius
+    reach = int(np.ceil(radius / block)) + 1
+    by_lo, by_hi, bx_lo, bx_hi = _frontier_window(frontier, block, coords, rows, reach)
+    ptr, cols = _frontier_rows(frontier, by_lo, by_hi, bx_lo, bx_hi)
     for r in range(m):
         i = rows[r]
         if visited_keys[keys[i]]:

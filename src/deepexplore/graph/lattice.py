@@ -210,7 +210,7 @@ class LatticeGraph:
 
     def edge_set_by_key(self) -> set[tuple[int, int]]:
         e = self.edges()
-        return set(zip(self.keys[e[:, 0]].tolist(), self.keys[e[:, 1]].tolist()))
+        return set(zip(self.keys[e[:, 0]].tolist(), self.keys[e[:, 1]].tolist(), strict=True))
 
     def adjacency(self) -> csr_matrix:
         """Sparse matrix of Euclidean edge lengths, for shortest paths."""

@@ -178,7 +178,7 @@ def generate_dungeon(
     chosen: np.ndarray | None = None
     best_gap = np.inf
     tries = 0
-    for tries in range(1, max(1, int(max_tries)) + 1):
+    for tries in range(1, max(1, int(max_tries)) + 1):  # noqa: B007 (used after the loop: meta['tries'])
         B = _layout(rng, gw, gh, margin, rc, rs, cwr, lp, cl)
         labels, n = ndimage.label(B)
         if n != 1:  # cannot happen by construction; repair by keeping the biggest part

@@ -21,8 +21,7 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap, MapError
-from deepexplore.maps.knobs import (fraction_range, int_range, metre_range, metric_grid, non_negative,
-                                    probability)
+from deepexplore.maps.knobs import fraction_range, int_range, metre_range, metric_grid, non_negative, probability
 
 Rect = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
 
@@ -165,12 +164,27 @@ class _Office:
         wy = [int(rng.integers(lo_w, hi_w + 1)) for _ in range(self.n_y)]
         xb, cx = _place_bands(rng, self.w, wx, self.min_room, "x")
         yb, cy = _place_bands(rng, self.h, wy, self.min_room, "y")
-        nx, ny = self.n_x, self.n_y
-        H = self.h
+        inner, stubs = self._segments()
+        kept = self._keep_segments(inner, stubs)
+        self._carve_corridors(kept, xb, yb, cx, cy)
+        blocks, strips = self._absorb_removed(inner, stubs, kept, xb, yb, cx, cy)
+        self._fill_blocks(blocks, strips)
 
-        # Segments: ("v", i, j) = vertical corridor i across y-band j; ("h", i, j) = horizontal
-        # corridor j across x-band i. Inner ones join two intersections; the outer ones
-        # (band 0 or the last band) are stubs running to the outer wall.
+        self.free |= self.corridor
+        for x0, x1, y0, y1 in self.rooms:
+            self.free[y0:y1 + 1, x0:x1 + 1] = True
+        self.conn |= self.corridor
+        self._connect()
+        self._furnish()
+
+    def _segments(self) -> tuple[list, list]:
+        """Corridor segments of the grid: (inner, stubs).
+
+        ("v", i, j) = vertical corridor i across y-band j; ("h", i, j) = horizontal corridor j
+        across x-band i. Inner ones join two intersections; the outer ones (band 0 or the last
+        band) are stubs running to the outer wall.
+        """
+        nx, ny = self.n_x, self.n_y
         inner, stubs = [], []
         for i in range(nx):
             for j in range(ny + 1):
@@ -178,7 +192,13 @@ class _Office:
         for j in range(ny):
             for i in range(nx + 1):
                 (inner if 0 < i < nx else stubs).append(("h", i, j))
-        parent = list(range(nx * ny))
+        return inner, stubs
+
+    def _keep_segments(self, inner: list, stubs: list) -> set:
+        """The segments that become corridors: a random spanning tree, loops and stubs."""
+        rng = self.rng
+        ny = self.n_y
+        parent = list(range(self.n_x * ny))
 
         def find(a: int) -> int:
             while parent[a] != a:
@@ -206,9 +226,13 @@ class _Office:
         for seg in stubs:  # dead ends towards the outer wall
             if rng.random() < self.stub_prob:
                 kept.add(seg)
+        return kept
 
-        for i in range(nx):
-            for j in range(ny):
+    def _carve_corridors(self, kept: set, xb, yb, cx, cy) -> None:
+        """Mark the intersections and the kept segments as corridor."""
+        H = self.h
+        for i in range(self.n_x):
+            for j in range(self.n_y):
                 self.corridor[cy[j][0]:cy[j][1] + 1, cx[i][0]:cx[i][1] + 1] = True
                 self.crossings.append((cx[i][0], cx[i][1], cy[j][0], cy[j][1]))
         for kind, i, j in kept:
@@ -219,9 +243,15 @@ class _Office:
                 x0, x1 = max(1, xb[i][0] - 1), min(self.w - 2, xb[i][1] + 1)
                 self.corridor[cy[j][0]:cy[j][1] + 1, x0:x1 + 1] = True
 
-        # Blocks of room space between the corridors; a removed segment is absorbed by one of
-        # the two blocks beside it (a block grows along one axis only, so it stays a
-        # rectangle) or, if neither can, becomes a narrow room of its own.
+    def _absorb_removed(self, inner: list, stubs: list, kept: set, xb, yb, cx, cy) -> tuple[dict, list[Rect]]:
+        """Blocks of room space between the corridors, and the strips no block absorbed.
+
+        A removed segment is absorbed by one of the two blocks beside it (a block grows along
+        one axis only, so it stays a rectangle) or, if neither can, becomes a narrow room of
+        its own.
+        """
+        rng = self.rng
+        nx, ny = self.n_x, self.n_y
         blocks = {(i, j): [xb[i][0], xb[i][1], yb[j][0], yb[j][1]]
                   for i in range(nx + 1) for j in range(ny + 1)}
         axis = {key: None for key in blocks}
@@ -242,7 +272,12 @@ class _Office:
                 strips.append((cx[i][0], cx[i][1], yb[j][0], yb[j][1]))
             else:
                 strips.append((xb[i][0], xb[i][1], cy[j][0], cy[j][1]))
+        return blocks, strips
 
+    def _fill_blocks(self, blocks: dict, strips: list[Rect]) -> None:
+        """Each block becomes a solid core / cut-out, an open-plan area or BSP rooms; strips are split."""
+        rng = self.rng
+        nx, ny = self.n_x, self.n_y
         corners = {(0, 0), (nx, 0), (0, ny), (nx, ny)}
         for key in sorted(blocks):
             x0, x1, y0, y1 = blocks[key]
@@ -258,13 +293,6 @@ class _Office:
                 self._split((x0, x1, y0, y1))
         for r in strips:
             self._split(r)
-
-        self.free |= self.corridor
-        for x0, x1, y0, y1 in self.rooms:
-            self.free[y0:y1 + 1, x0:x1 + 1] = True
-        self.conn |= self.corridor
-        self._connect()
-        self._furnish()
 
     def _add_room(self, r: Rect, kind: str) -> None:
         self.rooms.append(r)
@@ -455,7 +483,7 @@ class _Office:
         desk = (c(0.8), c(1.6))
         table = (c(1.2), c(2.4))
         cabinet = (c(0.8), c(0.8))
-        for (x0, x1, y0, y1), kind in zip(self.rooms, self.room_kind):
+        for (x0, x1, y0, y1), kind in zip(self.rooms, self.room_kind, strict=True):
             w, h = x1 - x0 + 1, y1 - y0 + 1
             if kind == "open":
                 self._furnish_open(x0, x1, y0, y1)
@@ -594,7 +622,7 @@ def generate_office(
     rng = np.random.default_rng(seed)
     total = float(w * h)
     best, best_gap, tries = None, np.inf, 0
-    for tries in range(1, max(1, int(max_tries)) + 1):
+    for tries in range(1, max(1, int(max_tries)) + 1):  # noqa: B007 (used after the loop: meta['tries'])
         n_x = int(rng.integers(nxr[0], nxr[1] + 1))
         n_y = int(rng.integers(nyr[0], nyr[1] + 1))
         o = _Office(rng, w, h, res, cw, n_x, n_y, probs["loop_prob"], probs["stub_prob"], room_cells,

@@ -14,9 +14,12 @@ from collections.abc import Sequence
 
 import numba as nb
 import numpy as np
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from deepexplore.planners.coverage_model import CoverageModel, popcount
+from deepexplore.sensing.belief import ground_truth_belief
+from deepexplore.sensing.raycast import segments_clear
 from deepexplore.sim.explorer import Explorer
 
 # A must-visit group: (visibility-graph distance from the start, member nodes, membership mask).
@@ -67,11 +70,6 @@ def visibility_graph_distances(sim: Explorer, model: CoverageModel) -> np.ndarra
     collision-free in the belief, whose free cells are ground-truth reachable cells), so these
     distances are lower bounds of what the robot can travel between two nodes.
     """
-    from scipy.sparse import csr_matrix
-
-    from deepexplore.sensing.belief import ground_truth_belief
-    from deepexplore.sensing.raycast import segments_clear
-
     gt = model.gt
     n = gt.n
     c = gt.coords[:n].astype(np.int64)

@@ -150,7 +150,7 @@ def two_opt_open(cost: np.ndarray, max_rounds: int = 50) -> list[int]:
 def path_length(D: np.ndarray, start: int, order: Sequence[int]) -> float:
     """Length under ``D`` of the open path ``start`` -> ``order[0]`` -> ``order[1]`` ..."""
     route = [start] + list(order)
-    return float(sum(D[a, b] for a, b in zip(route[:-1], route[1:])))
+    return float(sum(D[a, b] for a, b in zip(route[:-1], route[1:], strict=True)))
 
 
 def solve_open_tsp(D: np.ndarray, start: int, nodes, time_limit: float = 0.5,

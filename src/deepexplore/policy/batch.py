@@ -13,8 +13,14 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from deepexplore.graph.observation import (NEIGHBOUR_KEYS, NODE_KEYS, TENSOR_DTYPES, GraphObs, num_real_nodes,
-                                           present_keys)
+from deepexplore.graph.observation import (
+    NEIGHBOUR_KEYS,
+    NODE_KEYS,
+    TENSOR_DTYPES,
+    GraphObs,
+    num_real_nodes,
+    present_keys,
+)
 
 
 def belief_critic_observation(obs: Mapping[str, np.ndarray]) -> GraphObs:

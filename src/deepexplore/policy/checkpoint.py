@@ -118,7 +118,7 @@ def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet,
 
 def _load_same_networks(paths: list[str | os.PathLike], hint: str) -> list[dict]:
     cks = [load_checkpoint(p, POLICY_FORMAT) for p in paths]
-    for p, c in zip(paths[1:], cks[1:]):
+    for p, c in zip(paths[1:], cks[1:], strict=True):
         if c["net_config"] != cks[0]["net_config"] or c["policy"].keys() != cks[0]["policy"].keys():
             raise CheckpointError(f"cannot combine {paths[0]} and {p}: their networks differ "
                                   f"({cks[0]['net_config']} vs {c['net_config']}); {hint}")
@@ -128,7 +128,7 @@ def _load_same_networks(paths: list[str | os.PathLike], hint: str) -> list[dict]
 def _weighted_policy(cks: list[dict], weights: list[float]) -> dict:
     """``sum_i w_i * weights_i / sum_i w_i`` of the floating-point tensors; integer buffers from the last."""
     first, total = cks[0]["policy"], float(sum(weights))
-    return {k: (sum(w * c["policy"][k].float() for w, c in zip(weights, cks)) / total).to(first[k].dtype)
+    return {k: (sum(w * c["policy"][k].float() for w, c in zip(weights, cks, strict=True)) / total).to(first[k].dtype)
             if first[k].is_floating_point() else cks[-1]["policy"][k] for k in first}
 
 
@@ -155,14 +155,15 @@ def average_policies(paths: list[str | os.PathLike], out: str | os.PathLike) -> 
     and return its path.
 
     The checkpoints should be snapshots of one training run (``--snapshots true``) some
-    updates apart: single snapshots of an imitation stage differ by up to 9 % in mean path on
-    full-size offices, and their average is better than most of them on both the offices and
-    the small maps (docs/results.md, "Session 8"). Every source's path and counters go into ``meta``.
+    updates apart: single snapshots of an imitation stage scatter by several per cent in mean
+    path, and their average is better than most of them (the shipped model is such an average,
+    see docs/training.md). Every source's path and counters go into ``meta``.
     """
     if len(paths) < 2:
         raise ValueError(f"average_policies needs at least two checkpoints, got {len(paths)}")
     cks = _load_same_networks(list(paths), "average snapshots of one training run")
     meta = {"average_of": [str(p) for p in paths],
-            "sources_meta": [{"counters": c.get("meta", {}).get("counters"), "init_policy": c.get("meta", {}).get("init_policy")}
+            "sources_meta": [{"counters": c.get("meta", {}).get("counters"),
+                              "init_policy": c.get("meta", {}).get("init_policy")}
                              for c in cks]}
     return save_atomic(policy_checkpoint(cks[0]["net_config"], _weighted_policy(cks, [1.0] * len(cks)), meta), out)

@@ -34,8 +34,15 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from deepexplore.graph.observation import (CRITIC_KEYS, NEIGHBOUR_KEYS, NODE_KEYS, OBS_KEYS, compact_record, index_dtype,
-                                           num_real_nodes)
+from deepexplore.graph.observation import (
+    CRITIC_KEYS,
+    NEIGHBOUR_KEYS,
+    NODE_KEYS,
+    OBS_KEYS,
+    compact_record,
+    index_dtype,
+    num_real_nodes,
+)
 from deepexplore.policy.batch import collate
 
 GRAPH_FIELDS: tuple[str, ...] = ("obs", "critic_obs", "next_obs", "next_critic_obs")

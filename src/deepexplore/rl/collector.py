@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from typing import Any, Callable
 
 from deepexplore.rl.rollout import RolloutWorker
@@ -32,7 +33,7 @@ class RayCollector:
     """N Ray actors; calls are spread round-robin; an actor that dies is replaced and its call re-run."""
 
     def __init__(self, make_worker: Callable[[int], RolloutWorker], num_workers: int, address: str | None):
-        import ray
+        import ray  # here: in-process training (--workers 0) never loads ray
         self.ray = ray
         if not ray.is_initialized():
             ray.init(address=address, include_dashboard=False, log_to_driver=False,
@@ -114,5 +115,4 @@ class _RayWorker:
         return self.worker.sac_episode(*args)
 
     def pid(self):
-        import os
         return os.getpid()

@@ -6,6 +6,8 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from deepexplore.maps import MapError, list_map_specs
+from deepexplore.planners import make_planner, parse_planner_spec
 from deepexplore.rl.sac import SACConfig
 
 # The SAC defaults (the paper's §IV-C values) are defined once, in SACConfig.
@@ -111,7 +113,6 @@ class TrainConfig:
         if self.dagger_iterations > 0 and not self.teacher:
             raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
         if self.dagger_iterations > 0:
-            from deepexplore.planners import make_planner, parse_planner_spec
             if parse_planner_spec(self.teacher)[0].startswith("drl"):
                 raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
             make_planner(self.teacher)  # unknown names or settings fail here, before any work
@@ -122,7 +123,6 @@ class TrainConfig:
                 raise ValueError(f"--rehearsal-data {d!r} is not a directory; pass runs' dagger_data "
                                  "directories (e.g. runs/NAME/dagger_data), comma-separated")
         if self.eval_spec is not None:
-            from deepexplore.maps import MapError, list_map_specs
             try:
                 list_map_specs(self.eval_spec)
             except MapError as e:

@@ -19,8 +19,8 @@ import torch.nn.functional as F
 from deepexplore.graph.informative import COORD_BOX, shift_range
 from deepexplore.graph.observation import OBS_KEYS
 from deepexplore.policy.batch import collate
-from deepexplore.rl.buffer import pack_records, unpack_records
 from deepexplore.policy.checkpoint import load_checkpoint, save_atomic
+from deepexplore.rl.buffer import pack_records, unpack_records
 
 SHARD_FORMAT = "deepexplore-dagger-shard-v1"
 _SHARD_NAME = re.compile(r"iter-(\d+)\.pt$")

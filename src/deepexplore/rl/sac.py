@@ -30,8 +30,8 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-from deepexplore.policy.batch import belief_critic_observation
 from deepexplore.policy.attention import NeighbourIndex
+from deepexplore.policy.batch import belief_critic_observation
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 from deepexplore.policy.precision import Precision
 

@@ -53,17 +53,23 @@ from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
 from deepexplore.maps import list_map_specs, load_map
 from deepexplore.planners import make_planner
 from deepexplore.planners.drl import DRLPlanner
-from deepexplore.policy.checkpoint import (POLICY_FORMAT, RUN_FORMAT, load_checkpoint, policy_checkpoint,
-                                           run_checkpoint, save_atomic)
+from deepexplore.policy.checkpoint import (
+    POLICY_FORMAT,
+    RUN_FORMAT,
+    load_checkpoint,
+    policy_checkpoint,
+    run_checkpoint,
+    save_atomic,
+)
 from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
-from deepexplore.runtime import configure_allocator
 from deepexplore.rl.rollout import RolloutWorker
 from deepexplore.rl.sac import SAC, SACConfig
+from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import EpisodeResult, make_explorer, play_episode
 from deepexplore.specs import SpecError, parse_bool
 
@@ -463,7 +469,8 @@ class TrainingRun:
         policy = policy_checkpoint(self.net_config.to_dict(), self.actor.state_dict(), meta)
         save_atomic(policy, self.run_dir / "policy.pt")
         if cfg.snapshots:
-            save_atomic(policy, self.run_dir / "snapshots" / f"policy-{counters.bc_updates + counters.sac_updates:07d}.pt")
+            updates = counters.bc_updates + counters.sac_updates
+            save_atomic(policy, self.run_dir / "snapshots" / f"policy-{updates:07d}.pt")
 
     def close(self) -> None:
         """Flush TensorBoard and log the totals."""

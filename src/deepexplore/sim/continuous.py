@@ -296,8 +296,8 @@ class ContinuousExplorer(Explorer):
 
         The dense graph is directed (k-NN rows: A may list B among its k nearest while B does
         not list A), so a region can be entered along edges with no way back, and planners,
-        which route on the directed graph, then see nothing reachable (office:200 with drl
-        stopped at 57 % explored). Driving an edge backwards retraces the forward edge's own
+        which route on the directed graph, then see nothing reachable and would end the episode
+        early. Driving an edge backwards retraces the forward edge's own
         cells, known free, so the symmetrised graph is safe to drive on.
         """
         g = self.graph

@@ -10,8 +10,11 @@ from gymnasium import spaces
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
+from deepexplore.graph.lattice import lattice_axes
+from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.explorer import Explorer
+from deepexplore.viz import render_frame
 
 
 class InvalidActionError(ValueError):
@@ -69,7 +72,6 @@ class ExplorationEnv(gym.Env):
         self.sim: Explorer | None = None
         k = config.k_neighbors
         # Upper bound on nodes: the whole lattice plus the start node.
-        from deepexplore.graph.lattice import lattice_axes
         xs, ys = lattice_axes(shape, config)
         self.max_nodes = len(xs) * len(ys) + 1
         n = self.max_nodes
@@ -143,10 +145,8 @@ class ExplorationEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array" or self.sim is None:
             return None
-        from deepexplore.viz import render_frame
         return render_frame(self.sim)
 
 
 def _generated_sampler(rng: np.random.Generator) -> GridMap:
-    from deepexplore.maps import generate_dungeon
     return generate_dungeon(int(rng.integers(0, 2**31 - 1)))
