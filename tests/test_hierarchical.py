@@ -74,7 +74,7 @@ def test_path_length_vs_nearest_and_utility(capsys):
             assert r.success or name != "hierarchical", f"hierarchical failed on generated:{seed}"
             dist[name].append(r.distance_cells)
             if name == "hierarchical":
-                ms += r.planning_s
+                ms += [1e3 * t for t in r.planning_s]
     mean = {k: float(np.mean(v)) for k, v in dist.items()}
     with capsys.disabled():
         print("\nmean path on generated:0-9 (px): "

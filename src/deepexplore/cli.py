@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,12 +29,49 @@ def _parse_start(text: str | None) -> tuple[int, int] | None:
 
 
 def _shift_count(text: str) -> int:
+    # Only parsed when the flag is given, so `deepexplore --help` still does not load torch.
+    from deepexplore.planners.drl import MAX_SHIFTS
     try:
         value = int(text)
     except ValueError:
         value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 (1: the policy alone), got {text!r}")
+    if not 1 <= value <= MAX_SHIFTS:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 and at most {MAX_SHIFTS} (1: the policy "
+                                         f"alone), got {text!r}")
+    return value
+
+
+def _whole(minimum: int):
+    """An argparse type: a whole number >= ``minimum``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {minimum}, got {text!r}")
+        return value
+    return parse
+
+
+def _available_cpus() -> int:
+    """CPUs this process may run on (the affinity mask, which containers and taskset narrow)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _worker_flag(text: str) -> int:
+    """``--workers``: 1 up to MAX_WORKERS_PER_CPU per CPU (each worker holds a simulator and models)."""
+    most = MAX_WORKERS_PER_CPU * _available_cpus()
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= most:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1 to {most} ({MAX_WORKERS_PER_CPU} per CPU "
+                                         f"here), got {text!r}")
     return value
 
 
@@ -58,39 +98,74 @@ def _default_planner() -> str:
     return "drl" if default_policy_path().is_file() else "nearest"
 
 
-def cmd_explore(args) -> int:
-    from deepexplore.maps import MapError, load_map
+# An explore picture is (width x scale) x (height x scale) pixels, about 10 bytes each while it
+# is drawn and saved: 16 million pixels are ~160 MB (--scale 100 on a 640 x 480 map needed > 8 GB).
+MAX_PICTURE_PIXELS = 16_000_000
+
+
+def _picture_scale(scale: int | None, width: int, height: int) -> int:
+    """Pixels per cell of explore's PNG / GIF: ``scale``, checked, or the default."""
+    top = max(1, math.isqrt(MAX_PICTURE_PIXELS // (width * height)))
+    if scale is None:
+        # Pictures at least ~640 px wide: a 130 m office at 0.4 m cells is only 325 cells wide.
+        return min(4, -(-640 // width), top)
+    if not 1 <= scale <= top:
+        size = f"; {scale} would make {width * scale} x {height * scale}" if scale > top else ""
+        raise ValueError(f"--scale must be a positive integer in [1, {top}] for this {width} x {height} map "
+                         f"(pictures are at most {MAX_PICTURE_PIXELS:,} pixels{size}), got {scale}")
+    return scale
+
+
+def _check_picture_outputs(args) -> None:
+    """--png and --gif can be written, checked before the episode runs (not after it)."""
+    from PIL import Image
+
+    from deepexplore.outputs import check_output_path
+
+    Image.init()
+    writable = {ext.lstrip(".") for ext, fmt in Image.registered_extensions().items() if fmt in Image.SAVE}
+    for path, flag in ((args.png, "--png"), (args.gif, "--gif")):
+        if path:
+            check_output_path(path, flag, writable)
+
+
+def _explore_setup(args):
+    """(map, planner, simulator, picture scale) of ``explore``; bad input raises a ValueError
+    (MapError, SpecError, CheckpointError, OutputPathError) or FileNotFoundError."""
+    from deepexplore.maps import load_map
     from deepexplore.planners import make_planner
-    from deepexplore.sim.episode import make_explorer, play_episode
+    from deepexplore.sim.episode import make_explorer
+
+    _check_picture_outputs(args)
+    gridmap = load_map(args.map, start=_parse_start(args.start))
+    planner_name = args.planner or _default_planner()
+    planner = make_planner(planner_name, **_planner_kwargs(args).get(planner_name, {}))
+    sim = make_explorer(gridmap, PROFILES[args.profile], args.motion)
+    return gridmap, planner, sim, _picture_scale(args.scale, gridmap.width, gridmap.height)
+
+
+def cmd_explore(args) -> int:
+    from deepexplore.outputs import atomic_output
+    from deepexplore.planners import make_planner
+    from deepexplore.sim.episode import play_episode
     from deepexplore.viz import render_frame, save_gif, save_png
 
     config = PROFILES[args.profile]
     try:
-        gridmap = load_map(args.map, start=_parse_start(args.start))
-    except MapError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    planner_name = args.planner or _default_planner()
-    try:
-        planner = make_planner(planner_name, **_planner_kwargs(args).get(planner_name, {}))
+        gridmap, planner, sim, scale = _explore_setup(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        sim = make_explorer(gridmap, config, args.motion)
-    except MapError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    # Pictures at least ~640 px wide: a 130 m office at 0.4 m cells is only 325 cells wide.
-    scale = args.scale if args.scale is not None else min(4, -(-640 // gridmap.width))
-    if scale < 1:
-        print(f"error: --scale must be a positive integer, got {scale}", file=sys.stderr)
         return 2
     frames: list[np.ndarray] = []
     on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
     if args.gif:
         frames.append(render_frame(sim, scale))
-    result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps, on_step=on_step)
+    try:
+        result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps,
+                              on_step=on_step)
+    except KeyboardInterrupt:
+        print("interrupted: the episode did not finish; nothing written", file=sys.stderr)
+        return 130
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
     print(f"planner       {planner.name}")
     ending = "done" if result.success else "NOT done: " + result.end_reason
@@ -109,54 +184,218 @@ def cmd_explore(args) -> int:
         print(f"explored      {100 * result.explored:.2f} % of reachable free space ({ending})")
     print(f"planning ms   median {1e3 * result.planning_s_median:.2f}, p95 {1e3 * result.planning_s_p95:.2f}")
     if args.png:
-        save_png(render_frame(sim, scale), args.png)
+        with atomic_output(args.png) as tmp:  # never a half-written picture where one is expected
+            save_png(render_frame(sim, scale), tmp)
         print(f"wrote {args.png}")
     if args.gif:
-        save_gif(frames, args.gif)
+        with atomic_output(args.gif) as tmp:
+            save_gif(frames, tmp)
         print(f"wrote {args.gif} ({len(frames)} frames)")
     return 0 if result.success else 1
 
 
-def cmd_benchmark(args) -> int:
-    from deepexplore.bench import format_table, plot, run_benchmark, summarize, write_csv, write_json
-    from deepexplore.maps import MapError, list_map_specs, load_map
-    from deepexplore.viz import plot_trajectories
+# Where each benchmark output goes, in the order they are written: the JSON first, so a failing
+# CSV or figure cannot cost the records.
+BENCH_OUTPUTS = ("--json", "--csv", "--plot", "--trajectories")
+FIGURE_OUTPUTS = ("--plot", "--trajectories")
+MAX_WORKERS_PER_CPU = 4  # beyond this, more workers only add memory (~450 MB each) and contention
+
+
+def _benchmark_outputs(args) -> dict[str, Path]:
+    """The output files asked for, each checked before any episode runs, by flag."""
+    from deepexplore.outputs import OutputPathError, check_output_path
+
+    outputs: dict[str, Path] = {}
+    for flag in BENCH_OUTPUTS + ("--records",):
+        path = getattr(args, flag.lstrip("-"))
+        if path is None:
+            continue
+        suffixes = None
+        if flag in FIGURE_OUTPUTS:
+            from matplotlib.backend_bases import FigureCanvasBase
+            suffixes = FigureCanvasBase.get_supported_filetypes()
+        outputs[flag] = check_output_path(path, flag, suffixes)
+    seen: dict[str, str] = {}
+    for flag, path in outputs.items():
+        other = seen.setdefault(os.path.realpath(path), flag)
+        if other != flag:
+            raise OutputPathError(f"{other} and {flag} both write {path}; give each its own file")
+    return outputs
+
+
+def _records_path(outputs: dict[str, Path]) -> tuple[Path | None, bool]:
+    """The record log and whether it was asked for: ``--records``, else beside the first output
+    (kept only until every output is written), else none (nothing to resume into)."""
+    from deepexplore.bench.records import partial_path
+    from deepexplore.outputs import check_output_path
+
+    if "--records" in outputs:
+        return outputs["--records"], True
+    first = next((outputs[f] for f in BENCH_OUTPUTS if f in outputs), None)
+    if first is None:
+        return None, False
+    return check_output_path(partial_path(first), "--records"), False
+
+
+def _benchmark_inputs(args):
+    """Planners, map specs, outputs and record log, every one checked: nothing has run yet."""
+    from deepexplore.maps import list_map_specs
 
     planners = split_specs(args.planners)
-    config = PROFILES[args.profile]
-    motion = args.motion or config.motion
-    try:
-        specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
-    except MapError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    t0 = time.time()
-    try:
-        records = run_benchmark(planners, specs, workers=args.workers, config=config,
-                                planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps,
-                                motion=motion, trajectories=1 if args.trajectories else 0)
-    except (ValueError, FileNotFoundError, MapError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    if not planners:
+        raise ValueError(f"--planners {args.planners!r} names no planner; give at least one, e.g. "
+                         "--planners nearest,utility")
+    specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
+    if not specs:
+        raise ValueError(f"--maps {args.maps} has no maps after --offset {args.offset}; lower --offset")
+    outputs = _benchmark_outputs(args)
+    return planners, specs, outputs, _records_path(outputs)
+
+
+def _write_trajectories(records: list[dict], spec: str, path: Path, profile: str) -> None:
+    from deepexplore.bench.records import is_error
+    from deepexplore.maps import load_map
+    from deepexplore.outputs import atomic_output
+    from deepexplore.viz import plot_trajectories
+
+    first = [r for r in records if r["map"] == spec and not is_error(r)]
+    if not first:
+        raise ValueError(f"no episode on the first map ({spec}) ran, so there is no trajectory to draw")
+    with atomic_output(path) as tmp:
+        plot_trajectories(load_map(spec), first, tmp, title=f"{spec} ({profile} profile)")
+
+
+def _write_benchmark_outputs(args, records: list[dict], rows: list[dict], specs: list[str],
+                             outputs: dict[str, Path]) -> int:
+    """Write each output asked for, each on its own: one failing does not stop the others.
+    Returns how many failed."""
+    from deepexplore.bench import plot, write_csv, write_json
+
+    writers = {
+        "--json": lambda p: write_json(records, rows, p, per_step=args.json_steps),
+        "--csv": lambda p: write_csv(records, p),
+        "--plot": lambda p: plot(records, p, title=f"{args.maps}: {len(specs)} maps"),
+        "--trajectories": lambda p: _write_trajectories(records, specs[0], p, args.profile),
+    }
+    failed = 0
+    for flag, write in writers.items():
+        if flag not in outputs:
+            continue
+        try:
+            write(outputs[flag])
+        except Exception as e:  # the records are safe in the log; say what failed and go on
+            print(f"error: could not write {flag} {outputs[flag]}: {e}", file=sys.stderr)
+            failed += 1
+        else:
+            print(f"wrote {outputs[flag]}")
+    return failed
+
+
+def _report_errors(records: list[dict]) -> int:
+    """One stderr line per map whose episodes could not run; returns how many episodes."""
+    from deepexplore.bench.records import is_error
+
+    by_map: dict[tuple[str, str], list[str]] = {}
+    for r in records:
+        if is_error(r):
+            by_map.setdefault((r["map"], r["end_reason"]), []).append(r["planner"])
+    for (spec, reason), names in by_map.items():
+        print(f"{reason} (map {spec}; planners {', '.join(names)})", file=sys.stderr)
+    return sum(len(v) for v in by_map.values())
+
+
+def _benchmark_report(args, records, planners, specs, outputs, log, t0, workers) -> int:
+    from deepexplore.bench import format_table, summarize
+
     baseline = "nearest" if "nearest" in planners else None
     rows = summarize(records, baseline=baseline)
     print(format_table(rows, baseline=baseline))
+    motion = args.motion or PROFILES[args.profile].motion
     print(f"{len(specs)} maps x {len(planners)} planners ({args.profile} profile, {motion} motion) in "
-          f"{time.time() - t0:.1f} s with {args.workers} worker(s)")
-    if args.csv:
-        write_csv(records, args.csv)
-        print(f"wrote {args.csv}")
-    if args.json:
-        write_json(records, rows, args.json, per_step=args.json_steps)
-        print(f"wrote {args.json}")
-    if args.plot:
-        plot(records, args.plot, title=f"{args.maps}: {len(specs)} maps")
-        print(f"wrote {args.plot}")
-    if args.trajectories:
-        first = [r for r in records if r["map"] == specs[0]]
-        plot_trajectories(load_map(specs[0]), first, args.trajectories, title=f"{specs[0]} ({args.profile} profile)")
-        print(f"wrote {args.trajectories}")
-    return 0
+          f"{time.time() - t0:.1f} s with {workers} worker(s)")
+    errors = _report_errors(records)
+    failed = _write_benchmark_outputs(args, records, rows, specs, outputs)
+    path, asked = log
+    if path is not None and errors:
+        print(f"kept {path}: once the map is fixed, rerun the same command; only the {errors} failed "
+              "episode(s) run again", file=sys.stderr)
+    elif path is not None and failed:
+        print(f"kept {path}: rerun the same command to write the outputs; no episode runs again", file=sys.stderr)
+    elif path is not None and not asked:
+        path.unlink(missing_ok=True)  # every record is in the final files now
+    return 1 if errors or failed else 0
+
+
+def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], planners: list[str]) -> int:
+    """The one line said on SIGINT / SIGTERM; returns the shell's code for the signal (128 + n)."""
+    import signal
+
+    from deepexplore.bench.records import saved_pairs
+
+    signum = int(getattr(e, "signum", signal.SIGINT))
+    wanted = {(m, p) for m in specs for p in planners}
+    name = signal.Signals(signum).name
+    if log is None:
+        print(f"interrupted ({name}): nothing saved, as no output file was given (--json, --csv or --records "
+              "keep each finished episode)", file=sys.stderr)
+    else:
+        print(f"interrupted ({name}): {len(saved_pairs(log) & wanted)} of {len(wanted)} episodes saved to {log}; "
+              "rerun the same command to resume", file=sys.stderr)
+    return 128 + signum
+
+
+def cmd_benchmark(args) -> int:
+    from concurrent.futures.process import BrokenProcessPool
+
+    from deepexplore.bench import interrupts_raise, run_benchmark
+    from deepexplore.maps import MapError
+
+    try:
+        planners, specs, outputs, log = _benchmark_inputs(args)
+    except (ValueError, MapError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    workers = min(args.workers, len(specs) * len(planners))  # never more workers than episodes
+    if workers > _available_cpus():
+        print(f"warning: --workers {workers} is more than the {_available_cpus()} CPUs here; the workers share "
+              "cores, so each runs slower and its planning times read high", file=sys.stderr)
+    t0 = time.time()
+    with interrupts_raise():  # SIGINT / SIGTERM: workers stopped, one line said, exit 130 / 143
+        try:
+            records = run_benchmark(planners, specs, workers=workers, config=PROFILES[args.profile],
+                                    planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps,
+                                    motion=args.motion, trajectories=1 if args.trajectories else 0,
+                                    records=log[0])
+            return _benchmark_report(args, records, planners, specs, outputs, log, t0, workers)
+        except (ValueError, FileNotFoundError, MapError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as e:
+            return _interrupted(e, log[0], specs, planners)
+        except BrokenProcessPool as e:
+            saved = f"finished episodes are in {log[0]}; rerun the same command to resume" if log[0] else \
+                "nothing was saved (no output file given)"
+            print(f"error: a worker process died ({e}); {saved}", file=sys.stderr)
+            return 1
+
+
+def cmd_plan(args) -> int:
+    """``deepexplore plan``: one decision of the planning engine on a saved map_server map (no ROS)."""
+    import json
+
+    from deepexplore.online import EngineConfig, ExplorationEngine, load_occupancy_grid, parse_pose
+
+    try:
+        pose = parse_pose(args.pose)
+        engine = ExplorationEngine(EngineConfig(planner=args.planner, profile=args.profile,
+                                                robot_radius=args.robot_radius))
+        grid = load_occupancy_grid(args.map)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    plan = engine.update(grid, pose)
+    print(json.dumps(plan.to_dict()) if args.json else plan.summary())
+    return 1 if plan.status == "stuck" else 0
 
 
 def cmd_train(args) -> int:
@@ -190,7 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--png", default=None, help="write the final belief, graph and path to this PNG")
     e.add_argument("--gif", default=None, help="write an animation of the run to this GIF")
     e.add_argument("--scale", type=int, default=None,
-                   help="pixels per cell in the PNG / GIF (default: enough for ~640 px across, at most 4)")
+                   help="pixels per cell in the PNG / GIF (default: enough for ~640 px across, at most 4; "
+                        f"the picture may have at most {MAX_PICTURE_PIXELS:,} pixels)")
     e.set_defaults(func=cmd_explore)
 
     b = sub.add_parser("benchmark", help="run several planners on the same maps and print a table")
@@ -201,16 +441,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--maps", default="generated",
                    help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'; "
                         "for --profile large: 'office', 'forest' or 'office:A-B' (0.4 m cells)")
-    b.add_argument("--n", type=int, default=100, help="number of maps (first N after --offset)")
-    b.add_argument("--offset", type=int, default=0, help="skip this many maps of the set first (held-out slices)")
-    b.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    b.add_argument("--n", type=_whole(1), default=100, help="number of maps (first N after --offset)")
+    b.add_argument("--offset", type=_whole(0), default=0,
+                   help="skip this many maps of the set first (held-out slices)")
+    b.add_argument("--workers", type=_worker_flag, default=1,
+                   help="parallel worker processes: at most one per episode, and a warning beyond the CPUs "
+                        f"(at most {MAX_WORKERS_PER_CPU} per CPU)")
     b.add_argument("--profile", default="small", choices=sorted(PROFILES),
                    help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
                         "rarefaction)")
     b.add_argument("--motion", default=None, choices=["discrete", "continuous"],
                    help="discrete: decide on arrival at each node; continuous: drive and replan every "
                         "replan_period_s, Table II metrics (default: the profile's, continuous for large)")
-    b.add_argument("--max-steps", type=int, default=None,
+    b.add_argument("--max-steps", type=_whole(1), default=None,
                    help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
                         "(continuous); default: the profile's max_steps")
     b.add_argument("--checkpoint", default=None, help="policy checkpoint for the drl planner")
@@ -224,6 +467,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--trajectories", default=None, metavar="PNG",
                    help="trajectory comparison on the first map: one panel per planner with its path, "
                         "length and time (the paper's Fig. 5)")
+    b.add_argument("--records", default=None, metavar="JSONL",
+                   help="log each finished episode to this file as it ends, and skip the episodes it already "
+                        "holds (same settings), so an interrupted or failed run resumes where it stopped. "
+                        "Default: OUT.partial.jsonl beside the first of --json/--csv/--plot/--trajectories, "
+                        "deleted once every output is written and no episode failed; with no output file, "
+                        "no log. Output paths are checked before the first episode; files are written "
+                        "atomically, the JSON first")
     b.set_defaults(func=cmd_benchmark)
 
     try:
@@ -234,6 +484,18 @@ def build_parser() -> argparse.ArgumentParser:
     if add_train_arguments is not None:
         add_train_arguments(t)
     t.set_defaults(func=cmd_train)
+
+    pl = sub.add_parser("plan", help="the next waypoint on a saved ROS map (YAML + PGM) from a pose, as a robot "
+                                     "running the planning engine would get it (docs/robot.md)")
+    pl.add_argument("--map", required=True, help="ROS map_server YAML (its image beside it)")
+    pl.add_argument("--pose", required=True,
+                    help="robot pose X,Y[,YAW] in metres in the map frame (--pose=-1.5,2 when X is negative)")
+    pl.add_argument("--planner", default="nearest", help="nearest | utility | hierarchical | drl (default: nearest)")
+    pl.add_argument("--profile", default="large", choices=sorted(PROFILES),
+                    help="planning grid: large (0.4 m cells, the default) or small (the map's own cells)")
+    pl.add_argument("--robot-radius", type=float, default=0.2, help="robot radius in metres (default 0.2)")
+    pl.add_argument("--json", action="store_true", help="print the plan as one JSON object")
+    pl.set_defaults(func=cmd_plan)
     return p
 
 

@@ -6,23 +6,39 @@ time) and ``continuous`` (drive while replanning every ``replan_period_s``; Tabl
 distance, makespan, per-step planning time and m^2 explored per metre and per second).
 Records of both kinds are flat dicts; per-step planning times and trajectories ride along
 as lists for the summary and the trajectory figure (CSV has neither, JSON the planning times).
+
+Nothing computed is lost: every input is checked before the first episode, each (map,
+planner) episode is a job of its own whose record goes to the record log
+(:mod:`deepexplore.bench.records`) the moment it finishes, a map that fails gives an error
+record instead of ending the run, and an interrupt stops the workers at once. Final files
+are written atomically (:mod:`deepexplore.outputs`).
 """
 
 from __future__ import annotations
 
 import csv
+import ctypes
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from deepexplore.bench.records import RecordLog, is_error
 from deepexplore.config import SMALL, SimConfig, check_motion
 from deepexplore.maps import load_map
+from deepexplore.outputs import atomic_output, write_text_atomic
 from deepexplore.planners import make_planner
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer, play_episode
@@ -37,13 +53,54 @@ JSON_DROPPED = ("trajectory",)
 
 @dataclass(frozen=True)
 class Job:
+    """One episode: one planner on one map (so each finished episode can be saved at once)."""
     map_spec: str
-    planners: tuple[str, ...]
+    planner: str
     config: SimConfig
     planner_kwargs: tuple  # ((name, {kwargs}), ...) kept hashable-free but picklable
     max_steps: int | None
     motion: str = "discrete"
     keep_trajectory: bool = False
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return self.map_spec, self.planner
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM during a benchmark (a KeyboardInterrupt, so ``except Exception`` lets it by)."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def interrupts_raise() -> Iterator[None]:
+    """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.
+
+    SIGTERM's default would end the process on the spot, leaving the workers orphaned and
+    nothing said; raising lets ``run_benchmark`` stop its workers and the caller report what
+    was saved. A second signal while that cleanup runs is ignored, so it cannot cut the
+    cleanup short with a second traceback. The previous handlers come back on exit; a
+    signal ignored on entry stays ignored.
+    """
+    def handler(signum, frame):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+        raise Interrupted(signum)
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    # A signal the parent set to be ignored (e.g. SIGINT for a background job) stays ignored.
+    before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)
+              if signal.getsignal(s) is not signal.SIG_IGN}
+    try:
+        yield
+    finally:
+        for s, h in before.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
 
 
 def _init_worker() -> None:
@@ -53,22 +110,124 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _run_job(job: Job) -> list[dict]:
-    gridmap = load_map(job.map_spec)
-    kwargs = dict(job.planner_kwargs)
-    out = []
-    sim = make_explorer(gridmap, job.config, job.motion)
-    for name in job.planners:  # play_episode resets the simulator for each
-        result = play_episode(sim, make_planner(name, **kwargs.get(name, {})), fallback=make_planner("nearest"),
-                              max_steps=job.max_steps)
-        rec = result.record()
-        rec["map"], rec["planner"] = job.map_spec, name  # the spec as asked, settings included
-        if result.continuous:
-            rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
-        if job.keep_trajectory:
-            rec["trajectory"] = result.trajectory
-        out.append(rec)
-    return out
+def _init_pool_worker(main_pid: int) -> None:
+    """A worker process: the main process alone handles interrupts, and stops the workers.
+
+    Forked workers inherit the main process's handlers: SIGINT (Ctrl-C reaches the whole
+    process group) is ignored and SIGTERM ends the worker at once. On Linux the worker also
+    gets SIGTERM when the main process dies, even by SIGKILL, so no worker outlives it.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        except (OSError, AttributeError):  # no prctl: the main process's shutdown still stops the workers
+            pass
+        if os.getppid() != main_pid:  # the main process died before prctl took effect
+            os._exit(1)
+    _init_worker()
+
+
+PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
+
+
+def _run_job(job: Job) -> dict:
+    """Play one episode; a map or planner that fails gives an error record instead of an exception,
+    so one bad map does not discard the other episodes."""
+    try:
+        gridmap = load_map(job.map_spec)
+        kwargs = dict(job.planner_kwargs)
+        sim = make_explorer(gridmap, job.config, job.motion)
+        result = play_episode(sim, make_planner(job.planner, **kwargs.get(job.planner, {})),
+                              fallback=make_planner("nearest"), max_steps=job.max_steps)
+    except Exception as e:  # reported in the record, the table and the exit code
+        return error_record(job.map_spec, job.planner, e)
+    rec = result.record()
+    rec["map"], rec["planner"] = job.map_spec, job.planner  # the spec as asked, settings included
+    if result.continuous:
+        rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
+    if job.keep_trajectory:
+        rec["trajectory"] = result.trajectory
+    return rec
+
+
+def error_record(map_spec: str, planner: str, error: BaseException) -> dict:
+    """The record of an episode that could not run: ``end_reason`` is ``"error: <message>"``."""
+    message = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    if not isinstance(error, (ValueError, OSError)):  # a bug rather than bad input: say what and where
+        tb = traceback.extract_tb(error.__traceback__)
+        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+        message = f"{type(error).__name__}{where}" + (f": {message}" if message else "")
+    return {"map": map_spec, "planner": planner, "success": False, "end_reason": f"error: {message}"}
+
+
+def worker_count(workers: int, jobs: int) -> int:
+    """Workers actually started: never more than there are episodes to run, at least 1."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a whole number >= 1, got {workers!r}")
+    return max(1, min(workers, jobs))
+
+
+def _check_run(planners: list[str], map_specs: list[str], planner_kwargs: dict[str, dict], workers: int) -> None:
+    """Refuse, before any episode, what would fail later or give a misleading table."""
+    worker_count(workers, 1)
+    if not planners:
+        raise ValueError("no planner given; name at least one, e.g. --planners nearest,utility")
+    for label, items in (("planner", planners), ("map", map_specs)):
+        twice = sorted({x for x in items if items.count(x) > 1})
+        if twice:
+            raise ValueError(f"{label} {', '.join(map(repr, twice))} is listed more than once; list each once")
+    for name in planners:  # a typo or a bad setting, e.g. utility:potential_scale=abc
+        make_planner(name, **planner_kwargs.get(name, {}))
+
+
+def _episodes(jobs: list[Job], workers: int) -> Iterator[dict]:
+    """Each job's record as it finishes: in order in this process, or as completed in workers.
+
+    On any exit other than running to the end (an interrupt, the caller stopping early, a
+    worker dying) the workers are terminated at once: nothing waits for their episodes.
+    """
+    if workers <= 1:
+        _init_worker()
+        for job in jobs:
+            yield _run_job(job)
+        return
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_init_pool_worker, initargs=(os.getpid(),))
+    finished = False
+    try:
+        futures = [pool.submit(_run_job, job) for job in jobs]
+        for future in as_completed(futures):
+            yield future.result()
+        finished = True
+    finally:
+        if finished:
+            pool.shutdown()
+        else:
+            _terminate(pool)
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now: cancel queued jobs and end the running ones' processes."""
+    # The executor has no public way to stop running calls before Python 3.14 (terminate_workers),
+    # so its process table is read directly; shutdown() below drops it.
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + 3.0
+    for p in processes:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():  # SIGTERM is not ignored in workers, but a process stuck in the kernel may linger
+            p.kill()
+            p.join(1.0)
+
+
+def run_settings(config: SimConfig, motion: str, max_steps: int | None,
+                 planner_kwargs: dict[str, dict]) -> dict:
+    """What makes two runs' records comparable: a record log is only resumed under the same."""
+    return {"config": asdict(config), "motion": motion, "max_steps": max_steps, "planner_kwargs": planner_kwargs}
 
 
 def run_benchmark(
@@ -81,35 +240,48 @@ def run_benchmark(
     progress: bool = True,
     motion: str | None = None,
     trajectories: int = 0,
+    records: str | os.PathLike | None = None,
 ) -> list[dict]:
     """Run every planner on every map; one record per (map, planner), in map order.
 
     ``motion``: ``"discrete"`` or ``"continuous"`` (default: the profile's ``motion``).
     ``trajectories``: keep the robot's path (``record["trajectory"]``) on the first this many maps.
+    ``workers``: processes, at most one per episode. ``records``: a JSONL log (see
+    :class:`~deepexplore.bench.records.RecordLog`) that gets each episode as it finishes; the
+    pairs it already holds are not run again. An episode that cannot run (a bad map) gives an
+    error record (``success`` False, ``end_reason`` ``"error: ..."``), which is not logged,
+    so a rerun tries it again. Everything is checked before the first episode.
     """
     motion = config.motion if motion is None else check_motion(motion)  # before spawning anything
-    for name in planners:  # fail fast on a typo, before spawning anything
-        make_planner(name, **(planner_kwargs or {}).get(name, {}))
+    planner_kwargs = planner_kwargs or {}
+    _check_run(planners, map_specs, planner_kwargs, workers)
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)
         check_profile_fits(load_map(map_specs[0]), config)
-    jobs = [Job(spec, tuple(planners), config, tuple((planner_kwargs or {}).items()), max_steps, motion,
-                i < trajectories)
-            for i, spec in enumerate(map_specs)]
-    bar = tqdm(total=len(jobs) * len(planners), desc="benchmark", unit="episode", disable=not progress,
-               dynamic_ncols=True)
-    results: list[list[dict]] = []
-    if workers <= 1:
-        _init_worker()
-        for job in jobs:
-            results.append(_run_job(job))
-            bar.update(len(planners))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-            for recs in pool.map(_run_job, jobs):
-                results.append(recs)
-                bar.update(len(planners))
-    bar.close()
-    return [r for recs in results for r in recs]
+    jobs = [Job(spec, name, config, tuple(planner_kwargs.items()), max_steps, motion, i < trajectories)
+            for i, spec in enumerate(map_specs) for name in planners]
+    log = RecordLog(records, run_settings(config, motion, max_steps, planner_kwargs)) if records else None
+    done = log.open() if log else {}
+    # A saved record counts unless this run keeps trajectories and the saved one has none.
+    need_trajectory = {j.key for j in jobs if j.keep_trajectory}
+    done = {k: r for k, r in done.items() if "trajectory" in r or k not in need_trajectory}
+    pending = [j for j in jobs if j.key not in done]
+    if progress and len(pending) < len(jobs):
+        print(f"resuming: {len(jobs) - len(pending)} of {len(jobs)} episodes already in {records}", file=sys.stderr)
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc="benchmark", unit="episode",
+               disable=not progress, dynamic_ncols=True)
+    episodes = _episodes(pending, worker_count(workers, len(pending)))
+    try:
+        for rec in episodes:
+            if log is not None and not is_error(rec):
+                log.append(rec)
+            done[rec["map"], rec["planner"]] = rec
+            bar.update(1)
+    finally:
+        episodes.close()  # stops the workers now if the loop ended early (an interrupt)
+        bar.close()
+        if log is not None:
+            log.close()
+    return [done[j.key] for j in jobs]
 
 
 def _paired_gain(rs: list[dict], base: dict[str, dict], key: str) -> float | None:
@@ -127,7 +299,39 @@ def _paired_gain(rs: list[dict], base: dict[str, dict], key: str) -> float | Non
 
 def is_continuous(records: list[dict]) -> bool:
     """Whether the records come from continuous-motion episodes (they carry a makespan)."""
-    return bool(records) and "makespan_s" in records[0]
+    ran = [r for r in records if not is_error(r)]
+    return bool(ran) and "makespan_s" in ran[0]
+
+
+def _continuous_stats(rs: list[dict]) -> dict:
+    """Table II's columns over the episodes that ran (NaN where none did)."""
+    keys = ("distance_m", "makespan_s", "m2_per_m", "m2_per_s")
+    if not rs:
+        return {**{f"{k}_{s}": float("nan") for k in keys for s in ("mean", "std")},
+                **{f"planning_ms_{s}": float("nan") for s in ("mean", "std", "median", "p95")},
+                "steps": 0, "guard_fired_mean": float("nan")}
+    row = {}
+    for key in keys:
+        v = np.array([r[key] for r in rs], dtype=float)
+        row[key + "_mean"], row[key + "_std"] = float(v.mean()), float(v.std())
+    steps = np.concatenate([np.asarray(r["planning_ms"], dtype=float) for r in rs])
+    row.update(planning_ms_mean=float(steps.mean()), planning_ms_std=float(steps.std()),
+               planning_ms_median=float(np.median(steps)),
+               planning_ms_p95=float(np.percentile(steps, 95)), steps=int(steps.size),
+               guard_fired_mean=float(np.mean([r["guard_fired"] + r.get("planner_guard_fired", 0) for r in rs])))
+    return row
+
+
+def _discrete_stats(rs: list[dict]) -> dict:
+    """Table I's columns over the episodes that ran (NaN where none did)."""
+    if not rs:
+        return dict.fromkeys(("distance_mean", "distance_std", "steps_mean", "planning_ms_median", "setup_ms_mean"),
+                             float("nan"))
+    d = np.array([r["distance"] for r in rs])
+    return dict(distance_mean=float(d.mean()), distance_std=float(d.std()),
+                steps_mean=float(np.mean([r["steps"] for r in rs])),
+                planning_ms_median=float(np.median([r["planning_ms_median"] for r in rs])),
+                setup_ms_mean=float(np.mean([r.get("setup_ms", 0.0) for r in rs])))
 
 
 def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dict]:
@@ -138,7 +342,9 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
     m^2/m and m^2/s; per-step planning time pooled over every step of every episode (mean,
     std, median, p95, in ms); guard firings per episode (the simulator's oscillation guard
     plus the planner's own loop guard, e.g. drl's). ``vs_<baseline>``: paired gain in
-    distance (and, continuous, in makespan) against the baseline planner.
+    distance (and, continuous, in makespan) against the baseline planner. Error records (an
+    episode that could not run) count in ``episodes`` and as failures in ``success``, are
+    left out of the other columns, and are counted in ``errors`` (present only when > 0).
     """
     planners = list(dict.fromkeys(r["planner"] for r in records))
     by = {p: [r for r in records if r["planner"] == p] for p in planners}
@@ -147,33 +353,30 @@ def summarize(records: list[dict], baseline: str | None = "nearest") -> list[dic
     rows = []
     for p in planners:
         rs = by[p]
+        ran = [r for r in rs if not is_error(r)]
         row: dict = {"planner": p, "episodes": len(rs), "success": float(np.mean([r["success"] for r in rs])),
-                     "explored_mean": float(np.mean([r["explored"] for r in rs]))}
-        if continuous:
-            for key in ("distance_m", "makespan_s", "m2_per_m", "m2_per_s"):
-                v = np.array([r[key] for r in rs], dtype=float)
-                row[key + "_mean"], row[key + "_std"] = float(v.mean()), float(v.std())
-            steps = np.concatenate([np.asarray(r["planning_ms"], dtype=float) for r in rs])
-            row.update(planning_ms_mean=float(steps.mean()), planning_ms_std=float(steps.std()),
-                       planning_ms_median=float(np.median(steps)),
-                       planning_ms_p95=float(np.percentile(steps, 95)), steps=int(steps.size),
-                       guard_fired_mean=float(np.mean([r["guard_fired"] + r.get("planner_guard_fired", 0)
-                                                        for r in rs])))
-            gains = {"": "distance_m", "_makespan": "makespan_s"}
-        else:
-            d = np.array([r["distance"] for r in rs])
-            row.update(distance_mean=float(d.mean()), distance_std=float(d.std()),
-                       steps_mean=float(np.mean([r["steps"] for r in rs])),
-                       planning_ms_median=float(np.median([r["planning_ms_median"] for r in rs])),
-                       setup_ms_mean=float(np.mean([r.get("setup_ms", 0.0) for r in rs])))
-            gains = {"": "distance"}
+                     "explored_mean": float(np.mean([r["explored"] for r in ran])) if ran else float("nan")}
+        row.update(_continuous_stats(ran) if continuous else _discrete_stats(ran))
+        gains = {"": "distance_m", "_makespan": "makespan_s"} if continuous else {"": "distance"}
         if base and p != baseline:
             for suffix, key in gains.items():
                 g = _paired_gain(rs, base, key)
                 if g is not None:
                     row[f"vs_{baseline}{suffix}"] = g
+        if len(ran) < len(rs):
+            row["errors"] = len(rs) - len(ran)
         rows.append(row)
     return rows
+
+
+def _error_note(rows: list[dict]) -> list[str]:
+    """A line under the table when episodes could not run, so they are not mistaken for slow ones."""
+    failed = [(r["planner"], r["errors"]) for r in rows if r.get("errors")]
+    if not failed:
+        return []
+    total = sum(n for _, n in failed)
+    return [f"{total} episode(s) could not run and count as failures (end_reason 'error: ...'): "
+            + ", ".join(f"{p} {n}" for p, n in failed)]
 
 
 def _name_width(rows: list[dict], minimum: int) -> int:
@@ -197,7 +400,7 @@ def format_table(rows: list[dict], baseline: str | None = "nearest") -> str:
             f"{r['distance_mean']:>13.1f} ± {r['distance_std']:<8.1f} {r['steps_mean']:>7.1f} "
             f"{100 * r['explored_mean']:>8.2f}% {r['planning_ms_median']:>8.2f} "
             f"{r['setup_ms_mean'] / 1e3:>8.2f} {vs:>12}")
-    return "\n".join(lines)
+    return "\n".join(lines + _error_note(rows))
 
 
 def _format_continuous(rows: list[dict], baseline: str | None) -> str:
@@ -219,7 +422,7 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
                  f"{r['guard_fired_mean']:.1f}", vs]
         lines.append(" ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}"
                               for i, (c, (_, w)) in enumerate(zip(cells, cols, strict=True))))
-    return "\n".join(lines)
+    return "\n".join(lines + _error_note(rows))
 
 
 def _without(records: list[dict], keys: tuple[str, ...]) -> list[dict]:
@@ -227,24 +430,27 @@ def _without(records: list[dict], keys: tuple[str, ...]) -> list[dict]:
 
 
 def write_csv(records: list[dict], path: str | Path) -> None:
-    """Per-episode records, one row each, columns in first-seen order (lists left out)."""
+    """Per-episode records, one row each, columns in first-seen order (lists left out); written
+    atomically. Error records' few columns come after the others, so they do not reorder them."""
     flat = _without(records, LIST_KEYS)
-    keys = list(dict.fromkeys(k for r in flat for k in r))
-    with open(path, "w", newline="") as f:
+    ordered = [r for r in flat if not is_error(r)] + [r for r in flat if is_error(r)]
+    keys = list(dict.fromkeys(k for r in ordered for k in r))
+    with atomic_output(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(flat)
 
 
 def write_json(records: list[dict], rows: list[dict], path: str | Path, per_step: bool = False) -> None:
-    """Summary rows and per-episode records; ``per_step`` keeps every step's planning time
-    (needed to pool the per-step statistics of several files later)."""
+    """Summary rows and per-episode records, written atomically; ``per_step`` keeps every step's
+    planning time (needed to pool the per-step statistics of several files later)."""
     dropped = JSON_DROPPED if per_step else LIST_KEYS
-    Path(path).write_text(json.dumps({"summary": rows, "episodes": _without(records, dropped)}, indent=1))
+    write_text_atomic(path, json.dumps({"summary": rows, "episodes": _without(records, dropped)}, indent=1))
 
 
 def plot(records: list[dict], path: str | Path, title: str = "") -> None:
-    """Box plot of path length per planner, with the mean marked (like the paper's Fig. 6)."""
+    """Box plot of path length per planner, with the mean marked (like the paper's Fig. 6);
+    written atomically."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -259,5 +465,6 @@ def plot(records: list[dict], path: str | Path, title: str = "") -> None:
     ax.set_title(title or f"{len(records) // max(1, len(planners))} maps")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_output(path, suffix=Path(path).suffix or ".png") as tmp:  # no suffix: matplotlib's PNG
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)

@@ -36,6 +36,8 @@ def lattice_axes(shape: tuple[int, int], config: SimConfig) -> tuple[np.ndarray,
         # down and up and pairs the lattice lines, which splits a k = 5 graph into clusters.
         xs = np.floor(np.arange(s / 2, w, s) + 0.5).astype(np.int64)
         ys = np.floor(np.arange(s / 2, h, s) + 0.5).astype(np.int64)
+        # A last point at w - 0.5 rounds to w, one past the map (widths 3 mod 5 at s = 5).
+        xs, ys = xs[xs < w], ys[ys < h]
     else:
         nx, ny = config.node_grid
         if nx < 2 or ny < 2:

@@ -16,7 +16,15 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap, MapError
-from deepexplore.maps.knobs import fraction_range, generator_seed, int_range, probability
+from deepexplore.maps.knobs import bounded_int, fraction_range, generator_seed, int_range, pixel_grid, probability
+
+# Bounds on the knobs whose cost grows without limit. Every try lays out all rooms (a corridor
+# search over the rooms before each, and a connectivity check of the block grid per pillar),
+# so a try costs about rooms x blocks: 100 rooms on the default 40 x 30 blocks take ~20 ms,
+# and room_count=99999 used to run for hours. 100 rooms already fill the default map twice over.
+MAX_ROOMS = 100
+MAX_TRIES = 1000
+MAX_BLOCKS = 250_000  # block grid cells (the default map has 1,200)
 
 
 def _even_size(rng: np.random.Generator, lo: int, hi: int) -> int:
@@ -133,8 +141,8 @@ def generate_dungeon(
 
     Units of sizes are blocks (``block`` pixels). Knobs and why they matter:
 
-    - ``room_count=(7, 9)``: rooms per map (inclusive range); more rooms = more area to
-      cover and more branches.
+    - ``room_count=(7, 9)``: rooms per map (inclusive range, at most ``MAX_ROOMS``); more
+      rooms = more area to cover and more branches.
     - ``room_size=(4, 6)``: room side lengths in blocks (even values are drawn when the range
       has any, as the real maps' free runs are mostly even).
     - ``corridor_width=(2, 2)``: the real maps' corridors are 2 blocks (32 px) wide; 1-block
@@ -146,18 +154,25 @@ def generate_dungeon(
     - ``free_fraction=(0.14, 0.33)``: layouts whose free share falls outside are redrawn
       (the real maps span 0.10-0.36, 5-95 % at 0.17-0.29), so no seed gives a near-empty or
       wide-open map.
-    - ``max_tries=200``: redraw budget; if no layout fits ``free_fraction`` (e.g. with very
-      few rooms) the closest one is used and ``meta['tries']`` equals the budget.
+    - ``max_tries=200``: redraw budget (at most ``MAX_TRIES``); if no layout fits
+      ``free_fraction`` (e.g. with very few rooms) the closest one is used and
+      ``meta['tries']`` equals the budget.
+
+    Sizes are bounded so that no setting runs for hours or exhausts memory: ``width`` x
+    ``height`` at most :data:`~deepexplore.maps.knobs.MAX_CELLS` pixels, at most
+    ``MAX_BLOCKS`` blocks; a knob out of range raises ``MapError`` naming the range.
 
     The free area is always a single 4-connected component (checked with
     ``scipy.ndimage.label``); the start is the centre pixel of a random free block, like the
     real maps' marker.
     """
     seed = generator_seed(seed)
-    width, height, block = int(width), int(height), int(block)
-    if block < 1:
-        raise MapError(f"generator knob block={block} must be >= 1")
+    width, height = pixel_grid(width, height)
+    block = bounded_int(block, "block", 1, max(width, height))
     gw, gh = width // block, height // block
+    if gw * gh > MAX_BLOCKS:
+        raise MapError(f"generator: {gw} x {gh} blocks of {block} pixels is too many (at most {MAX_BLOCKS:,}); "
+                       "use a larger block or a smaller map")
     margin = int(margin)
     if margin < 1:
         raise MapError(f"generator knob margin={margin} must be >= 1 (the outer wall)")
@@ -166,19 +181,20 @@ def generate_dungeon(
             f"generator: a {width} x {height} map with block={block} and margin={margin} has "
             "no room inside; use a larger map or a smaller block/margin"
         )
-    rc = int_range(room_count, "room_count", lo=1)
+    rc = int_range(room_count, "room_count", lo=1, hi=MAX_ROOMS)
     rs = int_range(room_size, "room_size", lo=1)
     cwr = int_range(corridor_width, "corridor_width", lo=1)
     ff = fraction_range(free_fraction, "free_fraction")
     lp = probability(loop_prob, "loop_prob")
     cl = probability(clutter, "clutter")
+    max_tries = bounded_int(max_tries, "max_tries", 1, MAX_TRIES)
 
     rng = np.random.default_rng(seed)
     total = float(width * height)
     chosen: np.ndarray | None = None
     best_gap = np.inf
     tries = 0
-    for tries in range(1, max(1, int(max_tries)) + 1):  # noqa: B007 (used after the loop: meta['tries'])
+    for tries in range(1, max_tries + 1):  # noqa: B007 (used after the loop: meta['tries'])
         B = _layout(rng, gw, gh, margin, rc, rs, cwr, lp, cl)
         labels, n = ndimage.label(B)
         if n != 1:  # cannot happen by construction; repair by keeping the biggest part

@@ -60,8 +60,9 @@ def generator_seed(value: Any) -> int:
     return seed
 
 
-def int_range(value: int | tuple[int, int] | list[int], name: str, lo: int = 0) -> tuple[int, int]:
-    """An int or an inclusive (min, max) int range, with ``lo <= min <= max``."""
+def int_range(value: int | tuple[int, int] | list[int], name: str, lo: int = 0,
+              hi: int | None = None) -> tuple[int, int]:
+    """An int or an inclusive (min, max) int range, with ``lo <= min <= max`` (``<= hi`` if given)."""
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         a = b = int(value)
     else:
@@ -69,9 +70,19 @@ def int_range(value: int | tuple[int, int] | list[int], name: str, lo: int = 0) 
             a, b = (int(v) for v in value)  # type: ignore[union-attr]
         except (TypeError, ValueError):
             raise MapError(f"generator knob {name}={value!r} must be an int or a (min, max) pair") from None
-    if a > b or a < lo:
-        raise MapError(f"generator knob {name}={value!r} must satisfy {lo} <= min <= max")
+    if a > b or a < lo or (hi is not None and b > hi):
+        top = "" if hi is None else f" <= {hi}"
+        raise MapError(f"generator knob {name}={value!r} must satisfy {lo} <= min <= max{top}")
     return a, b
+
+
+def bounded_int(value: Any, name: str, lo: int, hi: int) -> int:
+    """A whole number in ``[lo, hi]``: counts whose cost grows with them (redraw budgets)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise MapError(f"generator knob {name}={value!r} must be a whole number in [{lo}, {hi}]")
+    if not lo <= int(value) <= hi:
+        raise MapError(f"generator knob {name}={value!r} must lie in [{lo}, {hi}]")
+    return int(value)
 
 
 def fraction_range(value: float | tuple[float, float], name: str) -> tuple[float, float]:
@@ -126,6 +137,28 @@ def non_negative(value: Any, name: str) -> float:
     return v
 
 
+def bounded_number(value: Any, name: str, hi: float) -> float:
+    """A number in ``[0, hi]``: densities, whose object counts (and run time) grow with them."""
+    v = non_negative(value, name)
+    if v > hi:
+        raise MapError(f"generator knob {name}={value!r} must lie in [0, {hi:g}]")
+    return v
+
+
+# Generated maps at most this many cells, as metric ones (25 million: 5000 x 5000, 2 km x 2 km
+# at 0.4 m): each cell costs several bytes in the belief, frontiers and graph of a run.
+MAX_CELLS = 25_000_000
+
+
+def pixel_grid(width: Any, height: Any) -> tuple[int, int]:
+    """(width, height) in cells of a generated map: whole numbers >= 1, at most ``MAX_CELLS`` in all."""
+    w, h = (bounded_int(v, n, 1, MAX_CELLS) for v, n in ((width, "width"), (height, "height")))
+    if w * h > MAX_CELLS:
+        raise MapError(f"generator: {w} x {h} cells is too many (at most {MAX_CELLS:,}); "
+                       "use a smaller width and height")
+    return w, h
+
+
 def metric_grid(seed: Any, width_m: Any, height_m: Any, resolution: Any,
                 min_side_m: float) -> tuple[int, int, int, float]:
     """(seed, width, height in cells, resolution) of a metric map, each checked.
@@ -140,10 +173,11 @@ def metric_grid(seed: Any, width_m: Any, height_m: Any, resolution: Any,
     if wm < min_side_m or hm < min_side_m:
         raise MapError(f"generator: a {wm} m x {hm} m map is too small; give at least {min_side_m} m a side")
     w, h = int(round(wm / res)), int(round(hm / res))
-    if w * h > 25_000_000:
-        raise MapError(f"generator: {w} x {h} cells is too many; use a coarser resolution or a smaller map")
+    if w * h > MAX_CELLS:
+        raise MapError(f"generator: {w} x {h} cells is too many (at most {MAX_CELLS:,}); use a coarser "
+                       "resolution or a smaller map")
     return seed, w, h, res
 
 
-__all__ = ["fraction_range", "generator_seed", "int_range", "metre_range", "metric_grid",
-           "non_negative", "parse_knob", "probability"]
+__all__ = ["MAX_CELLS", "bounded_int", "bounded_number", "fraction_range", "generator_seed", "int_range",
+           "metre_range", "metric_grid", "non_negative", "parse_knob", "pixel_grid", "probability"]

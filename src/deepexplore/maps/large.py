@@ -21,7 +21,22 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap, MapError
-from deepexplore.maps.knobs import fraction_range, int_range, metre_range, metric_grid, non_negative, probability
+from deepexplore.maps.knobs import (
+    bounded_int,
+    bounded_number,
+    fraction_range,
+    int_range,
+    metre_range,
+    metric_grid,
+    non_negative,
+    probability,
+)
+
+# Bounds on the knobs whose cost grows without limit: an office layout takes ~0.3 s per try, and
+# a forest places one Python-level disc per tree and bush (100 per 100 m^2 is one per square
+# metre, a thicket; the defaults are 4 and 1).
+MAX_OFFICE_TRIES = 100
+MAX_DENSITY = 100.0
 
 Rect = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
 
@@ -584,7 +599,8 @@ def generate_office(
     the graph's reach).
 
     ``free_fraction``: layouts with a free share outside the range are redrawn (up to
-    ``max_tries``; the closest one is used otherwise, ``meta['tries']`` tells).
+    ``max_tries``, at most ``MAX_OFFICE_TRIES``; the closest one is used otherwise,
+    ``meta['tries']`` tells).
 
     The start is in a corridor crossing, on a node of the ``door_lattice`` when the crossing
     holds one (any rounding of it), else at the crossing's centre. ``meta`` lists ``rooms`` and ``doors``
@@ -610,6 +626,7 @@ def generate_office(
         ("store_prob", store_prob))}
     clutter = non_negative(clutter, "clutter")
     lattice_m = non_negative(door_lattice, "door_lattice")
+    max_tries = bounded_int(max_tries, "max_tries", 1, MAX_OFFICE_TRIES)
     cw = (_cells(cwm[0], res), _cells(cwm[1], res))
     room_cells = (_cells(rsm[0], res, lo=3), _cells(rsm[1], res, lo=3))
     door_cells = (_cells(dwm[0], res), _cells(dwm[1], res))
@@ -622,7 +639,7 @@ def generate_office(
     rng = np.random.default_rng(seed)
     total = float(w * h)
     best, best_gap, tries = None, np.inf, 0
-    for tries in range(1, max(1, int(max_tries)) + 1):  # noqa: B007 (used after the loop: meta['tries'])
+    for tries in range(1, max_tries + 1):  # noqa: B007 (used after the loop: meta['tries'])
         n_x = int(rng.integers(nxr[0], nxr[1] + 1))
         n_y = int(rng.integers(nyr[0], nyr[1] + 1))
         o = _Office(rng, w, h, res, cw, n_x, n_y, probs["loop_prob"], probs["stub_prob"], room_cells,
@@ -724,16 +741,17 @@ def generate_forest(
 
     Open ground inside a boundary wall, with trunks (discs ``trunk_diameter`` m across,
     ``tree_density`` per 100 m^2) and bushes (blobs of 3-5 overlapping discs, ``bush_size``
-    m across, ``bush_density`` per 100 m^2). ``patchiness`` in [0, 1] makes the density
-    follow a smooth random field with features about ``patch_size`` m across (dense stands
-    and clearings; 0 = uniform). Pockets cut off by the vegetation are filled, so the free
-    space is one area; the start is a random cell at least ``start_clearance`` m from any
-    obstacle, on a node of a ``start_lattice`` m node lattice (the ``large`` profile's 2 m,
-    under either rounding of it; 0 = anywhere) when such a cell exists.
+    m across, ``bush_density`` per 100 m^2; each density at most ``MAX_DENSITY``).
+    ``patchiness`` in [0, 1] makes the density follow a smooth random field with features
+    about ``patch_size`` m across (dense stands and clearings; 0 = uniform). Pockets cut off
+    by the vegetation are filled, so the free space is one area; the start is a random cell
+    at least ``start_clearance`` m from any obstacle, on a node of a ``start_lattice`` m node
+    lattice (the ``large`` profile's 2 m, under either rounding of it; 0 = anywhere) when such
+    a cell exists.
     """
     seed, w, h, res = metric_grid(seed, width_m, height_m, resolution, 10.0)
-    td = non_negative(tree_density, "tree_density")
-    bd = non_negative(bush_density, "bush_density")
+    td = bounded_number(tree_density, "tree_density", MAX_DENSITY)
+    bd = bounded_number(bush_density, "bush_density", MAX_DENSITY)
     tdm = metre_range(trunk_diameter, "trunk_diameter", lo=0.0)
     bsm = metre_range(bush_size, "bush_size", lo=0.0)
     patch = probability(patchiness, "patchiness")

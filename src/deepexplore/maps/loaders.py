@@ -48,7 +48,13 @@ ROS_MODES = ("trinary", "scale", "raw")
 # shared helpers
 
 
+DIRECTORY_HINT = ("give one map file here; a directory of maps is a map set, for `deepexplore benchmark "
+                  "--maps DIR` (or list_map_specs)")
+
+
 def _check_file(path: Path, what: str) -> None:
+    if path.is_dir():
+        raise MapError(f"{what} {str(path)!r} is a directory, not a file; {DIRECTORY_HINT}")
     if not path.exists():
         raise MapError(f"{what} {str(path)!r} does not exist; check the path (relative paths are "
                        f"taken from {os.getcwd()!r})")
@@ -310,7 +316,7 @@ def _read_yaml(path: Path) -> dict:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        problem = getattr(exc, "problem", None) or next(iter(str(exc).splitlines()), type(exc).__name__)
         raise MapError(
             f"map YAML {str(path)!r} is not valid YAML ({where}{problem}); fix the syntax"
         ) from None
@@ -397,6 +403,9 @@ def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = N
     image_path = Path(image_name)
     if not image_path.is_absolute():
         image_path = path.parent / image_path
+    if image_path.is_dir():
+        raise MapError(f"map YAML {str(path)!r} refers to image {str(image_path)!r}, which is a directory; "
+                       "set the image key to the map's image file (a path relative to the YAML)")
     if not image_path.is_file():
         raise MapError(
             f"map YAML {str(path)!r} refers to image {str(image_path)!r}, which does not exist; "

@@ -28,7 +28,7 @@ from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.maps.knobs import parse_knob
 from deepexplore.maps.large import generate_forest, generate_office
-from deepexplore.maps.loaders import load_dungeon_png, load_ros_map
+from deepexplore.maps.loaders import DIRECTORY_HINT, load_dungeon_png, load_ros_map
 from deepexplore.specs import Spec, SpecError, parse_spec, spec_name
 
 # Spec prefix -> generator. A generator is called as ``fn(seed, **knobs)`` and must return a
@@ -128,10 +128,7 @@ def load_map(spec: str | os.PathLike, start: tuple[int, int] | None = None) -> G
     if suffix in (".yaml", ".yml"):
         return load_ros_map(path, start)
     if path.is_dir():
-        raise MapError(
-            f"map spec {s!r} is a directory; give one map file (a set of maps is "
-            f"listed with list_map_specs / --maps DIR). Accepted: {_accepted_forms()}"
-        )
+        raise MapError(f"map spec {s!r} is a directory, not a map; {DIRECTORY_HINT}. Accepted: {_accepted_forms()}")
     raise MapError(f"map spec {s!r} is not a map; accepted forms: {_accepted_forms()}")
 
 

@@ -39,6 +39,11 @@ def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[Graph
 # function of its observation.
 _R2 = 1.0 / np.array([1.32471795724474602596, 1.32471795724474602596 ** 2])
 
+# The shift ensemble runs one forward pass over this many copies of the observation, so its
+# memory grows with it (100,000 copies needed more than 6 GB); beyond a few dozen copies
+# the average no longer changes.
+MAX_SHIFTS = 64
+
 
 def shift_offsets(xy: np.ndarray, count: int) -> np.ndarray:
     """(count, 2) float32 translations of the feature coordinates ``xy`` (N, 2) for the shift
@@ -144,7 +149,7 @@ class DRLPlanner:
     pass. A model trained with that translation as augmentation (``--augment-shift``) sees each
     copy as a valid view of the same state; where two slots are nearly tied, a single view's
     choice hangs on small perturbations, which the average smooths. The default is 1 (the
-    policy alone): docs/results.md has what it measured.
+    policy alone), the most ``MAX_SHIFTS``: docs/results.md has what it measured.
 
     **Precision.** ``precision="int8"`` runs each encoder layer's q/k/v projections and
     feed-forward block in int8 (:mod:`deepexplore.policy.int8`, per-row dynamic activation
@@ -165,7 +170,10 @@ class DRLPlanner:
                  threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False,
                  precision: str = "auto", shifts: int = 1):
         if threads is not None:
-            torch.set_num_threads(threads)
+            if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+                raise ValueError(f"threads must be a whole number >= 1 (or None: leave torch's setting), "
+                                 f"got {threads!r}")
+            torch.set_num_threads(int(threads))
         self.policy, self.meta = load_policy(checkpoint)
         self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, None)
 
@@ -181,8 +189,9 @@ class DRLPlanner:
 
     def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str,
                shifts: int, chooser: Chooser | None) -> None:
-        if isinstance(shifts, bool) or not isinstance(shifts, (int, np.integer)) or shifts < 1:
-            raise ValueError(f"shifts must be a whole number >= 1 (1: no shift ensemble), got {shifts!r}")
+        if isinstance(shifts, bool) or not isinstance(shifts, (int, np.integer)) or not 1 <= shifts <= MAX_SHIFTS:
+            raise ValueError(f"shifts must be a whole number >= 1 and at most {MAX_SHIFTS} (1: no shift "
+                             f"ensemble), got {shifts!r}")
         self.shifts = int(shifts)
         self.precision = resolve_precision(precision, inference=True)
         self.policy.inference_int8 = self.precision == "int8"

@@ -15,13 +15,16 @@ Files are written atomically (a crash leaves the previous file intact) and read 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from deepexplore.policy.batch import random_observation
 from deepexplore.policy.network import NetConfig, PolicyNet
 
 POLICY_FORMAT = "deepexplore-policy-v1"
@@ -59,14 +62,19 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
 def load_checkpoint(path: str | os.PathLike, expected_format: str | None = None) -> dict:
     """Load a checkpoint safely (``weights_only=True``) and check its format tag."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory; pass the path of a .pt file in it, e.g. "
+                              f"{path / 'policy.pt'} (a run directory holds checkpoint.pt, policy.pt and best.pt)")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist; pass the path of a .pt file written by "
                               "`deepexplore train` (runs/NAME/checkpoint.pt or runs/NAME/policy.pt)")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated / foreign files
+        # Some carry no message at all (an empty file gives an EOFError without one).
+        first = next(iter(str(e).splitlines()), "") or ("empty file" if path.stat().st_size == 0 else "no message")
         raise CheckpointError(
-            f"checkpoint {path} could not be read ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+            f"checkpoint {path} could not be read ({type(e).__name__}: {first[:200]}); "
             "the file is corrupted or not a deepexplore checkpoint: re-download it or resume from an "
             "earlier checkpoint of the run") from e
     if not isinstance(obj, dict) or "format" not in obj:
@@ -93,27 +101,109 @@ def run_checkpoint(*, config: dict, net_config: dict, actor: dict, learner: dict
             "bc_optimizer": bc_optimizer, "counters": counters, "rng": rng, "meta": meta}
 
 
+_NET_FIELDS = tuple(f.name for f in dataclasses.fields(NetConfig))
+# The type of each field's value, from its default (ints stay ints: a size of 1.5 is no size).
+_NET_TYPES = {f.name: type(f.default) for f in dataclasses.fields(NetConfig)}
+
+
+def _fits(value: Any, kind: type) -> bool:
+    if isinstance(value, bool):
+        return kind is bool
+    return isinstance(value, (int, float)) if kind is float else isinstance(value, kind)
+
+
+def checked_net_config(ckpt: dict, path: str | os.PathLike) -> dict:
+    """The checkpoint's ``net_config`` (``NetConfig`` keyword arguments), checked: present, a
+    dict, no key that ``NetConfig`` lacks and values of its fields' types; otherwise
+    :class:`CheckpointError` naming the problem.
+
+    Training (``--init-policy``, ``--resume``) and deployment read the network's shape here, so
+    a damaged file is refused with its path instead of failing later inside the network.
+    """
+    if "net_config" not in ckpt:
+        raise CheckpointError(f"checkpoint {path} has no net_config (the network's sizes); it was not written "
+                              "by deepexplore or is damaged: use another checkpoint")
+    raw = ckpt["net_config"]
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"checkpoint {path}: net_config is a {type(raw).__name__} ({raw!r:.80}), not a dict "
+                              f"of network sizes ({', '.join(_NET_FIELDS)}); the file is damaged")
+    unknown = sorted(str(k) for k in set(raw) - set(_NET_FIELDS))
+    if unknown:
+        raise CheckpointError(f"checkpoint {path}: net_config has unknown keys {unknown}; known: "
+                              f"{', '.join(_NET_FIELDS)} (written by a newer deepexplore, or damaged)")
+    wrong = [f"{k}={v!r} (not a {_NET_TYPES[k].__name__})" for k, v in raw.items() if not _fits(v, _NET_TYPES[k])]
+    if wrong:
+        raise CheckpointError(f"checkpoint {path}: net_config {', '.join(wrong)} does not describe a network; "
+                              "the file is damaged")
+    return dict(raw)
+
+
+def check_finite(state: dict, path: str | os.PathLike) -> None:
+    """Refuse a state dict with a NaN or infinite weight: such a network's scores are
+    meaningless, yet its argmax still names a slot, so a broken model would otherwise act."""
+    for name, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad = int((~torch.isfinite(value)).sum())
+            raise CheckpointError(f"checkpoint {path}: weight {name!r} has {bad} of {value.numel()} values that are "
+                                  "NaN or infinite (a diverged or damaged model); use an earlier checkpoint")
+
+
+def _probe(net: PolicyNet, path: Path) -> None:
+    """One forward pass on a small synthetic graph: finite weights can still overflow."""
+    obs = random_observation(np.random.default_rng(0), n_nodes=12, k=8)
+    feats = np.zeros((obs.node_features.shape[0], net.cfg.input_dim), np.float32)
+    width = min(net.cfg.input_dim, obs.node_features.shape[1])
+    feats[:, :width] = obs.node_features[:, :width]
+    tensors = {**obs.to_tensors(), "node_features": torch.from_numpy(feats).unsqueeze(0)}
+    with torch.no_grad():
+        logits = net(tensors)[0].float()
+    valid = torch.from_numpy(np.asarray(obs.neighbor_mask[int(obs.current)], dtype=bool))
+    if torch.isnan(logits).any() or not bool(torch.isfinite(logits[valid]).all()):
+        raise CheckpointError(f"checkpoint {path}: the network's scores on a test graph are not finite "
+                              f"({logits[valid][:4].tolist()} ...); the model is broken: use an earlier checkpoint")
+    net.drop_inference_cache()  # packed for the probe's fp32 pass; the planner packs for its own precision
+
+
+def _build_policy(net_cfg: dict, state: Any, path: Path) -> PolicyNet:
+    """``PolicyNet(net_cfg)`` with ``state`` loaded and checked (finite weights, finite scores)."""
+    try:
+        net = PolicyNet(NetConfig(**net_cfg))
+    except (TypeError, ValueError, RuntimeError) as e:  # sizes of the wrong type or out of range
+        raise CheckpointError(f"checkpoint {path}: net_config {net_cfg} does not describe a network ({e})") from e
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path}: the weights are a {type(state).__name__}, not a state dict; "
+                              "the file is damaged")
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"checkpoint {path} does not match the policy network: {e}") from e
+    check_finite(state, path)
+    net.eval()
+    _probe(net, path)
+    return net
+
+
 def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet, dict]:
     """A ``PolicyNet`` (eval mode) and its metadata from a policy or run checkpoint
-    (default: the shipped model)."""
+    (default: the shipped model).
+
+    The model is checked before it is handed out: its ``net_config`` (:func:`checked_net_config`),
+    finite weights (:func:`check_finite`) and finite scores on a small probe graph; any failure
+    is a :class:`CheckpointError` naming the file.
+    """
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
     if checkpoint is None and not path.is_file():
         raise FileNotFoundError(f"no shipped model at {path}; train one with `deepexplore train` and pass "
                                 "--checkpoint runs/NAME/policy.pt")
     ckpt = load_checkpoint(path)
-    if ckpt["format"] == POLICY_FORMAT:
-        state, net_cfg = ckpt["policy"], ckpt["net_config"]
-    elif ckpt["format"] == RUN_FORMAT:
-        state, net_cfg = ckpt["actor"], ckpt["net_config"]
-    else:
+    weights_key = {POLICY_FORMAT: "policy", RUN_FORMAT: "actor"}.get(ckpt["format"])
+    if weights_key is None:
         raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
-    net = PolicyNet(NetConfig(**net_cfg))
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not match the policy network: {e}") from e
-    net.eval()
-    return net, ckpt.get("meta", {})
+    if weights_key not in ckpt:
+        raise CheckpointError(f"checkpoint {path} has no {weights_key!r} weights; the file is damaged")
+    net = _build_policy(checked_net_config(ckpt, path), ckpt[weights_key], path)
+    meta = ckpt.get("meta", {})
+    return net, meta if isinstance(meta, dict) else {}
 
 
 def _load_same_networks(paths: list[str | os.PathLike], hint: str) -> list[dict]:

@@ -17,6 +17,13 @@ One invocation is a :class:`TrainingRun`, whose methods are the phases, in the o
    of each phase; the shortest mean path at (nearly) full success is kept as ``best.pt``;
 5. ``save()``: every ``checkpoint_minutes``, after the imitation phase and at the end.
 
+SIGINT and SIGTERM (:class:`StopSignals`, installed by :func:`train`) stop a run within
+seconds: the handler only records the signal; the loops check it between episodes and between
+updates, and a section that can be dropped without harm (playing episodes, evaluating) is cut
+short at once. The run then saves as at the end of a phase (``save()``: a resumable
+checkpoint even before the first periodic one), the rollout workers are shut down, and
+:func:`train` raises :class:`TrainingInterrupted`, which the CLI prints as one line.
+
 Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``) holds::
 
     config.json          the run's TrainConfig (written at every start)
@@ -39,9 +46,13 @@ import dataclasses
 import functools
 import json
 import logging
+import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +67,9 @@ from deepexplore.planners.drl import DRLPlanner
 from deepexplore.policy.checkpoint import (
     POLICY_FORMAT,
     RUN_FORMAT,
+    CheckpointError,
+    check_finite,
+    checked_net_config,
     load_checkpoint,
     policy_checkpoint,
     run_checkpoint,
@@ -132,6 +146,81 @@ class Counters:
     evals: int = 0
 
 
+# ---------------------------------------------------------------------------------- stopping
+class StopTraining(KeyboardInterrupt):
+    """Raised by the signal handler inside a section that can be dropped (see StopSignals).
+
+    A KeyboardInterrupt: no ``except Exception`` on the way (a rollout, a planner) takes it for
+    an error of its own, and Ray's blocking calls (``ray.wait`` / ``ray.get``), which run signal
+    handlers while they wait, turn any other exception into a SystemError (and this one into a
+    plain KeyboardInterrupt): catch KeyboardInterrupt and look at ``StopSignals.signal``."""
+
+
+class TrainingInterrupted(Exception):
+    """:func:`train` stopped by a signal after saving; ``message`` says what was saved."""
+
+    def __init__(self, signal_name: str, message: str) -> None:
+        super().__init__(message)
+        self.signal_name = signal_name
+        self.exit_code = 128 + int(signal.Signals[signal_name])  # the shell's code for "killed by it"
+
+
+class StopSignals:
+    """SIGINT / SIGTERM as a flag the training loops check.
+
+    The handler does no work of its own (saving inside a handler could interleave with a
+    half-done update): it records the first signal in ``signal`` and, only while the run is
+    inside :meth:`droppable` (playing episodes, evaluating: nothing there changes what a
+    checkpoint holds), raises :class:`StopTraining` to cut that section short. Everywhere
+    else the loops see the flag at their next check (between updates, between episodes).
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signal: str | None = None
+        self._droppable = 0
+        self._installed = False
+
+    def __call__(self, signum: int, frame) -> None:
+        self.signal = self.signal or signal.Signals(signum).name
+        if self._droppable:
+            raise StopTraining(self.signal)
+
+    @contextmanager
+    def droppable(self) -> Iterator[None]:
+        """A section that a signal abandons at once (and that is not entered after one)."""
+        if self.signal:
+            raise StopTraining(self.signal)
+        self._droppable += 1
+        try:
+            yield
+        finally:
+            self._droppable -= 1
+
+    @contextmanager
+    def installed(self) -> Iterator["StopSignals"]:
+        """The handler on SIGINT and SIGTERM for the body (main thread only), then the old ones."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self  # signal.signal works only there; a run in a thread stops as before
+            return
+        previous = {s: signal.signal(s, self) for s in self.SIGNALS}
+        self._installed = True
+        try:
+            yield self
+        finally:
+            self._installed = False
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def reclaim(self) -> None:
+        """Put the handler back after a library replaced it: ``ray.init`` installs its own
+        SIGTERM handler, which aborts the process (no checkpoint, no worker shutdown)."""
+        if self._installed:
+            for s in self.SIGNALS:
+                signal.signal(s, self)
+
+
 # ---------------------------------------------------------------------------------- the run
 RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes", "eval_minutes",
                       "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
@@ -160,10 +249,11 @@ class TrainingRun:
     say the run stands, so a resumed run skips what it has done."""
 
     def __init__(self, cfg: TrainConfig, resume: bool = False, command: str = "",
-                 overrides: set[str] | None = None) -> None:
+                 overrides: set[str] | None = None, stop: StopSignals | None = None) -> None:
         self.run_dir = run = Path(cfg.run_dir)
         self.ckpt_path, self.buffer_path = run / "checkpoint.pt", run / "buffer.pt"
         self.resume, self.command = resume, command
+        self.stop = stop or StopSignals()  # never fires unless train() installed it
         ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
         if ckpt is not None:
             cfg = _resumed_config(cfg, ckpt["config"], overrides)
@@ -191,7 +281,14 @@ class TrainingRun:
 
         self.writer = _summary_writer(run / "tb")
         self.writer.add_text("config", "```\n" + json.dumps(dataclasses.asdict(cfg), indent=1) + "\n```", 0)
-        self.eval_specs, self.nearest_mean = self._evaluation_baseline()
+        self.eval_specs, self.nearest_mean = [], float("nan")
+        try:
+            with self.stop.droppable():  # the nearest baseline can take minutes on large maps
+                self.eval_specs, self.nearest_mean = self._evaluation_baseline()
+        except KeyboardInterrupt:
+            if not self.stop.signal:
+                raise
+            # the run is open all the same: train() saves it and stops
 
         self.started = time.time()
         self.deadline = self.started + cfg.max_hours * 3600
@@ -205,16 +302,17 @@ class TrainingRun:
         if ckpt is not None:
             # The shape the run was built with (from its --init-policy, possibly widened), not the
             # flags': a run started from a 5-feature model has no "net" settings of its own.
-            return NetConfig(**{**ckpt["net_config"], "precision": cfg.precision}), None
+            return _net_config_of(ckpt, self.ckpt_path, precision=cfg.precision), None
         net_config = NetConfig(precision=cfg.precision, **cfg.net)  # checks --net even if replaced below
         if not cfg.init_policy:
             return net_config, None
         init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
         # The network's shape comes from the checkpoint; only the run's precision is kept, and
         # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
-        init_dim = init["net_config"]["input_dim"]
+        saved = _net_config_of(init, cfg.init_policy)
+        init_dim = saved.input_dim
         input_dim = int(cfg.net.get("input_dim", init_dim))
-        net_config = NetConfig(**{**init["net_config"], "precision": cfg.precision, "input_dim": input_dim})
+        net_config = saved.with_(precision=cfg.precision, input_dim=input_dim)
         if input_dim != init_dim:
             init["policy"] = widen_input(init["policy"], input_dim)  # narrowing is refused there
             log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
@@ -224,7 +322,8 @@ class TrainingRun:
         """Load ``init`` (an --init-policy checkpoint) into the actor; the run's lineage."""
         init_file = self.run_dir / "init_policy.json"
         if init is not None:
-            self.actor.load_state_dict(init["policy"])
+            _load_weights(self.actor, init.get("policy"), self.cfg.init_policy, "policy")
+            check_finite(init["policy"], self.cfg.init_policy)  # a diverged model would train on NaN
             # Recorded once, so the lineage survives even if the file at init_policy changes later.
             init_file.write_text(json.dumps({"path": self.cfg.init_policy, "meta": init.get("meta", {})},
                                             default=str))
@@ -246,16 +345,22 @@ class TrainingRun:
 
     def _restore(self, ckpt: dict) -> None:
         """Weights, optimisers, buffer, counters and RNG states as ``save`` left them."""
-        self.actor.load_state_dict(ckpt["actor"])
-        self.bc_opt.load_state_dict(ckpt["bc_optimizer"])
-        if ckpt.get("learner"):
-            self._build_learner()
-            self.learner.load_state_dict(ckpt["learner"])
-            if self.buffer_path.exists():
-                self.buffer.load_state_dict(load_checkpoint(self.buffer_path)["buffer"])
-        self.counters = Counters(**ckpt["counters"])
-        self.rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
+        _load_weights(self.actor, ckpt.get("actor"), self.ckpt_path, "actor")
+        try:
+            self.bc_opt.load_state_dict(ckpt["bc_optimizer"])
+            if ckpt.get("learner"):
+                self._build_learner()
+                self.learner.load_state_dict(ckpt["learner"])
+                if self.buffer_path.exists():
+                    self.buffer.load_state_dict(load_checkpoint(self.buffer_path)["buffer"])
+            self.counters = Counters(**ckpt["counters"])
+            self.rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
+            torch.set_rng_state(ckpt["rng"]["torch"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            if isinstance(e, CheckpointError):
+                raise
+            raise CheckpointError(f"checkpoint {self.ckpt_path} is damaged ({type(e).__name__}: {e}); resume from a "
+                                  "copy of the run, or start a new run with --init-policy RUN/policy.pt") from e
         log.info("resumed %s at %s", self.run_dir, dataclasses.asdict(self.counters))
 
     def _evaluation_baseline(self) -> tuple[list[str], float]:
@@ -287,7 +392,11 @@ class TrainingRun:
         cfg = self.cfg
         make = functools.partial(_make_worker, cfg=cfg, net_config=self.net_config.to_dict(), teacher=teacher,
                                  max_steps=max_steps, generation=generation)
-        return LocalCollector(make) if cfg.workers == 0 else RayCollector(make, cfg.workers, cfg.address)
+        if cfg.workers == 0:
+            return LocalCollector(make)
+        collector = RayCollector(make, cfg.workers, cfg.address)
+        self.stop.reclaim()
+        return collector
 
     def _broadcast(self, collector: LocalCollector | RayCollector) -> None:
         collector.broadcast({k: v.clone() for k, v in self.actor.state_dict().items()}, self.version)
@@ -313,12 +422,15 @@ class TrainingRun:
             log.info("rehearsal: %d samples from %s, %.0f %% of every batch", len(rehearsal), cfg.rehearsal_data,
                      100 * cfg.rehearsal_fraction)
         bar = tqdm(total=cfg.dagger_iterations, initial=counters.dagger_iterations, desc="dagger", unit="iter")
-        while counters.dagger_iterations < cfg.dagger_iterations and time.time() < self.deadline:
-            self._dagger_iteration(collector, dataset, rehearsal, bar)
-            self.evaluate()
-            self.maybe_checkpoint()
-        bar.close()
-        collector.close()
+        try:
+            while (counters.dagger_iterations < cfg.dagger_iterations and time.time() < self.deadline
+                   and not self.stop.signal):
+                self._dagger_iteration(collector, dataset, rehearsal, bar)
+                self.evaluate()
+                self.maybe_checkpoint()
+        finally:  # a signal leaves by StopTraining: the workers go all the same
+            bar.close()
+            collector.close()
         self.evaluate(force=True)
         self.save()
 
@@ -328,12 +440,17 @@ class TrainingRun:
         it = counters.dagger_iterations
         beta = cfg.dagger_beta0 * cfg.dagger_beta_decay ** it
         self._broadcast(collector)
-        episodes = collector.run([("dagger_episode", (beta,))] * cfg.dagger_episodes)
+        with self.stop.droppable():
+            episodes = collector.run([("dagger_episode", (beta,))] * cfg.dagger_episodes)
         dataset.extend([s for ep in episodes for s in ep["samples"]], iteration=it)
         counters.env_steps += sum(ep["steps"] for ep in episodes)
         self.actor.train()
         stats: dict[str, list[float]] = {}
         for _ in range(cfg.dagger_updates):
+            if self.stop.signal:
+                # Stopped mid-iteration: bc_updates counts the updates made, and the iteration
+                # stays undone, so a resume collects it again and makes all its updates.
+                return
             parts = dataset.sample(cfg.bc_batch, self.rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
             for k, v in bc_update(self.actor, self.bc_opt, parts, cfg.bc_grad_clip).items():
                 stats.setdefault(k, []).append(v)
@@ -366,21 +483,24 @@ class TrainingRun:
             for w in range(collector.num_workers):
                 collector.submit("sac_episode", (cfg.critic,), worker=w)
         bar = tqdm(total=cfg.sac_episodes, initial=counters.sac_episodes, desc="sac", unit="episode")
-        while counters.sac_episodes < cfg.sac_episodes and time.time() < self.deadline:
-            self._sac_episode(collector, local, bar)
-            self.evaluate()
-            self.maybe_checkpoint()
-        bar.close()
-        collector.close()
+        try:
+            while counters.sac_episodes < cfg.sac_episodes and time.time() < self.deadline and not self.stop.signal:
+                self._sac_episode(collector, local, bar)
+                self.evaluate()
+                self.maybe_checkpoint()
+        finally:
+            bar.close()
+            collector.close()
         self.evaluate(force=True)
 
     def _sac_episode(self, collector, local: bool, bar: tqdm) -> None:
         """One finished episode into the buffer, then (past ``learning_starts``) the updates."""
         cfg, counters = self.cfg, self.counters
-        if local:
-            worker, ep = 0, collector.run([("sac_episode", (cfg.critic,))])[0]
-        else:
-            worker, ep = collector.wait_one()
+        with self.stop.droppable():  # a stop drops the episode being played, nothing else
+            if local:
+                worker, ep = 0, collector.run([("sac_episode", (cfg.critic,))])[0]
+            else:
+                worker, ep = collector.wait_one()
         self.buffer.add_episode(ep["transitions"])
         counters.sac_episodes += 1
         counters.env_steps += ep["steps"]
@@ -407,6 +527,8 @@ class TrainingRun:
         cfg, counters = self.cfg, self.counters
         stats: dict[str, list[float]] = {}
         for _ in range(cfg.updates_per_episode):
+            if self.stop.signal:
+                break  # sac_updates counts the updates made, so the saved state is consistent
             freeze_actor = counters.sac_updates < cfg.critic_warmup_updates
             batch = self.buffer.sample(cfg.batch_size, self.rng)
             for k, v in self.learner.update(batch, update_actor=not freeze_actor).items():
@@ -422,7 +544,8 @@ class TrainingRun:
         if not force and time.time() - self.last_eval < cfg.eval_minutes * 60:
             return
         self.last_eval = time.time()
-        res = evaluate(self.actor, self.eval_specs, cfg.profile)  # the module's function, not this method
+        with self.stop.droppable():
+            res = evaluate(self.actor, self.eval_specs, cfg.profile)  # the module's function, not this method
         counters.evals += 1
         step = counters.bc_updates + counters.sac_updates
         rel = res["distance"] / self.nearest_mean - 1
@@ -479,19 +602,70 @@ class TrainingRun:
                  {k: v for k, v in dataclasses.asdict(self.counters).items() if k != "train_seconds"})
 
 
+def _net_config_of(ckpt: dict, path, **changes) -> NetConfig:
+    """The checkpoint's network shape, or a CheckpointError naming what is wrong with it."""
+    raw = checked_net_config(ckpt, path)
+    try:
+        return NetConfig(**{**raw, **changes})
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path}: net_config {raw} does not describe a network ({e})") from e
+
+
+def _load_weights(net: PolicyNet, state, path, key: str) -> None:
+    """``net.load_state_dict(state)``, with a CheckpointError for a missing or mismatched state."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} has no {key!r} weights (found {type(state).__name__}); "
+                              "the file is damaged")
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"checkpoint {path}: its {key!r} weights do not match the network ({e})") from e
+
+
+def _stopped(run: TrainingRun) -> str:
+    """The one line printed when a signal stopped the run: what was saved, how to go on."""
+    c = run.counters
+    return (f"stopped by {run.stop.signal}: saved {run.ckpt_path} and policy.pt (DAgger iterations "
+            f"{c.dagger_iterations}, BC updates {c.bc_updates}, SAC episodes {c.sac_episodes}, SAC updates "
+            f"{c.sac_updates}); continue with: deepexplore train --run-dir {run.run_dir} --resume")
+
+
+def _shutdown_ray() -> None:
+    """End this process's Ray workers and, if it started one, its local Ray instance."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+
+
 def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: set[str] | None = None) -> Path:
     """Run (or, with ``resume``, continue) training as configured; returns the run directory.
 
     On resume the saved config is used; only the fields named in ``overrides`` (default: all
     of ``RESUME_OVERRIDABLE``) are taken from ``cfg``, so budgets can be extended while
     everything that shapes learning stays as it was.
+
+    SIGINT or SIGTERM stops the run within seconds (see :class:`StopSignals`): it is saved,
+    its workers are shut down, and :class:`TrainingInterrupted` is raised with a message
+    saying what was saved.
     """
     configure_allocator()  # the learner's activations reuse warm memory (see deepexplore.runtime)
-    run = TrainingRun(cfg, resume=resume, command=command, overrides=overrides)
-    run.dagger()
-    run.sac()
-    run.save(final=True)
-    run.close()
+    with StopSignals().installed() as stop:
+        run = TrainingRun(cfg, resume=resume, command=command, overrides=overrides, stop=stop)
+        try:
+            if not stop.signal:
+                run.dagger()
+            if not stop.signal:
+                run.sac()
+        except KeyboardInterrupt:  # StopTraining, or what Ray made of it
+            if not stop.signal:
+                raise
+            # left a droppable section; the state is that of the last finished step
+        # Further signals only set the flag now: the save below must not be cut short.
+        run.save(final=not stop.signal)
+        run.close()
+        if stop.signal:
+            _shutdown_ray()
+            raise TrainingInterrupted(stop.signal, _stopped(run))
     return run.run_dir
 
 
@@ -530,11 +704,14 @@ def config_from_args(args) -> tuple[TrainConfig, set[str]]:
 
 
 def main(args) -> int:
-    cfg, given = config_from_args(args)
     command = "deepexplore train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "deepexplore train"
     try:
+        cfg, given = config_from_args(args)  # a missing --config or bad --net JSON is an error, not a traceback
         train(cfg, resume=args.resume, command=command, overrides=given)
-    except ValueError as e:
+    except TrainingInterrupted as e:
+        print(str(e), file=sys.stderr)
+        return e.exit_code
+    except (ValueError, OSError) as e:  # CheckpointError, MapError, SpecError are ValueErrors
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -13,6 +14,7 @@ from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
 from deepexplore.graph.lattice import lattice_axes
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap
+from deepexplore.maps.spec import load_map
 from deepexplore.sim.explorer import Explorer
 from deepexplore.viz import render_frame
 
@@ -33,6 +35,14 @@ class ExplorationEnv(gym.Env):
 
     Maps: ``map_sampler(rng) -> GridMap`` draws a map per episode, or ``gridmap`` fixes one;
     by default generated Dungeon maps with seeds drawn from the env's RNG.
+    ``reset(options={"gridmap": ...})`` plays one episode on a given map: a ``GridMap`` or a
+    map spec (``"generated:3"``, a file path; see :func:`~deepexplore.maps.spec.load_map`).
+
+    Actions are whole numbers (Python or numpy integers); floats, strings and bools are
+    refused with ``InvalidActionError`` rather than truncated to a slot (``0.9`` would be
+    "stay"). After an episode ends (``terminated`` or ``truncated``), ``step`` raises until
+    ``reset`` is called: gymnasium leaves that case undefined, and stepping on would pay the
+    finish reward again on every step.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -70,6 +80,7 @@ class ExplorationEnv(gym.Env):
         shape = gridmap.shape if gridmap is not None else tuple(map_shape)
         self._space_shape = shape
         self.sim: Explorer | None = None
+        self._episode_over = False
         k = config.k_neighbors
         # Upper bound on nodes: the whole lattice plus the start node.
         xs, ys = lattice_axes(shape, config)
@@ -110,9 +121,10 @@ class ExplorationEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         options = options or {}
-        gridmap = options.get("gridmap") or self._fixed_map
+        gridmap = _option_map(options.get("gridmap")) or self._fixed_map
         if gridmap is None:
             gridmap = self._map_sampler(self.np_random)
+        self._episode_over = False
         if self.sim is not None and self.sim.map is gridmap:
             self.sim.reset()
         else:
@@ -127,8 +139,10 @@ class ExplorationEnv(gym.Env):
     def step(self, action):
         if self.sim is None:
             raise RuntimeError("call reset() before step()")
+        if self._episode_over:
+            raise RuntimeError("the episode is over (terminated or truncated); call reset() before step()")
         sim = self.sim
-        a = int(action)
+        a = _action_index(action)
         neighbors, mask = sim.graph.neighbour_arrays()
         if not (0 <= a < mask.shape[1]) or not mask[sim.current, a]:
             valid = np.nonzero(mask[sim.current])[0].tolist()
@@ -139,6 +153,7 @@ class ExplorationEnv(gym.Env):
         if terminated:
             reward += self.reward_finish
         truncated = not terminated and sim.steps >= self.max_steps
+        self._episode_over = terminated or truncated
         obs, info = self._observe()
         return obs, float(reward), bool(terminated), bool(truncated), info
 
@@ -146,6 +161,25 @@ class ExplorationEnv(gym.Env):
         if self.render_mode != "rgb_array" or self.sim is None:
             return None
         return render_frame(self.sim)
+
+
+def _action_index(action: Any) -> int:
+    """A slot index from an integer action (Python, numpy, or a 0-d integer array)."""
+    value = action.item() if isinstance(action, np.ndarray) and action.ndim == 0 else action
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise InvalidActionError(f"action {action!r} ({type(action).__name__}) is not a slot index; "
+                                 "give a whole number (int or numpy integer), e.g. env.step(3)")
+    return int(value)
+
+
+def _option_map(value: Any) -> GridMap | None:
+    """``reset(options={"gridmap": ...})``: a GridMap, a map spec string or path, or None."""
+    if value is None or isinstance(value, GridMap):
+        return value
+    if isinstance(value, (str, os.PathLike)):
+        return load_map(value)
+    raise TypeError(f"options['gridmap'] must be a GridMap or a map spec (e.g. 'generated:3', a .png or .yaml "
+                    f"path), not {type(value).__name__}")
 
 
 def _generated_sampler(rng: np.random.Generator) -> GridMap:

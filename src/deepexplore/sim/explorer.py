@@ -3,6 +3,12 @@
 The robot lives on graph nodes. ``move_to`` drives it along one straight collision-free edge,
 scans on arrival and brings frontiers and the graph up to date incrementally -- the paper's
 training semantics (decide on arrival at the previous waypoint).
+
+Construction refuses, with a :class:`MapError` that names the fix, what no episode could
+explore: a profile whose lattice cannot cover the map (:func:`check_profile_fits`) and a
+start sealed off from the map (:func:`check_start_not_sealed`). A sealed start is an error
+rather than an end reason because nothing about it depends on the planner: every planner's
+episode would end at once, "done" with a path of 0.
 """
 
 from __future__ import annotations
@@ -34,27 +40,85 @@ class MoveResult:
     done: bool
 
 
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
 def reachable_free(gridmap: GridMap) -> np.ndarray:
     """Free cells 8-connected to the start: what the robot can ever reach and must map."""
-    labels, _ = ndimage.label(gridmap.free, structure=np.ones((3, 3), dtype=bool))
+    labels, _ = ndimage.label(gridmap.free, structure=_EIGHT)
     return labels == labels[gridmap.start[1], gridmap.start[0]]
 
 
-def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
-    """Raise :class:`MapError` when a metric profile meets a map with other cell sizes.
+def lattice_spacing(shape: tuple[int, int], config: SimConfig) -> float:
+    """The larger distance in cells between neighbouring lattice lines on a map of ``shape``."""
+    if config.node_spacing is not None:
+        return float(config.node_spacing)
+    (h, w), (nx, ny) = shape, config.node_grid
+    return max((w - 1) / max(1, nx - 1), (h - 1) / max(1, ny - 1))
 
-    A profile's lengths are in cells of its own grid, so the large profile (0.4 m cells)
-    would see a Dungeon PNG (pixels) with a 20-pixel sensor. The small profile is in pixels
-    (``resolution == 1``) and takes any map, as the paper's training does.
+
+def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
+    """Raise :class:`MapError` when the profile cannot explore the map at all.
+
+    - Cell size: a profile's lengths are in cells of its own grid, so the large profile
+      (0.4 m cells) would see a Dungeon PNG (pixels) with a 20-pixel sensor. The small
+      profile is in pixels (``resolution == 1``) and takes maps of any cell size, as the
+      paper's training does.
+    - Map size: the small profile's lattice is a fixed 30 x 30 points spread over the whole
+      map, so on a big map its nodes lie further apart than the sensor reaches; the first
+      scan then holds no node to move to and the episode ends at once (``no_target``).
     """
-    if config.resolution == 1.0:
-        return
-    if abs(gridmap.resolution - config.resolution) > 1e-6 * config.resolution:
+    if config.resolution != 1.0 and abs(gridmap.resolution - config.resolution) > 1e-6 * config.resolution:
         raise MapError(
             f"map {gridmap.name!r} has {gridmap.resolution:g} m cells, but the {config.name!r} profile "
             f"is set for {config.resolution:g} m cells; use a map at that resolution (office:SEED, "
             f"forest:SEED, or a ROS map saved at {config.resolution:g} m/cell) or --profile small"
         )
+    spacing = lattice_spacing(gridmap.shape, config)
+    if spacing > config.sensor_range:
+        if config.node_spacing is not None:
+            raise MapError(f"the {config.name!r} profile's node_spacing ({spacing:g} cells) exceeds its sensor range "
+                           f"({config.sensor_range:g} cells): no node would ever be in view; lower node_spacing")
+        nx, ny = config.node_grid
+        side = int(config.sensor_range * (min(nx, ny) - 1)) + 1
+        raise MapError(
+            f"map {gridmap.name!r} is {gridmap.width} x {gridmap.height} cells: the {config.name!r} profile's "
+            f"{nx} x {ny} node lattice would put nodes {spacing:.0f} cells apart, further than the sensor "
+            f"range ({config.sensor_range:g} cells), so the robot would see no node to move to. Resample the "
+            f"map to at most {side} cells a side (e.g. a coarser resolution), or use --profile large with a "
+            f"map at 0.4 m cells (its nodes are a fixed 2 m apart)")
+
+
+def check_start_not_sealed(sim: "Explorer") -> None:
+    """Raise :class:`MapError` when the start is cut off from most of the map.
+
+    Called once the first scan is in. If that scan already meets the done criterion and a
+    larger free area of the map lies out of reach, the start sits in a sealed pocket (e.g. a
+    start marker drawn inside a wall: the marker's own pixels read as free): an episode would
+    report "100 % explored, done" with a path of 0 although nothing of the map was explored.
+    A map that is simply small enough to be seen whole from its start stays a valid, done
+    episode.
+    """
+    if not sim.done:
+        return
+    labels, n = ndimage.label(sim.map.free, structure=_EIGHT)
+    if n < 2:
+        return
+    x, y = sim.map.start
+    own = labels[y, x]
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = sizes[own] = 0
+    biggest = int(np.argmax(sizes))
+    if sizes[biggest] <= sim.num_reachable:
+        return
+    ys, xs = np.nonzero(labels == biggest)
+    i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))  # the nearest cell of that area
+    raise MapError(
+        f"map {sim.map.name!r}: the start {sim.map.start} is sealed off: only {sim.num_reachable} free cells "
+        f"are reachable from it and the first scan already covers them, while a free area of "
+        f"{int(sizes[biggest])} cells is out of reach (a start marker drawn inside a wall, or a closed "
+        f"pocket), so nothing of the map could be explored; pass a start in the main free area, e.g. "
+        f"--start {int(xs[i])},{int(ys[i])}")
 
 
 class Explorer:
@@ -72,6 +136,7 @@ class Explorer:
         self.num_reachable = int(self.reachable.sum())
         self._gt_graph: GroundTruthGraph | None = None
         self.reset()
+        check_start_not_sealed(self)
 
     # ------------------------------------------------------------------ episode
     def reset(self) -> None:
