@@ -1,0 +1,673 @@
+"""The belief-only planning engine: the robot's occupancy grid and pose in, the next waypoint out.
+
+:class:`ExplorationEngine` is what a robot runs (the ROS node is a thin shell over it). Each
+:meth:`~ExplorationEngine.update` takes the robot's own SLAM grid (ROS OccupancyGrid
+semantics, any resolution; :mod:`deepexplore.online.grid`) and its pose in metres, and
+
+1. **resamples** the grid conservatively onto the profile's planning grid (a wall never
+   opens) and inflates obstacles by ``robot_radius``; the result is the planning belief;
+2. **snaps** the robot to the nearest free planning cell within ``snap_radius`` (it may sit
+   in an inflated obstacle, or on cells SLAM has not marked yet), or reports ``stuck``;
+3. **brings the frontiers and the informative graph up to date**: incrementally in the box
+   of changed cells when every change is one the graph's incremental update is exact for
+   (unknown or occupied cells becoming known or free), otherwise by a rebuild: when a free
+   cell stops being free (SLAM flipped it, or a new wall's inflation covers it), when the
+   grid grows past the planning frame (origin or size change), or when the robot has no
+   node in sight. A rebuild keeps the visited-node guidepost (visited positions are kept in
+   metres and re-marked) and the goal blacklist, and resets the planner's own memory (its
+   node indices belong to the old graph);
+4. **decides**: ``done`` when no frontier (of at least ``min_frontier_size``, not
+   blacklisted) is reachable from the robot on the planning grid (4-connected free cells,
+   i.e. for a disc of ``robot_radius``); otherwise the planner's waypoint on the graph or,
+   where the planner sees nothing it can reach on the graph, the nearest reachable frontier
+   by a grid search (``source="fallback"``). A goal the robot made no progress towards for
+   ``progress_timeout`` seconds is blacklisted (explore_lite's rule) and the engine decides
+   again at once.
+
+Planners see a :class:`BeliefState`: the belief, frontiers, graph and robot node, and nothing
+of the ground truth; the privileged planners (oracle, rollout) are refused.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numba as nb
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from deepexplore.config import PROFILES, SimConfig
+from deepexplore.graph.informative import InformativeGraph
+from deepexplore.online.grid import (
+    OccupancyGrid,
+    PlanningFrame,
+    frame_covering,
+    inflate,
+    inflation_kernel,
+    resample,
+)
+from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners.base import Planner
+from deepexplore.sensing.belief import FREE, UNKNOWN
+from deepexplore.sensing.frontiers import FrontierMap
+from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sim.explorer import Explorer
+
+#: Planners that read the ground truth: a robot has none, so the engine refuses them.
+PRIVILEGED_PLANNERS = frozenset({"oracle", "rollout"})
+STATUSES = ("exploring", "done", "stuck")
+#: How much closer (metres) the robot must get to its goal to count as progress (SLAM poses jitter).
+PROGRESS_M = 0.1
+#: Seconds a robot may stand at its goal (within one planning cell) while it stays a goal: its
+#: scans from there did not clear the frontier, so waiting out progress_timeout gains nothing.
+#: Twice gmapping's map_update_interval (5 s), so that a map with the last scans in it can come.
+ARRIVED_S = 10.0
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """The engine's parameters (lengths in metres, times in seconds).
+
+    - ``planner``: a planner spec for :func:`deepexplore.planners.make_planner`: ``nearest``,
+      ``utility``, ``hierarchical``, ``drl`` (or ``drl-dense``), with ``NAME:KEY=VALUE``
+      settings. ``oracle`` and ``rollout`` read the ground truth and are refused.
+    - ``profile``: the :data:`deepexplore.config.PROFILES` entry whose grid the engine plans on
+      (``large``: 0.4 m cells, 20 m sensor, 2 m node lattice). The ``small`` profile counts in
+      cells of any size and plans at the first grid's own resolution.
+    - ``robot_radius``: the robot as a disc; free cells a robot centred there would overlap
+      an obstacle from are blocked (:func:`~deepexplore.online.grid.inflation_kernel`: up to
+      half a planning cell needs no inflation).
+    - ``min_frontier_size``: frontier clusters (8-connected frontier cells, one cell counting
+      as a planning cell's side) shorter than this do not keep the exploration going
+      (explore_lite's ``min_frontier_size``). The default 0 counts every frontier cell: the
+      frontier rule already ignores single unknown cells, and at 0.4 m one cell is what a room
+      glimpsed through a door or a lidar shadow behind a pillar often leaves (explore_lite's
+      0.5 m, meant for 0.05 m costmaps, stopped the TurtleBot3 sandbox at 92 %).
+    - ``free_fraction``: a planning cell is free only if at least this fraction of its area
+      is known free in the robot's grid (and none of it occupied).
+    - ``snap_radius``: how far the engine looks for a free cell to plan from when the robot's
+      own cell is not free.
+    - ``progress_timeout``: a goal whose path length from the robot did not shrink (by
+      ``PROGRESS_M``) for this long is blacklisted (explore_lite's ``progress_timeout``;
+      path length, not straight-line distance, so that a detour around a rack is progress),
+      and so is a goal the robot has stood at for ``ARRIVED_S`` (10 s, twice gmapping's map
+      interval) that is still chosen (its scans from there do not clear it); None never
+      blacklists.
+      Time is the ``stamp`` passed to ``update`` (else the monotonic clock).
+    - ``blacklist_radius``: nodes and frontier cells this close to a blacklisted goal are
+      skipped from then on.
+    - ``return_to_start``: once done, the waypoint is the first pose the engine saw
+      (explore_lite's ``return_to_init``) until the robot is back.
+
+    The engine does not loop: call ``update`` at your planning rate (explore_lite's
+    ``planner_frequency``; about 1 Hz suits a robot at 0.5 m/s).
+    """
+
+    planner: str = "nearest"
+    profile: str = "large"
+    robot_radius: float = 0.2
+    min_frontier_size: float = 0.0
+    free_fraction: float = 0.5
+    snap_radius: float = 1.0
+    progress_timeout: float | None = 30.0
+    blacklist_radius: float = 1.0
+    return_to_start: bool = False
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ValueError(f"unknown profile {self.profile!r}; choose one of {', '.join(sorted(PROFILES))}")
+        name, _ = parse_planner_spec(self.planner)
+        if name in PRIVILEGED_PLANNERS:
+            raise ValueError(f"planner {name!r} reads the ground-truth map, which a robot does not have; "
+                             f"choose nearest, utility, hierarchical or drl")
+        for key in ("robot_radius", "min_frontier_size", "snap_radius", "blacklist_radius"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{key} must be a finite number >= 0 (metres), got {value!r}")
+        if not 0.0 < self.free_fraction <= 1.0:
+            raise ValueError(f"free_fraction must be in (0, 1], got {self.free_fraction!r}")
+        t = self.progress_timeout
+        if t is not None and not (isinstance(t, (int, float)) and t > 0):
+            raise ValueError(f"progress_timeout must be > 0 seconds (or None: never blacklist), got {t!r}")
+
+    @property
+    def sim_config(self) -> SimConfig:
+        return PROFILES[self.profile]
+
+
+@dataclass
+class Plan:
+    """One decision of the engine.
+
+    ``waypoint``: where to drive next, (x, y) metres in the grid's frame, or None; for the
+    graph planners the next graph node on the way (``drl``: its chosen node, which may be far),
+    for the fallback the frontier cell itself. ``goal``: the frontier goal the waypoint leads
+    to; ``path``: points from the robot to the goal (graph nodes, or grid cells every node
+    spacing). ``status``: ``exploring``, ``done`` (no reachable frontier left for the robot's
+    disc; with ``return_to_start`` the waypoint is the start) or ``stuck`` (``reason`` says
+    why). ``source``: ``planner``, ``fallback`` (grid search) or ``return``. ``graph_update``:
+    what step 3 did (``init``, ``unchanged``, ``incremental``, ``rebuild: flip``,
+    ``rebuild: growth``, ``rebuild: relocate``). ``frontiers``: reachable frontier cells that
+    count for done. Times in seconds: resampling, graph update, decision and the whole call.
+    """
+
+    status: str
+    reason: str
+    waypoint: tuple[float, float] | None = None
+    goal: tuple[float, float] | None = None
+    path: list[tuple[float, float]] = field(default_factory=list)
+    source: str = ""
+    graph_update: str = ""
+    frontiers: int = 0
+    resample_s: float = 0.0
+    update_s: float = 0.0
+    decide_s: float = 0.0
+    total_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        """A few lines for people: status, waypoint, goal, reason, timing."""
+        def xy(p):
+            return "none" if p is None else f"{p[0]:.2f}, {p[1]:.2f}"
+        return "\n".join([f"status        {self.status}", f"waypoint      {xy(self.waypoint)}",
+                          f"goal          {xy(self.goal)}", f"reason        {self.reason}",
+                          f"planning ms   {1e3 * self.total_s:.1f} (resample {1e3 * self.resample_s:.1f}, graph "
+                          f"{1e3 * self.update_s:.1f}, decision {1e3 * self.decide_s:.1f})"])
+
+
+class BeliefState:
+    """What a planner reads, built from the robot's belief alone (no map, no ground truth).
+
+    The fields planners use of the simulator (``graph``, ``current``, ``position``, ``belief``,
+    ``frontiers``, ``config``, ``far_waypoints``, ``known_reachable``, ``at_node``) and its
+    methods, which are :class:`~deepexplore.sim.explorer.Explorer`'s own functions (shared,
+    not copied: they read nothing but these fields). ``far_waypoints`` is True: the robot's
+    navigation stack drives to any reachable node.
+    """
+
+    far_waypoints = True
+    frontier_candidates = Explorer.frontier_candidates
+    neighbour_nodes = Explorer.neighbour_nodes
+    observation = Explorer.observation
+    exhausted = Explorer.exhausted
+    known_free = Explorer.known_free
+
+    def __init__(self, config: SimConfig, belief: np.ndarray, frontiers: FrontierMap,
+                 graph: InformativeGraph) -> None:
+        self.config = config
+        self.belief = belief
+        self.frontiers = frontiers
+        self.graph = graph
+        self.current = 0
+        self.position = (0, 0)
+        self.at_node = True
+        self.known_reachable = 0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.belief.shape  # type: ignore[return-value]
+
+    @property
+    def cell_size_m(self) -> float:
+        return float(self.config.resolution)
+
+
+class _Graph(InformativeGraph):
+    """The informative graph with one call's shortest paths kept: the planner and the engine's
+    path both ask for them from the robot's node, and edges change only in ``update``.
+    The arrays returned are shared; callers read them."""
+
+    _paths: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def update(self, belief: np.ndarray, box) -> np.ndarray:
+        self._paths = None
+        return super().update(belief, box)
+
+    def rebuild(self, belief: np.ndarray) -> None:
+        super().rebuild(belief)
+        self._paths = None
+
+    def shortest_paths(self, source: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._paths is None or self._paths[0] != source:
+            self._paths = (int(source), *super().shortest_paths(source))
+        return self._paths[1], self._paths[2]
+
+
+@nb.njit(cache=True, nogil=True)
+def _bfs4(belief, x0, y0):
+    """Steps (-1: unreachable) and BFS parents (flat indices) over 4-connected free cells."""
+    h, w = belief.shape
+    dist = np.full((h, w), -1, dtype=np.int32)
+    parent = np.full(h * w, -1, dtype=np.int64)
+    if belief[y0, x0] != FREE:
+        return dist, parent
+    queue = np.empty(h * w, dtype=np.int64)
+    dist[y0, x0] = 0
+    queue[0] = y0 * w + x0
+    head, tail = 0, 1
+    while head < tail:
+        v = queue[head]
+        head += 1
+        y = v // w
+        x = v - y * w
+        d = dist[y, x] + 1
+        for k in range(4):
+            nx = x + (1 if k == 0 else -1 if k == 1 else 0)
+            ny = y + (1 if k == 2 else -1 if k == 3 else 0)
+            if 0 <= nx < w and 0 <= ny < h and dist[ny, nx] < 0 and belief[ny, nx] == FREE:
+                dist[ny, nx] = d
+                parent[ny * w + nx] = v
+                queue[tail] = ny * w + nx
+                tail += 1
+    return dist, parent
+
+
+@dataclass
+class _Choice:
+    waypoint: tuple[int, int]
+    goal: tuple[int, int]
+    path: list[tuple[float, float]]
+    source: str
+
+
+@dataclass
+class _Track:
+    goal: tuple[float, float]
+    best: float
+    since: float
+    arrived: float | None = None
+
+
+def parse_pose(text: str) -> tuple[float, ...]:
+    """``"X,Y[,YAW]"`` (metres, radians) -> a pose tuple; a ValueError names the form."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"pose {text!r} is not X,Y or X,Y,YAW (metres in the map frame, yaw in radians), "
+                         f"e.g. --pose 1.5,-2.0")
+    return values
+
+
+def _path_length(xy: tuple[float, float], path: list[tuple[float, float]]) -> float:
+    """Metres from ``xy`` along the polyline ``path``."""
+    pts = np.asarray([xy, *path], dtype=np.float64)
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
+def _pose_xy(pose: Sequence[float]) -> tuple[float, float] | None:
+    values = [float(v) for v in pose]
+    if len(values) not in (2, 3):
+        raise ValueError(f"pose must be (x, y) or (x, y, yaw) in metres, got {pose!r}")
+    if not all(math.isfinite(v) for v in values[:2]):
+        return None
+    return values[0], values[1]
+
+
+class ExplorationEngine:
+    """Plans exploration on the robot's own occupancy grid; see the module docstring.
+
+    ``planner`` (optional) is a planner object to use instead of ``config.planner``.
+    After each ``update``, ``state`` (the :class:`BeliefState`) and ``frame`` (the
+    :class:`~deepexplore.online.grid.PlanningFrame`) describe the planning grid, and
+    ``stats`` counts rebuilds by cause, blacklisted goals and fallbacks.
+    """
+
+    def __init__(self, config: EngineConfig | None = None, planner: Planner | None = None) -> None:
+        self.config = config if config is not None else EngineConfig()
+        self.planner = planner if planner is not None else make_planner(self.config.planner)
+        if getattr(self.planner, "name", "") in PRIVILEGED_PLANNERS:
+            raise ValueError(f"planner {self.planner.name!r} reads the ground-truth map, which a robot does not have")
+        self.sim_config = self.config.sim_config
+        node_spacing = self.sim_config.node_spacing
+        self._align = int(node_spacing) if node_spacing is not None and float(node_spacing).is_integer() else 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: the next ``update`` starts a new exploration."""
+        self.state: BeliefState | None = None
+        self.frame: PlanningFrame | None = None
+        self._anchor: tuple[float, float] | None = None
+        self._resolution = 0.0
+        self._kernel: np.ndarray | None = None
+        self._visited_m: set[tuple[float, float]] = set()
+        self.blacklist_m: list[tuple[float, float]] = []
+        self._start_m: tuple[float, float] | None = None
+        self._track: _Track | None = None
+        self._planner_stale = True
+        self._cell_frontiers: FrontierMap | None = None
+        self.stats = {"updates": 0, "rebuild: flip": 0, "rebuild: growth": 0, "rebuild: relocate": 0,
+                      "incremental": 0, "blacklisted": 0, "fallback": 0}
+
+    # ------------------------------------------------------------------ the call
+    def update(self, grid: OccupancyGrid, pose: Sequence[float], stamp: float | None = None) -> Plan:
+        """Plan from the robot's latest ``grid`` and ``pose`` ((x, y[, yaw]) in metres in the
+        grid's frame; yaw is not used). ``stamp`` is the time in seconds (the message's
+        stamp; default: the monotonic clock), read by the progress timeout."""
+        if not isinstance(grid, OccupancyGrid):
+            raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
+        t0 = time.perf_counter()
+        self.stats["updates"] += 1
+        xy = _pose_xy(pose)
+        now = time.monotonic() if stamp is None else float(stamp)
+        frame = self._frame_for(grid)
+        belief = inflate(resample(grid, frame, self.config.free_fraction), self._kernel)
+        t1 = time.perf_counter()
+        if xy is None:
+            return self._finish(Plan("stuck", f"the pose {tuple(pose)!r} is not finite"), t0, t1, t1)
+        if self._start_m is None:
+            self._start_m = xy
+        cell, note = self._snap(belief, frame, xy)
+        if cell is None:
+            return self._finish(Plan("stuck", note), t0, t1, t1)
+        kind = self._sync(frame, belief, cell)
+        kind = self._locate(cell, kind)
+        self._mark_visited()
+        t2 = time.perf_counter()
+        plan = self._decide(now, xy, cell)
+        plan.graph_update = kind
+        if note:
+            plan.reason = f"{plan.reason}; {note}"
+        return self._finish(plan, t0, t1, t2)
+
+    @staticmethod
+    def _finish(plan: Plan, t0: float, t1: float, t2: float) -> Plan:
+        t3 = time.perf_counter()
+        plan.resample_s, plan.update_s, plan.decide_s, plan.total_s = t1 - t0, t2 - t1, t3 - t2, t3 - t0
+        return plan
+
+    # ------------------------------------------------------------------ steps 1-3
+    def _frame_for(self, grid: OccupancyGrid) -> PlanningFrame:
+        if self._anchor is None:
+            self._anchor = (grid.origin[0], grid.origin[1])
+            res = self.sim_config.resolution
+            self._resolution = float(res) if res != 1.0 else grid.resolution
+            self._kernel = inflation_kernel(self.config.robot_radius, self._resolution)
+        return frame_covering(grid, self._resolution, self._anchor, self._align)
+
+    def _snap(self, belief: np.ndarray, frame: PlanningFrame,
+              xy: tuple[float, float]) -> tuple[tuple[int, int] | None, str]:
+        """(free cell to plan from, note); (None, why) when there is none within snap_radius."""
+        col, row = frame.cell_of(*xy)
+        if frame.contains(col, row) and belief[row, col] == FREE:
+            return (col, row), ""
+        R = frame.resolution
+        n = int(math.ceil(self.config.snap_radius / R)) + 1
+        h, w = frame.shape
+        r0, r1, c0, c1 = max(0, row - n), min(h, row + n + 1), max(0, col - n), min(w, col + n + 1)
+        rows, cols = np.nonzero(belief[r0:r1, c0:c1] == FREE) if r0 < r1 and c0 < c1 else ((), ())
+        where = ("outside the map" if not frame.contains(col, row)
+                 else "in an (inflated) obstacle" if belief[row, col] != UNKNOWN else "on unknown cells")
+        if len(rows):
+            centres = frame.world_of_cells(np.stack([cols + c0, rows + r0], axis=1))
+            d = np.hypot(centres[:, 0] - xy[0], centres[:, 1] - xy[1])
+            i = int(np.argmin(d))
+            if d[i] <= self.config.snap_radius + 1e-9:
+                cell = (int(cols[i] + c0), int(rows[i] + r0))
+                return cell, (f"the robot at ({xy[0]:.2f}, {xy[1]:.2f}) is {where}: planning from the free cell "
+                              f"at ({centres[i, 0]:.2f}, {centres[i, 1]:.2f}), {d[i]:.2f} m away")
+        return None, (f"the robot at ({xy[0]:.2f}, {xy[1]:.2f}) is {where} and no free cell lies within "
+                      f"snap_radius {self.config.snap_radius:g} m (robot radius {self.config.robot_radius:g} m)")
+
+    def _sync(self, frame: PlanningFrame, belief: np.ndarray, cell: tuple[int, int]) -> str:
+        """Bring frontiers and graph up to ``belief``; return what was done."""
+        st = self.state
+        if st is None or frame != self.frame:
+            kind = "init" if st is None else "rebuild: growth"
+            self._rebuild(frame, belief, cell)
+            return kind
+        changed = belief != st.belief
+        if not changed.any():
+            return "unchanged"
+        if (st.belief[changed] == FREE).any():
+            # A free cell stopped being free: clear edges may now be blocked and nodes stand in
+            # walls, which the incremental update (known cells never change) cannot undo.
+            self._rebuild(frame, belief, cell)
+            return "rebuild: flip"
+        rows, cols = np.nonzero(changed.any(axis=1))[0], np.nonzero(changed.any(axis=0))[0]
+        box = (int(cols[0]), int(cols[-1]), int(rows[0]), int(rows[-1]))
+        st.belief = belief
+        st.frontiers.update(belief, box)
+        if self._cell_frontiers is not st.frontiers:
+            self._cell_frontiers.update(belief, box)
+        st.graph.update_all(belief, st.frontiers, box)
+        self._mark_blacklisted()
+        return "incremental"
+
+    def _rebuild(self, frame: PlanningFrame, belief: np.ndarray, cell: tuple[int, int]) -> None:
+        """Frontiers and graph from scratch, the robot's cell as the graph's extra node."""
+        cfg = self.sim_config
+        frontiers = FrontierMap(belief, cfg.frontier_block)
+        # Done is decided on frontier cells (blocks of one cell), whatever blocks the planners use.
+        self._cell_frontiers = frontiers if frontiers.block == 1 else FrontierMap(belief, 1)
+        graph = _Graph(frame.shape, cell, cfg)
+        h, w = frame.shape
+        graph.update_all(belief, frontiers, (0, w - 1, 0, h - 1))
+        if self.state is None:
+            self.state = BeliefState(cfg, belief, frontiers, graph)
+        else:
+            self.state.belief, self.state.frontiers, self.state.graph = belief, frontiers, graph
+        self.frame = frame
+        self._planner_stale = True
+        self._remark_visited()
+        self._mark_blacklisted()
+
+    def _locate(self, cell: tuple[int, int], kind: str) -> str:
+        """Set the robot's node: the nearest node a clear segment from the robot reaches,
+        else the robot's own cell as the extra node of a rebuilt graph."""
+        st = self.state
+        node = self._nearest_clear_node(cell)
+        if node is None:
+            self._rebuild(self.frame, st.belief, cell)
+            kind = "rebuild: relocate"
+            node = self._nearest_clear_node(cell)
+        if kind.startswith("rebuild"):
+            self.stats[kind] += 1
+        elif kind == "incremental":
+            self.stats[kind] += 1
+        g = st.graph
+        st.current = int(node)
+        st.position = cell
+        st.at_node = bool(np.abs(g.coords[node] - np.asarray(cell)).max() <= 1)
+        return kind
+
+    def _nearest_clear_node(self, cell: tuple[int, int]) -> int | None:
+        st = self.state
+        g = st.graph
+        c = g.coords[: g.n]
+        d2 = ((c - np.asarray(cell)) ** 2).sum(axis=1)
+        xs = g.xs
+        spacing = float(np.diff(xs).max()) if len(xs) > 1 else float(max(st.belief.shape))
+        near = np.nonzero(d2 <= (2.0 * spacing) ** 2)[0]
+        for i in near[np.argsort(d2[near], kind="stable")][:16]:
+            if segment_clear(st.belief, cell[0], cell[1], c[i, 0], c[i, 1]):
+                return int(i)
+        return None
+
+    # ------------------------------------------------------------------ guidepost, blacklist
+    def _mark_visited(self) -> None:
+        st = self.state
+        if st.at_node:
+            st.graph.mark_visited(st.current)
+            x, y = self.frame.world_of(*st.graph.coords[st.current])
+            self._visited_m.add((round(x, 3), round(y, 3)))
+
+    def _nodes_near(self, points_m: list[tuple[float, float]] | set, radius_cells: float) -> np.ndarray:
+        """Indices of graph nodes within ``radius_cells`` of any of the map-frame points."""
+        st = self.state
+        g = st.graph
+        if not points_m or g.n == 0:
+            return np.zeros(0, dtype=np.int64)
+        f = self.frame
+        pts = np.asarray(sorted(points_m), dtype=np.float64)
+        cells = np.stack([(pts[:, 0] - f.corner[0]) / f.resolution - 0.5,
+                          f.shape[0] - 0.5 - (pts[:, 1] - f.corner[1]) / f.resolution], axis=1)
+        hits = cKDTree(g.coords[: g.n]).query_ball_point(cells, radius_cells + 1e-9)
+        return np.unique(np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]))
+
+    def _remark_visited(self) -> None:
+        g = self.state.graph
+        for i in self._nodes_near(self._visited_m, 1.0):
+            g.mark_visited(int(i))
+
+    def _mark_blacklisted(self) -> None:
+        g = self.state.graph
+        for i in self._nodes_near(self.blacklist_m, self.config.blacklist_radius / self.frame.resolution):
+            if not g.visited_keys[g.keys[i]]:
+                g.mark_visited(int(i))
+
+    # ------------------------------------------------------------------ step 4
+    def _frontier_targets(self, dist: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+        """(M, 2) frontier cells that keep the exploration going, and what was left out."""
+        f = self._cell_frontiers.frontier
+        by, bx = np.nonzero(f)
+        counts = {"frontier": len(by), "small": 0, "unreachable": 0, "blacklisted": 0}
+        if len(by) == 0:
+            return np.zeros((0, 2), dtype=np.int64), counts
+        cells = np.stack([bx, by], axis=1).astype(np.int64)
+        big = np.ones(len(cells), dtype=bool)
+        if self.config.min_frontier_size > 0:
+            labels, _ = ndimage.label(f, structure=_EIGHT)
+            size_m = np.bincount(labels.ravel()) * self.frame.resolution
+            big = size_m[labels[by, bx]] >= self.config.min_frontier_size - 1e-9
+        reach = dist[cells[:, 1], cells[:, 0]] >= 0
+        black = np.zeros(len(cells), dtype=bool)
+        if self.blacklist_m:
+            xy = self.frame.world_of_cells(cells)
+            pts = np.asarray(self.blacklist_m)
+            near = np.hypot(xy[:, None, 0] - pts[None, :, 0], xy[:, None, 1] - pts[None, :, 1])
+            black = (near <= self.config.blacklist_radius).any(axis=1)
+        counts.update(small=int((~big).sum()), unreachable=int((big & ~reach).sum()),
+                      blacklisted=int((big & reach & black).sum()))
+        return cells[big & reach & ~black], counts
+
+    def _decide(self, now: float, xy: tuple[float, float], cell: tuple[int, int]) -> Plan:
+        st = self.state
+        dist, parent = _bfs4(st.belief, cell[0], cell[1])
+        st.known_reachable = int((dist >= 0).sum())
+        if self._planner_stale:
+            self.planner.reset(st)
+            self._planner_stale = False
+        for _ in range(4):
+            targets, counts = self._frontier_targets(dist)
+            if len(targets) == 0:
+                return self._done(xy, counts)
+            choice = self._choose(dist, parent, targets)
+            goal_m = self.frame.world_of(*choice.goal)
+            if self._progress_ok(goal_m, _path_length(xy, choice.path), now):
+                return self._exploring(choice, xy, len(targets))
+            self.blacklist_m.append(goal_m)
+            self.stats["blacklisted"] += 1
+            self._mark_blacklisted()
+            self._planner_stale = True
+            self.planner.reset(st)
+        return Plan("stuck", f"no progress towards any goal within progress_timeout "
+                             f"{self.config.progress_timeout:g} s; {len(self.blacklist_m)} goals blacklisted")
+
+    def _choose(self, dist: np.ndarray, parent: np.ndarray, targets: np.ndarray) -> _Choice:
+        """The planner's waypoint on the graph, else the nearest reachable frontier on the grid."""
+        st = self.state
+        g = st.graph
+        node = self.planner.plan(st)
+        if node is not None and 0 <= node < g.n and node != st.current:
+            goal = self.planner.goal_node(st) if hasattr(self.planner, "goal_node") else None
+            goal = int(node) if goal is None or not 0 <= goal < g.n else int(goal)
+            return _Choice(tuple(g.coords[node]), tuple(g.coords[goal]), self._graph_path(goal), "planner")
+        self.stats["fallback"] += 1
+        steps = dist[targets[:, 1], targets[:, 0]].astype(np.float64)
+        if (steps > 0).any():
+            steps[steps == 0] = np.inf  # the robot's own cell is a frontier its scans did not clear: later
+        i = int(np.argmin(steps))
+        target = (int(targets[i, 0]), int(targets[i, 1]))
+        return _Choice(target, target, self._grid_path(parent, target), "fallback")
+
+    def _graph_path(self, goal: int) -> list[tuple[float, float]]:
+        g = self.state.graph
+        src = self.state.current
+        d, pred = g.shortest_paths(src)
+        nodes = [goal]
+        if np.isfinite(d[goal]):
+            while nodes[-1] != src and pred[nodes[-1]] >= 0:
+                nodes.append(int(pred[nodes[-1]]))
+        else:
+            nodes.append(src)
+        return [tuple(p) for p in self.frame.world_of_cells(g.coords[nodes[::-1]]).tolist()]
+
+    def _grid_path(self, parent: np.ndarray, target: tuple[int, int]) -> list[tuple[float, float]]:
+        w = self.state.belief.shape[1]
+        v = target[1] * w + target[0]
+        flat = [v]
+        while parent[flat[-1]] >= 0:
+            flat.append(int(parent[flat[-1]]))
+        flat = flat[::-1]
+        g = self.state.graph
+        step = max(1, int(np.diff(g.xs).max())) if len(g.xs) > 1 else 1
+        keep = flat[::step] + ([flat[-1]] if (len(flat) - 1) % step else [])
+        cells = np.stack([np.asarray(keep) % w, np.asarray(keep) // w], axis=1)
+        return [tuple(p) for p in self.frame.world_of_cells(cells).tolist()]
+
+    def _progress_ok(self, goal: tuple[float, float], d: float, now: float) -> bool:
+        """explore_lite's progress rule on the path length ``d`` to ``goal``; False when the
+        goal is due for the blacklist."""
+        if self.config.progress_timeout is None:
+            return True
+        tr = self._track
+        if tr is None or math.hypot(goal[0] - tr.goal[0], goal[1] - tr.goal[1]) > self.frame.resolution + 1e-9:
+            self._track = _Track(goal, d, now)
+            return True
+        if d <= self.frame.resolution:
+            tr.arrived = now if tr.arrived is None else tr.arrived
+        if d < tr.best - PROGRESS_M:
+            tr.best, tr.since = d, now
+        if (now - tr.since >= self.config.progress_timeout
+                or (tr.arrived is not None and now - tr.arrived >= min(ARRIVED_S, self.config.progress_timeout))):
+            self._track = None
+            return False
+        return True
+
+    def _exploring(self, choice: _Choice, xy: tuple[float, float], frontiers: int) -> Plan:
+        f = self.frame
+        wp, goal = f.world_of(*choice.waypoint), f.world_of(*choice.goal)
+        d = math.hypot(goal[0] - xy[0], goal[1] - xy[1])
+        how = "graph planner " + getattr(self.planner, "name", "?") if choice.source == "planner" else (
+            "grid fallback (the planner found no target on its graph)")
+        return Plan("exploring", f"{how}: frontier goal at ({goal[0]:.2f}, {goal[1]:.2f}), {d:.1f} m away; "
+                                 f"{frontiers} reachable frontier cells",
+                    waypoint=wp, goal=goal, path=choice.path, source=choice.source, frontiers=frontiers)
+
+    def _done(self, xy: tuple[float, float], counts: dict[str, int]) -> Plan:
+        self._track = None
+        left = [f"{v} {k}" for k, v in counts.items() if k != "frontier" and v]
+        reason = (f"no reachable frontier left for a robot of radius {self.config.robot_radius:g} m"
+                  + (f" (frontier cells left out: {', '.join(left)})" if left else ""))
+        start = self._start_m
+        if self.config.return_to_start and start is not None:
+            if math.hypot(start[0] - xy[0], start[1] - xy[1]) > self.frame.resolution:
+                return Plan("done", reason + "; returning to the start", waypoint=start, goal=start,
+                            path=[xy, start], source="return")
+            reason += "; back at the start"
+        return Plan("done", reason)
+
+    # ------------------------------------------------------------------ visualisation
+    def frontiers_m(self) -> np.ndarray:
+        """(M, 2) map-frame centres in metres of the current frontier blocks (all of them)."""
+        if self.state is None:
+            return np.zeros((0, 2))
+        fm = self.state.frontiers
+        pts = fm.points().astype(np.float64) + (fm.block - 1) / 2.0
+        return self.frame.world_of_cells(pts)
+
+    def graph_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """((N, 2) node positions in metres, (E, 2) directed edges as node index pairs)."""
+        if self.state is None:
+            return np.zeros((0, 2)), np.zeros((0, 2), dtype=np.int64)
+        g = self.state.graph
+        return self.frame.world_of_cells(g.coords[: g.n]), g.edges()
