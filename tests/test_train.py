@@ -43,7 +43,11 @@ def test_resume_continues_counters_and_weights(tmp_path):
     first = load_checkpoint(run / "checkpoint.pt")
     with pytest.raises(SystemExit, match="--resume"):
         train(tiny_config(tmp_path, sac_episodes=3))  # refuses to overwrite a run
+    # A save killed mid-write leaves its temporary behind; the resumed run removes it.
+    stale = run / "buffer.pt.k1ll3d.tmp"
+    stale.write_bytes(b"half a buffer")
     run = train(tiny_config(tmp_path, sac_episodes=5), resume=True)
+    assert not stale.exists()
     second = load_checkpoint(run / "checkpoint.pt")
     assert second["counters"]["sac_episodes"] == 5
     assert second["counters"]["sac_updates"] == first["counters"]["sac_updates"] + 2 * 2

@@ -35,6 +35,22 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used (missing, corrupted, of the wrong kind)."""
 
 
+def remove_stale_temporaries(directory: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files that a process killed inside :func:`save_atomic` left in
+    ``directory`` (``NAME.XXXXXX.tmp`` beside ``NAME``), and return them.
+
+    Call it only where no other process is writing checkpoints into ``directory`` (a run
+    being resumed): a killed save never renames its temporary, so nothing else cleans it up,
+    and a replay buffer's can be large.
+    """
+    removed = []
+    for tmp in Path(directory).glob("*.pt.*.tmp"):
+        if tmp.is_file():
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` to a temporary file beside ``path``, then rename over it.
 

@@ -72,6 +72,7 @@ from deepexplore.policy.checkpoint import (
     checked_net_config,
     load_checkpoint,
     policy_checkpoint,
+    remove_stale_temporaries,
     run_checkpoint,
     save_atomic,
 )
@@ -257,6 +258,8 @@ class TrainingRun:
         ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
         if ckpt is not None:
             cfg = _resumed_config(cfg, ckpt["config"], overrides)
+            for tmp in remove_stale_temporaries(run) + remove_stale_temporaries(run / "snapshots"):
+                log.info("removed %s, left by a save that was killed", tmp)
         elif self.ckpt_path.exists():
             raise SystemExit(f"error: {run} already holds a run; pass --resume to continue it or choose another "
                              "--run-dir")
