@@ -222,6 +222,12 @@ def _terminate(pool: ProcessPoolExecutor) -> None:
         if p.is_alive():  # SIGTERM is not ignored in workers, but a process stuck in the kernel may linger
             p.kill()
             p.join(1.0)
+    # Let the executor's manager thread see its dead workers and close its wake-up pipe now:
+    # otherwise the interpreter's exit hook can write to that pipe while the thread closes it,
+    # and prints "OSError: Bad file descriptor" after the run's last line.
+    manager = getattr(pool, "_executor_manager_thread", None)
+    if manager is not None:
+        manager.join(3.0)
 
 
 def run_settings(config: SimConfig, motion: str, max_steps: int | None,
