@@ -141,6 +141,7 @@ def _explore_setup(args):
     planner_name = args.planner or _default_planner()
     planner = make_planner(planner_name, **_planner_kwargs(args).get(planner_name, {}))
     sim = make_explorer(gridmap, PROFILES[args.profile], args.motion)
+    gridmap = sim.map  # resampled to the profile's cell size where it had another
     return gridmap, planner, sim, _picture_scale(args.scale, gridmap.width, gridmap.height)
 
 
@@ -167,6 +168,8 @@ def cmd_explore(args) -> int:
         print("interrupted: the episode did not finish; nothing written", file=sys.stderr)
         return 130
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
+    if "resampled_from" in gridmap.meta:
+        print(f"resampled     from {gridmap.meta['resampled_from']:g} m to {gridmap.resolution:g} m cells")
     print(f"planner       {planner.name}")
     ending = "done" if result.success else "NOT done: " + result.end_reason
     if result.continuous:

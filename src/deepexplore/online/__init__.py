@@ -12,7 +12,9 @@ from deepexplore.online.engine import (
     Plan,
     parse_pose,
 )
-from deepexplore.online.grid import (
+from deepexplore.online.rosmap import load_occupancy_grid, ros_map_values
+from deepexplore.online.simrobot import SimRobot
+from deepexplore.sensing.occupancy import (
     GridError,
     OccupancyGrid,
     PlanningFrame,
@@ -22,8 +24,6 @@ from deepexplore.online.grid import (
     resample,
     ros_to_belief,
 )
-from deepexplore.online.rosmap import load_occupancy_grid, ros_map_values
-from deepexplore.online.simrobot import SimRobot
 
 __all__ = ["BeliefState", "EngineConfig", "ExplorationEngine", "GridError", "OccupancyGrid", "PRIVILEGED_PLANNERS",
            "Plan", "PlanningFrame", "frame_covering", "inflate", "inflation_kernel", "load_occupancy_grid",

@@ -2,7 +2,7 @@
 
 :class:`ExplorationEngine` is what a robot runs (the ROS node is a thin shell over it). Each
 :meth:`~ExplorationEngine.update` takes the robot's own SLAM grid (ROS OccupancyGrid
-semantics, any resolution; :mod:`deepexplore.online.grid`) and its pose in metres, and
+semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in metres, and
 
 1. **resamples** the grid conservatively onto the profile's planning grid (a wall never
    opens) and inflates obstacles by ``robot_radius``; the result is the planning belief;
@@ -42,7 +42,11 @@ from scipy.spatial import cKDTree
 
 from deepexplore.config import PROFILES, SimConfig
 from deepexplore.graph.informative import InformativeGraph
-from deepexplore.online.grid import (
+from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners.base import Planner
+from deepexplore.sensing.belief import FREE, UNKNOWN
+from deepexplore.sensing.frontiers import FrontierMap
+from deepexplore.sensing.occupancy import (
     OccupancyGrid,
     PlanningFrame,
     frame_covering,
@@ -50,10 +54,6 @@ from deepexplore.online.grid import (
     inflation_kernel,
     resample,
 )
-from deepexplore.planners import make_planner, parse_planner_spec
-from deepexplore.planners.base import Planner
-from deepexplore.sensing.belief import FREE, UNKNOWN
-from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sim.explorer import Explorer
 
@@ -80,7 +80,7 @@ class EngineConfig:
       (``large``: 0.4 m cells, 20 m sensor, 2 m node lattice). The ``small`` profile counts in
       cells of any size and plans at the first grid's own resolution.
     - ``robot_radius``: the robot as a disc; free cells a robot centred there would overlap
-      an obstacle from are blocked (:func:`~deepexplore.online.grid.inflation_kernel`: up to
+      an obstacle from are blocked (:func:`~deepexplore.sensing.occupancy.inflation_kernel`: up to
       half a planning cell needs no inflation).
     - ``min_frontier_size``: frontier clusters (8-connected frontier cells, one cell counting
       as a planning cell's side) shorter than this do not keep the exploration going
@@ -317,7 +317,7 @@ class ExplorationEngine:
 
     ``planner`` (optional) is a planner object to use instead of ``config.planner``.
     After each ``update``, ``state`` (the :class:`BeliefState`) and ``frame`` (the
-    :class:`~deepexplore.online.grid.PlanningFrame`) describe the planning grid, and
+    :class:`~deepexplore.sensing.occupancy.PlanningFrame`) describe the planning grid, and
     ``stats`` counts rebuilds by cause, blacklisted goals and fallbacks.
     """
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from deepexplore.maps.loaders import _image_channels, _open_image, load_ros_map
-from deepexplore.online.grid import OccupancyGrid
+from deepexplore.sensing.occupancy import OccupancyGrid
 
 
 def ros_map_values(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tuple[float, float, float]]:

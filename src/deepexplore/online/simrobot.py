@@ -14,9 +14,9 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap
-from deepexplore.online.grid import OccupancyGrid
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN, new_belief
 from deepexplore.sensing.lidar import scan
+from deepexplore.sensing.occupancy import OccupancyGrid
 
 
 class SimRobot:

@@ -6,7 +6,9 @@ training semantics (decide on arrival at the previous waypoint).
 
 Construction refuses, with a :class:`MapError` that names the fix, what no episode could
 explore: a profile whose lattice cannot cover the map (:func:`check_profile_fits`) and a
-start sealed off from the map (:func:`check_start_not_sealed`). A sealed start is an error
+start sealed off from the map (:func:`check_start_not_sealed`). A map at another cell size
+than a metric profile's is first resampled onto it (:func:`fit_to_profile`); ``sim.map`` is
+the map the simulator runs on. A sealed start is an error
 rather than an end reason because nothing about it depends on the planner: every planner's
 episode would end at once, "done" with a path of 0.
 """
@@ -23,9 +25,10 @@ from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph, node_features
 from deepexplore.graph.observation import GraphObs
 from deepexplore.maps.gridmap import GridMap, MapError
-from deepexplore.sensing.belief import FREE, new_belief
+from deepexplore.sensing.belief import FREE, OCCUPIED, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
+from deepexplore.sensing.occupancy import OccupancyGrid, frame_covering, resample
 
 
 class InvalidMoveError(ValueError):
@@ -57,23 +60,73 @@ def lattice_spacing(shape: tuple[int, int], config: SimConfig) -> float:
     return max((w - 1) / max(1, nx - 1), (h - 1) / max(1, ny - 1))
 
 
+START_SNAP_M = 1.0  # how far (metres) a start may move to the nearest free cell after resampling
+
+
+def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
+    """``gridmap`` at the profile's cell size: the same object when it already is (or when the
+    profile counts in cells, ``config.resolution == 1``, as the small profile does), else its
+    ground truth resampled onto ``config.resolution``-metre cells whose lattice starts at the
+    map's origin (lower-left corner).
+
+    The resampling is conservative, so a wall never opens: a coarse cell is free only if
+    every fine cell it overlaps (by a positive area) is free; a coarse cell reaching past the
+    map's edge is occupied. It is :func:`deepexplore.sensing.occupancy.resample` with
+    ``free_fraction=1``, the rule the robot engine plans with. The start becomes the coarse
+    cell holding the start cell's centre, or, when that cell is not free, the nearest free
+    coarse cell within :data:`START_SNAP_M` metres; with none, :class:`MapError`.
+    ``meta["resampled_from"]`` of the result is the original resolution. A map in pixels
+    (``resolution == 1``, the package's unit for Dungeon maps) has no metric size and is
+    refused.
+    """
+    R = float(config.resolution)
+    r = float(gridmap.resolution)
+    if R == 1.0 or abs(r - R) <= 1e-6 * R:
+        return gridmap
+    if r == 1.0:  # the package's unit for maps in pixels (Dungeon PNGs, GridMap's default)
+        raise MapError(
+            f"map {gridmap.name!r} is in pixels (resolution 1), but the {config.name!r} profile is set "
+            f"for {R:g} m cells; use a map with a metric resolution (office:SEED, forest:SEED, or a ROS "
+            f"map at any m/cell, which is resampled to {R:g} m cells) or --profile small")
+    ox, oy = float(gridmap.origin[0]), float(gridmap.origin[1])
+    belief = np.where(gridmap.free, FREE, OCCUPIED).astype(np.uint8)
+    fine = OccupancyGrid.from_belief(belief, r, (ox, oy, 0.0))
+    frame = frame_covering(fine, R, (ox, oy))
+    free = resample(fine, frame, free_fraction=1.0) == FREE
+    sx, sy = gridmap.start
+    x, y = ox + (sx + 0.5) * r, oy + (gridmap.height - sy - 0.5) * r
+    col, row = frame.cell_of(x, y)
+    hc, wc = free.shape
+    col, row = min(max(col, 0), wc - 1), min(max(row, 0), hc - 1)
+    if not free[row, col]:
+        rows, cols = np.nonzero(free)
+        centres = frame.world_of_cells(np.stack([cols, rows], axis=1)) if rows.size else np.zeros((0, 2))
+        d = np.hypot(centres[:, 0] - x, centres[:, 1] - y)
+        if not d.size or d.min() > START_SNAP_M + 1e-9:
+            raise MapError(
+                f"map {gridmap.name!r}: start {gridmap.start} (x {x:.2f} m, y {y:.2f} m) has no free "
+                f"{R:g} m cell within {START_SNAP_M:g} m once the {r:g} m map is resampled to the "
+                f"{config.name!r} profile's {R:g} m cells (a wall never opens, so narrow free space "
+                f"closes); choose a start in open space with --start X,Y (cells of the original map)")
+        i = int(np.argmin(d))
+        col, row = int(cols[i]), int(rows[i])
+    meta = dict(gridmap.meta)
+    meta["resampled_from"] = r
+    return GridMap(free=free, start=(col, row), resolution=R, origin=frame.corner, name=gridmap.name, meta=meta)
+
+
 def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
     """Raise :class:`MapError` when the profile cannot explore the map at all.
 
-    - Cell size: a profile's lengths are in cells of its own grid, so the large profile
-      (0.4 m cells) would see a Dungeon PNG (pixels) with a 20-pixel sensor. The small
-      profile is in pixels (``resolution == 1``) and takes maps of any cell size, as the
-      paper's training does.
+    - Cell size: a profile's lengths are in cells of its own grid; a map at another
+      resolution is resampled (:func:`fit_to_profile`) and checked as resampled, which
+      fails when its start has no free cell nearby. The small profile is in pixels
+      (``resolution == 1``) and takes maps of any cell size, as the paper's training does.
     - Map size: the small profile's lattice is a fixed 30 x 30 points spread over the whole
       map, so on a big map its nodes lie further apart than the sensor reaches; the first
       scan then holds no node to move to and the episode ends at once (``no_target``).
     """
-    if config.resolution != 1.0 and abs(gridmap.resolution - config.resolution) > 1e-6 * config.resolution:
-        raise MapError(
-            f"map {gridmap.name!r} has {gridmap.resolution:g} m cells, but the {config.name!r} profile "
-            f"is set for {config.resolution:g} m cells; use a map at that resolution (office:SEED, "
-            f"forest:SEED, or a ROS map saved at {config.resolution:g} m/cell) or --profile small"
-        )
+    gridmap = fit_to_profile(gridmap, config)
     spacing = lattice_spacing(gridmap.shape, config)
     if spacing > config.sensor_range:
         if config.node_spacing is not None:
@@ -85,8 +138,8 @@ def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
             f"map {gridmap.name!r} is {gridmap.width} x {gridmap.height} cells: the {config.name!r} profile's "
             f"{nx} x {ny} node lattice would put nodes {spacing:.0f} cells apart, further than the sensor "
             f"range ({config.sensor_range:g} cells), so the robot would see no node to move to. Resample the "
-            f"map to at most {side} cells a side (e.g. a coarser resolution), or use --profile large with a "
-            f"map at 0.4 m cells (its nodes are a fixed 2 m apart)")
+            f"map to at most {side} cells a side (e.g. a coarser resolution), or use --profile large "
+            f"(maps at any resolution; its nodes are a fixed 2 m apart)")
 
 
 def check_start_not_sealed(sim: "Explorer") -> None:
@@ -129,6 +182,7 @@ class Explorer:
     far_waypoints: bool = False
 
     def __init__(self, gridmap: GridMap, config: SimConfig = SMALL) -> None:
+        gridmap = fit_to_profile(gridmap, config)
         check_profile_fits(gridmap, config)
         self.map = gridmap
         self.config = config
