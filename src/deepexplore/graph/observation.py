@@ -19,7 +19,7 @@ The three builders (``Explorer.observation``, ``SparseGraph.observation``,
 (:meth:`GraphObs.pad`), the replay buffer and the DAgger dataset store its compact record
 (:meth:`GraphObs.compact`, :func:`compact_record`), the planner feeds it to a network
 (:meth:`GraphObs.to_tensors`) and :func:`deepexplore.policy.batch.collate` batches many.
-``GraphObs`` is also a read-only mapping from those key names to arrays, so stored records
+``GraphObs`` is also a mapping from those key names to arrays, so stored records
 (plain dicts, as checkpoints must hold) and live observations go through the same code.
 """
 
