@@ -160,6 +160,13 @@ def test_bad_counts_are_argument_errors(argv, fragment, capsys):
     assert e.value.code == 2 and fragment in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("value", ["0", "-5", "1.5"])
+def test_explore_max_steps_must_be_a_positive_whole_number(value, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["explore", "--planner", "nearest", "--map", "generated:0", "--max-steps", value])
+    assert e.value.code == 2 and "--max-steps: must be a whole number >= 1" in capsys.readouterr().err
+
+
 def test_offset_past_the_set_is_refused(capsys, tmp_path):
     for i in range(2):
         write_room(tmp_path / f"{i}.png")

@@ -424,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="discrete: decide on arrival at each node; continuous: drive and replan every "
                         "replan_period_s, reporting metres and seconds (default: the profile's, continuous "
                         "for large)")
-    e.add_argument("--max-steps", type=int, default=None,
+    e.add_argument("--max-steps", type=_whole(1), default=None,
                    help="cap: decisions (discrete) or this many edges' worth of driving time (continuous); "
                         "default: the profile's")
     e.add_argument("--checkpoint", default=None, help="policy checkpoint for --planner drl")
