@@ -180,19 +180,25 @@ def _probe(net: PolicyNet, path: Path) -> None:
     net.drop_inference_cache()  # packed for the probe's fp32 pass; the planner packs for its own precision
 
 
-def _build_policy(net_cfg: dict, state: Any, path: Path) -> PolicyNet:
+def load_weights(net: torch.nn.Module, state: Any, path: str | os.PathLike, key: str) -> None:
+    """``net.load_state_dict(state)``, with a :class:`CheckpointError` naming the file and the
+    checkpoint entry ``key`` when ``state`` is missing, not a state dict, or does not fit."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} has no {key!r} weights (found {type(state).__name__}); "
+                              "the file is damaged")
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"checkpoint {path}: its {key!r} weights do not match the network ({e})") from e
+
+
+def _build_policy(net_cfg: dict, state: Any, path: Path, key: str) -> PolicyNet:
     """``PolicyNet(net_cfg)`` with ``state`` loaded and checked (finite weights, finite scores)."""
     try:
         net = PolicyNet(NetConfig(**net_cfg))
     except (TypeError, ValueError, RuntimeError) as e:  # sizes of the wrong type or out of range
         raise CheckpointError(f"checkpoint {path}: net_config {net_cfg} does not describe a network ({e})") from e
-    if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path}: the weights are a {type(state).__name__}, not a state dict; "
-                              "the file is damaged")
-    try:
-        net.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as e:
-        raise CheckpointError(f"checkpoint {path} does not match the policy network: {e}") from e
+    load_weights(net, state, path, key)
     check_finite(state, path)
     net.eval()
     _probe(net, path)
@@ -217,7 +223,7 @@ def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet,
         raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
     if weights_key not in ckpt:
         raise CheckpointError(f"checkpoint {path} has no {weights_key!r} weights; the file is damaged")
-    net = _build_policy(checked_net_config(ckpt, path), ckpt[weights_key], path)
+    net = _build_policy(checked_net_config(ckpt, path), ckpt[weights_key], path, weights_key)
     meta = ckpt.get("meta", {})
     return net, meta if isinstance(meta, dict) else {}
 

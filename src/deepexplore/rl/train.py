@@ -71,6 +71,7 @@ from deepexplore.policy.checkpoint import (
     check_finite,
     checked_net_config,
     load_checkpoint,
+    load_weights,
     policy_checkpoint,
     remove_stale_temporaries,
     run_checkpoint,
@@ -325,7 +326,7 @@ class TrainingRun:
         """Load ``init`` (an --init-policy checkpoint) into the actor; the run's lineage."""
         init_file = self.run_dir / "init_policy.json"
         if init is not None:
-            _load_weights(self.actor, init.get("policy"), self.cfg.init_policy, "policy")
+            load_weights(self.actor, init.get("policy"), self.cfg.init_policy, "policy")
             check_finite(init["policy"], self.cfg.init_policy)  # a diverged model would train on NaN
             # Recorded once, so the lineage survives even if the file at init_policy changes later.
             init_file.write_text(json.dumps({"path": self.cfg.init_policy, "meta": init.get("meta", {})},
@@ -348,7 +349,7 @@ class TrainingRun:
 
     def _restore(self, ckpt: dict) -> None:
         """Weights, optimisers, buffer, counters and RNG states as ``save`` left them."""
-        _load_weights(self.actor, ckpt.get("actor"), self.ckpt_path, "actor")
+        load_weights(self.actor, ckpt.get("actor"), self.ckpt_path, "actor")
         try:
             self.bc_opt.load_state_dict(ckpt["bc_optimizer"])
             if ckpt.get("learner"):
@@ -612,17 +613,6 @@ def _net_config_of(ckpt: dict, path, **changes) -> NetConfig:
         return NetConfig(**{**raw, **changes})
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path}: net_config {raw} does not describe a network ({e})") from e
-
-
-def _load_weights(net: PolicyNet, state, path, key: str) -> None:
-    """``net.load_state_dict(state)``, with a CheckpointError for a missing or mismatched state."""
-    if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path} has no {key!r} weights (found {type(state).__name__}); "
-                              "the file is damaged")
-    try:
-        net.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as e:
-        raise CheckpointError(f"checkpoint {path}: its {key!r} weights do not match the network ({e})") from e
 
 
 def _stopped(run: TrainingRun) -> str:
