@@ -28,14 +28,19 @@ def _parse_start(text: str | None) -> tuple[int, int] | None:
     return x, y
 
 
+def _int_or_none(text: str) -> int | None:
+    """``text`` as a whole number, or None (each flag's parser words its own error)."""
+    try:
+        return int(text)
+    except ValueError:
+        return None
+
+
 def _shift_count(text: str) -> int:
     # Only parsed when the flag is given, so `deepexplore --help` still does not load torch.
     from deepexplore.planners.drl import MAX_SHIFTS
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if not 1 <= value <= MAX_SHIFTS:
+    value = _int_or_none(text)
+    if value is None or not 1 <= value <= MAX_SHIFTS:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1 and at most {MAX_SHIFTS} (1: the policy "
                                          f"alone), got {text!r}")
     return value
@@ -44,11 +49,8 @@ def _shift_count(text: str) -> int:
 def _whole(minimum: int):
     """An argparse type: a whole number >= ``minimum``."""
     def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = minimum - 1
-        if value < minimum:
+        value = _int_or_none(text)
+        if value is None or value < minimum:
             raise argparse.ArgumentTypeError(f"must be a whole number >= {minimum}, got {text!r}")
         return value
     return parse
@@ -65,11 +67,8 @@ def _available_cpus() -> int:
 def _worker_flag(text: str) -> int:
     """``--workers``: 1 up to MAX_WORKERS_PER_CPU per CPU (each worker holds a simulator and models)."""
     most = MAX_WORKERS_PER_CPU * _available_cpus()
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if not 1 <= value <= most:
+    value = _int_or_none(text)
+    if value is None or not 1 <= value <= most:
         raise argparse.ArgumentTypeError(f"must be a whole number from 1 to {most} ({MAX_WORKERS_PER_CPU} per CPU "
                                          f"here), got {text!r}")
     return value
