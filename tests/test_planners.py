@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import heapq
 import os
 from pathlib import Path
@@ -185,9 +186,16 @@ def test_run_episode_max_steps_and_no_target():
         def plan(self, sim):
             return None
 
-    result = run_discrete_episode(sim, GiveUp())
-    assert result.steps == 0 and result.end_reason == "no_target" and not result.success
-    assert result.distance_cells == 0.0 and len(result.planning_s) == 1
+    # A planner that finds nothing while frontiers are reachable: the loop drives on towards
+    # the nearest one (graph/anchors.py) and counts each such decision.
+    result = run_discrete_episode(sim, GiveUp(), max_steps=4)
+    assert result.steps == 4 and result.end_reason == "max_steps" and result.rescues == 4
+    assert result.distance_cells > 0 and len(result.planning_s) == 4
+    # Nothing left anywhere but the done criterion unmet (it never is here): no_target.
+    never_done = Explorer(generate_dungeon(25), dataclasses.replace(SMALL, done_unknown_cells=-1))
+    result = run_discrete_episode(never_done, GiveUp())
+    assert result.end_reason == "no_target" and not result.success and result.explored > 0.99
+    assert result.rescues == result.steps > 0
 
 
 def test_run_episode_on_step_callback():

@@ -70,7 +70,7 @@ class InformativeGraph(LatticeGraph):
         self._visible_frontiers = np.zeros(self.coords.shape[0], dtype=np.int64)
         self._utility_pending = np.zeros(self.coords.shape[0], dtype=np.bool_)
         self._pending_sources: tuple[np.ndarray, FrontierMap] | None = None
-        self.visited_keys = np.zeros(self.num_lattice + 1, dtype=np.bool_)
+        self.visited_keys = np.zeros(self.num_keys, dtype=np.bool_)
         self.visited_keys[self.extra_key] = True
 
     def _grow(self, need: int) -> None:
@@ -112,6 +112,17 @@ class InformativeGraph(LatticeGraph):
             if self._pending_sources is not None:
                 dirty |= self._utility_pending[: self.n]
             self._compute_utility(belief, frontiers, np.nonzero(dirty)[0])
+        return new
+
+    def add_anchors_all(self, belief: np.ndarray, frontiers: FrontierMap, cells: np.ndarray) -> np.ndarray:
+        """``add_anchors`` plus the new nodes' utilities (no other node's utility depends on them)."""
+        new = self.add_anchors(belief, cells)
+        self._grow(self.n)
+        if len(new):
+            if self._pending_sources is not None:
+                self._utility_pending[new] = True
+            else:
+                self._compute_utility(belief, frontiers, new)
         return new
 
     def flush_utility(self) -> None:

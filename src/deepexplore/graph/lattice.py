@@ -1,6 +1,9 @@
 """A k-nearest-neighbour collision-free graph on a node lattice over known free space.
 
-Nodes are the lattice points lying in known free cells plus one extra node (the robot's start).
+Nodes are the lattice points lying in known free cells, one extra node (the robot's start) and
+any *anchor* nodes the simulator adds at free cells the lattice misses (``add_anchors``: a
+doorway narrower than the lattice spacing, a frontier that no lattice node sees; see
+:mod:`deepexplore.graph.anchors`).
 Each node keeps its k nearest nodes (ties broken by node key, so the graph does not depend on
 the order in which nodes were discovered) and a flag per slot saying whether the straight
 segment to that neighbour crosses only known free cells. Edges are therefore directed, as in
@@ -9,6 +12,8 @@ the paper's code, and the node itself is its own nearest neighbour (a self-loop 
 ``update`` is incremental but provably equal to ``rebuild``: known cells never change, so a
 clear segment stays clear; a blocked segment can only open if it crosses the changed box; and
 a node's k-NN set can only change if a new node is at least as close as its current k-th.
+Anchors are part of the graph's definition, like the start: ``rebuild`` keeps them, and a
+graph rebuilt from the same belief with the same anchors is the same graph.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from scipy.spatial import cKDTree
 from deepexplore.config import SimConfig
 from deepexplore.graph import kernels
 from deepexplore.sensing.belief import FREE
+from deepexplore.sensing.raycast import segment_clear
 
 Box = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
 
@@ -68,10 +74,14 @@ class LatticeGraph:
         self.extra_key = self.key_of(ex, ey)
         if self.extra_key < 0:
             self.extra_key = self.num_lattice  # off-lattice start gets its own key
-        self.index_of_key = np.full(self.num_lattice + 1, -1, dtype=np.int64)
+        # Keys: lattice points, then the start (when off the lattice), then one per cell for
+        # anchors (anchor_key), so that every node has a key that says where it is.
+        self.num_keys = self.num_lattice + 1 + shape[0] * shape[1]
+        self.index_of_key = np.full(self.num_keys, -1, dtype=np.int64)
 
         cap = 64
         self.n = 0
+        self.num_anchors = 0
         self.coords = np.zeros((cap, 2), dtype=np.int64)
         self.keys = np.zeros(cap, dtype=np.int64)
         self.knn = np.zeros((cap, self.k), dtype=np.int64)
@@ -79,6 +89,8 @@ class LatticeGraph:
         self.edge_ok = np.zeros((cap, self.k), dtype=np.bool_)
         self._add_nodes(np.array([[ex, ey]], dtype=np.int64), np.array([self.extra_key]))
         self._tree: cKDTree | None = None
+        self._tree_base: cKDTree | None = None
+        self._back = np.zeros((0, 2), dtype=np.int64)
 
     # ------------------------------------------------------------------ nodes
     def key_of(self, x: int, y: int) -> int:
@@ -86,6 +98,20 @@ class LatticeGraph:
             return -1
         c, r = self._col_of_x[x], self._row_of_y[y]
         return int(r * len(self.xs) + c) if c >= 0 and r >= 0 else -1
+
+    def anchor_key(self, x: int, y: int) -> int:
+        """The key of an anchor node at cell (x, y)."""
+        return self.num_lattice + 1 + int(y) * self.shape[1] + int(x)
+
+    def node_at(self, x: int, y: int) -> int:
+        """Index of the node at cell (x, y) (lattice point, start or anchor), or -1."""
+        if not (0 <= x < self.shape[1] and 0 <= y < self.shape[0]):
+            return -1
+        for key in (self.key_of(x, y), self.extra_key, self.anchor_key(x, y)):
+            i = self.index_of_key[key] if key >= 0 else -1
+            if i >= 0 and self.coords[i, 0] == x and self.coords[i, 1] == y:
+                return int(i)
+        return -1
 
     def _grow(self, need: int) -> None:
         cap = self.coords.shape[0]
@@ -108,6 +134,7 @@ class LatticeGraph:
         self.keys[idx] = keys
         self.index_of_key[keys] = idx
         self.n += m
+        self.num_anchors += int((keys > self.num_lattice).sum())
         return idx
 
     def _free_lattice_in(self, belief: np.ndarray, box: Box) -> tuple[np.ndarray, np.ndarray]:
@@ -124,31 +151,42 @@ class LatticeGraph:
 
     # ------------------------------------------------------------------ k-NN
     def _knn_rows(self, rows: np.ndarray) -> None:
-        n = self.n
+        """Recompute the k-NN slots of ``rows``: lattice and start nodes choose among lattice and
+        start nodes only (an anchor never displaces one of their neighbours, so adding anchors
+        leaves every existing edge in place); anchors choose among all nodes."""
         if len(rows) == 0:
             return
-        coords = self.coords[:n]
-        keys = self.keys[:n]
-        tree = self._tree
-        k = min(self.k, n)
-        q = min(n, self.k + 8)
+        anchor = self.keys[rows] > self.num_lattice
+        base = np.nonzero(self.keys[: self.n] <= self.num_lattice)[0]
+        self._knn_query(rows[~anchor], self._tree_base, base)
+        self._knn_query(rows[anchor], self._tree, np.arange(self.n))
+
+    def _knn_query(self, rows: np.ndarray, tree: cKDTree | None, pool: np.ndarray) -> None:
+        """k-NN slots of ``rows`` among the nodes ``pool`` (indexed by ``tree``)."""
+        m = len(pool)
+        if len(rows) == 0 or m == 0:
+            return
+        coords = self.coords[: self.n]
+        keys = self.keys[: self.n]
+        k = min(self.k, m)
+        q = min(m, self.k + 8)
         pending = rows
         while len(pending):
             _, idx = tree.query(coords[pending], k=q)
-            idx = idx.reshape(len(pending), q)
+            idx = pool[idx.reshape(len(pending), q)]
             diff = coords[idx] - coords[pending][:, None, :]
             d2 = (diff * diff).sum(-1)
-            order = np.argsort(d2 * (self.num_lattice + 2) + keys[idx], axis=1, kind="stable")
+            order = np.argsort(d2 * (self.num_keys + 1) + keys[idx], axis=1, kind="stable")
             d2s = np.take_along_axis(d2, order, 1)
             chosen = np.take_along_axis(idx, order, 1)[:, :k]
             # Ties at the k-th distance may extend past the q returned; ask for more then.
-            ambiguous = (q < n) & (d2s[:, k - 1] >= d2.max(axis=1))
+            ambiguous = (q < m) & (d2s[:, k - 1] >= d2.max(axis=1))
             done = pending[~ambiguous]
             self.knn[done, :k] = chosen[~ambiguous]
             self.knn[done, k:] = 0
             self.knn_count[done] = k
             pending = pending[ambiguous]
-            q = min(n, 2 * q)
+            q = min(m, 2 * q)
 
     # ------------------------------------------------------------------ update
     def update(self, belief: np.ndarray, box: Box) -> np.ndarray:
@@ -156,8 +194,38 @@ class LatticeGraph:
         n_old = self.n
         coords, keys = self._free_lattice_in(belief, box)
         new = self._add_nodes(coords, keys)
+        self._link(belief, n_old, new)
+        # Rows just redone are exact already; re-checking their blocked slots is harmless.
+        x0, x1, y0, y1 = box
+        kernels.recheck_blocked(belief, self.coords, self.knn, self.knn_count, self.edge_ok,
+                                self.n, x0, x1, y0, y1)
+        self._refresh_back(belief)
+        return new
+
+    def add_anchors(self, belief: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Add anchor nodes at the free cells ``cells`` ((M, 2) x, y) and link them; return the
+        indices of the nodes added (a cell that already holds a node adds none)."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        h, w = self.shape
+        if len(cells) and ((cells < 0).any() or (cells[:, 0] >= w).any() or (cells[:, 1] >= h).any()):
+            raise ValueError(f"anchor cells must lie in the {w} x {h} map, got {cells.tolist()}")
+        if len(cells) and (belief[cells[:, 1], cells[:, 0]] != FREE).any():
+            raise ValueError("anchor nodes must lie in known free cells")
+        fresh = np.asarray([self.node_at(int(x), int(y)) < 0 for x, y in cells], dtype=bool)
+        cells = np.unique(cells[fresh], axis=0) if fresh.any() else cells[:0]
+        keys = self.num_lattice + 1 + cells[:, 1] * w + cells[:, 0]
+        n_old = self.n
+        new = self._add_nodes(cells, keys)
+        self._link(belief, n_old, new)
+        self._refresh_back(belief)
+        return new
+
+    def _link(self, belief: np.ndarray, n_old: int, new: np.ndarray) -> None:
+        """k-NN rows and collision flags after nodes ``new`` joined the ``n_old`` before them."""
         n = self.n
         self._tree = cKDTree(self.coords[:n])
+        base = self.keys[:n] <= self.num_lattice
+        self._tree_base = self._tree if base.all() else cKDTree(self.coords[:n][base])
         if n_old == 0 or len(new) == n:
             redo = np.arange(n)
         else:
@@ -167,6 +235,8 @@ class LatticeGraph:
             kth = self.knn[old, np.maximum(self.knn_count[old] - 1, 0)]
             dk2 = ((self.coords[old] - self.coords[kth]) ** 2).sum(-1)
             if len(new):
+                # (A superset for lattice rows when the new nodes are anchors: redoing a row
+                # is exact whether or not its set changed.)
                 dnew, _ = cKDTree(self.coords[new]).query(self.coords[old], k=1)
                 # Integer squared distances, so a half-cell margin is exact; "<=" keeps ties,
                 # which a smaller key may win.
@@ -176,11 +246,6 @@ class LatticeGraph:
             redo = np.concatenate([old[touched], new])
         self._knn_rows(redo)
         kernels.check_rows(belief, self.coords, self.knn, self.knn_count, redo, self.edge_ok)
-        # Rows just redone are exact already; re-checking their blocked slots is harmless.
-        x0, x1, y0, y1 = box
-        kernels.recheck_blocked(belief, self.coords, self.knn, self.knn_count, self.edge_ok,
-                                n, x0, x1, y0, y1)
-        return new
 
     def rebuild(self, belief: np.ndarray) -> None:
         """Recompute every node, k-NN set and edge from ``belief`` (the reference for ``update``)."""
@@ -189,6 +254,7 @@ class LatticeGraph:
         every = np.arange(self.n)
         self._knn_rows(every)
         kernels.check_rows(belief, self.coords, self.knn, self.knn_count, every, self.edge_ok)
+        self._refresh_back(belief)
 
     # ------------------------------------------------------------------ queries
     def neighbour_arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -200,11 +266,42 @@ class LatticeGraph:
         return out, mask
 
     def _edge_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
-        """(sources, targets) of the directed edges, self-loops excluded, in row order."""
+        """(sources, targets) of the directed edges, self-loops excluded: the k-NN slots in row
+        order, then the reverse of each anchor's edges that its neighbour lacks."""
         rows, slots = np.nonzero(self.edge_ok[: self.n])
         cols = self.knn[rows, slots]
         keep = rows != cols
-        return rows[keep], cols[keep]
+        rows, cols = rows[keep], cols[keep]
+        back = self._back_edges(rows, cols)
+        if len(back):
+            rows, cols = np.concatenate([rows, back[:, 0]]), np.concatenate([cols, back[:, 1]])
+            order = np.argsort(rows, kind="stable")
+            rows, cols = rows[order], cols[order]
+        return rows, cols
+
+    def _back_edges(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """The reverse anchor edges that ``rows -> cols`` lacks (see ``_refresh_back``)."""
+        back = self._back
+        if len(back) == 0:
+            return back
+        have = set(zip(rows.tolist(), cols.tolist(), strict=True))
+        keep = [i for i, (j, a) in enumerate(back.tolist()) if (j, a) not in have]
+        return back[keep]
+
+    def _refresh_back(self, belief: np.ndarray) -> None:
+        """(B, 2) edges j -> a for each k-NN slot a -> j of an anchor a whose reverse segment
+        is clear: lattice nodes never choose anchors (see ``_knn_rows``), so without these the
+        graph could leave an anchor but never reach one. (The walk of ``segment_clear`` is not
+        symmetric, so each direction is checked on its own.)"""
+        if not self.num_anchors:
+            self._back = np.zeros((0, 2), dtype=np.int64)
+            return
+        anchors = np.nonzero(self.keys[: self.n] > self.num_lattice)[0]
+        pairs = [(int(j), int(a)) for a in anchors for j in self.knn[a, : self.knn_count[a]] if j != a]
+        c = self.coords
+        self._back = np.asarray([(j, a) for j, a in sorted(set(pairs))
+                                 if segment_clear(belief, c[j, 0], c[j, 1], c[a, 0], c[a, 1])],
+                                dtype=np.int64).reshape(-1, 2)
 
     def edges(self) -> np.ndarray:
         """(E, 2) array of directed edges (i, j), self-loops excluded."""
@@ -232,6 +329,29 @@ class LatticeGraph:
         dist, pred = dijkstra(self.adjacency(), directed=True, indices=source, return_predecessors=True)
         return dist, pred
 
+    def out_neighbours(self, i: int) -> np.ndarray:
+        """Nodes that node ``i`` has an edge to (itself included: "stay"), in slot order, then
+        the anchors whose reverse edges start at ``i``."""
+        slots = self.edge_ok[i, : self.knn_count[i]]
+        own = self.knn[i, : self.knn_count[i]][slots]
+        if not self.num_anchors:
+            return own
+        rows, cols = self._edge_endpoints()
+        extra = cols[(rows == i) & ~np.isin(cols, own)]
+        return np.concatenate([own, extra])
+
     def is_neighbour(self, i: int, j: int) -> bool:
         s = np.nonzero(self.knn[i, : self.knn_count[i]] == j)[0]
-        return bool(len(s) and self.edge_ok[i, s[0]])
+        if len(s) and self.edge_ok[i, s[0]]:
+            return True
+        return bool(self.num_anchors and j in self.out_neighbours(i))
+
+def first_step_towards(pred: np.ndarray, source: int, target: int) -> int:
+    """The first node after ``source`` on the shortest-path tree path to ``target``
+    (``pred``: the predecessors of :meth:`LatticeGraph.shortest_paths` from ``source``)."""
+    node = target
+    while pred[node] != source:
+        node = pred[node]
+        if node < 0:
+            raise ValueError(f"node {target} is not reachable from {source}")
+    return int(node)

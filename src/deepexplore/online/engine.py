@@ -35,7 +35,6 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
-import numba as nb
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -55,6 +54,7 @@ from deepexplore.sensing.occupancy import (
     resample,
 )
 from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sensing.reach import grid_path, grid_reach
 from deepexplore.sim.explorer import Explorer
 
 #: Planners that read the ground truth: a robot has none, so the engine refuses them.
@@ -238,35 +238,6 @@ class _Graph(InformativeGraph):
         if self._paths is None or self._paths[0] != source:
             self._paths = (int(source), *super().shortest_paths(source))
         return self._paths[1], self._paths[2]
-
-
-@nb.njit(cache=True, nogil=True)
-def _bfs4(belief, x0, y0):
-    """Steps (-1: unreachable) and BFS parents (flat indices) over 4-connected free cells."""
-    h, w = belief.shape
-    dist = np.full((h, w), -1, dtype=np.int32)
-    parent = np.full(h * w, -1, dtype=np.int64)
-    if belief[y0, x0] != FREE:
-        return dist, parent
-    queue = np.empty(h * w, dtype=np.int64)
-    dist[y0, x0] = 0
-    queue[0] = y0 * w + x0
-    head, tail = 0, 1
-    while head < tail:
-        v = queue[head]
-        head += 1
-        y = v // w
-        x = v - y * w
-        d = dist[y, x] + 1
-        for k in range(4):
-            nx = x + (1 if k == 0 else -1 if k == 1 else 0)
-            ny = y + (1 if k == 2 else -1 if k == 3 else 0)
-            if 0 <= nx < w and 0 <= ny < h and dist[ny, nx] < 0 and belief[ny, nx] == FREE:
-                dist[ny, nx] = d
-                parent[ny * w + nx] = v
-                queue[tail] = ny * w + nx
-                tail += 1
-    return dist, parent
 
 
 @dataclass
@@ -551,7 +522,7 @@ class ExplorationEngine:
 
     def _decide(self, now: float, xy: tuple[float, float], cell: tuple[int, int]) -> Plan:
         st = self.state
-        dist, parent = _bfs4(st.belief, cell[0], cell[1])
+        dist, parent = grid_reach(st.belief, cell[0], cell[1])
         st.known_reachable = int((dist >= 0).sum())
         if self._planner_stale:
             self.planner.reset(st)
@@ -602,17 +573,11 @@ class ExplorationEngine:
         return [tuple(p) for p in self.frame.world_of_cells(g.coords[nodes[::-1]]).tolist()]
 
     def _grid_path(self, parent: np.ndarray, target: tuple[int, int]) -> list[tuple[float, float]]:
-        w = self.state.belief.shape[1]
-        v = target[1] * w + target[0]
-        flat = [v]
-        while parent[flat[-1]] >= 0:
-            flat.append(int(parent[flat[-1]]))
-        flat = flat[::-1]
+        path = grid_path(parent, self.state.belief.shape, target)
         g = self.state.graph
         step = max(1, int(np.diff(g.xs).max())) if len(g.xs) > 1 else 1
-        keep = flat[::step] + ([flat[-1]] if (len(flat) - 1) % step else [])
-        cells = np.stack([np.asarray(keep) % w, np.asarray(keep) // w], axis=1)
-        return [tuple(p) for p in self.frame.world_of_cells(cells).tolist()]
+        keep = np.r_[np.arange(0, len(path), step), [len(path) - 1] if (len(path) - 1) % step else []]
+        return [tuple(p) for p in self.frame.world_of_cells(path[keep.astype(np.int64)]).tolist()]
 
     def _progress_ok(self, goal: tuple[float, float], d: float, now: float) -> bool:
         """explore_lite's progress rule on the path length ``d`` to ``goal``; False when the

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-import numpy as np
-
+from deepexplore.graph.lattice import first_step_towards
 from deepexplore.sim.explorer import Explorer
+
+__all__ = ["Planner", "first_step_towards"]
 
 
 @runtime_checkable
@@ -25,13 +26,3 @@ class Planner(Protocol):
     def reset(self, sim: Explorer) -> None: ...
 
     def plan(self, sim: Explorer) -> int | None: ...
-
-
-def first_step_towards(pred: np.ndarray, source: int, target: int) -> int:
-    """The first node after ``source`` on the shortest-path tree path to ``target``."""
-    node = target
-    while pred[node] != source:
-        node = pred[node]
-        if node < 0:
-            raise ValueError(f"node {target} is not reachable from {source}")
-    return int(node)

@@ -28,7 +28,7 @@ from typing import Callable, Literal, Protocol
 import numpy as np
 
 from deepexplore.config import SimConfig, check_motion
-from deepexplore.graph.lattice import lattice_axes
+from deepexplore.graph.lattice import first_step_towards, lattice_axes
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.continuous import ContinuousExplorer
 from deepexplore.sim.explorer import Explorer
@@ -82,6 +82,9 @@ class EpisodeResult:
     planner_guard_fired: int | None = None  # the planner's own loop guard, where it has one (drl)
     reroutes: int | None = None  # see ContinuousExplorer.reroutes
     escapes: int | None = None  # routes over reversed edges out of a one-way region
+    # Decisions the loop took because the planner found nothing on its graph while a frontier
+    # was still reachable on the grid (Explorer.anchor_frontier, graph/anchors.py).
+    rescues: int = 0
 
     @property
     def continuous(self) -> bool:
@@ -113,7 +116,8 @@ class EpisodeResult:
             return {"map": self.map, "planner": self.planner, "distance": round(self.distance_cells, 2),
                     "steps": self.steps, "explored": round(self.explored, 5), "success": self.success,
                     "planning_ms_median": round(ms_median, 4), "planning_ms_p95": round(ms_p95, 4),
-                    "setup_ms": round(1e3 * self.setup_s, 2), "end_reason": self.end_reason}
+                    "setup_ms": round(1e3 * self.setup_s, 2), "end_reason": self.end_reason,
+                    "rescues": self.rescues}
         return {
             "map": self.map, "planner": self.planner, "distance_m": round(self.distance_m, 2),
             "makespan_s": round(self.makespan_s, 2), "explored_m2": round(self.explored_m2, 1),
@@ -123,6 +127,7 @@ class EpisodeResult:
             "replans": self.decisions, "waypoint_changes": self.waypoint_changes,
             "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
             "reroutes": self.reroutes, "escapes": self.escapes, "end_reason": self.end_reason,
+            "rescues": self.rescues,
         }
 
 
@@ -153,6 +158,16 @@ def _planner_name(planner) -> str:
 
 
 # ------------------------------------------------------------------------------ discrete
+def _rescue_step(sim: Explorer) -> int | None:
+    """When the planner finds nothing on its graph: the first step towards the frontier that
+    the graph missed (``Explorer.anchor_frontier`` adds the nodes), or None if none is left."""
+    node = sim.anchor_frontier()
+    if node is None or node == sim.current:
+        return None
+    _, pred = sim.graph.shortest_paths(sim.current)
+    return first_step_towards(pred, sim.current, node)
+
+
 def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
                          on_step: Callable[[Explorer], None] | None = None) -> EpisodeResult:
     """Explore until done, until the planner gives up, or for ``max_steps`` decisions.
@@ -174,6 +189,8 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
             break
         t0 = time.perf_counter()
         target = planner.plan(sim)
+        if target is None:
+            target = _rescue_step(sim)
         times.append(time.perf_counter() - t0 + update_s)
         if target is None:
             reason = "no_target"
@@ -189,6 +206,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         distance_m=sim.travel_distance * m, distance_cells=sim.travel_distance, explored=sim.explored_ratio,
         explored_m2=sim.known_reachable * m * m, success=sim.done, end_reason=reason, decisions=len(times),
         steps=sim.steps, planning_s=times, setup_s=setup_s, trajectory=list(sim.trajectory),
+        rescues=sim.anchor_rescues,
     )
 
 
@@ -341,6 +359,9 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
                     escapes += 1
                     escaping = True
                     target = route[-1]
+            if route is None and sim.at_node:
+                target = sim.anchor_frontier()
+                route = None if target is None else sim.route_from_pose(target)
             if route is None:
                 if sim.at_node:
                     reason = "no_target"
@@ -377,4 +398,5 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
         makespan_s=sim.clock, drive_s=sim.drive_time, think_s=sim.think_time,
         waypoint_changes=guard.changes, guard_fired=guard.fired,
         planner_guard_fired=int(getattr(planner, "guard_fired", 0)), reroutes=sim.reroutes, escapes=escapes,
+        rescues=sim.anchor_rescues,
     )

@@ -21,6 +21,7 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.config import SMALL, SimConfig
+from deepexplore.graph.anchors import anchor_frontier
 from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph, node_features
 from deepexplore.graph.observation import GraphObs
@@ -46,9 +47,18 @@ class MoveResult:
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
-def reachable_free(gridmap: GridMap) -> np.ndarray:
-    """Free cells 8-connected to the start: what the robot can ever reach and must map."""
-    labels, _ = ndimage.label(gridmap.free, structure=_EIGHT)
+def reachable_free(gridmap: GridMap, connectivity: int = 8) -> np.ndarray:
+    """Free cells connected to the start: what the robot can ever reach and must map.
+
+    ``connectivity`` 8 is the pixel maps' rule (the paper's Dungeon maps: a point robot);
+    4 is a disc robot's on a metric grid, where a diagonal step between two corner-touching
+    walls is a gap of zero width (:mod:`deepexplore.sensing.reach`). ``Explorer`` uses 4 on
+    metric profiles (``resolution`` set), so that explored % counts the area the robot can
+    drive to."""
+    if connectivity not in (4, 8):
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
+    structure = _EIGHT if connectivity == 8 else ndimage.generate_binary_structure(2, 1)
+    labels, _ = ndimage.label(gridmap.free, structure=structure)
     return labels == labels[gridmap.start[1], gridmap.start[0]]
 
 
@@ -186,7 +196,7 @@ class Explorer:
         check_profile_fits(gridmap, config)
         self.map = gridmap
         self.config = config
-        self.reachable = reachable_free(gridmap)
+        self.reachable = reachable_free(gridmap, 8 if config.resolution == 1.0 else 4)
         self.num_reachable = int(self.reachable.sum())
         self._gt_graph: GroundTruthGraph | None = None
         self.reset()
@@ -201,6 +211,7 @@ class Explorer:
         self.travel_distance = 0.0
         self.steps = 0
         self.trajectory: list[tuple[int, int]] = [self.position]
+        self.anchor_rescues = 0  # times anchor_frontier found a frontier the graph had missed
         self.graph = InformativeGraph(self.map.shape, self.position, cfg)
         self.current = 0
         self.frontiers: FrontierMap | None = None
@@ -224,8 +235,7 @@ class Explorer:
             self.frontiers.update(self.belief, box)
             observed = int((before & ~self.frontiers.frontier[by0:by1, bx0:bx1]).sum())
         self.graph.update_all(self.belief, self.frontiers, box)
-        self.current = int(self.graph.index_of_key[self.graph.key_of(*self.position)]
-                           if self.graph.key_of(*self.position) >= 0 else 0)
+        self.current = max(0, self.graph.node_at(*self.position))
         return observed
 
     def move_to(self, node: int) -> MoveResult:
@@ -291,12 +301,19 @@ class Explorer:
             cand = ok & (g.visible_frontiers[: g.n] > 0)
         return np.nonzero(cand)[0]
 
+    def anchor_frontier(self) -> int | None:
+        """The rescue when the planners find nothing on the graph: add anchor nodes up to the
+        nearest frontier the robot can drive to (:func:`deepexplore.graph.anchors.anchor_frontier`)
+        and return its node, or None when no such frontier is left. Call it at a node."""
+        spacing = lattice_spacing(self.map.shape, self.config)
+        node = anchor_frontier(self.graph, self.belief, self.frontiers, self.position, self.current, spacing)
+        if node is not None:
+            self.anchor_rescues += 1
+        return node
+
     def neighbour_nodes(self) -> np.ndarray:
         """Node indices of the collision-free neighbours of the robot's node (itself included)."""
-        g = self.graph
-        i = self.current
-        slots = g.edge_ok[i, : g.knn_count[i]]
-        return g.knn[i, : g.knn_count[i]][slots]
+        return self.graph.out_neighbours(self.current)
 
     # ------------------------------------------------------------------ observations
     def observation(self) -> GraphObs:

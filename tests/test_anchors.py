@@ -1,0 +1,144 @@
+"""Anchor nodes: the episode loop's rescue when the lattice graph misses a reachable frontier."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepexplore.config import PROFILES
+from deepexplore.graph.anchors import anchor_frontier, string_pull
+from deepexplore.graph.informative import InformativeGraph
+from deepexplore.maps import GridMap, load_map
+from deepexplore.planners import make_planner
+from deepexplore.sensing.belief import FREE, ground_truth_belief
+from deepexplore.sensing.frontiers import FrontierMap
+from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
+from deepexplore.sim import Explorer, play_episode, reachable_free
+from deepexplore.sim.episode import make_explorer
+
+LARGE = PROFILES["large"]
+#: A real-style floor: doors anywhere (not on the 2 m node lattice), drawn at 0.05 m and
+#: resampled to the large profile's 0.4 m cells, so walls fall across cell boundaries.
+FLOOR = "office:1:door_lattice=0:width_m=40:height_m=30:resolution=0.05"
+
+
+def two_rooms(door_x: int = 9) -> GridMap:
+    """Two rooms at 0.4 m joined by a door two cells wide through a wall four cells thick, at
+    columns ``door_x``, ``door_x + 1`` (off the lattice's columns 2, 7, 12, ... by default):
+    a lidar sees little through it, and no straight edge between lattice nodes passes it."""
+    free = np.zeros((30, 40), dtype=bool)
+    free[1:10, 1:39] = True
+    free[14:29, 1:39] = True
+    free[10:14, door_x:door_x + 2] = True
+    return GridMap(free, (2, 2), resolution=0.4, name="two-rooms")
+
+
+def test_grid_reach_is_four_connected_and_paths_follow_parents():
+    belief = np.full((5, 5), FREE, dtype=np.uint8)
+    belief[1, :] = 1
+    belief[1, 4] = FREE
+    belief[3, 0] = 1
+    dist, parent = grid_reach(belief, 0, 0)
+    assert dist[0, 0] == 0 and dist[2, 4] == 6 and dist[3, 0] == -1
+    path = grid_path(parent, belief.shape, (0, 4))
+    assert path[0].tolist() == [0, 0] and path[-1].tolist() == [0, 4]
+    assert (np.abs(np.diff(path, axis=0)).sum(axis=1) == 1).all()  # 4-neighbour steps
+    diagonal = np.full((2, 2), 1, dtype=np.uint8)
+    diagonal[0, 0] = diagonal[1, 1] = FREE
+    assert grid_reach(diagonal, 0, 0)[0][1, 1] == -1  # a zero-width gap
+
+
+def test_edge_cells_touch_unknown():
+    belief = np.full((4, 4), FREE, dtype=np.uint8)
+    belief[:, 3] = 127
+    dist, _ = grid_reach(belief, 0, 0)
+    assert sorted(map(tuple, edge_cells(belief, dist).tolist())) == [(2, 0), (2, 1), (2, 2), (2, 3)]
+
+
+def test_string_pull_keeps_sight_and_length():
+    belief = np.full((10, 10), FREE, dtype=np.uint8)
+    path = np.array([[x, 0] for x in range(10)])
+    kept = string_pull(belief, path, 3.0)
+    assert kept[-1].tolist() == [9, 0] and len(kept) == 3
+    points = np.vstack([[0, 0], kept])
+    assert (np.hypot(*np.diff(points, axis=0).T) <= 3.0).all()
+
+
+def test_reachable_area_is_four_connected_on_metric_maps():
+    free = np.zeros((6, 6), dtype=bool)
+    free[1:3, 1:3] = True
+    free[3:5, 3:5] = True  # touches the first square only at a corner
+    m = GridMap(free, (1, 1), resolution=0.4)
+    assert reachable_free(m).sum() == 8 and reachable_free(m, 4).sum() == 4
+    assert Explorer(m, LARGE).num_reachable == 4
+    with pytest.raises(ValueError, match="connectivity must be 4 or 8"):
+        reachable_free(m, 6)
+
+
+def test_lattice_misses_the_door_and_the_rescue_goes_through():
+    m = two_rooms()
+    g = InformativeGraph(m.shape, m.start, LARGE)
+    g.rebuild(ground_truth_belief(m.free))  # the whole map known: the lattice alone
+    lower = g.coords[: g.n, 1] > 10
+    dist, _ = g.shortest_paths(0)
+    assert lower.any() and not np.isfinite(dist[: g.n][lower]).any(), "the lattice should miss the door"
+    sim = Explorer(m, LARGE)
+    result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
+    assert result.end_reason == "done" and result.explored >= 0.99
+    assert result.rescues >= 1 and sim.graph.num_anchors >= 1
+    assert result.record()["rescues"] == result.rescues
+
+
+def test_anchors_keep_every_edge_and_every_edge_is_clear_its_own_way():
+    sim = Explorer(two_rooms(), LARGE)
+    g = sim.graph
+    before = g.edge_set_by_key()
+    node = sim.anchor_frontier()
+    assert node is not None and g.num_anchors >= 1
+    assert before <= g.edge_set_by_key()
+    dist, _ = g.shortest_paths(sim.current)
+    assert np.isfinite(dist[node])
+    for i, j in g.edges():
+        assert segment_clear(sim.belief, *g.coords[i], *g.coords[j])
+        assert g.is_neighbour(int(i), int(j))
+
+
+def test_incremental_graph_with_anchors_equals_a_rebuild():
+    sim = make_explorer(load_map(FLOOR), LARGE, motion="discrete")
+    result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
+    g = sim.graph
+    assert result.rescues > 0 and g.num_anchors > 0
+    anchors = g.coords[: g.n][g.keys[: g.n] > g.num_lattice]
+    ref = InformativeGraph(sim.map.shape, sim.map.start, LARGE)
+    ref.add_anchors(sim.belief, anchors)
+    ref.visited_keys[:] = g.visited_keys
+    ref.rebuild_all(sim.belief, FrontierMap(sim.belief, LARGE.frontier_block))
+    assert ref.state_by_key() == g.state_by_key()
+
+
+def test_anchor_frontier_is_none_when_nothing_is_left():
+    belief = np.full((8, 8), FREE, dtype=np.uint8)
+    g = InformativeGraph(belief.shape, (3, 3), LARGE)
+    fm = FrontierMap(belief, 1)
+    g.update_all(belief, fm, (0, 7, 0, 7))
+    assert anchor_frontier(g, belief, fm, (3, 3), 0, 5.0) is None
+
+
+def test_anchor_cells_are_checked():
+    belief = np.full((8, 8), 127, dtype=np.uint8)
+    belief[3, 3] = FREE
+    g = InformativeGraph(belief.shape, (3, 3), LARGE)
+    with pytest.raises(ValueError, match="known free"):
+        g.add_anchors(belief, np.array([[4, 4]]))
+    with pytest.raises(ValueError, match="must lie in the 8 x 8 map"):
+        g.add_anchors(belief, np.array([[9, 1]]))
+
+
+@pytest.mark.parametrize("planner", ["nearest", "utility", "hierarchical", "drl"])
+def test_every_planner_completes_a_real_style_floor(planner):
+    """Doors off the lattice at 0.05 m, resampled: before the rescue every planner ended
+    ``no_target`` at about 94 % here."""
+    sim = make_explorer(load_map(FLOOR), LARGE)
+    result = play_episode(sim, make_planner(planner), fallback=make_planner("nearest"))
+    assert result.end_reason == "done" and result.success and result.explored >= 0.99
