@@ -142,3 +142,31 @@ def test_every_planner_completes_a_real_style_floor(planner):
     sim = make_explorer(load_map(FLOOR), LARGE)
     result = play_episode(sim, make_planner(planner), fallback=make_planner("nearest"))
     assert result.end_reason == "done" and result.success and result.explored >= 0.99
+
+
+def slam_artifacts(m: GridMap, seed: int = 0) -> GridMap:
+    """``m`` (a fine map) with what a saved SLAM map shows: speckle (single occupied cells in
+    free space), unknown holes inside rooms (not free in the map), and thin free streaks
+    from the walls into the unknown outside (lidar returns through windows)."""
+    rng = np.random.default_rng(seed)
+    free = m.free.copy()
+    ys, xs = np.nonzero(free)
+    pick = rng.choice(len(ys), size=len(ys) // 500, replace=False)
+    free[ys[pick], xs[pick]] = False  # speckle
+    for i in rng.choice(len(ys), size=40, replace=False):  # holes up to 0.3 m
+        r = int(rng.integers(1, 4))
+        free[max(0, ys[i] - r):ys[i] + r, max(0, xs[i] - r):xs[i] + r] = False
+    h, w = free.shape
+    for _ in range(30):  # one-cell streaks, anywhere: a wall never opens when they cross one
+        y, x0 = int(rng.integers(0, h)), int(rng.integers(0, w - 60))
+        free[y, x0:x0 + 60] = True
+    x, y = m.start
+    free[y, x] = True
+    return GridMap(free, m.start, resolution=m.resolution, origin=m.origin, name=m.name + "+slam")
+
+
+@pytest.mark.parametrize("planner", ["nearest", "drl"])
+def test_a_floor_with_slam_artifacts_is_completed(planner):
+    sim = make_explorer(slam_artifacts(load_map(FLOOR)), LARGE)
+    result = play_episode(sim, make_planner(planner), fallback=make_planner("nearest"))
+    assert result.end_reason == "done" and result.explored >= 0.99

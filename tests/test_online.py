@@ -459,3 +459,31 @@ def test_cli_plan_reports_bad_input(tmp_path, capsys):
     assert "X,Y" in capsys.readouterr().err
     assert main(["plan", "--map", str(tmp_path / "none.yaml"), "--pose", "1,2", "--planner", "oracle"]) == 2
     assert "ground-truth" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- benchmark through the engine
+
+
+def test_engine_episode_explores_to_done_from_the_grid_alone():
+    from deepexplore.config import PROFILES
+    from deepexplore.online.closedloop import run_engine_episode
+
+    result = run_engine_episode(load_map(SMALL_OFFICE), "nearest", PROFILES["large"])
+    assert result.end_reason == "done" and result.success and result.explored >= 0.99
+    assert result.distance_m > 0 and result.makespan_s > result.distance_m / PROFILES["large"].robot_speed
+    assert len(result.planning_s) == result.decisions > 1
+    rec = result.record()
+    assert rec["distance_m"] == pytest.approx(result.distance_m, abs=0.01) and "makespan_s" in rec
+
+
+def test_benchmark_through_the_engine(capsys, tmp_path):
+    out = tmp_path / "engine.json"
+    assert main(["benchmark", "--profile", "large", "--motion", "engine", "--planners", "nearest,utility",
+                 "--maps", SMALL_OFFICE, "--n", "1", "--json", str(out)]) == 0
+    records = json.loads(out.read_text())["episodes"]
+    assert {r["planner"] for r in records} == {"nearest", "utility"}
+    assert all(r["end_reason"] == "done" and r["explored"] >= 0.99 for r in records)
+    assert "engine motion" in capsys.readouterr().out
+    assert main(["benchmark", "--profile", "large", "--motion", "engine", "--planners", "oracle",
+                 "--maps", SMALL_OFFICE, "--n", "1"]) == 2
+    assert "ground truth" in capsys.readouterr().err

@@ -452,9 +452,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--profile", default="small", choices=sorted(PROFILES),
                    help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
                         "rarefaction)")
-    b.add_argument("--motion", default=None, choices=["discrete", "continuous"],
+    b.add_argument("--motion", default=None, choices=["discrete", "continuous", "engine"],
                    help="discrete: decide on arrival at each node; continuous: drive and replan every "
-                        "replan_period_s, Table II metrics (default: the profile's, continuous for large)")
+                        "replan_period_s, Table II metrics (default: the profile's, continuous for large); "
+                        "engine: what a robot runs, the belief-only engine (deepexplore.online) planning "
+                        "for a simulated robot that drives each waypoint (no oracle or rollout)")
     b.add_argument("--max-steps", type=_whole(1), default=None,
                    help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
                         "(continuous); default: the profile's max_steps")

@@ -38,8 +38,10 @@ from tqdm import tqdm
 from deepexplore.bench.records import RecordLog, is_error
 from deepexplore.config import SMALL, SimConfig, check_motion
 from deepexplore.maps import load_map
+from deepexplore.online.closedloop import run_engine_episode
+from deepexplore.online.engine import PRIVILEGED_PLANNERS
 from deepexplore.outputs import atomic_output, write_text_atomic
-from deepexplore.planners import make_planner
+from deepexplore.planners import make_planner, parse_planner_spec
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import check_profile_fits
@@ -48,6 +50,8 @@ from deepexplore.sim.explorer import check_profile_fits
 # of thousands of points) and, unless asked for (``per_step``), the per-step planning times
 # (~40 KB per large-profile run; the records keep their median and p95).
 LIST_KEYS = ("planning_ms", "trajectory")
+#: ``motion`` of episodes played through the robot engine (``benchmark --motion engine``).
+ENGINE = "engine"
 JSON_DROPPED = ("trajectory",)
 
 
@@ -138,9 +142,13 @@ def _run_job(job: Job) -> dict:
     try:
         gridmap = load_map(job.map_spec)
         kwargs = dict(job.planner_kwargs)
-        sim = make_explorer(gridmap, job.config, job.motion)
-        result = play_episode(sim, make_planner(job.planner, **kwargs.get(job.planner, {})),
-                              fallback=make_planner("nearest"), max_steps=job.max_steps)
+        planner = make_planner(job.planner, **kwargs.get(job.planner, {}))
+        if job.motion == ENGINE:
+            max_decisions = None if job.max_steps is None else 4 * job.max_steps
+            result = run_engine_episode(gridmap, planner, job.config, max_decisions=max_decisions)
+        else:
+            sim = make_explorer(gridmap, job.config, job.motion)
+            result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=job.max_steps)
     except Exception as e:  # reported in the record, the table and the exit code
         return error_record(job.map_spec, job.planner, e)
     rec = result.record()
@@ -250,7 +258,9 @@ def run_benchmark(
 ) -> list[dict]:
     """Run every planner on every map; one record per (map, planner), in map order.
 
-    ``motion``: ``"discrete"`` or ``"continuous"`` (default: the profile's ``motion``).
+    ``motion``: ``"discrete"`` or ``"continuous"`` (default: the profile's ``motion``), or
+    ``"engine"``: through the robot engine on a simulated robot
+    (:func:`deepexplore.online.closedloop.run_engine_episode`), Table II's columns.
     ``trajectories``: keep the robot's path (``record["trajectory"]``) on the first this many maps.
     ``workers``: processes, at most one per episode. ``records``: a JSONL log (see
     :class:`~deepexplore.bench.records.RecordLog`) that gets each episode as it finishes; the
@@ -258,9 +268,14 @@ def run_benchmark(
     error record (``success`` False, ``end_reason`` ``"error: ..."``), which is not logged,
     so a rerun tries it again. Everything is checked before the first episode.
     """
-    motion = config.motion if motion is None else check_motion(motion)  # before spawning anything
+    motion = config.motion if motion is None else motion if motion == ENGINE else check_motion(motion)
     planner_kwargs = planner_kwargs or {}
     _check_run(planners, map_specs, planner_kwargs, workers)
+    if motion == ENGINE:
+        refused = [p for p in planners if parse_planner_spec(p)[0] in PRIVILEGED_PLANNERS]
+        if refused:
+            raise ValueError(f"--motion engine runs what a robot runs; {', '.join(refused)} read(s) the ground "
+                             f"truth, which a robot does not have: leave it out")
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)
         check_profile_fits(load_map(map_specs[0]), config)
     jobs = [Job(spec, name, config, tuple(planner_kwargs.items()), max_steps, motion, i < trajectories)

@@ -54,7 +54,7 @@ from deepexplore.sensing.occupancy import (
     resample,
 )
 from deepexplore.sensing.raycast import segment_clear
-from deepexplore.sensing.reach import grid_path, grid_reach
+from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
 from deepexplore.sim.explorer import Explorer
 
 #: Planners that read the ground truth: a robot has none, so the engine refuses them.
@@ -497,28 +497,44 @@ class ExplorationEngine:
 
     # ------------------------------------------------------------------ step 4
     def _frontier_targets(self, dist: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
-        """(M, 2) frontier cells that keep the exploration going, and what was left out."""
+        """(M, 2) frontier cells that keep the exploration going, and what was left out.
+
+        Two tiers, as the simulator's rescue (:mod:`deepexplore.graph.anchors`): frontier cells
+        (the frontier rule: 2 to 7 unknown cells around), else any reachable free cell that
+        touches unknown space (a pocket of one or two unknown cells behind a pillar is no
+        frontier by that rule, but a robot there sees into it). Blacklisted goals are skipped
+        in both, so a cell that the robot's scans cannot clear ends in the blacklist, not in
+        an endless loop."""
         f = self._cell_frontiers.frontier
         by, bx = np.nonzero(f)
         counts = {"frontier": len(by), "small": 0, "unreachable": 0, "blacklisted": 0}
-        if len(by) == 0:
-            return np.zeros((0, 2), dtype=np.int64), counts
         cells = np.stack([bx, by], axis=1).astype(np.int64)
         big = np.ones(len(cells), dtype=bool)
-        if self.config.min_frontier_size > 0:
+        if self.config.min_frontier_size > 0 and len(cells):
             labels, _ = ndimage.label(f, structure=_EIGHT)
             size_m = np.bincount(labels.ravel()) * self.frame.resolution
             big = size_m[labels[by, bx]] >= self.config.min_frontier_size - 1e-9
         reach = dist[cells[:, 1], cells[:, 0]] >= 0
-        black = np.zeros(len(cells), dtype=bool)
-        if self.blacklist_m:
-            xy = self.frame.world_of_cells(cells)
-            pts = np.asarray(self.blacklist_m)
-            near = np.hypot(xy[:, None, 0] - pts[None, :, 0], xy[:, None, 1] - pts[None, :, 1])
-            black = (near <= self.config.blacklist_radius).any(axis=1)
+        black = self._blacklisted(cells)
         counts.update(small=int((~big).sum()), unreachable=int((big & ~reach).sum()),
                       blacklisted=int((big & reach & black).sum()))
-        return cells[big & reach & ~black], counts
+        keep = cells[big & reach & ~black]
+        if len(keep) or counts["small"]:
+            return keep, counts
+        edges = edge_cells(self.state.belief, dist)
+        black = self._blacklisted(edges)
+        counts["edge"] = int((~black).sum())
+        counts["blacklisted"] += int(black.sum())
+        return edges[~black], counts
+
+    def _blacklisted(self, cells: np.ndarray) -> np.ndarray:
+        """Which of the (M, 2) planning cells lie within blacklist_radius of a blacklisted goal."""
+        if not self.blacklist_m or len(cells) == 0:
+            return np.zeros(len(cells), dtype=bool)
+        xy = self.frame.world_of_cells(cells)
+        pts = np.asarray(self.blacklist_m)
+        near = np.hypot(xy[:, None, 0] - pts[None, :, 0], xy[:, None, 1] - pts[None, :, 1])
+        return (near <= self.config.blacklist_radius).any(axis=1)
 
     def _decide(self, now: float, xy: tuple[float, float], cell: tuple[int, int]) -> Plan:
         st = self.state

@@ -16,7 +16,25 @@ from scipy import ndimage
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN, new_belief
 from deepexplore.sensing.lidar import scan
-from deepexplore.sensing.occupancy import OccupancyGrid
+from deepexplore.sensing.occupancy import OccupancyGrid, inflation_kernel
+
+
+def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray | None) -> np.ndarray:
+    """The free cells a disc robot starting at ``start`` ((x, y)) can cover: the centres it
+    can reach (free cells whose disc, ``kernel`` of :func:`inflation_kernel`, is all free,
+    4-connected to the start) swept by the disc. ``kernel`` None: a robot no wider than a
+    cell, the 4-connected free cells themselves."""
+    centres = free if kernel is None else ndimage.binary_erosion(free, structure=kernel, border_value=0)
+    x, y = start
+    if not centres[y, x]:
+        ys, xs = np.nonzero(centres)
+        if len(ys) == 0:
+            raise ValueError(f"no free cell clears a disc of this radius on the {free.shape[1]} x {free.shape[0]} map")
+        i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
+        x, y = int(xs[i]), int(ys[i])
+    labels, _ = ndimage.label(centres, structure=ndimage.generate_binary_structure(2, 1))
+    reach = labels == labels[y, x]
+    return reach if kernel is None else ndimage.binary_dilation(reach, structure=kernel) & free
 
 
 class SimRobot:
@@ -26,18 +44,19 @@ class SimRobot:
     map, so that the map's walls do not fall on the planning grid's cell boundaries (the
     engine anchors its planning grid at the first grid's origin). ``origin`` is the fine
     grid's lower-left corner in metres (default: the map's, moved left by the padding).
+    ``robot_radius`` (m) sets the area ``explored`` counts: what a disc of that radius can
+    cover (:func:`disc_reachable`); 0 counts the 4-connected free cells.
     """
 
     def __init__(self, gridmap: GridMap, upsample: int = 8, pad: tuple[int, int] = (0, 0),
                  origin: tuple[float, float] | None = None, sensor_range_m: float = 10.0, num_rays: int = 1440,
-                 seed: int = 0) -> None:
+                 seed: int = 0, robot_radius: float = 0.0) -> None:
         k = int(upsample)
         self.resolution = float(gridmap.resolution) / k
         fine = np.repeat(np.repeat(gridmap.free, k, axis=0), k, axis=1)
         self.free = np.pad(fine, ((pad[0], 0), (pad[1], 0)))
         self.cell = (gridmap.start[0] * k + k // 2 + pad[1], gridmap.start[1] * k + k // 2 + pad[0])
-        labels, _ = ndimage.label(self.free, structure=np.ones((3, 3), dtype=bool))
-        self.reachable = labels == labels[self.cell[1], self.cell[0]]
+        self.reachable = disc_reachable(self.free, self.cell, inflation_kernel(robot_radius, self.resolution))
         self.belief = new_belief(self.free.shape)
         if origin is None:
             origin = (gridmap.origin[0] - pad[1] * self.resolution, gridmap.origin[1])
@@ -95,5 +114,5 @@ class SimRobot:
 
     @property
     def explored(self) -> float:
-        """Known free share of the free cells connected to the start."""
+        """Known free share of the area the robot can reach (see ``robot_radius``)."""
         return float(((self.belief == FREE) & self.reachable).sum() / self.reachable.sum())

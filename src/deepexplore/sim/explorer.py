@@ -82,9 +82,10 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     The resampling is conservative, so a wall never opens: a coarse cell is free only if
     every fine cell it overlaps (by a positive area) is free; a coarse cell reaching past the
     map's edge is occupied. It is :func:`deepexplore.sensing.occupancy.resample` with
-    ``free_fraction=1``, the rule the robot engine plans with. The start becomes the coarse
-    cell holding the start cell's centre, or, when that cell is not free, the nearest free
-    coarse cell within :data:`START_SNAP_M` metres; with none, :class:`MapError`.
+    ``free_fraction=1``, the rule the robot engine plans with. The start becomes a free coarse
+    cell within :data:`START_SNAP_M` metres of the start cell's centre, in the largest
+    4-connected free area among them and nearest first (``_snap_start``; usually the cell
+    holding the centre); with none, :class:`MapError`.
     ``meta["resampled_from"]`` of the result is the original resolution. A map in pixels
     (``resolution == 1``, the package's unit for Dungeon maps) has no metric size and is
     refused.
@@ -108,21 +109,41 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     col, row = frame.cell_of(x, y)
     hc, wc = free.shape
     col, row = min(max(col, 0), wc - 1), min(max(row, 0), hc - 1)
-    if not free[row, col]:
-        rows, cols = np.nonzero(free)
-        centres = frame.world_of_cells(np.stack([cols, rows], axis=1)) if rows.size else np.zeros((0, 2))
-        d = np.hypot(centres[:, 0] - x, centres[:, 1] - y)
-        if not d.size or d.min() > START_SNAP_M + 1e-9:
-            raise MapError(
-                f"map {gridmap.name!r}: start {gridmap.start} (x {x:.2f} m, y {y:.2f} m) has no free "
-                f"{R:g} m cell within {START_SNAP_M:g} m once the {r:g} m map is resampled to the "
-                f"{config.name!r} profile's {R:g} m cells (a wall never opens, so narrow free space "
-                f"closes); choose a start in open space with --start X,Y (cells of the original map)")
-        i = int(np.argmin(d))
-        col, row = int(cols[i]), int(rows[i])
+    col, row = _snap_start(free, frame, (x, y), (col, row), gridmap, config)
     meta = dict(gridmap.meta)
     meta["resampled_from"] = r
     return GridMap(free=free, start=(col, row), resolution=R, origin=frame.corner, name=gridmap.name, meta=meta)
+
+
+def _snap_start(free: np.ndarray, frame, xy: tuple[float, float], cell: tuple[int, int],
+                gridmap: GridMap, config: SimConfig) -> tuple[int, int]:
+    """The coarse start: of the free cells within ``START_SNAP_M`` of the start's centre ``xy``
+    (its own cell included), one in the largest 4-connected free area among them, nearest
+    first. Clutter at a fine resolution can leave the start's own coarse cell free but sealed
+    in a pocket a disc robot cannot leave; the largest area nearby is where it can drive."""
+    R = float(config.resolution)
+    n = int(np.ceil(START_SNAP_M / R)) + 1
+    hc, wc = free.shape
+    c0, c1 = max(0, cell[0] - n), min(wc, cell[0] + n + 1)
+    r0, r1 = max(0, cell[1] - n), min(hc, cell[1] + n + 1)
+    rows, cols = np.nonzero(free[r0:r1, c0:c1])
+    rows, cols = rows + r0, cols + c0
+    centres = frame.world_of_cells(np.stack([cols, rows], axis=1)) if rows.size else np.zeros((0, 2))
+    d = np.hypot(centres[:, 0] - xy[0], centres[:, 1] - xy[1])
+    near = d <= START_SNAP_M + 1e-9
+    if free[cell[1], cell[0]]:
+        near |= (cols == cell[0]) & (rows == cell[1])
+    if not near.any():
+        raise MapError(
+            f"map {gridmap.name!r}: start {gridmap.start} (x {xy[0]:.2f} m, y {xy[1]:.2f} m) has no free "
+            f"{R:g} m cell within {START_SNAP_M:g} m once the {gridmap.resolution:g} m map is resampled to the "
+            f"{config.name!r} profile's {R:g} m cells (a wall never opens, so narrow free space "
+            f"closes); choose a start in open space with --start X,Y (cells of the original map)")
+    labels, _ = ndimage.label(free, structure=ndimage.generate_binary_structure(2, 1))
+    size = np.bincount(labels.ravel())[labels[rows, cols]]
+    order = np.lexsort((d, -size))  # largest area first, then nearest
+    i = int(order[near[order]][0])
+    return int(cols[i]), int(rows[i])
 
 
 def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
