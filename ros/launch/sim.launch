@@ -1,0 +1,42 @@
+<?xml version="1.0"?>
+<!-- A closed loop without a robot: the simulator bridge (a simulated robot and its SLAM map)
+     and the planner node.  roslaunch deepexplore_ros sim.launch [map:=office:3] [speed:=4]
+     Watch: rostopic echo /sim_bridge/status (explored share), /explore/status (the plan). -->
+<launch>
+  <arg name="map" default="office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1"/>
+  <arg name="start" default=""/>                     <!-- "X,Y" metres; "" = the map's start -->
+  <arg name="speed" default="2.0"/>                  <!-- m/s -->
+  <arg name="sensor_range" default="0.0"/>           <!-- m; 0 = the profile's (20 m) -->
+  <arg name="grow" default="true"/>                  <!-- publish only the known part: the map grows -->
+  <arg name="flip_fraction" default="0.0"/>         <!-- SLAM noise: share of known cells flipped per map -->
+  <arg name="publish_updates" default="false"/>      <!-- /map_updates between full maps -->
+  <arg name="planner" default="nearest"/>
+  <arg name="planner_frequency" default="1.0"/>
+  <arg name="progress_timeout" default="30.0"/>
+  <arg name="pose_source" default="tf"/>
+  <arg name="use_move_base" default="false"/>        <!-- the bridge serves move_base then -->
+  <arg name="visualize" default="true"/>
+  <arg name="output" default="screen"/>
+
+  <node pkg="deepexplore_ros" type="sim_bridge" name="sim_bridge" output="$(arg output)">
+    <param name="map" value="$(arg map)"/>
+    <param name="start" value="$(arg start)"/>
+    <param name="speed" value="$(arg speed)"/>
+    <param name="sensor_range" value="$(arg sensor_range)"/>
+    <param name="grow" value="$(arg grow)"/>
+    <param name="flip_fraction" value="$(arg flip_fraction)"/>
+    <param name="publish_updates" value="$(arg publish_updates)"/>
+    <param name="move_base_server" value="$(arg use_move_base)"/>
+  </node>
+
+  <include file="$(dirname)/explore.launch">
+    <arg name="planner" value="$(arg planner)"/>
+    <arg name="planner_frequency" value="$(arg planner_frequency)"/>
+    <arg name="progress_timeout" value="$(arg progress_timeout)"/>
+    <arg name="pose_source" value="$(arg pose_source)"/>
+    <arg name="use_move_base" value="$(arg use_move_base)"/>
+    <arg name="publish_waypoint" value="$(eval not use_move_base)"/>
+    <arg name="visualize" value="$(arg visualize)"/>
+    <arg name="output" value="$(arg output)"/>
+  </include>
+</launch>

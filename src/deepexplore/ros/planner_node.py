@@ -1,0 +1,374 @@
+"""The ROS 1 planner node: the robot's map and pose in, ``/way_point`` (or move_base goals) out.
+
+Run ``python -m deepexplore.ros.planner_node [_param:=value ...] [__name:=explore]`` (or the
+``deepexplore-ros-planner`` script, or ``roslaunch deepexplore_ros explore.launch``); the topics,
+parameters and frames are in docs/robot.md. ``--help`` lists the parameters without ROS.
+
+A thin shell: :class:`PlannerCore` (no ROS) holds the map (``/map`` plus ``/map_updates``
+patches), the pause state and the move_base goal bookkeeping, and calls
+:meth:`ExplorationEngine.update <deepexplore.online.engine.ExplorationEngine.update>` once per
+cycle; :class:`PlannerNode` only moves messages in and out of it.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepexplore.online.engine import ExplorationEngine, Plan
+from deepexplore.ros import import_ros_module
+from deepexplore.ros.convert import MapState, plan_status, pose2d, quaternion_of_yaw, yaw_of_quaternion
+from deepexplore.ros.node import run_node
+from deepexplore.ros.params import PlannerParams
+
+
+@dataclass
+class Actions:
+    """What one cycle asks the node to do.
+
+    ``state``: the engine's status (exploring, done, stuck) or the node's own (paused,
+    waiting: no map or no pose yet). ``waypoint``: publish it on ``~waypoint_topic``.
+    ``goal``: (x, y, yaw) to send to move_base (only when it changed or the last one ended).
+    ``cancel``: cancel the move_base goal. ``status``: the ``~status`` JSON; ``reason``: the
+    plan's reason, or why there is no plan.
+    """
+
+    state: str
+    status: str
+    reason: str = ""
+    plan: Plan | None = None
+    waypoint: tuple[float, float] | None = None
+    goal: tuple[float, float, float] | None = None
+    cancel: bool = False
+
+
+class PlannerCore:
+    """The node without ROS: feed it maps (:attr:`map`), call :meth:`step` with the pose."""
+
+    def __init__(self, params: PlannerParams, engine: ExplorationEngine | None = None) -> None:
+        self.params = params
+        self.engine = engine if engine is not None else ExplorationEngine(params.engine_config())
+        self.map = MapState(params.free_thresh, params.occupied_thresh)
+        self.paused = bool(params.start_paused)
+        self._stop_pending = False
+        self._goal_sent: tuple[float, float, float] | None = None
+        self._goal_active = False
+        self._lock = threading.Lock()
+        self.state = "waiting"
+        self.errors = 0
+        self.cycles = 0
+
+    # ------------------------------------------------------------------ commands (any thread)
+    def pause(self) -> None:
+        """Stop exploring: the next cycle stops the robot (cancels the goal, or publishes its own
+        position as the waypoint) and no waypoint follows until :meth:`resume`."""
+        with self._lock:
+            if not self.paused:
+                self.paused = True
+                self._stop_pending = True
+
+    def resume(self) -> None:
+        with self._lock:
+            self.paused = False
+            self._stop_pending = False
+            self._goal_sent = None  # send the goal again
+
+    def goal_finished(self) -> None:
+        """move_base reached a terminal state for the goal last sent (succeeded, aborted...)."""
+        with self._lock:
+            self._goal_active = False
+
+    # ------------------------------------------------------------------ one cycle
+    def step(self, pose: Sequence[float] | None, stamp: float, why_no_pose: str = "") -> Actions:
+        """One planning cycle at time ``stamp`` (seconds) with the robot's ``pose`` ((x, y[, yaw])
+        in the map's frame, or None with ``why_no_pose``)."""
+        self.cycles += 1
+        with self._lock:
+            paused, stop = self.paused, self._stop_pending
+            self._stop_pending = False
+        grid = self.map.grid()
+        if paused:
+            cancel = stop and self.params.use_move_base and self._goal_active
+            if cancel:
+                self._goal_active = False
+                self._goal_sent = None
+            wp = (float(pose[0]), float(pose[1])) if stop and pose is not None else None
+            return self._actions("paused", None, waypoint=wp, cancel=cancel,
+                                 reason="call ~resume to continue")
+        if grid is None:
+            return self._actions("waiting", None, reason=f"no map on {self.params.costmap_topic} yet")
+        if pose is None:
+            return self._actions("waiting", None, reason=why_no_pose or "no robot pose yet")
+        try:
+            plan = self.engine.update(grid, pose, stamp)
+        except Exception:  # noqa: BLE001 - a robot's node logs and goes on; the status counts it
+            self.errors += 1
+            return self._actions("error", None, reason=traceback.format_exc(limit=8))
+        goal, cancel = None, False
+        if plan.waypoint is not None:
+            if self.params.use_move_base:
+                goal = self._goal_to_send(plan, pose)
+        elif self.params.use_move_base and self._goal_active:
+            cancel = True  # done or stuck: explore_lite stops move_base too
+            self._goal_active = False
+            self._goal_sent = None
+        return self._actions(plan.status, plan, waypoint=plan.waypoint, goal=goal, cancel=cancel)
+
+    def _goal_to_send(self, plan: Plan, pose: Sequence[float]) -> tuple[float, float, float] | None:
+        gx, gy = plan.goal if plan.goal is not None else plan.waypoint
+        yaw = math.atan2(gy - float(pose[1]), gx - float(pose[0]))
+        last = self._goal_sent
+        if last is not None and self._goal_active and \
+                math.hypot(gx - last[0], gy - last[1]) <= self.params.goal_tolerance:
+            return None
+        self._goal_sent = (float(gx), float(gy), yaw)
+        self._goal_active = True
+        return self._goal_sent
+
+    def _actions(self, state: str, plan: Plan | None, reason: str = "", **kw) -> Actions:
+        self.state = state
+        info = self.map.info
+        grid = self.map.grid()
+        extra = {"state": state, "paused": self.paused, "planner": self.params.planner, "cycles": self.cycles,
+                 "errors": self.errors, "stats": dict(self.engine.stats),
+                 "map": {"frame_id": info.frame_id, "maps": info.maps, "updates": info.updates,
+                         "updates_dropped": info.updates_dropped,
+                         "width": grid.width if grid is not None else 0,
+                         "height": grid.height if grid is not None else 0,
+                         "resolution": grid.resolution if grid is not None else 0.0}}
+        if plan is None:
+            extra["status"], extra["reason"] = state, reason
+        return Actions(state, plan_status(plan, **extra), plan.reason if plan is not None else reason, plan, **kw)
+
+
+def marker_geometry(engine: ExplorationEngine, plan: Plan | None) -> dict[str, np.ndarray]:
+    """The points of the ``~frontiers`` and ``~graph`` markers, metres in the map frame:
+    ``frontiers`` (M, 2), ``nodes`` (N, 2), ``edges`` (E, 2, 2) undirected segments, ``path``
+    (P, 2) and ``goal`` (0 or 1, 2)."""
+    nodes, edges = engine.graph_m()
+    if len(edges):
+        pairs = np.unique(np.sort(np.asarray(edges, dtype=np.int64), axis=1), axis=0)
+        segs = nodes[pairs]
+    else:
+        segs = np.zeros((0, 2, 2))
+    path = np.asarray(plan.path if plan is not None and plan.path else np.zeros((0, 2)), dtype=np.float64)
+    goal = np.asarray([plan.goal] if plan is not None and plan.goal is not None else np.zeros((0, 2)),
+                      dtype=np.float64)
+    return {"frontiers": engine.frontiers_m(), "nodes": nodes, "edges": segs, "path": path.reshape(-1, 2),
+            "goal": goal.reshape(-1, 2)}
+
+
+class PlannerNode:
+    """The ROS side: subscriptions, publications, services and the planning loop."""
+
+    def __init__(self, rospy, params: PlannerParams) -> None:
+        self.rospy = rospy
+        self.params = params
+        self.core = PlannerCore(params)
+        geometry_msgs = import_ros_module("geometry_msgs.msg")
+        nav_msgs = import_ros_module("nav_msgs.msg")
+        std_msgs = import_ros_module("std_msgs.msg")
+        self.msgs = {"PointStamped": geometry_msgs.PointStamped, "String": std_msgs.String,
+                     "Float64": std_msgs.Float64}
+        from rospy.numpy_msg import numpy_msg
+
+        rospy.Subscriber(params.costmap_topic, numpy_msg(nav_msgs.OccupancyGrid), self._on_map, queue_size=1)
+        try:
+            map_msgs = import_ros_module("map_msgs.msg")
+        except ImportError:
+            rospy.logwarn("map_msgs is not installed (apt-get install python3-map-msgs): %s is not read",
+                          params.updates_topic)
+        else:
+            rospy.Subscriber(params.updates_topic, numpy_msg(map_msgs.OccupancyGridUpdate), self._on_update,
+                             queue_size=50)
+        self._odom: tuple[float, float, float] | None = None
+        self._odom_frame = ""
+        self._tf = None
+        if params.pose_source == "odom":
+            rospy.Subscriber(params.odom_topic, nav_msgs.Odometry, self._on_odom, queue_size=1)
+        else:
+            tf2_ros = import_ros_module("tf2_ros")
+            self._tf = tf2_ros.Buffer()
+            self._tf_listener = tf2_ros.TransformListener(self._tf)
+        self.pub_waypoint = rospy.Publisher(params.waypoint_topic, geometry_msgs.PointStamped, queue_size=1)
+        self.pub_status = rospy.Publisher("~status", std_msgs.String, queue_size=1, latch=True)
+        self.pub_time = rospy.Publisher("~planning_time", std_msgs.Float64, queue_size=1)
+        self.pub_markers = None
+        if params.visualize:
+            vis = import_ros_module("visualization_msgs.msg")
+            self.msgs["Marker"], self.msgs["MarkerArray"] = vis.Marker, vis.MarkerArray
+            self.msgs["Point"] = geometry_msgs.Point
+            self.pub_markers = (rospy.Publisher("~frontiers", vis.MarkerArray, queue_size=1),
+                                rospy.Publisher("~graph", vis.MarkerArray, queue_size=1))
+        self._setup_pause(std_msgs)
+        self.move_base = None
+        if params.use_move_base:
+            actionlib = import_ros_module("actionlib")
+            mb = import_ros_module("move_base_msgs.msg")
+            self.msgs["MoveBaseGoal"], self.msgs["PoseStamped"] = mb.MoveBaseGoal, geometry_msgs.PoseStamped
+            self.move_base = actionlib.SimpleActionClient(params.move_base_action, mb.MoveBaseAction)
+        self._last_state = ""
+
+    def _setup_pause(self, std_msgs) -> None:
+        rospy = self.rospy
+        try:
+            std_srvs = import_ros_module("std_srvs.srv")
+        except ImportError:
+            std_srvs = None
+        if std_srvs is not None:
+            def service(fn):
+                def handler(_req):
+                    fn()
+                    return std_srvs.EmptyResponse()
+                return handler
+            rospy.Service("~pause", std_srvs.Empty, service(self._pause))
+            rospy.Service("~resume", std_srvs.Empty, service(self._resume))
+        else:
+            rospy.logwarn("std_srvs is not installed (apt-get install python3-std-srvs): ~pause / ~resume are "
+                          "topics only")
+            rospy.Subscriber("~pause", std_msgs.Empty, lambda _m: self._pause(), queue_size=1)
+        # m-explore-ros2's topic: true resumes, false pauses.
+        rospy.Subscriber("~resume", std_msgs.Bool, lambda m: self._resume() if m.data else self._pause(),
+                         queue_size=1)
+
+    def _pause(self) -> None:
+        self.core.pause()
+        self.rospy.loginfo("exploration paused")
+
+    def _resume(self) -> None:
+        self.core.resume()
+        self.rospy.loginfo("exploration resumed")
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_map(self, msg) -> None:
+        try:
+            self.core.map.set_map(msg)
+        except ValueError as exc:
+            self.rospy.logerr("ignoring the map on %s: %s", self.params.costmap_topic, exc)
+
+    def _on_update(self, msg) -> None:
+        try:
+            if not self.core.map.apply_update(msg):
+                self.rospy.logwarn_throttle(10.0, "map update before any full map on %s: dropped",
+                                            self.params.costmap_topic)
+        except ValueError as exc:
+            self.rospy.logerr("ignoring a map update on %s: %s", self.params.updates_topic, exc)
+
+    def _on_odom(self, msg) -> None:
+        self._odom = pose2d(msg.pose.pose)
+        self._odom_frame = msg.header.frame_id.lstrip("/")
+
+    def map_frame(self) -> str:
+        return self.core.map.info.frame_id.lstrip("/") or self.params.global_frame
+
+    def pose(self) -> tuple[tuple[float, float, float] | None, str]:
+        frame = self.map_frame()
+        if self._tf is None:
+            if self._odom is None:
+                return None, f"no odometry on {self.params.odom_topic} yet"
+            if self._odom_frame and self._odom_frame != frame:
+                return None, (f"odometry on {self.params.odom_topic} is in frame {self._odom_frame!r}, the map in "
+                              f"{frame!r}: publish it in the map frame, or set ~pose_source tf")
+            return self._odom, ""
+        rospy = self.rospy
+        try:
+            t = self._tf.lookup_transform(frame, self.params.robot_base_frame, rospy.Time(0),
+                                          rospy.Duration(self.params.transform_tolerance))
+        except Exception as exc:  # noqa: BLE001 - tf2's lookup, connectivity and extrapolation errors
+            return None, f"no transform {frame} -> {self.params.robot_base_frame}: {exc}"
+        tr, q = t.transform.translation, t.transform.rotation
+        return (tr.x, tr.y, yaw_of_quaternion(q.x, q.y, q.z, q.w)), ""
+
+    # ------------------------------------------------------------------ the loop
+    def cycle(self) -> Actions:
+        rospy = self.rospy
+        pose, why = self.pose()
+        act = self.core.step(pose, rospy.get_time(), why)
+        frame = self.map_frame()
+        now = rospy.Time.now()
+        if act.waypoint is not None and self.params.publish_waypoint:
+            msg = self.msgs["PointStamped"]()
+            msg.header.stamp, msg.header.frame_id = now, frame
+            msg.point.x, msg.point.y = act.waypoint
+            self.pub_waypoint.publish(msg)
+        if self.move_base is not None:
+            if act.cancel:
+                self.move_base.cancel_all_goals()
+            if act.goal is not None:
+                self._send_goal(act.goal, frame, now)
+        self.pub_status.publish(self.msgs["String"](data=act.status))
+        if act.plan is not None:
+            self.pub_time.publish(self.msgs["Float64"](data=act.plan.total_s))
+            if self.pub_markers is not None:
+                self._publish_markers(act.plan, frame, now)
+        if act.state == "error":
+            rospy.logerr_throttle(10.0, "the engine raised (%d so far); the node goes on: %s", self.core.errors,
+                                  act.reason)
+        elif act.state != self._last_state:
+            rospy.loginfo("%s: %s", act.state, act.reason)
+        self._last_state = act.state
+        return act
+
+    def _send_goal(self, goal: tuple[float, float, float], frame: str, now) -> None:
+        if not self.move_base.wait_for_server(self.rospy.Duration(0.05)):
+            self.rospy.logwarn_throttle(10.0, "no move_base action server on %s: the goal waits",
+                                        self.params.move_base_action)
+            self.core.goal_finished()  # send it again next cycle
+            return
+        g = self.msgs["MoveBaseGoal"]()
+        g.target_pose.header.frame_id, g.target_pose.header.stamp = frame, now
+        p = g.target_pose.pose
+        p.position.x, p.position.y = goal[0], goal[1]
+        p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quaternion_of_yaw(goal[2])
+        self.move_base.send_goal(g, done_cb=lambda _state, _result: self.core.goal_finished())
+
+    def _publish_markers(self, plan: Plan, frame: str, now) -> None:
+        geo = marker_geometry(self.core.engine, plan)
+        Marker, Point = self.msgs["Marker"], self.msgs["Point"]
+
+        def marker(ns: str, kind: int, pts: np.ndarray, rgba, scale: float) -> object:
+            m = Marker()
+            m.header.frame_id, m.header.stamp = frame, now
+            m.ns, m.id, m.type, m.action = ns, 0, kind, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x = m.scale.y = m.scale.z = scale
+            m.color.r, m.color.g, m.color.b, m.color.a = rgba
+            m.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in pts.reshape(-1, 2)]
+            return m
+
+        frontiers = self.msgs["MarkerArray"](markers=[
+            marker("frontiers", Marker.POINTS, geo["frontiers"], (1.0, 0.2, 0.2, 1.0), 0.15)])
+        graph = self.msgs["MarkerArray"](markers=[
+            marker("nodes", Marker.POINTS, geo["nodes"], (0.2, 0.4, 1.0, 1.0), 0.12),
+            marker("edges", Marker.LINE_LIST, geo["edges"], (0.6, 0.6, 0.6, 0.5), 0.02),
+            marker("path", Marker.LINE_STRIP, geo["path"], (0.1, 0.8, 0.1, 1.0), 0.05),
+            marker("goal", Marker.SPHERE_LIST, geo["goal"], (1.0, 0.8, 0.0, 1.0), 0.3)])
+        self.pub_markers[0].publish(frontiers)
+        self.pub_markers[1].publish(graph)
+
+    def spin(self) -> None:
+        rospy = self.rospy
+        rate = rospy.Rate(self.params.planner_frequency)
+        while not rospy.is_shutdown():
+            self.cycle()
+            try:
+                rate.sleep()
+            except rospy.ROSInterruptException:
+                break
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``deepexplore-ros-planner`` / ``python -m deepexplore.ros.planner_node``."""
+    return run_node("explore", PlannerParams, PlannerNode, argv,
+                    doc="deepexplore planner node: /map (+ /map_updates) and the pose in, /way_point or move_base "
+                        "goals out (docs/robot.md)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

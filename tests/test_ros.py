@@ -1,0 +1,399 @@
+"""The ROS 1 nodes in a closed loop through a real roscore on loopback (``pytest -m ros``).
+
+A session fixture starts ``roscore -p PORT`` (a free port on 127.0.0.1, ROS_HOME and the logs in
+a temporary directory) and this process joins it as a node to watch topics and call services.
+Each test starts the simulator bridge (the fake robot) and the planner node as their own
+processes (``python -m deepexplore.ros.sim_bridge`` / ``planner_node``, or ``roslaunch``) and
+drives the exploration through topics alone: the robot's ground truth stays in the bridge,
+whose ``~status`` reports the explored share.
+
+Deselected by default (pyproject addopts); ``.ci/run`` runs them. Without ROS they fail (they
+skip only where ``DEEPEXPLORE_ROS_OPTIONAL=1``): apt-get install ros-base python3-rospy ...
+(see ``deepexplore.ros.APT_PACKAGES``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import xmlrpc.client
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from deepexplore.ros import APT_PACKAGES, RosUnavailable, import_ros_module, import_rospy
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:rospy.*")]
+
+REPO = Path(__file__).resolve().parents[1]
+SANDBOX = REPO.parent / "shared" / "maps" / "ros" / "tb3_sandbox.yaml"
+OFFICE = "office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1"
+# A fast fake robot (6 m/s, a 10 m lidar) and a planner at 4 Hz: 1.5 m per planning cycle, as
+# a 0.5 m/s robot planning at 1/3 Hz; the explorations take 10-30 s of wall time each.
+FAST = {"map": OFFICE, "speed": 6.0, "sensor_range": 10.0, "map_rate": 4.0, "scan_spacing": 0.3}
+PLANNER = {"planner_frequency": 4.0}
+DONE_SHARE = 0.99
+
+
+def _rospy():
+    try:
+        rospy = import_rospy()
+        for name in ("nav_msgs.msg", "map_msgs.msg", "std_srvs.srv", "std_msgs.msg", "visualization_msgs.msg"):
+            import_ros_module(name)
+    except RosUnavailable as exc:
+        if os.environ.get("DEEPEXPLORE_ROS_OPTIONAL") == "1":
+            pytest.skip(f"ROS 1 is not installed (DEEPEXPLORE_ROS_OPTIONAL=1): {exc}")
+        pytest.fail(f"{exc}\nThe ROS tests need ROS 1: apt-get install {' '.join(APT_PACKAGES)} "
+                    f"(or set DEEPEXPLORE_ROS_OPTIONAL=1 to skip them)", pytrace=False)
+    if shutil.which("roscore") is None:
+        pytest.fail("rospy imports but roscore is not on PATH: apt-get install ros-base", pytrace=False)
+    return rospy
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _stop(procs: list[subprocess.Popen], grace: float = 5.0) -> None:
+    """SIGINT each process group (roslaunch and rospy shut down cleanly on it), SIGKILL what is
+    left after ``grace`` seconds."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + grace
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=10)
+
+
+class Ros:
+    """The session's roscore, its environment and this process's rospy."""
+
+    def __init__(self, rospy, env: dict[str, str], root: Path) -> None:
+        self.rospy, self.env, self.root = rospy, env, root
+
+
+@pytest.fixture(scope="session")
+def ros(tmp_path_factory):
+    rospy = _rospy()
+    root = tmp_path_factory.mktemp("ros")
+    port = _free_port()
+    uri = f"http://127.0.0.1:{port}"
+    env = dict(os.environ, ROS_MASTER_URI=uri, ROS_IP="127.0.0.1", ROS_HOSTNAME="127.0.0.1",
+               ROS_HOME=str(root / "home"), ROS_LOG_DIR=str(root / "log"), PYTHONUNBUFFERED="1",
+               ROS_PACKAGE_PATH=os.pathsep.join(filter(None, [str(REPO / "ros"), os.environ.get("ROS_PACKAGE_PATH")])),
+               NUMBA_CACHE_DIR=os.environ.get("NUMBA_CACHE_DIR", str(REPO / ".numba_cache")),
+               DEEPEXPLORE_PYTHON=sys.executable)
+    log = open(root / "roscore.log", "wb")  # noqa: SIM115 - closed at teardown
+    core = subprocess.Popen(["roscore", "-p", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    master = xmlrpc.client.ServerProxy(uri)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            master.getPid("/deepexplore_test")
+            break
+        except OSError:
+            if core.poll() is not None or time.monotonic() > deadline:
+                _stop([core])
+                log.close()
+                pytest.fail(f"roscore -p {port} did not come up:\n{(root / 'roscore.log').read_text()[-3000:]}")
+            time.sleep(0.2)
+    saved = {k: os.environ.get(k) for k in ("ROS_MASTER_URI", "ROS_IP", "ROS_HOSTNAME", "ROS_HOME", "ROS_LOG_DIR")}
+    os.environ.update({k: env[k] for k in saved})
+    rospy.init_node("deepexplore_test", anonymous=True, disable_signals=True)
+    try:
+        yield Ros(rospy, env, root)
+    finally:
+        rospy.signal_shutdown("tests done")
+        _stop([core], grace=10.0)
+        log.close()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class Topic:
+    """The messages of one topic, as they arrive."""
+
+    def __init__(self, rospy, name: str, cls) -> None:
+        self.lock = threading.Lock()
+        self.msgs: list = []
+        self.sub = rospy.Subscriber(name, cls, self._on, queue_size=50)
+
+    def _on(self, msg) -> None:
+        with self.lock:
+            self.msgs.append(msg)
+
+    @property
+    def last(self):
+        with self.lock:
+            return self.msgs[-1] if self.msgs else None
+
+    def json(self) -> dict | None:
+        m = self.last
+        return None if m is None else json.loads(m.data)
+
+    def all_json(self) -> list[dict]:
+        with self.lock:
+            return [json.loads(m.data) for m in self.msgs]
+
+
+class Loop:
+    """One test's nodes: start them, watch their status, stop them (also on failure)."""
+
+    def __init__(self, ros: Ros, name: str) -> None:
+        self.ros, self.name = ros, name
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self.topics: list[Topic] = []
+        std = import_ros_module("std_msgs.msg")
+        self.String = std.String
+        for node in ("sim_bridge", "explore"):  # parameters left by an earlier test's nodes
+            if ros.rospy.has_param("/" + node):
+                ros.rospy.delete_param("/" + node)
+        self.bridge = self.watch("/sim_bridge/status", std.String)
+        self.planner = self.watch("/explore/status", std.String)
+
+    def watch(self, topic: str, cls) -> Topic:
+        t = Topic(self.ros.rospy, topic, cls)
+        self.topics.append(t)
+        return t
+
+    def start(self, key: str, cmd: list[str]) -> subprocess.Popen:
+        log = self.ros.root / f"{self.name}-{key}-{len(self.logs)}.log"
+        self.logs[key] = log
+        with open(log, "wb") as f:
+            p = subprocess.Popen(cmd, env=self.ros.env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                                 cwd=REPO)
+        self.procs[key] = p
+        return p
+
+    def node(self, module: str, name: str, **params) -> subprocess.Popen:
+        args = [f"_{k}:={json.dumps(v) if isinstance(v, bool) else v}" for k, v in params.items()]
+        return self.start(name, [sys.executable, "-m", f"deepexplore.ros.{module}", f"__name:={name}", *args])
+
+    def bridge_node(self, **params) -> subprocess.Popen:
+        return self.node("sim_bridge", "sim_bridge", **{**FAST, **params})
+
+    def planner_node(self, **params) -> subprocess.Popen:
+        return self.node("planner_node", "explore", **{**PLANNER, **params})
+
+    def tail(self) -> str:
+        out = []
+        for key, log in self.logs.items():
+            text = log.read_text(errors="replace") if log.exists() else ""
+            out.append(f"--- {key} ({log}):\n{text[-2500:]}")
+        return "\n".join(out)
+
+    def wait(self, what: str, pred: Callable[[], bool], timeout: float, alive: tuple[str, ...] = ()) -> None:
+        deadline = time.monotonic() + timeout
+        while not pred():
+            for key in alive:
+                rc = self.procs[key].poll()
+                if rc is not None:
+                    pytest.fail(f"{key} exited ({rc}) while waiting for {what}\n{self.tail()}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"no {what} after {timeout:.0f} s; bridge {self.bridge.json()}\n"
+                            f"planner {self.planner.json()}\n{self.tail()}")
+            time.sleep(0.1)
+
+    def explored(self) -> float:
+        s = self.bridge.json()
+        return 0.0 if s is None else float(s["explored"])
+
+    def driven(self) -> float:
+        s = self.bridge.json()
+        return 0.0 if s is None else float(s["distance_m"])
+
+    def planner_state(self) -> str:
+        s = self.planner.json()
+        return "" if s is None else s["state"]
+
+    def explore_to_done(self, timeout: float = 150.0, alive: tuple[str, ...] = ("sim_bridge", "explore")) -> dict:
+        """Wait until the planner says done and the bridge has seen >= 99 % of the reachable
+        free space; a done that stays short of it fails at once, with both statuses."""
+        done_since = [None]
+
+        def finished() -> bool:
+            if self.planner_state() != "done":
+                done_since[0] = None
+                return False
+            if self.explored() >= DONE_SHARE:
+                return True
+            done_since[0] = done_since[0] or time.monotonic()
+            if time.monotonic() - done_since[0] > 3.0:  # the bridge publishes its status at map_rate
+                pytest.fail(f"the planner is done at {self.explored():.4f} of the reachable free space: "
+                            f"{self.planner.json()}\nbridge {self.bridge.json()}")
+            return False
+
+        self.wait("exploration to done", finished, timeout, alive)
+        status = self.planner.json()
+        assert status["errors"] == 0, status
+        return status
+
+    def close(self) -> None:
+        _stop(list(self.procs.values()), grace=2.0)  # rospy takes a second or two to unregister
+        for t in self.topics:
+            t.sub.unregister()
+
+
+@pytest.fixture
+def loop(ros, request):
+    lp = Loop(ros, request.node.name.replace("[", "-").replace("]", ""))
+    try:
+        yield lp
+    finally:
+        lp.close()
+
+
+# ---------------------------------------------------------------------------- closed loops
+
+
+def test_closed_loop_explores_an_office_through_topics(ros, loop):
+    """Bridge + planner (pose from TF, waypoints on /way_point, markers on) explore a generated
+    office to done, and every output topic carries what docs/robot.md says."""
+    geometry = import_ros_module("geometry_msgs.msg")
+    vis = import_ros_module("visualization_msgs.msg")
+    std = import_ros_module("std_msgs.msg")
+    waypoints = loop.watch("/way_point", geometry.PointStamped)
+    frontiers = loop.watch("/explore/frontiers", vis.MarkerArray)
+    graph = loop.watch("/explore/graph", vis.MarkerArray)
+    times = loop.watch("/explore/planning_time", std.Float64)
+    t0 = time.monotonic()
+    loop.bridge_node()
+    loop.planner_node(visualize=True)
+    status = loop.explore_to_done()
+    wall = time.monotonic() - t0
+    bridge = loop.bridge.json()
+    assert bridge["explored"] >= DONE_SHARE and bridge["refusals"] == 0, bridge
+    assert bridge["waypoints"] >= 10 and bridge["distance_m"] > 20, bridge
+    assert status["status"] == "done" and status["waypoint"] is None and "no reachable frontier" in status["reason"]
+    assert status["map"]["resolution"] == pytest.approx(0.05) and status["map"]["maps"] >= 5
+    wp = waypoints.last
+    assert wp.header.frame_id == "map" and len(waypoints.msgs) >= bridge["waypoints"] - 5
+    seconds = sorted(m.data for m in times.msgs)
+    assert seconds and seconds[0] > 0.0 and seconds[len(seconds) // 2] < 0.2, seconds  # the first loads kernels
+    names = {m.ns for a in graph.msgs for m in a.markers}
+    assert names == {"nodes", "edges", "path", "goal"}
+    assert any(len(m.points) > 10 for a in graph.msgs for m in a.markers if m.ns == "nodes")
+    assert any(len(a.markers[0].points) > 0 for a in frontiers.msgs)
+    print(f"office: {bridge['distance_m']:.1f} m, explored {bridge['explored']:.4f}, wall {wall:.1f} s")
+
+
+@pytest.mark.skipif(not SANDBOX.exists(), reason="../shared/maps/ros/tb3_sandbox.yaml is absent")
+def test_closed_loop_on_a_real_floor_with_map_updates(ros, loop):
+    """The TurtleBot3 sandbox (a real map_server map at 0.05 m), the bridge sending /map_updates
+    patches between full maps, at 2 m/s with a 10 m lidar. The start is the free cell at
+    (-2, -0.5): from the map's own start (-0.43, -0.38) the engine stops at 96.7 % of the
+    reachable space (a 0.4 m^2 pocket it sees no frontier to), and with a
+    TurtleBot3's 3.5 m lidar at 99.0-99.3 %, completion matters of the engine, not of the ROS
+    loop (tests/test_online.py and the engine's own benchmarks judge those)."""
+    loop.bridge_node(map=str(SANDBOX), start="-2,-0.5", sensor_range=10.0, speed=2.0, publish_updates=True,
+                     full_map_period=600.0)
+    loop.planner_node()
+    status = loop.explore_to_done()
+    # the latched map, the full map sent when the planner subscribed to the updates, then patches
+    assert status["map"]["maps"] <= 2 and status["map"]["updates"] >= 1, status
+
+
+def test_pause_stops_the_robot_and_resume_finishes(ros, loop):
+    """~pause (std_srvs/Empty) stops the robot where it is (its own position as the waypoint) and
+    no waypoint follows; ~resume (std_msgs/Bool true, m-explore-ros2's topic) goes on to done.
+    Pose from /state_estimation (pose_source odom)."""
+    std = import_ros_module("std_msgs.msg")
+    std_srvs = import_ros_module("std_srvs.srv")
+    geometry = import_ros_module("geometry_msgs.msg")
+    rospy = ros.rospy
+    waypoints = loop.watch("/way_point", geometry.PointStamped)
+    loop.bridge_node()
+    loop.planner_node(pose_source="odom")
+    loop.wait("15 m driven", lambda: loop.driven() >= 15.0, 90, ("sim_bridge", "explore"))
+    rospy.wait_for_service("/explore/pause", timeout=10)
+    rospy.ServiceProxy("/explore/pause", std_srvs.Empty)()
+    loop.wait("the planner paused", lambda: loop.planner_state() == "paused", 10)
+    time.sleep(1.0)  # the stop waypoint, then nothing
+    before = loop.bridge.json()
+    sent = len(waypoints.msgs)
+    time.sleep(2.0)
+    after = loop.bridge.json()
+    assert after["distance_m"] == pytest.approx(before["distance_m"], abs=1e-6), (before, after)
+    assert after["waypoints"] == before["waypoints"] and after["state"] in ("arrived", "idle"), (before, after)
+    assert len(waypoints.msgs) == sent and after["explored"] < DONE_SHARE
+    stop = waypoints.last.point  # the last waypoint is where the robot stood when paused: it stays there
+    assert abs(stop.x - after["pose"][0]) < 0.2 and abs(stop.y - after["pose"][1]) < 0.2, (stop, after)
+    pub = rospy.Publisher("/explore/resume", std.Bool, queue_size=1, latch=True)
+    try:
+        loop.wait("the planner resumed", lambda: (pub.publish(std.Bool(data=True)) or
+                                                  loop.planner_state() not in ("paused", "")), 10)
+        status = loop.explore_to_done()
+    finally:
+        pub.unregister()
+    assert not status["paused"] and loop.bridge.json()["distance_m"] > after["distance_m"]
+
+
+def test_a_growing_noisy_map_through_roslaunch_and_move_base(ros, loop):
+    """``roslaunch deepexplore_ros sim.launch`` (the shipped launch files) with a map that grows
+    (cropped to its known part, origin and size changing) and flips cells, the planner sending
+    move_base goals (actionlib) to the bridge's move_base server instead of waypoints."""
+    loop.start("roslaunch", ["roslaunch", "--wait", "deepexplore_ros", "sim.launch", f"map:={OFFICE}", "speed:=6.0",
+                             "sensor_range:=10.0", "grow:=true", "flip_fraction:=0.0005", "use_move_base:=true",
+                             "planner_frequency:=4.0", "output:=log"])
+    loop.procs["sim_bridge"] = loop.procs["explore"] = loop.procs["roslaunch"]
+    status = loop.explore_to_done(timeout=180.0)
+    bridge = loop.bridge.json()
+    assert bridge["goals"] >= 5 and bridge["waypoints"] == 0, bridge   # move_base only
+    assert status["stats"]["rebuild: growth"] >= 1, status
+    widths = [s["map"]["width"] for s in loop.planner.all_json() if s["map"]["width"]]
+    assert widths[0] < widths[-1], widths[:3] + widths[-3:]
+
+
+def test_killing_the_planner_mid_run_and_restarting_it_still_finishes(ros, loop):
+    """SIGKILL the planner node half-way; the bridge keeps its latched map and its last waypoint;
+    a fresh planner node (a new engine: no memory) picks up from the map and finishes. The
+    bridge sends patches on /map_updates: the new node gets a full map when it subscribes."""
+    loop.bridge_node(publish_updates=True, full_map_period=600.0)
+    first = loop.planner_node()
+    loop.wait("15 m driven", lambda: loop.driven() >= 15.0, 90, ("sim_bridge", "explore"))
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait(timeout=10)
+    killed_at = loop.explored()
+    cycles = loop.planner.json()["cycles"]
+    assert killed_at < 0.95, killed_at  # mid-run
+    time.sleep(1.0)
+    loop.planner_node()
+    loop.wait("the new planner's first status", lambda: loop.planner.json()["cycles"] < cycles, 60,
+              ("sim_bridge", "explore"))
+    status = loop.explore_to_done()
+    assert status["map"]["maps"] >= 2 and status["map"]["updates"] >= 1, status
+
+
+def test_bad_parameters_stop_the_node_with_the_fix(ros, loop):
+    """A parameter from the command line (typed by rospy) that the node refuses: exit status 2
+    and the fix on stderr and in the log (every check of every parameter: test_ros_convert.py)."""
+    p = loop.planner_node(planner="oracle", planer_frequency=2.0)
+    assert p.wait(timeout=90) == 2
+    log = loop.logs["explore"].read_text()
+    assert "error: ~planner 'oracle' reads the ground-truth map" in log and "set ~planner to one of" in log
+    assert "~planer_frequency is not a parameter of this node" in log  # a typo is named, not ignored
