@@ -175,3 +175,76 @@ def test_bc_update_over_parts_equals_one_mixed_batch():
     for p, q in zip(net.parameters(), twin.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
     assert a["bc/loss"] > 0.0
+
+
+def _soft_sample(i: int, n_nodes: int = 5, k: int = 3):
+    obs, label = _sample(i, n_nodes, k)
+    probs = np.random.default_rng(100 + i).random(k).astype(np.float32)
+    probs /= probs.sum()
+    return obs, int(np.argmax(probs)), probs
+
+
+def test_teacher_probabilities_round_trip_and_batch(tmp_path):
+    """Distillation samples (obs, label, probs) keep their probabilities through a shard, and a
+    batch carries them as targets, padded with zeros to the batch's widest graph; a rehearsed
+    part without probabilities stays a plain (graphs, labels) part."""
+    soft = [_soft_sample(j, k=3 + j % 2) for j in range(4)]
+    ImitationDataset(10, tmp_path).extend(soft, iteration=0)
+    back = ImitationDataset(10, tmp_path)
+    assert back.restore(iterations=1) == 4
+    for (_, label, probs), got in zip(soft, back.items, strict=True):
+        assert len(got) == 3 and got[1] == label
+        np.testing.assert_allclose(got[2][: len(probs)], probs)
+        assert not got[2][len(probs):].any()
+    rehearsal = ImitationDataset(10)
+    rehearsal.extend([_sample(50 + j) for j in range(3)])
+    (batch, labels, targets), (old_batch, old_labels) = back.sample(6, np.random.default_rng(1), rehearsal, 0.5)
+    assert targets.shape == (3, batch["neighbors"].shape[2]) and labels.shape == (3,)
+    np.testing.assert_allclose(targets.sum(dim=1).numpy(), 1.0, rtol=1e-5)
+    assert (targets.argmax(dim=1) == labels).all()
+    with pytest.raises(ValueError, match="mixes"):
+        ImitationDataset(10, tmp_path / "mixed").extend([soft[0], _sample(9)], iteration=0)
+
+
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+def test_distillation_loss_moves_the_student_to_the_teacher_probabilities():
+    """bc_update on (graphs, labels, targets) lowers the KL divergence to the targets, and with
+    one-hot targets it is exactly the cross-entropy step."""
+    import copy
+
+    import torch
+
+    from deepexplore.graph.observation import OBS_KEYS
+    from deepexplore.policy.batch import collate
+    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.rl.imitation import bc_update
+
+    samples = []
+    for i in range(6):
+        obs, label, probs = _soft_sample(i, n_nodes=6, k=4)
+        obs["neighbor_mask"][:] = True
+        samples.append((obs, label, probs))
+    batch = collate([s[0] for s in samples], OBS_KEYS)
+    labels = torch.tensor([s[1] for s in samples])
+    targets = torch.tensor(np.stack([s[2] for s in samples]))
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(embed_dim=16, n_heads=2, n_layers=1, ff_dim=32))
+
+    def kl() -> float:
+        with torch.no_grad():
+            logp = torch.log_softmax(net(batch).float(), -1)
+        return float((targets * (torch.log(targets) - logp)).sum())
+
+    before = kl()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(30):
+        bc_update(net, opt, [(batch, labels, targets)], grad_clip=1e9)
+    assert kl() < 0.5 * before
+
+    onehot = torch.nn.functional.one_hot(labels, 4).float()
+    twin = copy.deepcopy(net)
+    a = bc_update(net, torch.optim.SGD(net.parameters(), lr=0.1), [(batch, labels, onehot)], grad_clip=1e9)
+    b = bc_update(twin, torch.optim.SGD(twin.parameters(), lr=0.1), [(batch, labels)], grad_clip=1e9)
+    assert a["bc/loss"] == pytest.approx(b["bc/loss"], rel=1e-5)
+    for p, q in zip(net.parameters(), twin.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)

@@ -76,6 +76,40 @@ def test_dagger_phase_learns_teacher_labels(tmp_path):
     assert sorted(f.name for f in (run / "dagger_data").iterdir()) == ["iter-00000.pt", "iter-00001.pt"]
 
 
+def test_distillation_from_a_policy_teacher(tmp_path):
+    """teacher="drl:checkpoint=..." distils that policy into a student of another size: every
+    decision the student meets is labelled with the teacher's probabilities on the student's own
+    observation (stay and invalid slots at 0, the label their argmax), and the shards keep them
+    for a resume. (That the loss moves a student to the probabilities: tests/test_imitation.py.)"""
+    from deepexplore.graph.observation import OBS_KEYS
+    from deepexplore.policy.batch import collate
+    from deepexplore.policy.checkpoint import load_policy
+    from deepexplore.rl.imitation import read_shard
+
+    teacher_run = train(tiny_config(tmp_path / "t", dagger_iterations=2, teacher="nearest"))
+    teacher_path = teacher_run / "policy.pt"
+    spec = f"drl:checkpoint={teacher_path},precision=fp32"
+    student_net = {"n_layers": 1, "embed_dim": 8, "n_heads": 2, "ff_dim": 16}
+    kw = dict(teacher=spec, net=student_net, dagger_updates=20, bc_lr=3e-3, dagger_beta0=0.5)
+    run = train(tiny_config(tmp_path / "s", dagger_iterations=2, **kw))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["net_config"]["embed_dim"] == 8 and ckpt["meta"]["teacher"] == spec
+    teacher, _ = load_policy(teacher_path)
+    samples = read_shard(run / "dagger_data" / "iter-00001.pt")
+    assert samples and all(len(s) == 3 for s in samples)
+    for obs, label, probs in samples[:5]:
+        cur = int(obs["current"])
+        with torch.inference_mode():
+            logits = teacher(collate([obs], OBS_KEYS))[0]
+        stay = obs["neighbors"][cur] == cur
+        logits = logits.masked_fill(torch.from_numpy(stay), float("-inf"))
+        np.testing.assert_allclose(probs, torch.softmax(logits, -1).numpy(), atol=1e-5)
+        assert label == int(np.argmax(probs)) and probs.sum() == pytest.approx(1.0, abs=1e-5)
+        assert not probs[stay | ~obs["neighbor_mask"][cur]].any()
+    run = train(tiny_config(tmp_path / "s", dagger_iterations=3, **kw), resume=True)
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["dagger_iterations"] == 3
+
+
 def test_dagger_resume_gets_its_dataset_back(tmp_path, caplog):
     run = train(tiny_config(tmp_path, dagger_iterations=2, teacher="nearest"))
     collected = load_checkpoint(run / "checkpoint.pt")["counters"]["env_steps"]
@@ -136,8 +170,10 @@ def test_config_rejects_bad_values(tmp_path):
         tiny_config(tmp_path, n_step=0).validate()
     with pytest.raises(ValueError, match="no setting bogus"):
         tiny_config(tmp_path, dagger_iterations=1, teacher="utility:bogus=1").validate()
-    with pytest.raises(ValueError, match="classical planner or the oracle"):
-        tiny_config(tmp_path, dagger_iterations=1, teacher="drl").validate()
+    with pytest.raises(ValueError, match="a policy teacher is 'drl'"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="drl-dense").validate()
+    with pytest.raises(ValueError, match="does not exist"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher=f"drl:checkpoint={tmp_path / 'none.pt'}").validate()
     tiny_config(tmp_path, dagger_iterations=1, teacher="utility:potential_scale=1.0").validate()
     (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
     with pytest.raises(ValueError, match="unknown keys"):
@@ -184,9 +220,10 @@ def test_drl_loop_guard_rescues_a_looping_policy():
 
     bare = Unguarded.from_policy(_GreedyUtilityPolicy())
     stuck = run_discrete_episode(sim, bare)
-    # At the first loop it hands back None (the continuous simulator then escapes along
-    # reversed edges) instead of repeating the loop until the step cap.
-    assert not stuck.success and stuck.end_reason == "no_target" and bare.guard_fired == 1
+    # At each loop it hands back None instead of repeating the loop; the episode loop then
+    # takes one step towards the nearest frontier (its rescue), which this policy undoes.
+    assert not stuck.success and stuck.end_reason == "max_steps"
+    assert stuck.rescues == bare.guard_fired > 1
 
 
 def test_drl_loop_guard_on_the_sparse_graph_in_the_discrete_sim():

@@ -153,6 +153,8 @@ def _run_job(job: Job) -> dict:
         return error_record(job.map_spec, job.planner, e)
     rec = result.record()
     rec["map"], rec["planner"] = job.map_spec, job.planner  # the spec as asked, settings included
+    if hasattr(planner, "inference_path"):  # which forward pass ran (drl: torch fp32 / int8, onnx, ...)
+        rec["inference"] = planner.inference_path
     if result.continuous:
         rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
     if job.keep_trajectory:

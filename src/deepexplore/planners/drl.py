@@ -158,6 +158,13 @@ class DRLPlanner:
     choice for inference on this CPU; ``"fp32"`` forces the exact path. ``from_policy``
     defaults to fp32: it wraps a network that training keeps using.
 
+    **Backend.** ``backend="torch"`` (the default) runs the network's packed path at that
+    precision; ``"onnx"`` / ``"openvino"`` run an fp32 export of the same network on ONNX
+    Runtime / OpenVINO (:mod:`deepexplore.policy.export`, the optional ``fast`` extra), with
+    ``precision`` then "auto" or "fp32". ``inference_path`` names what runs (e.g.
+    ``"torch-fp32"``, ``"onnx-1.31.1-slots"``) for benchmark records; docs/results.md has
+    which is fastest where.
+
     **Training's hook.** ``chooser(sim, decision) -> slot``, if given, picks the slot acted on
     at every fresh decision (rule 4) instead of the policy; every other rule stays, so a
     DAgger rollout acts as the shipped planner does wherever the teacher is not asked.
@@ -168,7 +175,7 @@ class DRLPlanner:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, greedy: bool = True, seed: int = 0,
                  threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False,
-                 precision: str = "auto", shifts: int = 1):
+                 precision: str = "auto", shifts: int = 1, backend: str = "torch"):
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
                 raise ValueError(f"threads must be a whole number >= 1 (or None: leave torch's setting), "
@@ -176,6 +183,7 @@ class DRLPlanner:
             torch.set_num_threads(int(threads))
         self.policy, self.meta = load_policy(checkpoint)
         self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, None)
+        self._set_backend(backend, threads or 1)
 
     @classmethod
     def from_policy(cls, policy, greedy: bool = True, seed: int = 0, rarefaction: bool | None = None,
@@ -185,7 +193,21 @@ class DRLPlanner:
         self = cls.__new__(cls)
         self.policy, self.meta = policy, {}
         self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, chooser)
+        self._set_backend("torch", 1)
         return self
+
+    def _set_backend(self, backend: str, threads: int) -> None:
+        """Where the forward pass runs (class docstring, **Backend**)."""
+        from deepexplore.policy.export import make_runner  # the runtimes load only when asked for
+
+        if backend != "torch" and self.precision != "fp32":
+            raise ValueError(f"DRL planner backend {backend!r} runs fp32, not {self.precision} "
+                             f"(drl:backend={backend},precision=fp32)")
+        self.backend = backend
+        self._forward = make_runner(self.policy, backend, threads=threads)  # the policy itself for torch
+        runner = self._forward
+        self.inference_path = (f"torch-{self.precision}" if backend == "torch"
+                               else f"{runner.backend}-{runner.version}-{runner.attention}")
 
     def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str,
                shifts: int, chooser: Chooser | None) -> None:
@@ -310,6 +332,20 @@ class DRLPlanner:
         return sparse_observation(sim, self.keep_covered)
 
     @torch.inference_mode()
+    def slot_logits(self, obs: GraphObs) -> torch.Tensor:
+        """(K,) the policy's scores (or the shift ensemble's mean log-probabilities) over the
+        robot's neighbour slots of ``obs``, with "stay" and the invalid slots at -inf."""
+        tensors = obs.to_tensors()
+        forward = self.policy if self.backend == "torch" else self._forward
+        if self.shifts > 1:
+            logits = ensemble_logits(forward, tensors, shift_offsets(obs.node_features[:, :2], self.shifts))
+        else:
+            logits = forward(tensors)[0].float().clone()
+        cur = int(obs.current)
+        logits[torch.from_numpy(obs.neighbors[cur] == cur)] = float("-inf")
+        return logits
+
+    @torch.inference_mode()
     def decide(self, sim: Explorer) -> Decision | None:
         """Run the policy on the current state (rule 4); None when "stay" is the only slot."""
         t0 = time.perf_counter()
@@ -320,13 +356,8 @@ class DRLPlanner:
         self.last_sparse, self.last_timing = sg, (t1 - t0, 0.0)
         if not (obs.neighbor_mask[cur] & (nbrs != cur)).any():
             return None
-        tensors = obs.to_tensors()
-        if self.shifts > 1:
-            logits = ensemble_logits(self.policy, tensors, shift_offsets(obs.node_features[:, :2], self.shifts))
-        else:
-            logits = self.policy(tensors)[0].float().clone()
+        logits = self.slot_logits(obs)
         self.last_timing = (t1 - t0, time.perf_counter() - t1)
-        logits[torch.from_numpy(nbrs == cur)] = float("-inf")
         greedy = int(torch.argmax(logits))
         if self.greedy:
             slot = greedy

@@ -41,7 +41,11 @@ class TrainConfig:
     snapshots: bool = False
     # --- warm start by imitation (DAgger); 0 iterations = SAC only ---
     dagger_iterations: int = 0
-    teacher: str = "oracle"          # planner spec, e.g. "utility:potential_scale=1.0"
+    # A planner spec, e.g. "utility:potential_scale=1.0"; or a trained policy, "drl" (the shipped
+    # model) or "drl:checkpoint=PATH,precision=fp32": then DAgger is distillation, the student
+    # (`net`, from scratch unless init_policy) matching the teacher network's action
+    # probabilities on the states the student visits (rl/rollout.py DaggerChooser).
+    teacher: str = "oracle"
     dagger_episodes: int = 8         # episodes collected per iteration
     dagger_updates: int = 100        # actor updates per iteration
     dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
@@ -113,9 +117,13 @@ class TrainConfig:
         if self.dagger_iterations > 0 and not self.teacher:
             raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
         if self.dagger_iterations > 0:
-            if parse_planner_spec(self.teacher)[0].startswith("drl"):
-                raise ValueError(f"--teacher {self.teacher!r}: the teacher must be a classical planner or the oracle")
-            make_planner(self.teacher)  # unknown names or settings fail here, before any work
+            name, _ = parse_planner_spec(self.teacher)
+            if name.startswith("drl") and name != "drl":
+                raise ValueError(f"--teacher {self.teacher!r}: a policy teacher is 'drl' or 'drl:checkpoint=PATH' "
+                                 "(it scores the student's own graph, so the drl variants mean nothing here)")
+            # Unknown names or settings, and a policy teacher's missing or damaged checkpoint, fail
+            # here, before any work.
+            make_planner(self.teacher)
         if not 0.0 <= self.rehearsal_fraction < 1.0:
             raise ValueError(f"--rehearsal-fraction must be in [0, 1), got {self.rehearsal_fraction}")
         for d in self.rehearsal_dirs():

@@ -4,6 +4,12 @@ The teacher (by default the oracle, which knows the map) labels every state the 
 visits with its own choice; the actor is trained by cross-entropy on those labels. Rolling
 out the learner's own policy (with probability 1 - beta per step) is what makes DAgger work
 where plain behaviour cloning drifts: the learner is taught in the states it actually reaches.
+
+*Distillation* is the same loop with a trained policy as the teacher (``teacher="drl..."``,
+see ``rl/rollout.py``): a sample then also carries the teacher's action probabilities over the
+slots (``(obs, label, probs)`` instead of ``(obs, label)``), and the loss is the cross-entropy
+to those probabilities (the KL divergence from the teacher up to its constant entropy), which
+tells the student how the teacher ranks every slot, not only which one it picks.
 """
 
 from __future__ import annotations
@@ -33,10 +39,29 @@ def shard_files(directory: Path) -> list[tuple[int, Path]]:
     return sorted((int(m.group(1)), f) for f in directory.iterdir() if (m := _SHARD_NAME.search(f.name)))
 
 
-def read_shard(path: Path) -> list[tuple[dict, int]]:
-    """The (observation, teacher slot) samples of one shard."""
+def read_shard(path: Path) -> list[tuple]:
+    """The (observation, teacher slot) samples of one shard, (observation, slot, probabilities)
+    where the teacher was a policy."""
     shard = load_checkpoint(path, SHARD_FORMAT)
-    return list(zip(unpack_records(shard["graphs"]), shard["labels"].tolist(), strict=True))
+    columns = [unpack_records(shard["graphs"]), shard["labels"].tolist()]
+    if "targets" in shard:
+        columns.append(list(shard["targets"].numpy()))
+    return list(zip(*columns, strict=True))
+
+
+def _stack_targets(samples: list[tuple]) -> torch.Tensor | None:
+    """The samples' teacher probabilities as one (n, K_max) tensor (zero-padded slots), None
+    where no sample has any; a shard is all of one kind (one run has one teacher)."""
+    soft = [len(sample) > 2 for sample in samples]
+    if not any(soft):
+        return None
+    if not all(soft):
+        raise ValueError("a DAgger shard mixes samples with and without teacher probabilities")
+    width = max(len(sample[2]) for sample in samples)
+    out = torch.zeros(len(samples), width, dtype=torch.float32)
+    for i, sample in enumerate(samples):
+        out[i, : len(sample[2])] = torch.as_tensor(sample[2], dtype=torch.float32)
+    return out
 
 
 class ImitationDataset:
@@ -66,8 +91,12 @@ class ImitationDataset:
         if self.directory is None or iteration is None or not samples:
             return
         path = self.directory / f"iter-{iteration:05d}.pt"
-        save_atomic({"format": SHARD_FORMAT, "iteration": iteration, "graphs": pack_records([o for o, _ in samples]),
-                     "labels": torch.tensor([label for _, label in samples], dtype=torch.int64)}, path)
+        shard = {"format": SHARD_FORMAT, "iteration": iteration, "graphs": pack_records([s[0] for s in samples]),
+                 "labels": torch.tensor([s[1] for s in samples], dtype=torch.int64)}
+        targets = _stack_targets(samples)
+        if targets is not None:
+            shard["targets"] = targets
+        save_atomic(shard, path)
         self._shards = [(f, n) for f, n in self._shards if f != path] + [(path, len(samples))]
         self._prune()
 
@@ -110,16 +139,19 @@ class ImitationDataset:
                 return
             newer += self._shards[i][1]
 
-    def draw(self, n: int, rng: np.random.Generator) -> tuple[list, list[int]]:
-        """``n`` samples drawn uniformly with replacement: (observations, labels)."""
+    def draw(self, n: int, rng: np.random.Generator) -> tuple[list, list[int], list]:
+        """``n`` samples drawn uniformly with replacement: (observations, labels, teacher
+        probabilities or None each)."""
         idx = rng.integers(0, len(self.items), size=n)
-        return [self.items[i][0] for i in idx], [self.items[i][1] for i in idx]
+        picked = [self.items[i] for i in idx]
+        return [s[0] for s in picked], [s[1] for s in picked], [s[2] if len(s) > 2 else None for s in picked]
 
     def sample(self, batch_size: int, rng: np.random.Generator, rehearsal: "ImitationDataset | None" = None,
-               rehearsal_fraction: float = 0.0, shift: bool = False) -> list[tuple[dict, torch.Tensor]]:
+               rehearsal_fraction: float = 0.0, shift: bool = False) -> list[tuple]:
         """A batch as ``[(collated graphs, labels), ...]``: this dataset's part, then, with
         ``rehearsal``, that share of ``batch_size`` drawn from there; with ``shift``, every
-        graph is translated at random (``shifted``).
+        graph is translated at random (``shifted``). A part with teacher probabilities is
+        ``(graphs, labels, targets (n, K))``, a sample without them one-hot at its label.
 
         The parts are collated apart because a batch is padded to its largest graph: a
         large-profile sparse graph has ~20 nodes, a rehearsed small-map graph ~250, and one
@@ -130,10 +162,20 @@ class ImitationDataset:
         for source, n in ((self, batch_size - n_old), (rehearsal, n_old)):
             if n == 0:
                 continue
-            obs, labels = source.draw(n, rng)
+            obs, labels, probs = source.draw(n, rng)
             if shift:
                 obs = [shifted(o, rng) for o in obs]
-            parts.append((collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)))
+            batch, label_tensor = collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)
+            if all(p is None for p in probs):
+                parts.append((batch, label_tensor))
+                continue
+            targets = torch.zeros(n, batch["neighbors"].shape[2], dtype=torch.float32)
+            for i, p in enumerate(probs):
+                if p is None:
+                    targets[i, labels[i]] = 1.0
+                else:
+                    targets[i, : len(p)] = torch.as_tensor(p, dtype=torch.float32)
+            parts.append((batch, label_tensor, targets))
         return parts
 
 
@@ -175,16 +217,28 @@ def load_shards(directories, max_samples: int) -> ImitationDataset:
     return out
 
 
-def bc_update(policy, optimizer, parts: list[tuple[dict, torch.Tensor]], grad_clip: float) -> dict[str, float]:
-    """One cross-entropy step of the actor towards the teacher's slots, over a batch given as
-    separately collated parts (``ImitationDataset.sample``): the loss is the mean over all
-    samples, exactly as if they had been one batch."""
-    total = sum(len(labels) for _, labels in parts)
+def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Summed ``-sum_j t_j log softmax(logits)_j`` over a batch; slots with ``t_j = 0`` (the
+    invalid ones among them, at -inf) add nothing. Equals ``cross_entropy`` for one-hot targets."""
+    logp = torch.log_softmax(logits, dim=-1)
+    return -torch.where(targets > 0, targets * logp, torch.zeros_like(logp)).sum()
+
+
+def bc_update(policy, optimizer, parts: list[tuple], grad_clip: float) -> dict[str, float]:
+    """One cross-entropy step of the actor towards the teacher, over a batch given as separately
+    collated parts (``ImitationDataset.sample``): the loss is the mean over all samples, exactly
+    as if they had been one batch. A part ``(graphs, labels)`` is taught the teacher's slots, a
+    part ``(graphs, labels, targets)`` the teacher's probabilities (distillation); accuracy is
+    agreement with ``labels`` either way."""
+    total = sum(len(part[1]) for part in parts)
     loss = torch.zeros(())
     correct = entropy = 0.0
-    for batch, labels in parts:
+    for batch, labels, *soft in parts:
         logits = policy(batch).float()
-        loss = loss + F.cross_entropy(logits, labels, reduction="sum") / total
+        if soft:
+            loss = loss + soft_cross_entropy(logits, soft[0]) / total
+        else:
+            loss = loss + F.cross_entropy(logits, labels, reduction="sum") / total
         with torch.no_grad():
             correct += float((logits.argmax(-1) == labels).sum())
             p = torch.softmax(logits, -1)

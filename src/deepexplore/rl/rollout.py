@@ -64,16 +64,28 @@ def sparse_teacher_slot(graph, sg: SparseGraph, goal: int, tolerance: float) -> 
     return int(slots[best])
 
 
+def is_policy_teacher(teacher) -> bool:
+    """Whether ``teacher`` (a built planner) is a trained policy, i.e. DAgger is distillation."""
+    return isinstance(teacher, DRLPlanner)
+
+
 class DaggerChooser:
     """The DAgger hook of :class:`~deepexplore.planners.drl.DRLPlanner`: at every fresh
     decision the teacher labels the state and, with probability ``beta``, its label is acted
     on instead of the policy's greedy slot (DAgger's mixture policy).
 
-    The label is the slot leading to the teacher's next node on the dense graph, or on a
-    rarefied graph the sparse neighbour most on the way to the teacher's goal
+    A planner teacher's label is the slot leading to its next node on the dense graph, or on a
+    rarefied graph the sparse neighbour most on the way to its goal
     (:func:`sparse_teacher_slot`; the goal is the teacher's ``goal_node`` where it has one,
     else its next step). Where no label exists (the teacher sees nothing left, or no sparse
     neighbour is closer to its goal) the policy acts and nothing is recorded.
+
+    A policy teacher (distillation: a ``drl`` planner loaded from a checkpoint) scores the
+    student's own observation, dense or sparse alike (``DRLPlanner.slot_logits``: its network,
+    "stay" excluded, its shift ensemble if it has one); the label is its greedy slot and the
+    sample also keeps its probabilities over the slots, ``(obs, label, probs)``, which the
+    imitation loss then matches (``rl/imitation.py``). Only its network is asked: its acting
+    rules (rescue, commitment, loop guard) stay the student planner's, as at deployment.
     """
 
     def __init__(self, teacher, beta: float, rng: np.random.Generator, tolerance: float):
@@ -87,6 +99,11 @@ class DaggerChooser:
     def reset(self, sim: Explorer) -> None:
         """A new episode: the planner resets its chooser, which resets the teacher."""
         self.teacher.reset(sim)
+
+    def teach(self, decision: Decision) -> tuple[int, np.ndarray]:
+        """A policy teacher's (greedy slot, probabilities (K,) float32) on the decision's observation."""
+        probs = torch.softmax(self.teacher.slot_logits(decision.obs), dim=-1)
+        return int(torch.argmax(probs)), probs.numpy().astype(np.float32)
 
     def label(self, sim: Explorer, decision: Decision) -> int | None:
         step = self.teacher.plan(sim)
@@ -103,11 +120,15 @@ class DaggerChooser:
         return sparse_teacher_slot(sim.graph, decision.sparse, goal, self.tolerance)
 
     def __call__(self, sim: Explorer, decision: Decision) -> int:
-        label = self.label(sim, decision)
-        if label is None:
-            return decision.slot
+        if is_policy_teacher(self.teacher):
+            label, probs = self.teach(decision)
+            self.samples.append((decision.obs.compact(), label, probs))
+        else:
+            label = self.label(sim, decision)
+            if label is None:
+                return decision.slot
+            self.samples.append((decision.obs.compact(), label))
         self.agree += decision.greedy_slot == label
-        self.samples.append((decision.obs.compact(), label))
         return label if self.rng.random() < self.beta else decision.greedy_slot
 
 
@@ -121,6 +142,7 @@ class RolloutWorker:
         self.config = sim_config
         self.policy = PolicyNet(NetConfig(**net_config)).eval()
         self.teacher_name = teacher
+        self._policy_teacher: DRLPlanner | None = None  # a distillation teacher, loaded once
         self.rng = np.random.default_rng(seed)
         self.max_steps = max_steps
         self.env_kwargs = env_kwargs or {}
@@ -131,9 +153,15 @@ class RolloutWorker:
         self.version = version
 
     def _teacher(self):
+        """The teacher, built once per worker (a policy teacher loads its checkpoint once)."""
         if not self.teacher_name:
             raise ValueError("DAgger needs a teacher planner (--teacher)")
-        return make_planner(self.teacher_name)
+        if self._policy_teacher is not None:
+            return self._policy_teacher
+        teacher = make_planner(self.teacher_name)
+        if is_policy_teacher(teacher):
+            self._policy_teacher = teacher
+        return teacher
 
     def dagger_episode(self, beta: float) -> dict[str, Any]:
         """One DAgger episode: the ``drl`` planner with this worker's policy, played as the
