@@ -16,18 +16,49 @@ the area a disc of ``robot_radius`` can reach (:meth:`SimRobot.reachable`). It d
 the simulator's own continuous episode (``sim.episode``) in what a robot stack differs in:
 the robot goes to each waypoint before it asks again (a planning rate tied to arrival), and
 the engine decides done on the belief (no frontier left it can reach), not on the ground truth.
+``explored`` is of the planning grid's reachable area, as in the simulator's episodes
+(:func:`planning_reachable`); ``explored_disc`` of what a disc could reach on the map's own
+cells, which planning on coarser cells gives up part of in clutter.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from deepexplore.config import SimConfig
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.engine import EngineConfig, ExplorationEngine
 from deepexplore.online.simrobot import SimRobot
 from deepexplore.planners.base import Planner
+from deepexplore.sensing.belief import FREE
 from deepexplore.sim.episode import EpisodeResult
+from deepexplore.sim.explorer import fit_to_profile, reachable_free
+
+
+def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
+    """The cells of ``gridmap`` that lie in the robot-reachable area at the profile's planning
+    resolution: the simulator's own (the map resampled conservatively, 4-connected free
+    cells from the start; :func:`deepexplore.sim.explorer.fit_to_profile`), seen at the map's
+    cells. Planning on 0.4 m cells gives up gaps that a finer grid would keep (a 0.5 m gap
+    between desks holds no whole 0.4 m cell at most offsets), so this is smaller than what a
+    disc could reach on the fine map; the episode reports both."""
+    coarse = fit_to_profile(gridmap, config)
+    reach = reachable_free(coarse, 8 if config.resolution == 1.0 else 4)
+    if coarse is gridmap:
+        return reach
+    h, w = gridmap.free.shape
+    r, R = float(gridmap.resolution), float(coarse.resolution)
+    ox, oy = gridmap.origin[0], gridmap.origin[1]
+    cx, cy = coarse.origin[0], coarse.origin[1]
+    hc, wc = reach.shape
+    cols = np.floor((ox + (np.arange(w) + 0.5) * r - cx) / R).astype(np.int64)
+    rows = hc - 1 - np.floor((oy + (h - np.arange(h) - 0.5) * r - cy) / R).astype(np.int64)
+    ok_c, ok_r = (cols >= 0) & (cols < wc), (rows >= 0) & (rows < hc)
+    out = np.zeros((h, w), dtype=bool)
+    out[np.ix_(ok_r, ok_c)] = reach[np.ix_(rows[ok_r], cols[ok_c])]
+    return out
 
 
 def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConfig, *, robot_radius: float = 0.2,
@@ -36,8 +67,13 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     ``gridmap``; see the module docstring. ``max_decisions`` defaults to ``4 * config.max_steps``."""
     res = float(gridmap.resolution) if gridmap.resolution != 1.0 else 1.0
     sensor_m = config.metres(config.sensor_range) if config.resolution != 1.0 else config.sensor_range * res
-    robot = SimRobot(gridmap, upsample=1, sensor_range_m=sensor_m, num_rays=config.num_rays, seed=seed,
+    # Rays no further apart than half a cell at the sensor's range, as the profile's own lidar
+    # (720 rays at 50 cells): a 0.05 m map needs thousands, or far cells fall between rays.
+    num_rays = max(config.num_rays, int(math.ceil(2 * math.pi * sensor_m / res / 0.5)))
+    robot = SimRobot(gridmap, upsample=1, sensor_range_m=sensor_m, num_rays=num_rays, seed=seed,
                      robot_radius=robot_radius)
+    fine_reachable = robot.reachable
+    robot.reachable = planning_reachable(gridmap, config) & robot.free
     spec = planner if isinstance(planner, str) else getattr(planner, "name", type(planner).__name__)
     engine = ExplorationEngine(EngineConfig(planner=spec if isinstance(planner, str) else "nearest",
                                             profile=config.name, robot_radius=robot_radius),
@@ -58,24 +94,26 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
             reason = "done" if plan.status == "done" else f"stuck: {plan.reason}"
             break
         fallbacks += plan.source == "fallback"
-        driven = _drive(robot, plan.path, plan.waypoint, trajectory)
+        driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
         distance += driven
         drive_s += driven / speed
         if driven < 1e-9:
             idle_s += period
     think_s = float(sum(planning))
     explored = robot.explored
+    known = robot.belief == FREE
+    explored_disc = float((known & fine_reachable).sum() / max(1, fine_reachable.sum()))
     return EpisodeResult(
         map=gridmap.name, planner=spec, motion="continuous", distance_m=distance, distance_cells=distance / res,
         explored=explored, explored_m2=explored * float(robot.reachable.sum()) * robot.resolution ** 2,
         success=reason == "done" and explored >= (config.done_explored_ratio or 0.99),
         end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=trajectory,
         makespan_s=drive_s + idle_s + think_s, drive_s=drive_s, think_s=think_s, waypoint_changes=0, guard_fired=0,
-        planner_guard_fired=0, reroutes=0, escapes=0, rescues=fallbacks)
+        planner_guard_fired=0, reroutes=0, escapes=0, rescues=fallbacks, explored_disc=explored_disc)
 
 
 def _drive(robot: SimRobot, path: list[tuple[float, float]], waypoint: tuple[float, float],
-           trajectory: list[tuple[float, float]]) -> float:
+           trajectory: list[tuple[float, float]], tolerance: float) -> float:
     """Drive along ``path`` to ``waypoint`` (straight to it when the path does not hold it),
     scanning at each point; the metres driven."""
     points = list(path[1:]) if path else []
@@ -85,8 +123,28 @@ def _drive(robot: SimRobot, path: list[tuple[float, float]], waypoint: tuple[flo
     for p in points:
         if math.dist(p, robot.pose) < 1e-9:
             continue
-        robot.move_to(p)
+        robot.move_to(_free_near(robot, p, tolerance))
         robot.scan()
         trajectory.append(robot.pose)
     return robot.distance_m - start
+
+
+def _free_near(robot: SimRobot, xy: tuple[float, float], tolerance: float) -> tuple[float, float]:
+    """``xy``, or the nearest free cell of the robot's map within ``tolerance`` metres
+    of it (a free planning cell may hold unknown fine cells, and its centre may be one that is
+    an obstacle, a chair leg, say: the robot's navigation stops beside it)."""
+    h, w = robot.free.shape
+    r = robot.resolution
+    col = math.floor((xy[0] - robot.origin[0]) / r)
+    row = h - 1 - math.floor((xy[1] - robot.origin[1]) / r)
+    if 0 <= row < h and 0 <= col < w and robot.free[row, col]:
+        return xy
+    n = int(math.ceil(tolerance / r))
+    r0, r1, c0, c1 = max(0, row - n), min(h, row + n + 1), max(0, col - n), min(w, col + n + 1)
+    rows, cols = np.nonzero(robot.free[r0:r1, c0:c1])
+    if len(rows) == 0:
+        return xy  # move_to says why
+    d2 = (rows + r0 - row) ** 2 + (cols + c0 - col) ** 2
+    i = int(np.argmin(d2))
+    return (robot.origin[0] + (cols[i] + c0 + 0.5) * r, robot.origin[1] + (h - rows[i] - r0 - 0.5) * r)
 

@@ -85,6 +85,9 @@ class EpisodeResult:
     # Decisions the loop took because the planner found nothing on its graph while a frontier
     # was still reachable on the grid (Explorer.anchor_frontier, graph/anchors.py).
     rescues: int = 0
+    # Engine episodes (online.closedloop): the known share of what a disc of the robot's
+    # radius could reach on the map's own cells, beside ``explored`` (the planning grid's).
+    explored_disc: float | None = None
 
     @property
     def continuous(self) -> bool:
@@ -128,6 +131,7 @@ class EpisodeResult:
             "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
             "reroutes": self.reroutes, "escapes": self.escapes, "end_reason": self.end_reason,
             "rescues": self.rescues,
+            **({} if self.explored_disc is None else {"explored_disc": round(self.explored_disc, 5)}),
         }
 
 
