@@ -411,8 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("explore", help="explore one map with one planner and report the metrics")
     e.add_argument("--planner", default=None,
-                   help="nearest | utility | hierarchical | oracle | drl | drl-dense (default: drl if a model is "
-                        "available)")
+                   help="nearest | utility | hierarchical | oracle | drl | drl-dense | nbvp | tare-local | dsvp "
+                        "(default: drl if a model is available)")
     e.add_argument("--map", default="generated:0",
                    help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
     e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
@@ -439,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--planners", default="nearest,utility",
                    help="comma-separated planner names: nearest, utility, hierarchical, oracle, drl (the shipped "
                         "model; on the rarefied graph where the profile says so, i.e. --profile large), "
-                        "drl-dense (the same model on the dense graph, no rarefaction)")
+                        "drl-dense (the same model on the dense graph, no rarefaction), and the paper's "
+                        "other baselines nbvp, tare-local, dsvp (seeded: NAME:seed=N)")
     b.add_argument("--maps", default="generated",
                    help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'; "
                         "for --profile large: 'office', 'forest' or 'office:A-B' (0.4 m cells)")

@@ -8,10 +8,13 @@ from typing import Callable
 
 from deepexplore.planners.base import Planner
 from deepexplore.planners.drl import DRLPlanner
+from deepexplore.planners.dsvp import DSVPlanner
 from deepexplore.planners.hierarchical import HierarchicalPlanner
+from deepexplore.planners.nbvp import NBVPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.oracle import OraclePlanner
 from deepexplore.planners.rollout import RolloutPlanner
+from deepexplore.planners.tare_local import TareLocalPlanner
 from deepexplore.planners.utility import UtilityFrontierPlanner
 from deepexplore.specs import Spec, SpecError, param_kind, parse_literal, parse_spec, parse_value
 
@@ -23,6 +26,9 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
     "drl-dense": partial(DRLPlanner, rarefaction=False),  # the same model, never rarefied
     "hierarchical": HierarchicalPlanner,
     "rollout": RolloutPlanner,  # privileged (simulates the true map), a teacher / yardstick
+    "nbvp": NBVPlanner,  # the paper's sampling baselines (issue 19): RRT next-best-view,
+    "tare-local": TareLocalPlanner,  # TARE's local coverage planner alone,
+    "dsvp": DSVPlanner,  # and the dual-stage viewpoint planner
 }
 
 
@@ -83,5 +89,5 @@ def make_planner(name: str, **kwargs) -> Planner:
     return factory(**settings)
 
 
-__all__ = ["DRLPlanner", "PLANNERS", "RolloutPlanner", "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner",
-           "make_planner", "parse_planner_spec"]
+__all__ = ["DRLPlanner", "DSVPlanner", "NBVPlanner", "PLANNERS", "TareLocalPlanner", "RolloutPlanner",
+           "NearestFrontierPlanner", "Planner", "UtilityFrontierPlanner", "make_planner", "parse_planner_spec"]

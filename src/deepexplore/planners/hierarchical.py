@@ -179,7 +179,9 @@ class HierarchicalPlanner:
         t = int(sim.graph.index_of_key[self._target_key])
         return t if t >= 0 else None
 
-    def plan(self, sim: Explorer) -> int | None:
+    def _reachable_candidates(self, sim: Explorer):
+        """(graph, adjacency, distances, predecessors, frontier candidates) from the robot's
+        node, or None when no candidate is reachable; counts the decision."""
         g = sim.graph
         adj = g.adjacency()
         dist, pred = dijkstra(adj, directed=True, indices=sim.current, return_predecessors=True)
@@ -187,6 +189,13 @@ class HierarchicalPlanner:
         if len(cand) == 0:
             return None
         self.stats["decisions"] += 1
+        return g, adj, dist, pred, cand
+
+    def plan(self, sim: Explorer) -> int | None:
+        found = self._reachable_candidates(sim)
+        if found is None:
+            return None
+        g, adj, dist, pred, cand = found
         if self.commit and self._target_key is not None:
             t = int(g.index_of_key[self._target_key])
             gain = max(int(g.utility[t]), int(g.visible_frontiers[t])) if t >= 0 else 0
