@@ -163,9 +163,9 @@ def test_run_episode_records():
     assert result.planning_s_p95 >= result.planning_s_median
     rec = result.record()
     assert list(rec) == ["map", "planner", "distance", "steps", "explored", "success", "planning_ms_median",
-                         "planning_ms_p95", "setup_ms", "end_reason"]
+                         "planning_ms_p95", "setup_ms", "end_reason", "rescues"]
     assert rec["planner"] == "nearest" and rec["map"] == sim.map.name
-    assert rec["steps"] == result.steps and rec["success"] is True
+    assert rec["steps"] == result.steps and rec["success"] is True and rec["rescues"] == 0
     assert rec["distance"] == pytest.approx(result.distance_cells, abs=0.01)
     # run_episode resets the sim: a second run is the same episode.
     again = run_discrete_episode(sim, make_planner("nearest"))
