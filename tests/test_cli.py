@@ -180,3 +180,14 @@ def test_unknown_command_is_argparse_error(capsys):
         main(["fly"])
     assert exc.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_checkpoint_flag_reaches_drl_specs_with_settings(tmp_path, capsys):
+    """--checkpoint applies to drl:KEY=VALUE specs too (it was dropped for them)."""
+    missing = tmp_path / "none.pt"
+    assert main(["benchmark", "--planners", "drl:precision=fp32", "--maps", "generated:1", "--n", "1",
+                 "--checkpoint", str(missing)]) == 2
+    assert "none.pt" in capsys.readouterr().err
+    assert main(["benchmark", "--planners", f"drl:checkpoint={tmp_path / 'a.pt'}", "--maps", "generated:1", "--n", "1",
+                 "--checkpoint", str(missing)]) == 2
+    assert "give it once" in capsys.readouterr().err

@@ -82,13 +82,26 @@ def _add_policy_shifts(parser: argparse.ArgumentParser) -> None:
                              "'Shift ensemble')")
 
 
-def _planner_kwargs(args) -> dict[str, dict]:
+def _planner_kwargs(args, planners: list[str]) -> dict[str, dict]:
+    """--checkpoint and --policy-shifts for every drl-family spec among ``planners``
+    (``drl``, ``drl-dense``, with or without settings, e.g. ``drl:precision=fp32``); a setting
+    the spec gives itself wins, and a clash is refused rather than silently dropped."""
+    from deepexplore.planners import parse_planner_spec
+
+    flags = {"checkpoint": getattr(args, "checkpoint", None), "shifts": getattr(args, "policy_shifts", None)}
     kwargs: dict[str, dict] = {}
-    for name in ("drl", "drl-dense"):
-        if getattr(args, "checkpoint", None):
-            kwargs.setdefault(name, {})["checkpoint"] = args.checkpoint
-        if getattr(args, "policy_shifts", None) is not None:
-            kwargs.setdefault(name, {})["shifts"] = args.policy_shifts
+    for spec in planners:
+        name, settings = parse_planner_spec(spec)
+        if name not in ("drl", "drl-dense"):
+            continue
+        for key, value in flags.items():
+            if value is None:
+                continue
+            if key in settings and settings[key] != value:
+                flag = "--checkpoint" if key == "checkpoint" else "--policy-shifts"
+                raise ValueError(f"planner {spec!r} sets {key}={settings[key]!r} and {flag} says {value!r}; "
+                                 f"give it once")
+            kwargs.setdefault(spec, {})[key] = value
     return kwargs
 
 
@@ -138,7 +151,7 @@ def _explore_setup(args):
     _check_picture_outputs(args)
     gridmap = load_map(args.map, start=_parse_start(args.start))
     planner_name = args.planner or _default_planner()
-    planner = make_planner(planner_name, **_planner_kwargs(args).get(planner_name, {}))
+    planner = make_planner(planner_name, **_planner_kwargs(args, [planner_name]).get(planner_name, {}))
     sim = make_explorer(gridmap, PROFILES[args.profile], args.motion)
     gridmap = sim.map  # resampled to the profile's cell size where it had another
     return gridmap, planner, sim, _picture_scale(args.scale, gridmap.width, gridmap.height)
@@ -365,7 +378,7 @@ def cmd_benchmark(args) -> int:
     with interrupts_raise():  # SIGINT / SIGTERM: workers stopped, one line said, exit 130 / 143
         try:
             records = run_benchmark(planners, specs, workers=workers, config=PROFILES[args.profile],
-                                    planner_kwargs=_planner_kwargs(args), max_steps=args.max_steps,
+                                    planner_kwargs=_planner_kwargs(args, planners), max_steps=args.max_steps,
                                     motion=args.motion, trajectories=1 if args.trajectories else 0,
                                     records=log[0])
             return _benchmark_report(args, records, planners, specs, outputs, log, t0, workers)
