@@ -305,8 +305,9 @@ def test_policy_shifts_flag_reaches_the_planner_and_is_checked(tmp_path, capsys)
     import argparse
 
     from deepexplore.cli import _planner_kwargs
-    assert _planner_kwargs(argparse.Namespace(checkpoint=None, policy_shifts=3)) == {
-        "drl": {"shifts": 3}, "drl-dense": {"shifts": 3}}
+    assert _planner_kwargs(argparse.Namespace(checkpoint=None, policy_shifts=3),
+                           ["drl", "drl-dense", "drl:precision=fp32", "nearest"]) == {
+        "drl": {"shifts": 3}, "drl-dense": {"shifts": 3}, "drl:precision=fp32": {"shifts": 3}}
     capsys.readouterr()
     for bad in ("0", "two"):
         with pytest.raises(SystemExit) as e:
