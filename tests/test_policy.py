@@ -404,3 +404,16 @@ def test_collate_refuses_mixed_feature_widths() -> None:
     b["node_features"] = np.concatenate([b["node_features"], np.zeros((6, 1), np.float32)], axis=1)
     with pytest.raises(ValueError, match="cannot batch node_features of shape \\(N, 5\\) with \\(N, 4\\)"):
         collate([a, b])
+
+
+def test_the_compact_model_ships_by_name_and_explores():
+    from deepexplore.maps import generate_dungeon
+    from deepexplore.planners import make_planner
+    from deepexplore.policy.checkpoint import load_policy
+    from deepexplore.sim import Explorer
+    from deepexplore.sim.episode import run_discrete_episode
+
+    net, meta = load_policy("compact")
+    assert sum(p.numel() for p in net.parameters()) < 300_000  # 3 layers, d = 64
+    result = run_discrete_episode(Explorer(generate_dungeon(3)), make_planner("drl:checkpoint=compact"))
+    assert result.success

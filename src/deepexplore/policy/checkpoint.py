@@ -105,6 +105,21 @@ def default_policy_path() -> Path:
     return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"
 
 
+#: Other models shipped inside the package, by the name ``--checkpoint`` / ``drl:checkpoint=``
+#: takes for them. ``compact``: 3 layers, d = 64 (215 k parameters, a third of the default's
+#: forward time), distilled from the default model (docs/results.md, "Compact model").
+SHIPPED_MODELS = {"compact": "drl_compact.pt"}
+
+
+def resolve_policy_path(checkpoint: str | os.PathLike | None) -> Path:
+    """The file of ``checkpoint``: a path, a name of :data:`SHIPPED_MODELS`, or None (the default)."""
+    if checkpoint is None:
+        return default_policy_path()
+    if isinstance(checkpoint, str) and checkpoint in SHIPPED_MODELS and not Path(checkpoint).exists():
+        return default_policy_path().with_name(SHIPPED_MODELS[checkpoint])
+    return Path(checkpoint)
+
+
 def policy_checkpoint(net_config: dict, policy_state: dict, meta: dict) -> dict:
     """A policy checkpoint (``POLICY_FORMAT``), ready for :func:`save_atomic`."""
     return {"format": POLICY_FORMAT, "net_config": net_config, "policy": policy_state, "meta": meta}
@@ -207,13 +222,13 @@ def _build_policy(net_cfg: dict, state: Any, path: Path, key: str) -> PolicyNet:
 
 def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet, dict]:
     """A ``PolicyNet`` (eval mode) and its metadata from a policy or run checkpoint
-    (default: the shipped model).
+    (default: the shipped model; ``"compact"``: the compact one, :data:`SHIPPED_MODELS`).
 
     The model is checked before it is handed out: its ``net_config`` (:func:`checked_net_config`),
     finite weights (:func:`check_finite`) and finite scores on a small probe graph; any failure
     is a :class:`CheckpointError` naming the file.
     """
-    path = Path(checkpoint) if checkpoint is not None else default_policy_path()
+    path = resolve_policy_path(checkpoint)
     if checkpoint is None and not path.is_file():
         raise FileNotFoundError(f"no shipped model at {path}; train one with `deepexplore train` and pass "
                                 "--checkpoint runs/NAME/policy.pt")
