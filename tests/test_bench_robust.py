@@ -384,6 +384,7 @@ def wait_gone(pgid: int, seconds: float) -> list[int]:
     return group_members(pgid)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
 def test_sigterm_ends_every_process_and_a_rerun_resumes(tmp_path, capsys):
     j = tmp_path / "r.json"
@@ -408,6 +409,7 @@ def test_sigterm_ends_every_process_and_a_rerun_resumes(tmp_path, capsys):
     assert keys(episodes) == [(f"generated:{i}", p) for i in range(5) for p in ("nearest", "utility")]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_ctrl_c_and_kill_leave_no_process(sig, tmp_path):

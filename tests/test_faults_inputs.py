@@ -380,6 +380,7 @@ def test_stop_handler_survives_a_library_that_replaces_it(tmp_path, monkeypatch)
     assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["counters"]["dagger_iterations"] == 0
 
 
+@pytest.mark.slow
 def test_sigterm_stops_train_within_seconds_and_resume_works(tmp_path):
     run = tmp_path / "run"
     argv = [sys.executable, "-m", "deepexplore.cli", "train", "--run-dir", str(run), "--workers", "0",

@@ -95,6 +95,7 @@ def test_int8_network_keeps_masks_and_stays_close_on_padded_batches(net_cls) -> 
         assert _relerr(got[finite], ref[finite]) < 0.05
 
 
+@pytest.mark.slow
 def test_shipped_model_int8_decisions_agree_with_fp32() -> None:
     from deepexplore.maps import generate_dungeon
     from deepexplore.planners import NearestFrontierPlanner

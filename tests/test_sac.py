@@ -104,6 +104,7 @@ def train(sac: SAC, episodes: int, seed: int = 0) -> tuple[ReplayBuffer, list[di
     return buf, infos
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_sac_improves_greedy_return_on_pick_task(precision: str) -> None:
     torch.manual_seed(0)

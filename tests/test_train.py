@@ -119,6 +119,7 @@ def test_dagger_resume_gets_its_dataset_back(tmp_path, caplog):
     assert f"DAgger dataset: {collected} samples restored" in caplog.text
 
 
+@pytest.mark.slow
 def test_two_ray_workers_smoke(tmp_path):
     pytest.importorskip("ray")
     run = train(tiny_config(tmp_path, sac_episodes=4, workers=2))
@@ -363,6 +364,7 @@ def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
     assert ep["steps"] > 1.5 * len(ep["samples"])
 
 
+@pytest.mark.slow
 def test_rehearsal_run_mixes_profiles(tmp_path):
     """A large-profile DAgger stage that rehearses a small-profile run's labels trains on both."""
     small = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
