@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numba as nb
 import numpy as np
 
 from deepexplore.maps import load_map
@@ -28,37 +27,10 @@ from deepexplore.ros.params import BridgeParams, ParamError
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
 from deepexplore.sensing.occupancy import OccupancyGrid
 from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sensing.reach import grid_path, grid_reach
 
 #: The most cells the bridge publishes (a 250 m x 250 m floor at 0.05 m).
 MAX_CELLS = 25_000_000
-
-
-@nb.njit(cache=True, nogil=True)
-def _bfs4(known, x0, y0):
-    """Steps (-1: unreachable) and parents (flat indices) over 4-connected True cells of ``known``."""
-    h, w = known.shape
-    dist = np.full((h, w), -1, dtype=np.int32)
-    parent = np.full(h * w, -1, dtype=np.int64)
-    if not known[y0, x0]:
-        return dist, parent
-    queue = np.empty(h * w, dtype=np.int64)
-    dist[y0, x0] = 0
-    queue[0] = y0 * w + x0
-    head, tail = 0, 1
-    while head < tail:
-        v = queue[head]
-        head += 1
-        y = v // w
-        x = v - y * w
-        for k in range(4):
-            nx = x + (1 if k == 0 else -1 if k == 1 else 0)
-            ny = y + (1 if k == 2 else -1 if k == 3 else 0)
-            if 0 <= nx < w and 0 <= ny < h and dist[ny, nx] < 0 and known[ny, nx]:
-                dist[ny, nx] = dist[y, x] + 1
-                parent[ny * w + nx] = v
-                queue[tail] = ny * w + nx
-                tail += 1
-    return dist, parent
 
 
 class DrivingRobot(SimRobot):
@@ -140,7 +112,7 @@ class DrivingRobot(SimRobot):
             where = "outside the map" if not (0 <= row < h and 0 <= col < w) else "in a wall"
             return f"waypoint ({xy[0]:.2f}, {xy[1]:.2f}) is {where}: not in free space"
         known = self.belief == FREE
-        dist, parent = _bfs4(known, self.cell[0], self.cell[1])
+        dist, parent = grid_reach(self.belief, self.cell[0], self.cell[1])
         end = (col, row)
         if dist[row, col] < 0:  # unknown or cut off: the nearest reached known cell within tolerance
             n = int(math.ceil(self.goal_tolerance_m / self.resolution))
@@ -153,10 +125,7 @@ class DrivingRobot(SimRobot):
                         f"(nor a reachable known free cell within goal_tolerance {self.goal_tolerance_m:g} m)")
             i = int(np.argmin(np.where(ok, d, np.inf)))
             end = (int(cols[i] + c0), int(rows[i] + r0))
-        cells = [end[1] * w + end[0]]
-        while parent[cells[-1]] >= 0:
-            cells.append(int(parent[cells[-1]]))
-        path = [(v % w, v // w) for v in reversed(cells)]
+        path = [(int(x), int(y)) for x, y in grid_path(parent, self.free.shape, end)]
         self.route = self._straighten(path, known)
         return ""
 
