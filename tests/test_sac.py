@@ -354,3 +354,50 @@ def test_frozen_actor_warmup_and_external_actor() -> None:
     sac.update(batch)
     assert not all(torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
     assert sac.alpha != alpha
+
+
+def _mean_kl_to(policy: PolicyNet, reference: PolicyNet, obs: dict) -> float:
+    """Mean KL(policy || reference) over the batch's valid actions."""
+    with torch.no_grad():
+        lp, lr = torch.log_softmax(policy(obs), -1), torch.log_softmax(reference(obs), -1)
+    valid = torch.isfinite(lp)
+    terms = torch.where(valid, lp.exp() * (lp - lr), torch.zeros_like(lp))
+    return float(terms.sum(-1).mean())
+
+
+def test_anchor_kl_keeps_the_actor_near_its_warm_start_and_resumes_with_it() -> None:
+    """The anchored actor moves less from its initial weights than the unanchored one on the same
+    data; the anchor is the initial actor, and a checkpoint restores it (not the resumed actor)."""
+    rng = np.random.default_rng(5)
+    warm = SAC(tiny_config(), seed=5).actor
+    buf = ReplayBuffer(400)
+    for _ in range(40):
+        buf.add_episode(run_episode(warm, rng, greedy=False)[1])
+    batches = [buf.sample(32, np.random.default_rng(i)) for i in range(30)]
+
+    drift = {}
+    for coef in (0.0, 5.0):
+        torch.manual_seed(0)
+        actor = PolicyNet(warm.cfg)
+        actor.load_state_dict(warm.state_dict())
+        sac = SAC(tiny_config(anchor_kl=coef, init_log_alpha=-9.0), actor=actor, seed=6)
+        assert (sac.anchor is None) == (coef == 0.0)
+        for b in batches:
+            info = sac.update(b)
+        assert math.isfinite(info["anchor_kl"]) and (info["anchor_kl"] > 0) == (coef > 0)
+        drift[coef] = _mean_kl_to(sac.actor, warm, batches[0]["obs"])
+    assert drift[5.0] < 0.5 * drift[0.0], drift
+
+    # The anchor is the warm start, and survives a round trip through a checkpoint.
+    for a, b in zip(sac.anchor.parameters(), warm.parameters(), strict=True):
+        assert torch.equal(a, b)
+    state = _roundtrip({"sac": sac.state_dict()})
+    actor2 = PolicyNet(warm.cfg)
+    actor2.load_state_dict(sac.actor.state_dict())  # a resumed run's actor has moved on
+    sac2 = SAC(SACConfig.from_dict(state["sac"]["config"]), actor=actor2, seed=99)
+    sac2.load_state_dict(state["sac"])
+    for a, b in zip(sac2.anchor.parameters(), warm.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(KeyError, match="anchor"):
+        SAC(SACConfig.from_dict(state["sac"]["config"]), seed=1).load_state_dict(
+            {k: v for k, v in state["sac"].items() if k != "anchor"})

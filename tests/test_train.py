@@ -169,6 +169,10 @@ def test_config_rejects_bad_values(tmp_path):
         tiny_config(tmp_path, batch_size=500, buffer_size=100).validate()
     with pytest.raises(ValueError, match="--n-step must be >= 1"):
         tiny_config(tmp_path, n_step=0).validate()
+    with pytest.raises(ValueError, match="--anchor-kl must be >= 0"):
+        tiny_config(tmp_path, anchor_kl=-1.0).validate()
+    with pytest.raises(ValueError, match="ties the actor to its warm start"):
+        tiny_config(tmp_path, anchor_kl=1.0, sac_episodes=5, init_policy=None, dagger_iterations=0).validate()
     with pytest.raises(ValueError, match="no setting bogus"):
         tiny_config(tmp_path, dagger_iterations=1, teacher="utility:bogus=1").validate()
     with pytest.raises(ValueError, match="a policy teacher is 'drl'"):
@@ -291,6 +295,20 @@ def test_init_policy_starts_the_actor_from_a_checkpoint(tmp_path):
     assert lineage_seconds(first) == 0.0
     with pytest.raises(ValueError, match="does not exist"):
         train(tiny_config(tmp_path / "c", init_policy=str(tmp_path / "missing.pt")))
+
+
+@pytest.mark.slow
+def test_anchored_sac_from_a_warm_start_keeps_the_warm_start_across_a_resume(tmp_path):
+    first = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
+    warm = load_checkpoint(first / "policy.pt")["policy"]
+    kw = dict(init_policy=str(first / "policy.pt"), anchor_kl=1.0, actor_lr=1e-2)
+    run = train(tiny_config(tmp_path / "b", sac_episodes=3, **kw))
+    run = train(tiny_config(tmp_path / "b", sac_episodes=5, **kw), resume=True)
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["counters"]["sac_updates"] == 4 * 2
+    anchor, actor = ckpt["learner"]["anchor"], ckpt["learner"]["actor"]
+    assert all(torch.equal(anchor[k], v) for k, v in warm.items())  # the warm start, not the resumed actor
+    assert any(not torch.equal(actor[k], v) for k, v in warm.items())  # while the actor has moved
 
 
 def test_init_policy_widened_to_the_path_distance_feature(tmp_path):

@@ -87,6 +87,9 @@ class TrainConfig:
     # between actions early on, so the entropy bonus dominates); fine-tuning wants it far lower.
     init_log_alpha: float = _SAC.init_log_alpha
     critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
+    # c > 0 adds c * KL(pi || warm start) to the actor loss (rl/sac.py): improve the warm start
+    # by the critics' Q in soft steps instead of following critics that rank actions roughly.
+    anchor_kl: float = _SAC.anchor_kl
     grad_clip: float | None = _SAC.grad_clip  # None = the authors' norms (actor 100, critics 20000)
     bc_grad_clip: float = 10.0
     reward_distance_scale: float = 1 / 64
@@ -135,6 +138,11 @@ class TrainConfig:
                 list_map_specs(self.eval_spec)
             except MapError as e:
                 raise ValueError(f"--eval-spec {self.eval_spec!r}: {e}") from e
+        if self.anchor_kl < 0:
+            raise ValueError(f"--anchor-kl must be >= 0 (0 = no anchor), got {self.anchor_kl}")
+        if self.anchor_kl > 0 and self.sac_episodes > 0 and not self.init_policy and self.dagger_iterations == 0:
+            raise ValueError("--anchor-kl ties the actor to its warm start; give one (--init-policy or "
+                             "--dagger-iterations), or leave --anchor-kl at 0")
         if self.n_step < 1:
             raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:

@@ -13,6 +13,12 @@ One update (:meth:`SAC.update`), with valid actions only (invalid slots have pi 
   ``r`` is then the discounted sum of n rewards),
 - actor loss: ``sum_a pi(a|s) (alpha log pi(a|s) - min_i Q_i(s, a))`` (Q detached, values
   of the critics before this update's step, as in the authors' code),
+- with ``anchor_kl`` = c > 0, the actor loss adds ``c KL(pi || pi_0)`` with pi_0 the actor as
+  it was when the learner was built (the warm start), so the policy that minimises it is
+  ``pi proportional to pi_0 exp(Q / c)`` (for alpha = 0): a soft improvement of the warm start by
+  the critics' Q instead of a jump to their argmax. Why: with a few thousand CPU updates the
+  critics rank actions only roughly, and without the anchor every fine-tuning of a good warm
+  start so far drifted 6-20 % longer within ~300 actor updates (results/2026-12-18-history).
 - temperature loss: ``-log_alpha (E_pi[log pi] + target_entropy)``, i.e. the paper's
   ``E[-alpha (log pi + H_bar)]`` taken on ``log alpha`` as the authors do, which lowers
   alpha while the entropy is above the target and raises it below.
@@ -50,6 +56,7 @@ class SACConfig:
     - ``target_entropy`` = ``target_entropy_scale * log(k_neighbors)`` = 0.01 log 20 (the
       paper; the authors' code used 0.05).
     - ``init_log_alpha`` -2 (authors' code).
+    - ``anchor_kl`` 0: no anchor (the paper); > 0 ties the actor to its initial weights (above).
     - Gradient clipping by global L2 norm, per network: actor 100, each critic 20000 (the
       authors' values; the critics' bound is loose on purpose and only catches blow-ups).
       ``grad_clip``, when set, replaces both bounds with one value.
@@ -74,6 +81,7 @@ class SACConfig:
     target_entropy_scale: float = 0.01
     k_neighbors: int = 20
     init_log_alpha: float = -2.0
+    anchor_kl: float = 0.0
     actor_grad_clip: float = 100.0
     critic_grad_clip: float = 20000.0
     grad_clip: float | None = None
@@ -163,7 +171,10 @@ class SAC:
             self.critic2 = QNet(critic_net_config or net_config)
         self.target1 = copy.deepcopy(self.critic1)
         self.target2 = copy.deepcopy(self.critic2)
-        for net in (self.target1, self.target2):
+        # The frozen warm start the actor is tied to; a checkpoint restores it (not the actor's
+        # weights at resume time).
+        self.anchor = copy.deepcopy(self.actor) if config.anchor_kl > 0 else None
+        for net in (self.target1, self.target2, *([self.anchor] if self.anchor is not None else [])):
             net.requires_grad_(False)
         self.log_alpha = torch.tensor(float(config.init_log_alpha), requires_grad=True)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, foreach=True)
@@ -182,8 +193,9 @@ class SAC:
 
     def set_precision(self, precision: Precision) -> None:
         """Switch all five networks between fp32 and bf16 compute (weights stay fp32)."""
-        for net in (self.actor, self.critic1, self.critic2, self.target1, self.target2):
-            net.set_precision(precision)
+        for net in (self.actor, self.critic1, self.critic2, self.target1, self.target2, self.anchor):
+            if net is not None:
+                net.set_precision(precision)
         self.config.precision = precision
 
     # ----------------------------------------------------------------------------------------
@@ -230,9 +242,15 @@ class SAC:
         self.critic1_opt.step()
         self.critic2_opt.step()
 
+        anchor_kl = torch.zeros(())
         with torch.set_grad_enabled(update_actor):
             probs, logp, _ = _log_policy(self.actor(obs))
             actor_loss = (probs * (alpha * logp - min_q)).sum(dim=-1).mean()
+            if self.anchor is not None:
+                with torch.no_grad():
+                    _, anchor_logp, _ = _log_policy(self.anchor(obs))
+                anchor_kl = (probs * (logp - anchor_logp)).sum(dim=-1).mean()
+                actor_loss = actor_loss + cfg.anchor_kl * anchor_kl
         neg_entropy = (probs.detach() * logp.detach()).sum(dim=-1)
         alpha_loss = -(self.log_alpha * (neg_entropy + cfg.target_entropy)).mean()
         actor_norm = torch.zeros(())
@@ -254,6 +272,7 @@ class SAC:
             "alpha_loss": float(alpha_loss.detach()),
             "alpha": float(self.log_alpha.detach().exp()),
             "entropy": float(-neg_entropy.mean()),
+            "anchor_kl": float(anchor_kl.detach()),
             "q1_mean": float(q_taken[0].mean()),
             "q2_mean": float(q_taken[1].mean()),
             "target_q_mean": float(target.mean()),
@@ -291,6 +310,7 @@ class SAC:
             "critic2_opt": self.critic2_opt.state_dict(),
             "alpha_opt": self.alpha_opt.state_dict(),
             "updates": int(self.updates),
+            **({"anchor": self.anchor.state_dict()} if self.anchor is not None else {}),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -307,6 +327,10 @@ class SAC:
         self.critic2_opt.load_state_dict(state["critic2_opt"])
         self.alpha_opt.load_state_dict(state["alpha_opt"])
         self.updates = int(state["updates"])
+        if self.anchor is not None:
+            if "anchor" not in state:
+                raise KeyError("the state has no 'anchor' weights, but this learner has anchor_kl > 0")
+            self.anchor.load_state_dict(state["anchor"])
 
     def policy_state_dict(self) -> dict[str, Tensor]:
         """The actor's weights alone (what ships): ``PolicyNet(sac.net_config).load_state_dict``."""
