@@ -401,3 +401,24 @@ def test_anchor_kl_keeps_the_actor_near_its_warm_start_and_resumes_with_it() -> 
     with pytest.raises(KeyError, match="anchor"):
         SAC(SACConfig.from_dict(state["sac"]["config"]), seed=1).load_state_dict(
             {k: v for k, v in state["sac"].items() if k != "anchor"})
+
+
+def test_learner_on_another_device_holds_every_network_there() -> None:
+    """``device`` moves actor, critics, targets, anchor and temperature, and batches follow.
+
+    The meta device stands in for a GPU (none on the CI machines): what is tested is that no
+    tensor is left behind on the CPU, which is how a CUDA learner fails."""
+    actor = SAC(tiny_config(), seed=0).actor
+    sac = SAC(tiny_config(anchor_kl=1.0), actor=actor, seed=0, device="meta")
+    assert sac.actor is actor and sac.device == torch.device("meta")
+    for net in (sac.actor, sac.critic1, sac.critic2, sac.target1, sac.target2, sac.anchor):
+        assert all(p.device.type == "meta" for p in net.parameters())
+    assert sac.log_alpha.device.type == "meta"
+    assert SAC(tiny_config(), actor=actor, seed=0).device.type == "meta"  # follows the actor by default
+
+    from deepexplore.policy.batch import to_device
+    batch = {"obs": {"x": torch.ones(2)}, "parts": [(torch.zeros(1), torch.ones(1))], "steps": 3}
+    moved = to_device(batch, "meta")
+    assert moved["obs"]["x"].device.type == "meta" and moved["steps"] == 3
+    assert isinstance(moved["parts"][0], tuple) and all(t.device.type == "meta" for t in moved["parts"][0])
+    assert batch["obs"]["x"].device.type == "cpu"  # the caller's batch is left as it was

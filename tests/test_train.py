@@ -169,6 +169,13 @@ def test_config_rejects_bad_values(tmp_path):
         tiny_config(tmp_path, batch_size=500, buffer_size=100).validate()
     with pytest.raises(ValueError, match="--n-step must be >= 1"):
         tiny_config(tmp_path, n_step=0).validate()
+    with pytest.raises(ValueError, match="not a torch device"):
+        tiny_config(tmp_path, device="banana").validate()
+    with pytest.raises(ValueError, match="runs on cpu or cuda"):
+        tiny_config(tmp_path, device="meta").validate()
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA GPU is usable here.*--device cpu"):
+            tiny_config(tmp_path, device="cuda").validate()
     with pytest.raises(ValueError, match="--anchor-kl must be >= 0"):
         tiny_config(tmp_path, anchor_kl=-1.0).validate()
     with pytest.raises(ValueError, match="ties the actor to its warm start"):

@@ -93,6 +93,22 @@ def collate(
     return out
 
 
+def to_device(batch, device: torch.device | str):
+    """``batch`` (a tensor, or dicts, lists and tuples of them, as :func:`collate` and the
+    replay buffer build them) with every tensor on ``device``; other values as they are.
+
+    Batches are built on the CPU, where the actors run; a learner on a GPU moves them once per
+    update (``non_blocking``: collated tensors are fresh, so the copy may overlap compute).
+    """
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, Mapping):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
 def random_observation(
     rng: np.random.Generator,
     n_nodes: int,

@@ -6,12 +6,32 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import torch
+
 from deepexplore.maps import MapError, list_map_specs
 from deepexplore.planners import make_planner, parse_planner_spec
 from deepexplore.rl.sac import SACConfig
 
 # The SAC defaults (the paper's §IV-C values) are defined once, in SACConfig.
 _SAC = SACConfig()
+
+
+def check_device(device: str) -> torch.device:
+    """``device`` as a torch device, or a ValueError saying why this machine cannot use it."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"--device {device!r} is not a torch device ({e}); use cpu, cuda or cuda:N") from e
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device!r}: no CUDA GPU is usable here (torch {torch.__version__}, "
+                             f"CUDA build: {torch.version.cuda or 'none'}); install a CUDA build of torch on a "
+                             "machine with a GPU, or use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise ValueError(f"--device {device!r}: the learner runs on cpu or cuda, not {dev.type}")
+    return dev
 
 
 @dataclass
@@ -25,6 +45,9 @@ class TrainConfig:
     workers: int = 2                 # Ray rollout actors; 0 = everything in this process
     address: str | None = None       # an existing Ray cluster ("auto" or host:port); None = local
     learner_threads: int = 1
+    # Where the learner's networks and updates run ("cpu", "cuda", "cuda:1"); the rollout actors,
+    # the evaluation and every saved file stay on the CPU, so a run may resume on another device.
+    device: str = "cpu"
     precision: str = "auto"          # bf16 matmuls where the CPU has AMX, else fp32
     init_policy: str | None = None   # start the actor from this policy checkpoint (e.g. the shipped model)
     max_hours: float = 1.0           # wall-clock budget of this invocation (resume to continue)
@@ -113,6 +136,7 @@ class TrainConfig:
         return cls(**data)
 
     def validate(self) -> None:
+        check_device(self.device)
         if self.critic not in ("ground_truth", "belief"):
             raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
         if self.workers < 0:

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from deepexplore.graph.informative import COORD_BOX, shift_range
 from deepexplore.graph.observation import OBS_KEYS
-from deepexplore.policy.batch import collate
+from deepexplore.policy.batch import collate, to_device
 from deepexplore.policy.checkpoint import load_checkpoint, save_atomic
 from deepexplore.rl.buffer import pack_records, unpack_records
 
@@ -231,7 +231,10 @@ def bc_update(policy, optimizer, parts: list[tuple], grad_clip: float) -> dict[s
     part ``(graphs, labels, targets)`` the teacher's probabilities (distillation); accuracy is
     agreement with ``labels`` either way."""
     total = sum(len(part[1]) for part in parts)
-    loss = torch.zeros(())
+    device = next(policy.parameters()).device
+    if device.type != "cpu":  # a learner on a GPU; the parts were collated on the CPU
+        parts = to_device(parts, device)
+    loss = torch.zeros((), device=device)
     correct = entropy = 0.0
     for batch, labels, *soft in parts:
         logits = policy(batch).float()

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from deepexplore.policy.attention import NeighbourIndex
-from deepexplore.policy.batch import belief_critic_observation
+from deepexplore.policy.batch import belief_critic_observation, to_device
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 from deepexplore.policy.precision import Precision
 
@@ -149,6 +149,7 @@ class SAC:
         k: int | None = None,
         seed: int | None = None,
         critic_net_config: NetConfig | None = None,
+        device: torch.device | str | None = None,
     ):
         """``net_config`` (default: the sizes and precision in ``config``, or ``actor.cfg``)
         is used for all networks; ``actor`` is an existing policy to train in place (e.g.
@@ -156,7 +157,8 @@ class SAC:
         ``config.k_neighbors`` (the target entropy's K); ``seed`` seeds the initial weights
         without touching torch's global RNG; ``critic_net_config`` (default: ``net_config``)
         sizes the critics, whose input features differ from the actor's when they read the
-        ground-truth graph."""
+        ground-truth graph; ``device`` (default: where ``actor`` lives, else the CPU) holds all
+        networks and the temperature, and :meth:`update` moves each batch there."""
         config = copy.copy(config) if config is not None else SACConfig()
         if k is not None:
             config.k_neighbors = int(k)
@@ -169,6 +171,11 @@ class SAC:
             self.actor = actor if actor is not None else PolicyNet(net_config)
             self.critic1 = QNet(critic_net_config or net_config)
             self.critic2 = QNet(critic_net_config or net_config)
+        if device is None:
+            device = next(actor.parameters()).device if actor is not None else "cpu"
+        self.device = torch.device(device)
+        for net in (self.actor, self.critic1, self.critic2):
+            net.to(self.device)  # in place: the caller's reference to ``actor`` stays valid
         self.target1 = copy.deepcopy(self.critic1)
         self.target2 = copy.deepcopy(self.critic2)
         # The frozen warm start the actor is tied to; a checkpoint restores it (not the actor's
@@ -176,7 +183,7 @@ class SAC:
         self.anchor = copy.deepcopy(self.actor) if config.anchor_kl > 0 else None
         for net in (self.target1, self.target2, *([self.anchor] if self.anchor is not None else [])):
             net.requires_grad_(False)
-        self.log_alpha = torch.tensor(float(config.init_log_alpha), requires_grad=True)
+        self.log_alpha = torch.tensor(float(config.init_log_alpha), device=self.device, requires_grad=True)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, foreach=True)
         self.critic1_opt = torch.optim.Adam(self.critic1.parameters(), lr=config.critic_lr, foreach=True)
         self.critic2_opt = torch.optim.Adam(self.critic2.parameters(), lr=config.critic_lr, foreach=True)
@@ -206,6 +213,8 @@ class SAC:
         Returns diagnostics (losses, entropy, alpha, Q means, gradient norms)."""
         cfg = self.config
         heads = self.net_config.n_heads
+        if self.device.type != "cpu":
+            batch = to_device(batch, self.device)
         obs, critic_obs = batch["obs"], batch["critic_obs"]
         next_obs, next_critic_obs = batch["next_obs"], batch["next_critic_obs"]
         action = batch["action"].to(torch.int64).view(-1, 1)
@@ -242,7 +251,7 @@ class SAC:
         self.critic1_opt.step()
         self.critic2_opt.step()
 
-        anchor_kl = torch.zeros(())
+        anchor_kl = torch.zeros((), device=self.device)
         with torch.set_grad_enabled(update_actor):
             probs, logp, _ = _log_policy(self.actor(obs))
             actor_loss = (probs * (alpha * logp - min_q)).sum(dim=-1).mean()
@@ -253,7 +262,7 @@ class SAC:
                 actor_loss = actor_loss + cfg.anchor_kl * anchor_kl
         neg_entropy = (probs.detach() * logp.detach()).sum(dim=-1)
         alpha_loss = -(self.log_alpha * (neg_entropy + cfg.target_entropy)).mean()
-        actor_norm = torch.zeros(())
+        actor_norm = torch.zeros((), device=self.device)
         if update_actor:
             actor_loss.backward()
             alpha_loss.backward()
@@ -334,4 +343,4 @@ class SAC:
 
     def policy_state_dict(self) -> dict[str, Tensor]:
         """The actor's weights alone (what ships): ``PolicyNet(sac.net_config).load_state_dict``."""
-        return {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.actor.state_dict().items()}

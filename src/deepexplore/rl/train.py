@@ -64,6 +64,7 @@ from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
 from deepexplore.maps import list_map_specs, load_map
 from deepexplore.planners import make_planner
 from deepexplore.planners.drl import DRLPlanner
+from deepexplore.policy.batch import to_device
 from deepexplore.policy.checkpoint import (
     POLICY_FORMAT,
     RUN_FORMAT,
@@ -224,7 +225,7 @@ class StopSignals:
 
 
 # ---------------------------------------------------------------------------------- the run
-RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "dagger_iterations", "sac_episodes", "eval_minutes",
+RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "device", "dagger_iterations", "sac_episodes", "eval_minutes",
                       "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
 
 
@@ -274,8 +275,10 @@ class TrainingRun:
         self.rng = np.random.default_rng(cfg.seed)
 
         self.net_config, init = self._net_config(ckpt)
+        self.device = torch.device(cfg.device)
         self.actor = PolicyNet(self.net_config)
         self.lineage = self._start_from(init)
+        self.actor.to(self.device)  # before the optimisers are built on its parameters
         self.bc_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.bc_lr)
         self.learner: SAC | None = None  # built when the SAC phase starts (it owns the actor from then on)
         self.buffer: ReplayBuffer | None = None
@@ -344,7 +347,7 @@ class TrainingRun:
         critic_net = (self.net_config.with_(input_dim=GROUND_TRUTH_FEATURES) if cfg.critic == "ground_truth"
                       else self.net_config)
         self.learner = SAC(sac_cfg, self.net_config, actor=self.actor, k=PROFILES[cfg.profile].k_neighbors,
-                           critic_net_config=critic_net)
+                           critic_net_config=critic_net, device=self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, n_step=cfg.n_step, gamma=cfg.gamma)
 
     def _restore(self, ckpt: dict) -> None:
@@ -403,7 +406,19 @@ class TrainingRun:
         return collector
 
     def _broadcast(self, collector: LocalCollector | RayCollector) -> None:
-        collector.broadcast({k: v.clone() for k, v in self.actor.state_dict().items()}, self.version)
+        collector.broadcast(self._actor_weights(), self.version)
+
+    def _actor_weights(self) -> dict[str, torch.Tensor]:
+        """A CPU copy of the actor's weights: what the workers act with and the files hold."""
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.actor.state_dict().items()}
+
+    def _cpu_actor(self) -> PolicyNet:
+        """The actor itself on a CPU learner, else a CPU copy (episodes run on the CPU)."""
+        if self.device.type == "cpu":
+            return self.actor
+        actor = PolicyNet(self.net_config)
+        actor.load_state_dict(self._actor_weights())
+        return actor
 
     def _log_means(self, stats: dict[str, list[float]], step: int) -> None:
         for k, v in stats.items():
@@ -549,7 +564,7 @@ class TrainingRun:
             return
         self.last_eval = time.time()
         with self.stop.droppable():
-            res = evaluate(self.actor, self.eval_specs, cfg.profile)  # the module's function, not this method
+            res = evaluate(self._cpu_actor(), self.eval_specs, cfg.profile)  # the module's function
         counters.evals += 1
         step = counters.bc_updates + counters.sac_updates
         rel = res["distance"] / self.nearest_mean - 1
@@ -567,7 +582,7 @@ class TrainingRun:
             meta = {"eval_distance": res["distance"], "eval_vs_nearest": rel, "training_seconds": self.elapsed(),
                     "counters": dataclasses.asdict(counters), "command": self.command, "data": cfg.maps,
                     "git_revision": git_revision()}
-            save_atomic(policy_checkpoint(self.net_config.to_dict(), self.actor.state_dict(), meta),
+            save_atomic(policy_checkpoint(self.net_config.to_dict(), self._actor_weights(), meta),
                         self.run_dir / "best.pt")
 
     # ------------------------------------------------------------ checkpoints
@@ -586,14 +601,15 @@ class TrainingRun:
                 "critic": cfg.critic, "teacher": cfg.teacher if cfg.dagger_iterations else None,
                 "training_seconds": now, "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
         state = run_checkpoint(
-            config=dataclasses.asdict(cfg), net_config=self.net_config.to_dict(), actor=self.actor.state_dict(),
-            learner=self.learner.state_dict() if self.learner is not None else {},
-            bc_optimizer=self.bc_opt.state_dict(), counters={**dataclasses.asdict(counters), "train_seconds": now},
+            config=dataclasses.asdict(cfg), net_config=self.net_config.to_dict(), actor=self._actor_weights(),
+            learner=to_device(self.learner.state_dict(), "cpu") if self.learner is not None else {},
+            bc_optimizer=to_device(self.bc_opt.state_dict(), "cpu"),
+            counters={**dataclasses.asdict(counters), "train_seconds": now},
             rng={"numpy": json.dumps(self.rng.bit_generator.state), "torch": torch.get_rng_state()}, meta=meta)
         save_atomic(state, self.ckpt_path)
         if self.buffer is not None and len(self.buffer):
             save_atomic({"format": "deepexplore-buffer-v1", "buffer": self.buffer.state_dict()}, self.buffer_path)
-        policy = policy_checkpoint(self.net_config.to_dict(), self.actor.state_dict(), meta)
+        policy = policy_checkpoint(self.net_config.to_dict(), self._actor_weights(), meta)
         save_atomic(policy, self.run_dir / "policy.pt")
         if cfg.snapshots:
             updates = counters.bc_updates + counters.sac_updates
