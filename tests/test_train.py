@@ -201,6 +201,14 @@ def test_learning_curve_from_tensorboard_logs(tmp_path):
     assert len(pts) == 1 and pts[0][1] > 0
     plot_learning_curve([run], tmp_path / "curve.png")
     assert Image.open(tmp_path / "curve.png").size[0] > 100
+    # Against updates, with reference lines, through the module's command line.
+    from deepexplore.rl.curves import main as curves_main
+    assert read_scalars(run, "eval/distance")[0][0] == 0  # one 12-step episode: no update before 20 steps
+    assert curves_main([str(run), "--x", "updates", "--reference", "warm start=12.5",
+                        "--out", str(tmp_path / "upd.png")]) == 0
+    assert Image.open(tmp_path / "upd.png").size[0] > 100
+    with pytest.raises(SystemExit):
+        curves_main([str(run), "--reference", "no-number", "--out", str(tmp_path / "x.png")])
 
 
 class _GreedyUtilityPolicy(torch.nn.Module):

@@ -1,11 +1,17 @@
 """Learning curves from a run's TensorBoard logs.
 
     python -m deepexplore.rl.curves runs/NAME [runs/OTHER ...] --out docs/learning_curve.png
+        [--x updates] [--reference "warm start=1234.5" ...]
 
 Plots the greedy-evaluation path length on the held-out validation maps against training
 time (the ``eval/distance_vs_hours`` scalar, whose step is the run's training seconds), with
 the nearest-frontier planner's mean on the same maps as a reference line. A run started with
 ``--init-policy`` is shifted by the training time of the policy it started from.
+
+``--x updates`` plots against the run's own learner updates instead (DAgger plus SAC; the
+``eval/distance`` scalar), which compares runs of one budget, such as a critic ablation, update
+for update. ``--reference LABEL=VALUE`` adds a labelled horizontal line (another planner's or
+the warm start's mean on the same maps).
 """
 
 from __future__ import annotations
@@ -42,7 +48,11 @@ def lineage_seconds(run_dir: str | Path) -> float:
     return total
 
 
-def plot_learning_curve(run_dirs: list[str | Path], out: str | Path) -> None:
+def plot_learning_curve(run_dirs: list[str | Path], out: str | Path, x: str = "hours",
+                        references: dict[str, float] | None = None) -> None:
+    """The greedy evaluations of ``run_dirs`` against training hours or updates (``x``)."""
+    if x not in ("hours", "updates"):
+        raise ValueError(f"x must be 'hours' or 'updates', got {x!r}")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -50,21 +60,28 @@ def plot_learning_curve(run_dirs: list[str | Path], out: str | Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4))
     baseline = None
     for run in run_dirs:
-        pts = read_scalars(run, "eval/distance_vs_hours")
+        tag = "eval/distance_vs_hours" if x == "hours" else "eval/distance"
+        pts = read_scalars(run, tag)
         if not pts:
-            raise SystemExit(f"error: {run} has no eval/distance_vs_hours scalars in {Path(run) / 'tb'}")
-        offset = lineage_seconds(run)
-        hours = [(offset + s) / 3600 for s, _ in pts]
-        label = Path(run).name + (f" (starts from a policy trained {offset / 3600:.2f} h)" if offset else "")
-        ax.plot(hours, [v for _, v in pts], marker="o", ms=3, label=label)
+            raise SystemExit(f"error: {run} has no {tag} scalars in {Path(run) / 'tb'}")
+        if x == "hours":
+            offset = lineage_seconds(run)
+            xs = [(offset + s) / 3600 for s, _ in pts]
+            label = Path(run).name + (f" (starts from a policy trained {offset / 3600:.2f} h)" if offset else "")
+        else:
+            xs, label = [s for s, _ in pts], Path(run).name
+        ax.plot(xs, [v for _, v in pts], marker="o", ms=3, label=label)
         base_file = Path(run) / "eval_baseline.json"
         if base_file.exists():
             b = json.loads(base_file.read_text())
             baseline = sum(b["nearest"]) / len(b["nearest"])
     if baseline is not None:
         ax.axhline(baseline, color="grey", ls="--", label="nearest frontier (same maps)")
-        ax.axhline(0.88 * baseline, color="grey", ls=":", label="12 % shorter than nearest")
-    ax.set_xlabel("training time (hours, 2-core CPU)")
+        if not references:
+            ax.axhline(0.88 * baseline, color="grey", ls=":", label="12 % shorter than nearest")
+    for (name, value), style in zip((references or {}).items(), ("-.", ":", (0, (5, 1)), (0, (1, 3))), strict=False):
+        ax.axhline(value, color="black", lw=0.8, ls=style, label=f"{name} ({value:.1f})")
+    ax.set_xlabel("training time (hours, 2-core CPU)" if x == "hours" else "learner updates")
     ax.set_ylabel("greedy path length on validation maps (cells)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -77,8 +94,20 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+")
     p.add_argument("--out", default="learning_curve.png")
+    p.add_argument("--x", choices=["hours", "updates"], default="hours")
+    p.add_argument("--reference", action="append", default=[], metavar="LABEL=VALUE",
+                   help="a horizontal line, e.g. 'warm start=1234.5' (repeatable)")
     args = p.parse_args(argv)
-    plot_learning_curve(args.runs, args.out)
+    references = {}
+    for item in args.reference:
+        name, _, value = item.rpartition("=")
+        try:
+            references[name] = float(value)
+        except ValueError:
+            p.error(f"--reference {item!r}: expected LABEL=NUMBER, e.g. 'warm start=1234.5'")
+        if not name:
+            p.error(f"--reference {item!r}: expected LABEL=NUMBER, e.g. 'warm start=1234.5'")
+    plot_learning_curve(args.runs, args.out, x=args.x, references=references)
     print(f"wrote {args.out}")
     return 0
 
