@@ -11,7 +11,7 @@ the nearest-frontier planner's mean on the same maps as a reference line. A run 
 ``--x updates`` plots against the run's own learner updates instead (DAgger plus SAC; the
 ``eval/distance`` scalar), which compares runs of one budget, such as a critic ablation, update
 for update. ``--reference LABEL=VALUE`` adds a labelled horizontal line (another planner's or
-the warm start's mean on the same maps).
+the warm start's mean on the same maps); with references, the nearest planner's line is left out.
 """
 
 from __future__ import annotations
@@ -75,10 +75,9 @@ def plot_learning_curve(run_dirs: list[str | Path], out: str | Path, x: str = "h
         if base_file.exists():
             b = json.loads(base_file.read_text())
             baseline = sum(b["nearest"]) / len(b["nearest"])
-    if baseline is not None:
+    if baseline is not None and not references:  # references replace it (they are closer, the scale finer)
         ax.axhline(baseline, color="grey", ls="--", label="nearest frontier (same maps)")
-        if not references:
-            ax.axhline(0.88 * baseline, color="grey", ls=":", label="12 % shorter than nearest")
+        ax.axhline(0.88 * baseline, color="grey", ls=":", label="12 % shorter than nearest")
     for (name, value), style in zip((references or {}).items(), ("-.", ":", (0, (5, 1)), (0, (1, 3))), strict=False):
         ax.axhline(value, color="black", lw=0.8, ls=style, label=f"{name} ({value:.1f})")
     ax.set_xlabel("training time (hours, 2-core CPU)" if x == "hours" else "learner updates")
