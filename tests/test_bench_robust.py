@@ -363,9 +363,11 @@ def group_members(pgid: int) -> list[int]:
     return found
 
 
-def start_benchmark(j: Path) -> tuple[subprocess.Popen, list[int]]:
-    """A two-worker benchmark in its own process group, once it has saved its first episode."""
-    cmd = [sys.executable, "-m", "deepexplore.cli", "benchmark", "--maps", "generated", "--n", "5",
+def start_benchmark(j: Path, n: int = 5) -> tuple[subprocess.Popen, list[int]]:
+    """A two-worker benchmark of ``n`` maps in its own process group, once it has saved two
+    episodes. A test that must interrupt it asks for more maps than it can finish before the
+    signal lands (on a quiet machine 5 maps can end within the polling interval)."""
+    cmd = [sys.executable, "-m", "deepexplore.cli", "benchmark", "--maps", "generated", "--n", str(n),
            "--planners", "nearest,utility", "--workers", "2", "--json", str(j)]
     env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", str(j.parent / "numba"))}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
@@ -416,7 +418,7 @@ def test_ctrl_c_and_kill_leave_no_process(sig, tmp_path):
     """Ctrl-C reaches the whole process group: the workers ignore it, the main process stops
     them and says so. SIGKILL gives the main process no say: the workers end with it."""
     j = tmp_path / "r.json"
-    proc, _ = start_benchmark(j)
+    proc, _ = start_benchmark(j, n=60)
     if sig == signal.SIGINT:
         os.killpg(proc.pid, sig)
     else:
