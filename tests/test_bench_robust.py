@@ -370,8 +370,11 @@ def start_benchmark(j: Path, n: int = 5) -> tuple[subprocess.Popen, list[int]]:
     cmd = [sys.executable, "-m", "deepexplore.cli", "benchmark", "--maps", "generated", "--n", str(n),
            "--planners", "nearest,utility", "--workers", "2", "--json", str(j)]
     env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", str(j.parent / "numba"))}
+    # SIGINT at its default, as for a command typed in a terminal: a shell starts background
+    # jobs with SIGINT ignored, and a Python started so never turns Ctrl-C into KeyboardInterrupt
+    # (the tests would then time out when the suite itself runs in the background).
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     log, deadline = partial_path(j), time.time() + 120
     while not (log.is_file() and log.read_text().count("\n") >= 2):
         assert proc.poll() is None and time.time() < deadline, proc.communicate()
