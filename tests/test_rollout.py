@@ -35,3 +35,10 @@ def test_rollouts_shorten_the_base_planners_path(seed) -> None:
 def test_bad_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="candidates must be >= 1"):
         make_planner("rollout:candidates=0")
+
+
+def test_continuous_motion_is_refused_before_any_episode() -> None:
+    from deepexplore.bench.runner import run_benchmark
+    from deepexplore.config import LARGE
+    with pytest.raises(ValueError, match="rollout.*only in discrete motion.*--motion discrete"):
+        run_benchmark(["nearest", "rollout"], ["office:100"], config=LARGE, progress=False)

@@ -187,6 +187,13 @@ def test_config_rejects_bad_values(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         tiny_config(tmp_path, dagger_iterations=1, teacher=f"drl:checkpoint={tmp_path / 'none.pt'}").validate()
     tiny_config(tmp_path, dagger_iterations=1, teacher="utility:potential_scale=1.0").validate()
+    with pytest.raises(ValueError, match="--profile must be one of small, large"):
+        tiny_config(tmp_path, profile="huge").validate()
+    # The rollout teacher steps copies of the discrete simulator: refused where the profile
+    # drives continuously, before any episode, and accepted at the small profile.
+    with pytest.raises(ValueError, match="only in discrete motion.*another planner"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="rollout", profile="large").validate()
+    tiny_config(tmp_path, dagger_iterations=1, teacher="rollout").validate()
     (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
     with pytest.raises(ValueError, match="unknown keys"):
         TrainConfig.load(tmp_path / "c.json")

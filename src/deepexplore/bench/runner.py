@@ -41,7 +41,7 @@ from deepexplore.maps import load_map
 from deepexplore.online.closedloop import run_engine_episode
 from deepexplore.online.engine import PRIVILEGED_PLANNERS
 from deepexplore.outputs import atomic_output, write_text_atomic
-from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import check_profile_fits
@@ -278,6 +278,8 @@ def run_benchmark(
         if refused:
             raise ValueError(f"--motion engine runs what a robot runs; {', '.join(refused)} read(s) the ground "
                              f"truth, which a robot does not have: leave it out")
+    for name in planners:
+        check_planner_motion(name, motion)
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)
         check_profile_fits(load_map(map_specs[0]), config)
     jobs = [Job(spec, name, config, tuple(planner_kwargs.items()), max_steps, motion, i < trajectories)

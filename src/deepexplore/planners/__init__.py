@@ -32,6 +32,20 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
 }
 
 
+# Planners that simulate the rest of the episode node by node on a copy of the discrete
+# simulator; in continuous motion (the large profile) there is no such copy to step.
+DISCRETE_ONLY_PLANNERS = frozenset({"rollout"})
+
+
+def check_planner_motion(spec: str, motion: str) -> None:
+    """Refuse a planner the motion cannot run, naming the fix (before any episode)."""
+    name = parse_planner_spec(spec)[0]
+    if motion != "discrete" and name in DISCRETE_ONLY_PLANNERS:
+        raise ValueError(f"planner {spec!r} runs only in discrete motion (its rollouts step a copy of the "
+                         f"discrete simulator), not in {motion} motion: use --motion discrete, a profile "
+                         "whose motion is discrete (small), or another planner")
+
+
 # The planner form of the grammar in deepexplore.specs: settings only, no plain values.
 PLANNER_FORM = "NAME:KEY=VALUE[,KEY=VALUE...][:KEY=VALUE...] (or NAME alone)"
 

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import torch
 
+from deepexplore.config import PROFILES
 from deepexplore.maps import MapError, list_map_specs
-from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
 from deepexplore.rl.sac import SACConfig
 
 # The SAC defaults (the paper's §IV-C values) are defined once, in SACConfig.
@@ -135,12 +136,8 @@ class TrainConfig:
             raise ValueError(f"config {path} has unknown keys {sorted(unknown)}; known: {sorted(known)}")
         return cls(**data)
 
-    def validate(self) -> None:
-        check_device(self.device)
-        if self.critic not in ("ground_truth", "belief"):
-            raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
-        if self.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+    def _validate_teacher(self) -> None:
+        """The DAgger teacher: given, buildable, and runnable in the profile's motion."""
         if self.dagger_iterations > 0 and not self.teacher:
             raise ValueError("--dagger-iterations needs a --teacher planner (oracle, utility, nearest)")
         if self.dagger_iterations > 0:
@@ -151,6 +148,17 @@ class TrainConfig:
             # Unknown names or settings, and a policy teacher's missing or damaged checkpoint, fail
             # here, before any work.
             make_planner(self.teacher)
+            check_planner_motion(self.teacher, PROFILES[self.profile].motion)
+
+    def validate(self) -> None:
+        check_device(self.device)
+        if self.profile not in PROFILES:
+            raise ValueError(f"--profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
+        if self.critic not in ("ground_truth", "belief"):
+            raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
+        if self.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+        self._validate_teacher()
         if not 0.0 <= self.rehearsal_fraction < 1.0:
             raise ValueError(f"--rehearsal-fraction must be in [0, 1), got {self.rehearsal_fraction}")
         for d in self.rehearsal_dirs():
