@@ -21,3 +21,28 @@ def bresenham_cells(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]
         else:
             y += sy
             err += 2 * dx
+
+
+def edge_length_matrix(graph):
+    """The graph's edge-length CSR from its edge list with numpy: what ``adjacency`` must equal."""
+    import numpy as np
+    from scipy.sparse import csr_matrix
+
+    n = graph.n
+    edges = graph.edges()
+    rows, cols = edges[:, 0], edges[:, 1]
+    x, y = graph.coords[:n, 0].astype(np.float64), graph.coords[:n, 1].astype(np.float64)
+    d = np.hypot(x[rows] - x[cols], y[rows] - y[cols])
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    return csr_matrix((d, cols, indptr), shape=(n, n))
+
+
+def assert_same_csr(a, b) -> None:
+    """Same pattern, same entry order, bit-identical values."""
+    import numpy as np
+
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(a.indptr, b.indptr)
+    np.testing.assert_array_equal(a.indices, b.indices)
+    assert a.data.tobytes() == b.data.tobytes()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from _reference import assert_same_csr, edge_length_matrix
 from deepexplore.config import PROFILES
 from deepexplore.graph.anchors import anchor_frontier, string_pull
 from deepexplore.graph.informative import InformativeGraph
@@ -115,6 +116,9 @@ def test_incremental_graph_with_anchors_equals_a_rebuild():
     ref.visited_keys[:] = g.visited_keys
     ref.rebuild_all(sim.belief, FrontierMap(sim.belief, LARGE.frontier_block))
     assert ref.state_by_key() == g.state_by_key()
+    # The reverse anchor edges are in the edge-length matrix, as in the edge list.
+    assert len(g._back) > 0
+    assert_same_csr(g.adjacency(), edge_length_matrix(g))
 
 
 def test_anchor_frontier_is_none_when_nothing_is_left():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from _reference import assert_same_csr, edge_length_matrix
 from _reference import bresenham_cells as walk_cells
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph import GroundTruthGraph, InformativeGraph, LatticeGraph, lattice_axes
@@ -287,6 +288,15 @@ def test_edges_blocked_by_walls_are_absent(explored_states):
                 assert bool(g.edge_ok[i, s]) == clear
                 blocked += not clear
         assert blocked > 0
+
+
+def test_adjacency_is_the_edge_list_with_its_lengths(explored_states):
+    """The kernel-built edge-length matrix equals the numpy one entry for entry, so shortest
+    paths (and their tie-breaking) are those of the edge list."""
+    for _, belief, _, live, start, _, snap in explored_states:
+        g = _frozen_graph(belief, start, snap)
+        assert_same_csr(g.adjacency(), edge_length_matrix(g))
+        assert_same_csr(live.adjacency(), edge_length_matrix(live))
 
 
 def test_node_set(explored_states):

@@ -141,3 +141,55 @@ def compact_neighbours(knn, knn_count, edge_ok, n, out, out_mask):
         for s in range(c, out.shape[1]):
             out[i, s] = 0
             out_mask[i, s] = False
+
+
+@nb.njit(cache=True, nogil=True)
+def edge_csr(knn, edge_ok, coords, n, back):
+    """(indptr, indices, lengths) of the directed edge-length matrix, CSR, rows in order.
+
+    The same entries in the same order as ``LatticeGraph._edge_endpoints`` gives them: each
+    row's collision-free k-NN slots in slot order (self-loops left out), then its reverse
+    anchor edges (``back``, (B, 2) sorted by source) that the slots lack. Lengths are
+    ``hypot`` of the float64 coordinate differences. One pass, no temporaries: building this
+    with numpy and scipy's checks cost more than the Dijkstra it feeds.
+    """
+    k = knn.shape[1]
+    n_back = back.shape[0]
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    cap = 0
+    for i in range(n):
+        for s in range(k):
+            if edge_ok[i, s]:
+                cap += 1
+    cap += n_back
+    indices = np.empty(cap, dtype=np.int32)
+    lengths = np.empty(cap, dtype=np.float64)
+    e = 0
+    b = 0
+    for i in range(n):
+        start = e
+        xi = np.float64(coords[i, 0])
+        yi = np.float64(coords[i, 1])
+        for s in range(k):
+            if edge_ok[i, s]:
+                j = knn[i, s]
+                if j != i:
+                    indices[e] = j
+                    lengths[e] = np.hypot(xi - np.float64(coords[j, 0]), yi - np.float64(coords[j, 1]))
+                    e += 1
+        while b < n_back and back[b, 0] < i:
+            b += 1
+        while b < n_back and back[b, 0] == i:
+            a = back[b, 1]
+            present = False
+            for t in range(start, e):
+                if indices[t] == a:
+                    present = True
+                    break
+            if not present:
+                indices[e] = a
+                lengths[e] = np.hypot(xi - np.float64(coords[a, 0]), yi - np.float64(coords[a, 1]))
+                e += 1
+            b += 1
+        indptr[i + 1] = e
+    return indptr, indices[:e], lengths[:e]

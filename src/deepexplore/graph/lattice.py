@@ -312,17 +312,11 @@ class LatticeGraph:
         return set(zip(self.keys[e[:, 0]].tolist(), self.keys[e[:, 1]].tolist(), strict=True))
 
     def adjacency(self) -> csr_matrix:
-        """Sparse matrix of Euclidean edge lengths, for shortest paths."""
-        # Built as CSR directly: np.nonzero yields the edges row by row, so the row pointer is a
-        # cumulative count and no COO sort is needed (it was most of a shortest-path call).
+        """Sparse matrix of Euclidean edge lengths, for shortest paths (the edges of
+        :meth:`_edge_endpoints`, in that order: see ``kernels.edge_csr``)."""
         n = self.n
-        rows, cols = self._edge_endpoints()
-        # 1-D takes of x and y: ~2.5x faster than fancy-indexing the (N, 2) int array.
-        x, y = self.coords[:n, 0].astype(np.float64), self.coords[:n, 1].astype(np.float64)
-        d = np.hypot(x[rows] - x[cols], y[rows] - y[cols])
-        indptr = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-        return csr_matrix((d, cols, indptr), shape=(n, n))
+        indptr, indices, lengths = kernels.edge_csr(self.knn, self.edge_ok, self.coords, n, self._back)
+        return csr_matrix((lengths, indices, indptr), shape=(n, n))
 
     def shortest_paths(self, source: int) -> tuple[np.ndarray, np.ndarray]:
         """Graph distances and predecessors from ``source`` (Dijkstra, directed edges)."""
