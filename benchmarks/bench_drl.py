@@ -1,21 +1,29 @@
 """Cost of one DRL decision by graph size, on one core: graph update + observation + inference.
 
-    python benchmarks/bench_drl.py [--n 10] [--checkpoint PATH]
+    python benchmarks/bench_drl.py [--n 10] [--checkpoint PATH [PATH ...]] [--precision auto]
 
 States come from nearest-frontier episodes on generated maps (so every graph size is visited
-whatever the policy's quality); at each state the timed decision is ``sim.move_to`` (scan,
-frontiers, incremental graph) + ``sim.observation()`` + the policy's forward pass and action
-choice (``DRLPlanner.plan``). Baseline in the same run: the nearest-frontier decision
-(update + Dijkstra) on the same states. Without ``--checkpoint`` an untrained network of the
-paper's size is timed (the cost does not depend on the weights).
+whatever the policy's quality). At each state:
 
-The planner runs at its default precision (``auto``: int8 feed-forward blocks where the CPU
-has VNNI, see ``deepexplore.policy.int8``); ``--precision fp32`` times the exact path instead.
+- ``update``: ``sim.move_to`` (scan, frontiers, incremental graph), which every planner pays;
+- each model's decision: ``update`` + ``DRLPlanner.plan`` from a fresh planner state (the
+  observation, the policy's forward pass and the action choice), the models in rotating order
+  so that all see the same machine load;
+- the baseline in the same run: ``update`` + the nearest-frontier planner's ``plan``.
 
-A second table times the policy's forward pass alone on each state's observation through the
-modules (the differentiable training path, ``fast_inference = False``), the packed fp32
-inference path, and the packed path with int8 feed-forward blocks, rotating which goes first,
-so that all see the same machine load (ratio columns are medians of per-state ratios).
+The observation (``sim.observation()``, node features with the graph path length, neighbour
+arrays) is part of ``plan`` and counted once; it is also timed on its own (``obs ms``).
+
+Several ``--checkpoint`` paths (or names: ``shipped``, ``compact``) time several models on
+the same states in one run: the figure to compare is their ratio. Without ``--checkpoint`` an
+untrained network of the paper's size is timed (the cost does not depend on the weights).
+
+The planners run at ``--precision`` (``auto``: int8 feed-forward blocks where the CPU has
+VNNI, see ``deepexplore.policy.int8``; ``fp32`` the exact path). A second table times each
+model's forward pass alone through the modules (the differentiable training path,
+``fast_inference = False``), the packed fp32 inference path and, unless ``--no-int8``, the
+packed path with int8 feed-forward blocks (slow without VNNI), rotating which goes first
+(ratio columns are medians of per-state ratios).
 """
 
 from __future__ import annotations
@@ -42,89 +50,136 @@ from deepexplore.sim import Explorer  # noqa: E402
 BINS = [(0, 50, "<=50"), (51, 130, "51-130"), (131, 200, "131-200"), (201, 260, "201-260"), (261, 10**9, ">260")]
 
 
+def _models(args) -> dict[str, DRLPlanner]:
+    if not args.checkpoint:
+        return {"untrained 6x128": DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)}
+    # "shipped" is the default model (checkpoint None); other names and paths load as given.
+    return {os.path.basename(c): DRLPlanner(None if c == "shipped" else c, precision=args.precision)
+            for c in args.checkpoint}
+
+
+def _fwd_nets(planner: DRLPlanner, int8: bool) -> dict[str, PolicyNet]:
+    nets = {"fp32": copy.deepcopy(planner.policy)}
+    nets["fp32"].inference_int8 = False
+    if int8:
+        nets["int8"] = copy.deepcopy(planner.policy)
+        nets["int8"].inference_int8 = True
+    return nets
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=10, help="generated maps")
-    p.add_argument("--checkpoint", default=None)
-    p.add_argument("--precision", default="auto", help="the planner's: auto, int8 or fp32")
+    p.add_argument("--checkpoint", nargs="+", default=None,
+                   help="policy checkpoints (paths or the names shipped, compact), timed side by side")
+    p.add_argument("--precision", default="auto", help="the planners': auto, int8 or fp32")
+    p.add_argument("--no-int8", action="store_true", help="leave the int8 forward pass out of the second table")
     args = p.parse_args()
     torch.set_num_threads(1)
-    if args.checkpoint:
-        drl = DRLPlanner(args.checkpoint, precision=args.precision)
-    else:
-        drl = DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)
-    print(f"planner precision: {drl.precision}")
-    nets = {}
-    for name, int8 in (("fp32", False), ("int8", True)):
-        nets[name] = copy.deepcopy(drl.policy)
-        nets[name].inference_int8 = int8
+    models = _models(args)
+    names = list(models)
+    fwd = {name: _fwd_nets(m, not args.no_int8) for name, m in models.items()}
     nearest = NearestFrontierPlanner()
-    rows = []  # (nodes, update ms, drl ms, nearest ms, reference / fp32 / int8 forward ms)
-    print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")
+    from bench_inference import cpu_line  # (it imports this module's BINS)
+    print(f"CPU: {cpu_line()}")
+    print("planners' precision: " + ", ".join(f"{n} {m.precision}" for n, m in models.items()))
+    # Per state: nodes, update ms, obs ms, nearest plan ms, then per model its plan ms.
+    rows: list[list[float]] = []
+    forward: dict[str, list[dict[str, float]]] = {n: [] for n in names}
     for seed in range(args.n):
         sim = Explorer(generate_dungeon(seed))
-        drl.reset(sim)
         nearest.reset(sim)
-        drl.plan(sim)  # warm-up (numba, torch)
+        for m in models.values():
+            m.reset(sim)
+            m.plan(sim)  # warm-up (numba, torch)
         while not sim.done and sim.steps < 256:
             # A fresh decision at every state: the planner may keep its previous waypoint (or a
             # fallback's) across calls and skip the network, but the robot here is driven by the
             # nearest-frontier planner, so a kept DRL waypoint would time a no-op.
-            drl.reset(sim)
+            order = names[len(rows) % len(names):] + names[: len(rows) % len(names)]
+            plan_ms = {}
+            for name in order:
+                models[name].reset(sim)
+                t0 = time.perf_counter()
+                models[name].plan(sim)
+                plan_ms[name] = (time.perf_counter() - t0) * 1e3
             t0 = time.perf_counter()
-            drl.plan(sim)
-            t1 = time.perf_counter()
             target = nearest.plan(sim)
-            t2 = time.perf_counter()
+            t1 = time.perf_counter()
             if target is None:
                 break
             sim.move_to(target)
+            t2 = time.perf_counter()
             obs = sim.observation()
             t3 = time.perf_counter()
-            forward = forward_times(nets, obs, rotation=len(rows) % 3)
-            rows.append((sim.graph.n, (t3 - t2) * 1e3, (t1 - t0) * 1e3, (t2 - t1) * 1e3, *forward))
+            rows.append([sim.graph.n, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t1 - t0) * 1e3]
+                        + [plan_ms[n] for n in names])
+            for name in names:
+                forward[name].append(forward_times(fwd[name], obs, rotation=len(rows)))
     a = np.array(rows)
-    print(f"{'nodes':>8} {'states':>7} {'update ms':>10} {'DRL decision ms':>16} {'p95':>7} "
-          f"{'nearest decision ms':>20} {'DRL/nearest':>12}")
-    for lo, hi, name in BINS:
-        sel = a[(a[:, 0] >= lo) & (a[:, 0] <= hi)]
-        if not len(sel):
-            continue
-        drl_ms = sel[:, 1] + sel[:, 2]
-        near_ms = sel[:, 1] + sel[:, 3]
-        print(f"{name:>8} {len(sel):>7} {np.median(sel[:, 1]):>10.2f} {np.median(drl_ms):>16.2f} "
-              f"{np.percentile(drl_ms, 95):>7.2f} {np.median(near_ms):>20.2f} "
-              f"{np.median(drl_ms) / np.median(near_ms):>12.1f}")
-    print("target: DRL decision median <= 8 ms at 201-260 nodes "
-          "(authors' code: ~145 ms on the Ice Lake machine of docs/results.md)")
-    print()
-    print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
-    print(f"{'nodes':>8} {'states':>7} {'reference ms':>13} {'packed fp32 ms':>15} {'packed int8 ms':>15} "
-          f"{'ref/fp32':>9} {'fp32/int8':>10}")
-    for lo, hi, name in BINS:
-        sel = a[(a[:, 0] >= lo) & (a[:, 0] <= hi)]
-        if not len(sel):
-            continue
-        ref, fp32, int8 = sel[:, 4], sel[:, 5], sel[:, 6]
-        print(f"{name:>8} {len(sel):>7} {np.median(ref):>13.2f} {np.median(fp32):>15.2f} {np.median(int8):>15.2f} "
-              f"{np.median(ref / fp32):>9.2f} {np.median(fp32 / int8):>10.2f}")
+    _decision_table(a, names)
+    for i, name in enumerate(names):
+        _forward_table(a[:, 0], forward[name], name, first=i == 0)
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
+def _decision_table(a: np.ndarray, names: list[str]) -> None:
+    """Median decision ms per model and bin, with nearest's in the same run."""
+    head = f"{'nodes':>8} {'states':>7} {'update ms':>10} {'obs ms':>7} {'nearest ms':>11}"
+    for name in names:
+        head += f" | {name[:22]:>22} {'p95':>6} {'/nearest':>8}"
+    print(head)
+    for lo, hi, label in BINS:
+        sel = a[(a[:, 0] >= lo) & (a[:, 0] <= hi)]
+        if not len(sel):
+            continue
+        near = sel[:, 1] + sel[:, 3]
+        line = (f"{label:>8} {len(sel):>7} {np.median(sel[:, 1]):>10.2f} {np.median(sel[:, 2]):>7.2f} "
+                f"{np.median(near):>11.2f}")
+        for i in range(len(names)):
+            drl = sel[:, 1] + sel[:, 4 + i]
+            ratio = np.median(drl) / np.median(near)
+            line += f" | {np.median(drl):>22.2f} {np.percentile(drl, 95):>6.2f} {ratio:>8.2f}"
+        print(line)
+    print("decision = update + the planner's plan (observation and forward pass included, counted once); "
+          "issue 18's bar: <= 5 ms median at 201-260 nodes")
+    print()
+
+
+def _forward_table(nodes: np.ndarray, times: list[dict[str, float]], name: str, first: bool) -> None:
+    if first:
+        print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
+    paths = list(times[0])
+    cols = np.array([[t[p] for p in paths] for t in times])
+    print(f"[{name}] {'nodes':>8} {'states':>7} " + " ".join(f"{p + ' ms':>14}" for p in paths)
+          + f" {'ref/fp32':>9}" + (f" {'fp32/int8':>10}" if "int8" in paths else ""))
+    for lo, hi, label in BINS:
+        sel = cols[(nodes >= lo) & (nodes <= hi)]
+        if not len(sel):
+            continue
+        line = f"{'':>{len(name) + 2}} {label:>8} {len(sel):>7} " + " ".join(f"{np.median(sel[:, i]):>14.2f}"
+                                                                         for i in range(len(paths)))
+        line += f" {np.median(sel[:, 0] / sel[:, 1]):>9.2f}"
+        if "int8" in paths:
+            line += f" {np.median(sel[:, 1] / sel[:, 2]):>10.2f}"
+        print(line)
+
+
 @torch.inference_mode()
-def forward_times(nets: dict[str, PolicyNet], obs: dict, rotation: int) -> tuple[float, float, float]:
-    """(reference ms, packed fp32 ms, packed int8 ms): one forward pass of each on ``obs``."""
+def forward_times(nets: dict[str, PolicyNet], obs: dict, rotation: int) -> dict[str, float]:
+    """{path: ms} for one forward pass on ``obs`` through the modules ("reference") and each
+    packed path of ``nets`` ("fp32", "int8"), in rotating order."""
     batch = to_tensors(obs)
-    paths = [("reference", nets["fp32"], False), ("fp32", nets["fp32"], True), ("int8", nets["int8"], True)]
-    paths = paths[rotation:] + paths[:rotation]
+    paths = [("reference", nets["fp32"], False)] + [(name, net, True) for name, net in nets.items()]
+    r = rotation % len(paths)
     times = {}
-    for name, net, fast in paths:
+    for name, net, fast in paths[r:] + paths[:r]:
         net.fast_inference = fast
         t0 = time.perf_counter()
         net(batch)
         times[name] = (time.perf_counter() - t0) * 1e3
         net.fast_inference = True
-    return times["reference"], times["fp32"], times["int8"]
+    return {name: times[name] for name, _, _ in paths}
 
 
 if __name__ == "__main__":
