@@ -53,9 +53,15 @@ BINS = [(0, 50, "<=50"), (51, 130, "51-130"), (131, 200, "131-200"), (201, 260, 
 def _models(args) -> dict[str, DRLPlanner]:
     if not args.checkpoint:
         return {"untrained 6x128": DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)}
+    if len(set(args.checkpoint)) < len(args.checkpoint):
+        raise SystemExit(f"--checkpoint lists a model twice ({' '.join(args.checkpoint)}): list each once")
+    # Labels are file names unless two share one (runs' policy.pt): then the paths as given.
+    labels = [os.path.basename(c) for c in args.checkpoint]
+    if len(set(labels)) < len(labels):
+        labels = list(args.checkpoint)
     # "shipped" is the default model (checkpoint None); other names and paths load as given.
-    return {os.path.basename(c): DRLPlanner(None if c == "shipped" else c, precision=args.precision)
-            for c in args.checkpoint}
+    return {label: DRLPlanner(None if c == "shipped" else c, precision=args.precision)
+            for label, c in zip(labels, args.checkpoint, strict=True)}
 
 
 def _fwd_nets(planner: DRLPlanner, int8: bool) -> dict[str, PolicyNet]:
@@ -114,8 +120,9 @@ def main() -> None:
             t3 = time.perf_counter()
             rows.append([sim.graph.n, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t1 - t0) * 1e3]
                         + [plan_ms[n] for n in names])
+            batch = to_tensors(obs)
             for name in names:
-                forward[name].append(forward_times(fwd[name], obs, rotation=len(rows)))
+                forward[name].append(forward_times(fwd[name], batch, rotation=len(rows)))
     a = np.array(rows)
     _decision_table(a, names)
     for i, name in enumerate(names):
@@ -166,10 +173,9 @@ def _forward_table(nodes: np.ndarray, times: list[dict[str, float]], name: str, 
 
 
 @torch.inference_mode()
-def forward_times(nets: dict[str, PolicyNet], obs: dict, rotation: int) -> dict[str, float]:
-    """{path: ms} for one forward pass on ``obs`` through the modules ("reference") and each
-    packed path of ``nets`` ("fp32", "int8"), in rotating order."""
-    batch = to_tensors(obs)
+def forward_times(nets: dict[str, PolicyNet], batch: dict, rotation: int) -> dict[str, float]:
+    """{path: ms} for one forward pass on ``batch`` (an observation's tensors) through the
+    modules ("reference") and each packed path of ``nets`` ("fp32", "int8"), in rotating order."""
     paths = [("reference", nets["fp32"], False)] + [(name, net, True) for name, net in nets.items()]
     r = rotation % len(paths)
     times = {}
