@@ -18,12 +18,16 @@ Several ``--checkpoint`` paths (or names: ``shipped``, ``compact``) time several
 the same states in one run: the figure to compare is their ratio. Without ``--checkpoint`` an
 untrained network of the paper's size is timed (the cost does not depend on the weights).
 
+Each model is also timed with torch's sparse kernels in place of the compiled ones
+(``deepexplore.policy.native``), as "<model> [torch]": the compiled kernels' baseline on the
+same states (``--compiled-only`` leaves these rows out).
+
 The planners run at ``--precision`` (``auto``: int8 feed-forward blocks where the CPU has
 VNNI, see ``deepexplore.policy.int8``; ``fp32`` the exact path). A second table times each
 model's forward pass alone through the modules (the differentiable training path,
-``fast_inference = False``), the packed fp32 inference path and, unless ``--no-int8``, the
-packed path with int8 feed-forward blocks (slow without VNNI), rotating which goes first
-(ratio columns are medians of per-state ratios).
+``fast_inference = False``), the packed fp32 inference path with the compiled kernels and
+with torch's, and, unless ``--no-int8``, the packed path with int8 feed-forward blocks (slow
+without VNNI), rotating which goes first (ratio columns are medians of per-state ratios).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from deepexplore.graph.observation import to_tensors  # noqa: E402
 from deepexplore.maps import generate_dungeon  # noqa: E402
 from deepexplore.planners import NearestFrontierPlanner  # noqa: E402
 from deepexplore.planners.drl import DRLPlanner  # noqa: E402
+from deepexplore.policy import native  # noqa: E402
 from deepexplore.policy.network import PolicyNet  # noqa: E402
 from deepexplore.sim import Explorer  # noqa: E402
 
@@ -52,23 +57,39 @@ BINS = [(0, 50, "<=50"), (51, 130, "51-130"), (131, 200, "131-200"), (201, 260, 
 
 def _models(args) -> dict[str, DRLPlanner]:
     if not args.checkpoint:
-        return {"untrained 6x128": DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)}
-    if len(set(args.checkpoint)) < len(args.checkpoint):
-        raise SystemExit(f"--checkpoint lists a model twice ({' '.join(args.checkpoint)}): list each once")
-    # Labels are file names unless two share one (runs' policy.pt): then the paths as given.
-    labels = [os.path.basename(c) for c in args.checkpoint]
-    if len(set(labels)) < len(labels):
-        labels = list(args.checkpoint)
-    # "shipped" is the default model (checkpoint None); other names and paths load as given.
-    return {label: DRLPlanner(None if c == "shipped" else c, precision=args.precision)
-            for label, c in zip(labels, args.checkpoint, strict=True)}
+        base = {"untrained 6x128": DRLPlanner.from_policy(PolicyNet().eval(), precision=args.precision)}
+    else:
+        if len(set(args.checkpoint)) < len(args.checkpoint):
+            raise SystemExit(f"--checkpoint lists a model twice ({' '.join(args.checkpoint)}): list each once")
+        # Labels are file names unless two share one (runs' policy.pt): then the paths as given.
+        labels = [os.path.basename(c) for c in args.checkpoint]
+        if len(set(labels)) < len(labels):
+            labels = list(args.checkpoint)
+        # "shipped" is the default model (checkpoint None); other names and paths load as given.
+        base = {label: DRLPlanner(None if c == "shipped" else c, precision=args.precision)
+                for label, c in zip(labels, args.checkpoint, strict=True)}
+    if args.compiled_only:
+        return base
+    # Each model again with torch's sparse kernels: the baseline of the compiled ones, same states.
+    models = {}
+    for label, planner in base.items():
+        models[label] = planner
+        torch_path = copy.deepcopy(planner)
+        torch_path.policy.compiled_kernels = False
+        models[f"{label} [torch]"] = torch_path
+    return models
 
 
 def _fwd_nets(planner: DRLPlanner, int8: bool) -> dict[str, PolicyNet]:
+    """The packed paths to time: compiled kernels ("fp32"), torch's sparse kernels ("fp32 torch"),
+    and int8 (compiled kernels) unless left out."""
     nets = {"fp32": copy.deepcopy(planner.policy)}
     nets["fp32"].inference_int8 = False
+    nets["fp32"].compiled_kernels = True
+    nets["fp32 torch"] = copy.deepcopy(nets["fp32"])
+    nets["fp32 torch"].compiled_kernels = False
     if int8:
-        nets["int8"] = copy.deepcopy(planner.policy)
+        nets["int8"] = copy.deepcopy(nets["fp32"])
         nets["int8"].inference_int8 = True
     return nets
 
@@ -80,18 +101,21 @@ def main() -> None:
                    help="policy checkpoints (paths or the names shipped, compact), timed side by side")
     p.add_argument("--precision", default="auto", help="the planners': auto, int8 or fp32")
     p.add_argument("--no-int8", action="store_true", help="leave the int8 forward pass out of the second table")
+    p.add_argument("--compiled-only", action="store_true",
+                   help="leave out the rows with torch's sparse kernels ('[torch]', the compiled kernels' baseline)")
     args = p.parse_args()
     torch.set_num_threads(1)
     models = _models(args)
     names = list(models)
-    fwd = {name: _fwd_nets(m, not args.no_int8) for name, m in models.items()}
+    fwd = {name: _fwd_nets(m, not args.no_int8) for name, m in models.items() if not name.endswith(" [torch]")}
     nearest = NearestFrontierPlanner()
     from bench_inference import cpu_line  # (it imports this module's BINS)
     print(f"CPU: {cpu_line()}")
     print("planners' precision: " + ", ".join(f"{n} {m.precision}" for n, m in models.items()))
+    print(f"compiled kernels: {'loaded' if native.available() else 'unavailable: ' + native.unavailable_reason()}")
     # Per state: nodes, update ms, obs ms, nearest plan ms, then per model its plan ms.
     rows: list[list[float]] = []
-    forward: dict[str, list[dict[str, float]]] = {n: [] for n in names}
+    forward: dict[str, list[dict[str, float]]] = {n: [] for n in fwd}
     for seed in range(args.n):
         sim = Explorer(generate_dungeon(seed))
         nearest.reset(sim)
@@ -121,11 +145,11 @@ def main() -> None:
             rows.append([sim.graph.n, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t1 - t0) * 1e3]
                         + [plan_ms[n] for n in names])
             batch = to_tensors(obs)
-            for name in names:
+            for name in fwd:
                 forward[name].append(forward_times(fwd[name], batch, rotation=len(rows)))
     a = np.array(rows)
     _decision_table(a, names)
-    for i, name in enumerate(names):
+    for i, name in enumerate(fwd):
         _forward_table(a[:, 0], forward[name], name, first=i == 0)
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
@@ -155,27 +179,31 @@ def _decision_table(a: np.ndarray, names: list[str]) -> None:
 
 def _forward_table(nodes: np.ndarray, times: list[dict[str, float]], name: str, first: bool) -> None:
     if first:
-        print("policy forward pass alone: modules (training path) vs packed inference path, fp32 and int8")
+        print("policy forward pass alone: modules (training path), the packed inference path with the compiled "
+              "kernels (fp32) and with torch's sparse kernels (fp32 torch), and int8")
     paths = list(times[0])
-    cols = np.array([[t[p] for p in paths] for t in times])
+    cols = {p: np.array([t[p] for t in times]) for p in paths}
+    # ratio columns: medians of per-state ratios, each against the compiled fp32 path
+    ratios = [("ref/fp32", "reference", "fp32"), ("torch/fp32", "fp32 torch", "fp32")]
+    if "int8" in paths:
+        ratios.append(("fp32/int8", "fp32", "int8"))
     print(f"[{name}] {'nodes':>8} {'states':>7} " + " ".join(f"{p + ' ms':>14}" for p in paths)
-          + f" {'ref/fp32':>9}" + (f" {'fp32/int8':>10}" if "int8" in paths else ""))
+          + "".join(f" {label:>10}" for label, _, _ in ratios))
     for lo, hi, label in BINS:
-        sel = cols[(nodes >= lo) & (nodes <= hi)]
-        if not len(sel):
+        sel = (nodes >= lo) & (nodes <= hi)
+        if not sel.any():
             continue
-        line = f"{'':>{len(name) + 2}} {label:>8} {len(sel):>7} " + " ".join(f"{np.median(sel[:, i]):>14.2f}"
-                                                                         for i in range(len(paths)))
-        line += f" {np.median(sel[:, 0] / sel[:, 1]):>9.2f}"
-        if "int8" in paths:
-            line += f" {np.median(sel[:, 1] / sel[:, 2]):>10.2f}"
+        line = f"{'':>{len(name) + 2}} {label:>8} {int(sel.sum()):>7} " + " ".join(
+            f"{np.median(cols[p][sel]):>14.2f}" for p in paths)
+        line += "".join(f" {np.median(cols[a][sel] / cols[b][sel]):>10.2f}" for _, a, b in ratios)
         print(line)
 
 
 @torch.inference_mode()
 def forward_times(nets: dict[str, PolicyNet], batch: dict, rotation: int) -> dict[str, float]:
     """{path: ms} for one forward pass on ``batch`` (an observation's tensors) through the
-    modules ("reference") and each packed path of ``nets`` ("fp32", "int8"), in rotating order."""
+    modules ("reference") and each packed path of ``nets`` ("fp32", "fp32 torch", "int8"), in
+    rotating order."""
     paths = [("reference", nets["fp32"], False)] + [(name, net, True) for name, net in nets.items()]
     r = rotation % len(paths)
     times = {}

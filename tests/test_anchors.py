@@ -119,6 +119,8 @@ def test_incremental_graph_with_anchors_equals_a_rebuild():
     # The reverse anchor edges are in the edge-length matrix, as in the edge list.
     assert len(g._back) > 0
     assert_same_csr(g.adjacency(), edge_length_matrix(g))
+    # ... and in the observation's path lengths, equal to the shortest-path distances.
+    np.testing.assert_array_equal(g.path_lengths(sim.current), g.shortest_paths(sim.current)[0])
 
 
 def test_anchor_frontier_is_none_when_nothing_is_left():

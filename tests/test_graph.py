@@ -299,6 +299,16 @@ def test_adjacency_is_the_edge_list_with_its_lengths(explored_states):
         assert_same_csr(live.adjacency(), edge_length_matrix(live))
 
 
+def test_path_lengths_are_the_shortest_path_distances_bit_for_bit(explored_states):
+    """The numba Dijkstra behind the observation's path feature gives scipy's distances
+    exactly (unreachable nodes included), from every source of every explored state."""
+    for _, belief, _, _, start, _, snap in explored_states:
+        g = _frozen_graph(belief, start, snap)
+        assert g.n > 20
+        for source in range(g.n):
+            np.testing.assert_array_equal(g.path_lengths(source), g.shortest_paths(source)[0])
+
+
 def test_node_set(explored_states):
     for _, belief, _, _, start, _, snap in explored_states:
         check_nodes(_frozen_graph(belief, start, snap), belief, start, SMALL)

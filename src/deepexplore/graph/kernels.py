@@ -193,3 +193,69 @@ def edge_csr(knn, edge_ok, coords, n, back):
             b += 1
         indptr[i + 1] = e
     return indptr, indices[:e], lengths[:e]
+
+
+@nb.njit(cache=True, nogil=True)
+def path_lengths(indptr, indices, lengths, source):
+    """Graph distances from ``source`` over a CSR edge-length matrix (Dijkstra, binary heap).
+
+    The distances equal scipy's ``dijkstra`` bit for bit: with positive edge lengths each
+    node's distance is the minimum over its in-edges of ``dist[u] + length`` (float64, the
+    same sum), whatever order the nodes leave the heap in. Predecessors are not computed,
+    since on equal-length paths they depend on that order (``LatticeGraph.shortest_paths``
+    keeps scipy's for them). Unreachable nodes get inf. Used by the observation, where
+    scipy's input checks cost ~5x the search itself on a 240-node graph.
+    """
+    n = indptr.shape[0] - 1
+    dist = np.full(n, np.inf)
+    done = np.zeros(n, dtype=np.bool_)
+    heap_d = np.empty(indices.shape[0] + 1, dtype=np.float64)
+    heap_v = np.empty(indices.shape[0] + 1, dtype=np.int32)
+    size = 0
+    dist[source] = 0.0
+    heap_d[0] = 0.0
+    heap_v[0] = source
+    size = 1
+    while size > 0:
+        d = heap_d[0]
+        u = heap_v[0]
+        # pop: move the last entry to the root and sift it down
+        size -= 1
+        if size > 0:
+            ld = heap_d[size]
+            lv = heap_v[size]
+            i = 0
+            while True:
+                c = 2 * i + 1
+                if c >= size:
+                    break
+                if c + 1 < size and heap_d[c + 1] < heap_d[c]:
+                    c += 1
+                if heap_d[c] >= ld:
+                    break
+                heap_d[i] = heap_d[c]
+                heap_v[i] = heap_v[c]
+                i = c
+            heap_d[i] = ld
+            heap_v[i] = lv
+        if done[u]:
+            continue
+        done[u] = True
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            nd = d + lengths[e]
+            if nd < dist[v]:
+                dist[v] = nd
+                # push (lazy: stale entries of v are skipped when popped)
+                i = size
+                size += 1
+                while i > 0:
+                    p = (i - 1) // 2
+                    if heap_d[p] <= nd:
+                        break
+                    heap_d[i] = heap_d[p]
+                    heap_v[i] = heap_v[p]
+                    i = p
+                heap_d[i] = nd
+                heap_v[i] = v
+    return dist

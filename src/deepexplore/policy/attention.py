@@ -22,7 +22,9 @@ real neighbour (a padded node) attends to itself so that its softmax stays finit
 :func:`dense_masked_attention` is the dense reference the tests compare against.
 
 The module path (:class:`NeighbourAttention`, differentiable) and the packed inference path
-(:mod:`deepexplore.policy.inference`) share the forward kernel :func:`_sparse_attention`.
+(:mod:`deepexplore.policy.inference`) share the forward kernel :func:`_sparse_attention`; on
+CPU the inference path runs the fused compiled kernel of :mod:`deepexplore.policy.native`
+instead, on a :class:`NeighbourList`, where it is available (the tests compare the two).
 """
 
 from __future__ import annotations
@@ -161,6 +163,31 @@ class NeighbourIndex:
         return torch.sparse_csr_tensor(
             crow, col, values.index_select(0, perm), size=(self.rows, self.rows), check_invariants=False
         )
+
+
+class NeighbourList:
+    """A batch's neighbour graph as the fused CPU kernel reads it (:mod:`deepexplore.policy.native`).
+
+    ``neighbors`` (B*N, K) int32 rows of the flattened batch (graph b's node j is row b*N + j),
+    ``mask`` (B*N, K) bool, True at real slots. The same support as :class:`NeighbourIndex`
+    (padded slots ignored, a row without real neighbours attends to itself), without the
+    head-level CSR pattern, whose construction alone costs ~0.25 ms for one 230-node graph.
+    """
+
+    def __init__(self, neighbors: Tensor, neighbor_mask: Tensor):
+        if neighbors.dim() != 3:
+            raise ValueError(f"neighbors must be (B, N, K), got {tuple(neighbors.shape)}")
+        b, n, k = neighbors.shape
+        self.batch, self.nodes, self.k = b, n, k
+        flat = neighbors.reshape(b * n, k)
+        if b > 1:
+            flat = flat + (torch.arange(b, dtype=flat.dtype) * n).repeat_interleave(n).view(b * n, 1)
+        self.neighbors = flat.to(torch.int32).contiguous()
+        self.mask = neighbor_mask.reshape(b * n, k).to(torch.bool).contiguous()
+
+    @classmethod
+    def from_obs(cls, obs: Mapping[str, Tensor]) -> "NeighbourList":
+        return cls(obs["neighbors"], obs["neighbor_mask"])
 
 
 def _masked_softmax(scores: Tensor, mask: Tensor) -> Tensor:

@@ -25,7 +25,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deepexplore.policy import int8 as int8_ops
-from deepexplore.policy.attention import NeighbourIndex, _sparse_attention
+from deepexplore.policy import native
+from deepexplore.policy.attention import NeighbourIndex, NeighbourList, _sparse_attention
 
 if TYPE_CHECKING:  # the networks import this module; only their types are needed here
     from deepexplore.policy.network import Encoder, EncoderLayer, GlobalDecoder
@@ -38,6 +39,7 @@ class _PackedLayer(NamedTuple):
     q_t: Tensor  # (d, d)
     k_t: Tensor
     v_t: Tensor
+    qkv_t: Tensor  # (d, 3d): [q_t | k_t | v_t], the compiled kernel's one projection
     out_t: Tensor
     ln2: tuple[Tensor, Tensor, float]
     fc1_t: Tensor  # (d, ff)
@@ -80,14 +82,18 @@ class InferenceTrunk:
     """
 
     def __init__(self, encoder: Encoder, decoder: GlobalDecoder, *,
-                 pointer: tuple[nn.Linear, nn.Linear] | None = None, int8: bool = False):
+                 pointer: tuple[nn.Linear, nn.Linear] | None = None, int8: bool = False, compiled: bool = True):
         """``pointer``: the policy head's (W_q, W_k) layers, None for a critic's trunk; ``int8``:
-        the encoder's q/k/v projections and feed-forward blocks in int8."""
+        the encoder's q/k/v projections and feed-forward blocks in int8; ``compiled``: run the
+        compiled CPU kernels where they are available (:attr:`compiled` says whether they are)."""
         d, heads = encoder.embed.out_features, decoder.n_heads
         self.n_heads, self.head_dim = heads, d // heads
         self.scale = 1.0 / math.sqrt(self.head_dim)
         enc, dec = encoder, decoder
         self.embed_t, self.embed_b = _t(enc.embed), enc.embed.bias.detach()
+        #: Whether forward passes may run the compiled CPU kernels (:mod:`deepexplore.policy.native`):
+        #: weights on the CPU, a head layout the kernel takes, and the kernels built and loaded.
+        self.compiled = compiled and enc.embed.weight.device.type == "cpu" and native.supports(heads, self.head_dim)
         self.layers = [self._pack(layer) for layer in enc.layers]
         #: int8 weights per encoder layer, (q|k|v, fc1, fc2), when the attention's input
         #: projections and the feed-forward block run in int8 (see ``policy.int8``)
@@ -117,6 +123,7 @@ class InferenceTrunk:
             q_t=_t(att.q),
             k_t=_t(att.k),
             v_t=_t(att.v),
+            qkv_t=torch.cat([_t(att.q), _t(att.k), _t(att.v)], dim=1),
             out_t=_t(att.out),
             ln2=_ln(layer.norm2),
             fc1_t=_t(layer.ff.fc1),
@@ -125,8 +132,21 @@ class InferenceTrunk:
             fc2_b=layer.ff.fc2.bias.detach(),
         )
 
-    def encode(self, features: Tensor, index: NeighbourIndex) -> Tensor:
-        """(B, N, 4) -> (B, N, d), as :class:`Encoder`."""
+    def neighbours(self, obs) -> NeighbourList | None:
+        """The graph for :meth:`encode`'s compiled path, or None where that path cannot run it
+        (kernels unavailable, tensors not CPU float32, more neighbour slots than the kernel takes)."""
+        feats = obs["node_features"]
+        if (not self.compiled or feats.dtype != torch.float32 or feats.device.type != "cpu"
+                or obs["neighbors"].shape[-1] > native.MAX_NEIGHBOURS):
+            return None
+        return NeighbourList.from_obs(obs)
+
+    def encode(self, features: Tensor, graph: NeighbourIndex | NeighbourList) -> Tensor:
+        """(B, N, input_dim) -> (B, N, d), as :class:`Encoder`: through the compiled kernels for a
+        :class:`NeighbourList` (from :meth:`neighbours`), through torch's for a :class:`NeighbourIndex`."""
+        if isinstance(graph, NeighbourList):
+            return self._encode_compiled(features, graph)
+        index = graph
         b, n, _ = features.shape
         x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
         d = x.shape[1]
@@ -149,13 +169,42 @@ class InferenceTrunk:
             x.addmm_(torch.mm(h, w.fc1_t).add_(w.fc1_b).relu_(), w.fc2_t).add_(w.fc2_b)
         return x.view(b, n, d)
 
+    def _encode_compiled(self, features: Tensor, graph: NeighbourList) -> Tensor:
+        """:meth:`encode` with the fused attention and LayerNorm kernels: q, k and v come from one
+        (d, 3d) matmul (the kernel reads their column blocks in place), and no CSR pattern is built."""
+        b, n, _ = features.shape
+        x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
+        d = x.shape[1]
+        h = torch.empty_like(x)
+        o = torch.empty_like(x)
+        for i, w in enumerate(self.layers):
+            if self.int8_layers is not None:
+                q, k, v = int8_ops.norm_projections(x, w.ln1, self.int8_layers[i][0], 3)
+            else:
+                native.layer_norm(x, *w.ln1, out=h, check=False)
+                qkv = torch.mm(h, w.qkv_t)
+                q, k, v = qkv[:, :d], qkv[:, d:2 * d], qkv[:, 2 * d:]
+            native.neighbour_attention(q, k, v, graph.neighbors, graph.mask, self.n_heads, self.scale, out=o,
+                                       check=False)
+            x.addmm_(o, w.out_t)
+            if self.int8_layers is not None:
+                int8_ops.feed_forward_(x, w.ln2, *self.int8_layers[i][1:])
+                continue
+            native.layer_norm(x, *w.ln2, out=h, check=False)
+            x.addmm_(torch.mm(h, w.fc1_t).add_(w.fc1_b).relu_(), w.fc2_t).add_(w.fc2_b)
+        return x.view(b, n, d)
+
     def decode(self, nodes: Tensor, current: Tensor, node_mask: Tensor) -> Tensor:
         """h*c (B, d) for nodes (B, N, d), as :class:`GlobalDecoder`."""
         b, n, d = nodes.shape
         heads, dh = self.n_heads, self.head_dim
         ar = torch.arange(b, device=nodes.device)
         current_h = nodes[ar, current]
-        mem = F.layer_norm(nodes, (d,), *self.dec_ln1[:2], eps=self.dec_ln1[2])
+        if self.compiled and nodes.device.type == "cpu" and nodes.dtype == torch.float32 and nodes.is_contiguous():
+            mem = native.layer_norm(nodes.view(b * n, d), *self.dec_ln1, out=torch.empty(b * n, d),
+                                    check=False).view(b, n, d)
+        else:
+            mem = F.layer_norm(nodes, (d,), *self.dec_ln1[:2], eps=self.dec_ln1[2])
         q = torch.mm(mem[ar, current], self.dec_q_t).view(b, heads, dh)  # norm1 is per row
         qk = torch.bmm(q.transpose(0, 1), self.dec_k)  # (H, B, d): W_k,h^T q_h
         scores = torch.bmm(mem, qk.permute(1, 2, 0)).mul_(self.scale)  # (B, N, H)

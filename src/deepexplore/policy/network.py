@@ -199,7 +199,10 @@ class _GraphTrunk(nn.Module):
         #: The packed path runs the encoder's q/k/v projections and feed-forward blocks in int8
         #: (``policy.int8``): the planner's default where the CPU has VNNI, never training's.
         self.inference_int8 = False
-        self._inference: tuple[tuple[Tensor, ...], list[int], bool, InferenceTrunk] | None = None
+        #: The packed path runs the compiled CPU kernels (``policy.native``) where they are available;
+        #: False keeps torch's sparse kernels (the benchmarks' baseline, the tests' reference).
+        self.compiled_kernels = True
+        self._inference: tuple[tuple[Tensor, ...], list[int], tuple[bool, bool], InferenceTrunk] | None = None
 
     def __getstate__(self) -> dict:
         # The packed copy is derived data: neither pickle nor deep-copy it.
@@ -235,13 +238,14 @@ class _GraphTrunk(nn.Module):
         if not self.fast_inference or torch.is_grad_enabled() or self.precision != "fp32":
             return None
         cached = self._inference
-        int8 = bool(self.inference_int8)
-        if cached is None or cached[2] != int8 or [p._version for p in cached[0]] != cached[1]:
+        flags = (bool(self.inference_int8), bool(self.compiled_kernels))
+        if cached is None or cached[2] != flags or [p._version for p in cached[0]] != cached[1]:
             params = tuple(self.parameters())
             # Normal (not inference-mode) tensors, so that the cache also serves no_grad calls.
             with torch.inference_mode(False), torch.no_grad():
-                packed = InferenceTrunk(self.encoder, self.decoder, pointer=self._pointer_layers(), int8=int8)
-                cached = self._inference = (params, [p._version for p in params], int8, packed)
+                packed = InferenceTrunk(self.encoder, self.decoder, pointer=self._pointer_layers(), int8=flags[0],
+                                        compiled=flags[1])
+                cached = self._inference = (params, [p._version for p in params], flags, packed)
         return cached[3]
 
     def _pointer_layers(self) -> tuple[nn.Linear, nn.Linear] | None:
@@ -270,15 +274,20 @@ class _GraphTrunk(nn.Module):
     def trunk(
         self, obs: Mapping[str, Tensor], index: NeighbourIndex | None, fast: InferenceTrunk | None = None
     ) -> tuple[Tensor, Tensor]:
-        """(node features (B, N, d), h*c (B, d)); with ``fast`` through the packed weights."""
-        if index is None:
+        """(node features (B, N, d), h*c (B, d)); with ``fast`` through the packed weights.
+
+        ``fast`` runs the compiled CPU kernels where it can (``InferenceTrunk.neighbours``),
+        which need neither ``index`` nor the tiny-graph padding; otherwise torch's sparse
+        kernels run on ``index`` (built here when None)."""
+        graph = fast.neighbours(obs) if fast is not None else None
+        if graph is None and index is None:
             obs = pad_tiny_graphs(obs, self.cfg.n_heads)
             index = self.index(obs)
         current = obs["current"].reshape(-1).to(torch.int64)
         node_mask = obs["node_mask"].to(torch.bool)
         features = self.input_features(obs["node_features"])
         if fast is not None:
-            nodes = fast.encode(features, index)
+            nodes = fast.encode(features, graph if graph is not None else index)
             return nodes, fast.decode(nodes, current, node_mask)
         nodes = self.encoder(features, index)
         current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)

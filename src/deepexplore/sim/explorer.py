@@ -343,7 +343,7 @@ class Explorer:
         n = g.n
         cfg = self.config
         neighbors, mask = g.neighbour_arrays()
-        path_length, _ = g.shortest_paths(self.current)
+        path_length = g.path_lengths(self.current)
         feats = node_features(g.coords[:n], g.utility[:n], g.visited, path_length, cfg)
         return GraphObs(node_features=feats, neighbors=neighbors, neighbor_mask=mask, current=self.current)
 
