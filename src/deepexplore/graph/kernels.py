@@ -259,3 +259,131 @@ def path_lengths(indptr, indices, lengths, source):
                 heap_d[i] = nd
                 heap_v[i] = v
     return dist
+
+
+@nb.njit(cache=True, nogil=True)
+def _bucket_grid(coords, n, in_pool, bucket):
+    """Square buckets of ``bucket`` cells over the pool's bounding box, by counting sort:
+    (x_lo, y_lo, nbx, nby, start, items), bucket b holding ``items[start[b]:start[b + 1]]``
+    (pool nodes in index order). nbx = 0 when the pool is empty."""
+    m = 0
+    x_lo = y_lo = np.int64(1) << 62
+    x_hi = y_hi = -(np.int64(1) << 62)
+    for j in range(n):
+        if in_pool[j]:
+            m += 1
+            x_lo = min(x_lo, coords[j, 0])
+            x_hi = max(x_hi, coords[j, 0])
+            y_lo = min(y_lo, coords[j, 1])
+            y_hi = max(y_hi, coords[j, 1])
+    if m == 0:
+        return 0, 0, 0, 0, np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    nbx = (x_hi - x_lo) // bucket + 1
+    nby = (y_hi - y_lo) // bucket + 1
+    start = np.zeros(nbx * nby + 1, dtype=np.int64)
+    for j in range(n):
+        if in_pool[j]:
+            start[((coords[j, 1] - y_lo) // bucket) * nbx + (coords[j, 0] - x_lo) // bucket + 1] += 1
+    for b in range(nbx * nby):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    items = np.empty(m, dtype=np.int64)
+    for j in range(n):
+        if in_pool[j]:
+            b = ((coords[j, 1] - y_lo) // bucket) * nbx + (coords[j, 0] - x_lo) // bucket
+            items[fill[b]] = j
+            fill[b] += 1
+    return x_lo, y_lo, nbx, nby, start, items
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _offer_bucket(b, start, items, coords, keys, xi, yi, mult, best_c, best_j, count):
+    """Offer bucket b's nodes to the sorted k best (composite d2 * mult + key); returns the count."""
+    kk = best_c.shape[0]
+    for t in range(start[b], start[b + 1]):
+        j = items[t]
+        dx = coords[j, 0] - xi
+        dy = coords[j, 1] - yi
+        c = (dx * dx + dy * dy) * mult + keys[j]
+        if count < kk:
+            p = count
+            count += 1
+        elif c < best_c[kk - 1]:
+            p = kk - 1
+        else:
+            continue
+        while p > 0 and best_c[p - 1] > c:
+            best_c[p] = best_c[p - 1]
+            best_j[p] = best_j[p - 1]
+            p -= 1
+        best_c[p] = c
+        best_j[p] = j
+    return count
+
+
+@nb.njit(cache=True, nogil=True)
+def knn_rows(coords, keys, n, rows, in_pool, k, key_span, bucket, knn, knn_count):
+    """k-NN slots of ``rows`` among the nodes j < n with ``in_pool[j]``: the (up to) k pool
+    nodes with the smallest ``(d2, key)``, in that order (d2 the integer squared distance,
+    so the order is exact and ties go to the smaller key). Writes ``knn[r]`` (zeros past the
+    count) and ``knn_count[r]``.
+
+    The pool is binned into square buckets of ``bucket`` cells; each row searches rings of
+    buckets outwards and stops once no unvisited bucket can hold a point as close as its k-th,
+    so a row costs ~k candidates whatever the graph's size (a k-d tree rebuilt at every
+    update cost more than the queries it served).
+    """
+    x_lo, y_lo, nbx, nby, start, items = _bucket_grid(coords, n, in_pool, bucket)
+    kk = min(k, items.shape[0])
+    best_c = np.empty(kk, dtype=np.int64)
+    best_j = np.empty(kk, dtype=np.int64)
+    mult = key_span + 1
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        xi = coords[i, 0]
+        yi = coords[i, 1]
+        count = 0
+        if kk > 0:
+            # the query's bucket, clamped to the grid (a query outside the pool's box only
+            # makes the bound below more conservative)
+            qx = min(max((xi - x_lo) // bucket, 0), nbx - 1)
+            qy = min(max((yi - y_lo) // bucket, 0), nby - 1)
+            ring = 0
+            while True:
+                for by in range(max(qy - ring, 0), min(qy + ring, nby - 1) + 1):
+                    edge_row = by == qy - ring or by == qy + ring
+                    step = 1 if edge_row else 2 * ring  # inner rows: only the ring's two ends
+                    for bx in range(qx - ring, qx + ring + 1, step):
+                        if 0 <= bx < nbx:
+                            count = _offer_bucket(by * nbx + bx, start, items, coords, keys, xi, yi, mult,
+                                                  best_c, best_j, count)
+                # Every point beyond this ring is at least ring * bucket + 1 cells away along x
+                # or y; stop when even that is farther than the k-th found (strictly: an equal
+                # distance may still win by its smaller key), or when the grid is all visited.
+                gap = ring * bucket + 1
+                if count == kk and best_c[kk - 1] // mult < gap * gap:
+                    break
+                if qx - ring <= 0 and qy - ring <= 0 and qx + ring >= nbx - 1 and qy + ring >= nby - 1:
+                    break
+                ring += 1
+        for s in range(count):
+            knn[i, s] = best_j[s]
+        for s in range(count, knn.shape[1]):
+            knn[i, s] = 0
+        knn_count[i] = count
+
+
+@nb.njit(cache=True, nogil=True)
+def nearest_d2(coords, rows, targets):
+    """(len(rows),) the squared distance from each row's node to the nearest of ``targets``."""
+    out = np.empty(rows.shape[0], dtype=np.int64)
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        best = np.int64(1) << 62
+        for t in range(targets.shape[0]):
+            j = targets[t]
+            dx = coords[j, 0] - coords[i, 0]
+            dy = coords[j, 1] - coords[i, 1]
+            best = min(best, dx * dx + dy * dy)
+        out[r] = best
+    return out

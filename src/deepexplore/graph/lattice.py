@@ -21,7 +21,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 
 from deepexplore.config import SimConfig
 from deepexplore.graph import kernels
@@ -88,8 +87,10 @@ class LatticeGraph:
         self.knn_count = np.zeros(cap, dtype=np.int64)
         self.edge_ok = np.zeros((cap, self.k), dtype=np.bool_)
         self._add_nodes(np.array([[ex, ey]], dtype=np.int64), np.array([self.extra_key]))
-        self._tree: cKDTree | None = None
-        self._tree_base: cKDTree | None = None
+        # k-NN search buckets 3 lattice spacings a side: the k = 20 nearest of a full lattice lie
+        # within ~2.5 spacings, so a row visits ~9 buckets
+        spacing = int(self.xs[1] - self.xs[0]) if len(self.xs) > 1 else 1
+        self._bucket = max(1, 3 * spacing)
         self._back = np.zeros((0, 2), dtype=np.int64)
 
     # ------------------------------------------------------------------ nodes
@@ -153,40 +154,17 @@ class LatticeGraph:
     def _knn_rows(self, rows: np.ndarray) -> None:
         """Recompute the k-NN slots of ``rows``: lattice and start nodes choose among lattice and
         start nodes only (an anchor never displaces one of their neighbours, so adding anchors
-        leaves every existing edge in place); anchors choose among all nodes."""
+        leaves every existing edge in place); anchors choose among all nodes. Nearest by
+        squared distance, ties to the smaller key (``kernels.knn_rows``)."""
         if len(rows) == 0:
             return
+        n = self.n
         anchor = self.keys[rows] > self.num_lattice
-        base = np.nonzero(self.keys[: self.n] <= self.num_lattice)[0]
-        self._knn_query(rows[~anchor], self._tree_base, base)
-        self._knn_query(rows[anchor], self._tree, np.arange(self.n))
-
-    def _knn_query(self, rows: np.ndarray, tree: cKDTree | None, pool: np.ndarray) -> None:
-        """k-NN slots of ``rows`` among the nodes ``pool`` (indexed by ``tree``)."""
-        m = len(pool)
-        if len(rows) == 0 or m == 0:
-            return
-        coords = self.coords[: self.n]
-        keys = self.keys[: self.n]
-        k = min(self.k, m)
-        q = min(m, self.k + 8)
-        pending = rows
-        while len(pending):
-            _, idx = tree.query(coords[pending], k=q)
-            idx = pool[idx.reshape(len(pending), q)]
-            diff = coords[idx] - coords[pending][:, None, :]
-            d2 = (diff * diff).sum(-1)
-            order = np.argsort(d2 * (self.num_keys + 1) + keys[idx], axis=1, kind="stable")
-            d2s = np.take_along_axis(d2, order, 1)
-            chosen = np.take_along_axis(idx, order, 1)[:, :k]
-            # Ties at the k-th distance may extend past the q returned; ask for more then.
-            ambiguous = (q < m) & (d2s[:, k - 1] >= d2.max(axis=1))
-            done = pending[~ambiguous]
-            self.knn[done, :k] = chosen[~ambiguous]
-            self.knn[done, k:] = 0
-            self.knn_count[done] = k
-            pending = pending[ambiguous]
-            q = min(m, 2 * q)
+        base = self.keys[:n] <= self.num_lattice
+        for chosen, pool in ((rows[~anchor], base), (rows[anchor], np.ones(n, dtype=np.bool_))):
+            if len(chosen):
+                kernels.knn_rows(self.coords, self.keys, n, chosen, pool, self.k, self.num_keys,
+                                 self._bucket, self.knn, self.knn_count)
 
     # ------------------------------------------------------------------ update
     def update(self, belief: np.ndarray, box: Box) -> np.ndarray:
@@ -223,9 +201,6 @@ class LatticeGraph:
     def _link(self, belief: np.ndarray, n_old: int, new: np.ndarray) -> None:
         """k-NN rows and collision flags after nodes ``new`` joined the ``n_old`` before them."""
         n = self.n
-        self._tree = cKDTree(self.coords[:n])
-        base = self.keys[:n] <= self.num_lattice
-        self._tree_base = self._tree if base.all() else cKDTree(self.coords[:n][base])
         if n_old == 0 or len(new) == n:
             redo = np.arange(n)
         else:
@@ -236,11 +211,9 @@ class LatticeGraph:
             dk2 = ((self.coords[old] - self.coords[kth]) ** 2).sum(-1)
             if len(new):
                 # (A superset for lattice rows when the new nodes are anchors: redoing a row
-                # is exact whether or not its set changed.)
-                dnew, _ = cKDTree(self.coords[new]).query(self.coords[old], k=1)
-                # Integer squared distances, so a half-cell margin is exact; "<=" keeps ties,
-                # which a smaller key may win.
-                touched = ~full | (dnew * dnew <= dk2 + 0.5)
+                # is exact whether or not its set changed.) Integer squared distances; "<="
+                # keeps ties, which a smaller key may win.
+                touched = ~full | (kernels.nearest_d2(self.coords, old, new) <= dk2)
             else:
                 touched = ~full
             redo = np.concatenate([old[touched], new])
