@@ -18,6 +18,9 @@ Several ``--checkpoint`` paths (or names: ``shipped``, ``compact``) time several
 the same states in one run: the figure to compare is their ratio. Without ``--checkpoint`` an
 untrained network of the paper's size is timed (the cost does not depend on the weights).
 
+To time the code an AVX2 CPU without AVX-512 runs, on a CPU with it:
+``ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 DEEPEXPLORE_NATIVE_ARCH=haswell``.
+
 Each model is also timed with torch's sparse kernels in place of the compiled ones
 (``deepexplore.policy.native``), as "<model> [torch]": the compiled kernels' baseline on the
 same states (``--compiled-only`` leaves these rows out).
@@ -112,7 +115,9 @@ def main() -> None:
     from bench_inference import cpu_line  # (it imports this module's BINS)
     print(f"CPU: {cpu_line()}")
     print("planners' precision: " + ", ".join(f"{n} {m.precision}" for n, m in models.items()))
-    print(f"compiled kernels: {'loaded' if native.available() else 'unavailable: ' + native.unavailable_reason()}")
+    mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "default")
+    kernels = f"loaded, {native.arch_flag()}" if native.available() else f"unavailable: {native.unavailable_reason()}"
+    print(f"compiled kernels: {kernels}; MKL instructions: {mkl}")
     # Per state: nodes, update ms, obs ms, nearest plan ms, then per model its plan ms.
     rows: list[list[float]] = []
     forward: dict[str, list[dict[str, float]]] = {n: [] for n in fwd}

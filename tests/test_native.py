@@ -109,6 +109,25 @@ def test_layer_norm_equals_torch(d: int) -> None:
         native.layer_norm(torch.randn(4, 20), torch.ones(20), torch.zeros(20), 1e-5)
 
 
+@needs_kernels
+@pytest.mark.parametrize("heads, d", [(4, 64), (8, 128), (3, 48)])
+def test_pooling_equals_softmax_attention_over_the_real_nodes(heads: int, d: int) -> None:
+    gen = torch.Generator().manual_seed(heads + d)
+    b, n = 3, 40
+    mem = torch.randn(b, n, d, generator=gen)
+    qk = torch.randn(b, heads, d, generator=gen)
+    mask = torch.rand(b, n, generator=gen) > 0.3
+    mask[2] = False  # a graph without real nodes
+    out = native.pool_attention(mem, qk, mask, 0.125)
+    scores = torch.einsum("bnd,bhd->bhn", mem, qk) * 0.125
+    w = torch.softmax(scores.masked_fill(~mask.unsqueeze(1), float("-inf")), dim=-1)
+    ref = torch.einsum("bhn,bnd->bhd", w[:2], mem[:2])
+    torch.testing.assert_close(out[:2], ref, atol=1e-5, rtol=1e-4)
+    assert (out[2] == 0).all()
+    with pytest.raises(ValueError, match="node_mask"):
+        native.pool_attention(mem, qk, mask.float(), 0.125)
+
+
 def _logits(net, batch, compiled: bool) -> torch.Tensor:
     net.compiled_kernels = compiled
     with torch.inference_mode():

@@ -200,17 +200,23 @@ class InferenceTrunk:
         heads, dh = self.n_heads, self.head_dim
         ar = torch.arange(b, device=nodes.device)
         current_h = nodes[ar, current]
-        if self.compiled and nodes.device.type == "cpu" and nodes.dtype == torch.float32 and nodes.is_contiguous():
+        compiled = (self.compiled and nodes.device.type == "cpu" and nodes.dtype == torch.float32
+                    and nodes.is_contiguous())
+        if compiled:
             mem = native.layer_norm(nodes.view(b * n, d), *self.dec_ln1, out=torch.empty(b * n, d),
                                     check=False).view(b, n, d)
         else:
             mem = F.layer_norm(nodes, (d,), *self.dec_ln1[:2], eps=self.dec_ln1[2])
         q = torch.mm(mem[ar, current], self.dec_q_t).view(b, heads, dh)  # norm1 is per row
         qk = torch.bmm(q.transpose(0, 1), self.dec_k)  # (H, B, d): W_k,h^T q_h
-        scores = torch.bmm(mem, qk.permute(1, 2, 0)).mul_(self.scale)  # (B, N, H)
-        scores.masked_fill_(~node_mask.unsqueeze(-1), float("-inf"))
-        w = torch.softmax(scores, dim=1)
-        pooled = torch.bmm(w.transpose(1, 2), mem)  # (B, H, d)
+        if compiled:  # scores, mask, softmax over the nodes and the weighted sum in one pass
+            pooled = native.pool_attention(mem, qk.transpose(0, 1).contiguous(), node_mask.contiguous(),
+                                           self.scale, check=False)
+        else:
+            scores = torch.bmm(mem, qk.permute(1, 2, 0)).mul_(self.scale)  # (B, N, H)
+            scores.masked_fill_(~node_mask.unsqueeze(-1), float("-inf"))
+            w = torch.softmax(scores, dim=1)
+            pooled = torch.bmm(w.transpose(1, 2), mem)  # (B, H, d)
         attn = torch.bmm(pooled.transpose(0, 1), self.dec_v_t)  # (H, B, dh)
         h = torch.addmm(current_h, attn.transpose(0, 1).reshape(b, d), self.dec_out_t)
         f = F.layer_norm(h, (d,), *self.dec_ln2[:2], eps=self.dec_ln2[2])

@@ -15,6 +15,7 @@ Settings (environment):
 - ``DEEPEXPLORE_NATIVE_CACHE``: where built libraries are kept (default
   ``$XDG_CACHE_HOME/deepexplore/native``, else ``~/.cache/deepexplore/native``).
 - ``CC``: the compiler (default: the first of ``cc``, ``gcc``, ``clang`` on the PATH).
+- ``DEEPEXPLORE_NATIVE_ARCH``: the ``-march`` to build for (default ``native``).
 
 A library's file name is a hash of the source, the compiler's version, the flags and the
 CPU's model and feature flags, so a machine with another CPU (or a changed source) builds
@@ -37,8 +38,13 @@ import torch
 from torch import Tensor
 
 SOURCE = Path(__file__).with_name("csrc") / "inference_kernels.c"
-FLAGS = ("-O3", "-march=native", "-std=gnu11", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared",
-         "-Wno-psabi")
+FLAGS = ("-O3", "-std=gnu11", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-Wno-psabi")
+
+
+def arch_flag() -> str:
+    """``-march=$DEEPEXPLORE_NATIVE_ARCH`` (default ``native``: the CPU at hand); e.g. ``haswell``
+    builds the AVX2 code that a CPU without AVX-512 would run, to measure it on one with it."""
+    return f"-march={os.environ.get('DEEPEXPLORE_NATIVE_ARCH', 'native').strip() or 'native'}"
 
 #: The kernels' size limits (``inference_kernels.c`` checks them too).
 MAX_NEIGHBOURS = 64
@@ -98,7 +104,7 @@ def library_path(cc: str) -> Path:
     except (OSError, subprocess.SubprocessError):
         version = ""
     h = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), cc.encode(), version.encode(), " ".join(FLAGS).encode(),
+    for part in (SOURCE.read_bytes(), cc.encode(), version.encode(), " ".join((*FLAGS, arch_flag())).encode(),
                  _cpu_signature().encode()):
         h.update(part)
         h.update(b"\0")
@@ -109,7 +115,8 @@ def _build(cc: str, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f"{target.stem}.{os.getpid()}.tmp")
     try:
-        proc = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(tmp)], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([cc, *FLAGS, arch_flag(), str(SOURCE), "-o", str(tmp)], capture_output=True, text=True,
+                              timeout=300)
         if proc.returncode != 0:
             raise RuntimeError(f"{Path(cc).name} failed: {proc.stderr.strip()[-600:]}")
         os.replace(tmp, target)
@@ -129,6 +136,8 @@ def _load() -> ctypes.CDLL:
     lib.neighbour_attention.restype = ctypes.c_int
     lib.layer_norm.argtypes = [_P, _I, _P, _P, _I, _I, _F, _P, _I]
     lib.layer_norm.restype = ctypes.c_int
+    lib.pool_attention.argtypes = [_P, _P, _P, _I, _I, _I, _I, _F, _P, _P]
+    lib.pool_attention.restype = ctypes.c_int
     return lib
 
 
@@ -230,4 +239,31 @@ def layer_norm(x: Tensor, weight: Tensor, bias: Tensor, eps: float, out: Tensor 
     if lib.layer_norm(x.data_ptr(), ldx, weight.data_ptr(), bias.data_ptr(), n, d, float(eps),
                       out.data_ptr(), _rows(out, "out")) != 0:
         raise ValueError(f"the LayerNorm kernel takes d a multiple of 16 up to {MAX_LAYER_NORM}, got {d}")
+    return out
+
+
+def pool_attention(mem: Tensor, qk: Tensor, node_mask: Tensor, scale: float, check: bool = True) -> Tensor:
+    """(B, H, d): per graph b and head h, ``sum_n softmax_n(mem[b, n] . qk[b, h] * scale) mem[b, n]``
+    over the real nodes (``node_mask`` (B, N) bool) of ``mem`` (B, N, d) contiguous; ``qk``
+    (B, H, d) contiguous. The global decoder's attention with its key projection folded into
+    the query (``InferenceTrunk.decode``). A graph without a real node gets zeros; ``check``
+    as for :func:`neighbour_attention`."""
+    b, n, d = mem.shape
+    heads = qk.shape[1]
+    if check:
+        for name, t in (("mem", mem), ("qk", qk)):
+            if t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous():
+                raise ValueError(f"{name} must be a contiguous float32 CPU tensor")
+        if qk.shape != (b, heads, d) or node_mask.shape != (b, n) or node_mask.dtype != torch.bool:
+            raise ValueError(f"qk must be ({b}, H, {d}) and node_mask ({b}, {n}) bool, got {tuple(qk.shape)} and "
+                             f"{tuple(node_mask.shape)} {node_mask.dtype}")
+        if not available():
+            raise RuntimeError(f"the compiled kernels are unavailable: {unavailable_reason()}")
+        node_mask = node_mask.contiguous()
+    out = torch.empty(b, heads, d, dtype=torch.float32)
+    scores = torch.empty(n, heads, dtype=torch.float32)
+    if _State.lib.pool_attention(mem.data_ptr(), qk.data_ptr(), node_mask.data_ptr(), b, n, d, heads, float(scale),
+                                 scores.data_ptr(), out.data_ptr()) != 0:
+        raise ValueError(f"the pooling kernel takes d a multiple of 16 up to {MAX_LAYER_NORM} and up to "
+                         f"{MAX_HEADS} heads; got d={d}, heads={heads}")
     return out

@@ -180,28 +180,99 @@ int neighbour_attention(const float *q, int64_t ldq, const float *k, int64_t ldk
     return 0;
 }
 
-/* out = LayerNorm(x) * weight + bias over rows of d floats (two-pass variance, like torch).
- * Requires d % 16 == 0 and d <= 1024; returns -1 otherwise. */
+/* One row's mean and 1/std (two-pass variance, like torch). */
+static inline __attribute__((always_inline)) void
+row_moments(const v16 *xv, int64_t W, float inv_d, float eps, float *mean, float *rstd)
+{
+    v16 acc = xv[0];
+    for (int64_t w = 1; w < W; w++) acc += xv[w];
+    const float mu = sum1(acc) * inv_d;
+    v16 c = xv[0] - mu;
+    v16 sq = c * c;
+    for (int64_t w = 1; w < W; w++) {
+        c = xv[w] - mu;
+        sq += c * c;
+    }
+    *mean = mu;
+    *rstd = 1.f / __builtin_sqrtf(sum1(sq) * inv_d + eps);
+}
+
+/* out = LayerNorm(x) * weight + bias over rows of d floats. Rows go four at a time: one row's
+ * moments are a ~150-cycle chain of reductions, a divide and a square root, which four
+ * independent rows overlap. Requires d % 16 == 0 and d <= 1024; returns -1 otherwise. */
 int layer_norm(const float *x, int64_t ldx, const float *weight, const float *bias, int64_t n, int64_t d,
                float eps, float *out, int64_t ldo)
 {
     if (d % 16 != 0 || d <= 0 || d > 1024) return -1;
     const int64_t W = d / 16;
-    for (int64_t i = 0; i < n; i++) {
-        const float *xi = x + i * ldx;
-        float *oi = out + i * ldo;
-        const v16 *xv = (const v16 *)xi, *g = (const v16 *)weight, *b = (const v16 *)bias;
-        v16 *ov = (v16 *)oi;
-        v16 acc = SPLAT(0.f);
-        for (int64_t w = 0; w < W; w++) acc += xv[w];
-        const float mean = sum1(acc) / (float)d;
-        v16 sq = SPLAT(0.f);
-        for (int64_t w = 0; w < W; w++) {
-            v16 c = xv[w] - mean;
-            sq += c * c;
+    const float inv_d = 1.f / (float)d;
+    const v16 *g = (const v16 *)weight, *b = (const v16 *)bias;
+    int64_t i = 0;
+    for (; i + 4 <= n; i += 4) {
+        float mean[4], rstd[4];
+        for (int64_t r = 0; r < 4; r++) row_moments((const v16 *)(x + (i + r) * ldx), W, inv_d, eps, &mean[r], &rstd[r]);
+        for (int64_t r = 0; r < 4; r++) {
+            const v16 *xv = (const v16 *)(x + (i + r) * ldx);
+            v16 *ov = (v16 *)(out + (i + r) * ldo);
+            for (int64_t w = 0; w < W; w++) ov[w] = (xv[w] - mean[r]) * rstd[r] * g[w] + b[w];
         }
-        const float rstd = 1.f / __builtin_sqrtf(sum1(sq) / (float)d + eps);
+    }
+    for (; i < n; i++) {
+        float mean, rstd;
+        const v16 *xv = (const v16 *)(x + i * ldx);
+        v16 *ov = (v16 *)(out + i * ldo);
+        row_moments(xv, W, inv_d, eps, &mean, &rstd);
         for (int64_t w = 0; w < W; w++) ov[w] = (xv[w] - mean) * rstd * g[w] + b[w];
+    }
+    return 0;
+}
+
+/* The decoder's pooling: for each graph b and head h, softmax over the real nodes n of
+ * mem[b, n] . qk[b, h] * scale, and out[b, h] = sum_n w[b, n, h] mem[b, n]. mem (B*N, d) rows,
+ * qk (B, H, d), mask (B, N) bool, out (B, H, d), scores a (N, H) scratch. Heads see all of d
+ * (the key projection is folded into qk). A graph without a real node gets zeros. Requires
+ * d % 16 == 0, d <= 1024 and heads <= 16; returns -1 otherwise. */
+int pool_attention(const float *mem, const float *qk, const uint8_t *mask, int64_t batch, int64_t n, int64_t d,
+                   int64_t heads, float scale, float *scores, float *out)
+{
+    if (d % 16 != 0 || d <= 0 || d > 1024 || heads <= 0 || heads > HMAX) return -1;
+    const int64_t W = d / 16;
+    for (int64_t bi = 0; bi < batch; bi++) {
+        const float *mb = mem + bi * n * d;
+        const v16 *qv = (const v16 *)(qk + bi * heads * d);
+        const uint8_t *mk = mask + bi * n;
+        float top[HMAX], total[HMAX];
+        for (int64_t h = 0; h < heads; h++) top[h] = -3.0e38f;
+        int64_t live = 0;
+        for (int64_t j = 0; j < n; j++) {
+            if (!mk[j]) continue;
+            live++;
+            const v16 *mv = (const v16 *)(mb + j * d);
+            for (int64_t h = 0; h < heads; h++) {
+                v16 p = mv[0] * qv[h * W];
+                for (int64_t w = 1; w < W; w++) p += mv[w] * qv[h * W + w];
+                const float sc = sum1(p) * scale;
+                scores[j * heads + h] = sc;
+                top[h] = sc > top[h] ? sc : top[h];
+            }
+        }
+        v16 *ov = (v16 *)(out + bi * heads * d);
+        for (int64_t t = 0; t < heads * W; t++) ov[t] = SPLAT(0.f);
+        if (live == 0) continue;
+        for (int64_t h = 0; h < heads; h++) total[h] = 0.f;
+        for (int64_t j = 0; j < n; j++) {
+            if (!mk[j]) continue;
+            const v16 *mv = (const v16 *)(mb + j * d);
+            for (int64_t h = 0; h < heads; h++) {
+                v16 e = exp_nonpositive(SPLAT(scores[j * heads + h] - top[h]));
+                total[h] += e[0];
+                for (int64_t w = 0; w < W; w++) ov[h * W + w] += e[0] * mv[w];
+            }
+        }
+        for (int64_t h = 0; h < heads; h++) {
+            const float inv = 1.f / total[h];
+            for (int64_t w = 0; w < W; w++) ov[h * W + w] *= inv;
+        }
     }
     return 0;
 }
