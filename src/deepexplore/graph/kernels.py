@@ -387,3 +387,39 @@ def nearest_d2(coords, rows, targets):
             best = min(best, dx * dx + dy * dy)
         out[r] = best
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def free_lattice_in(belief, xs, ys, free_value, x0, x1, y0, y1):
+    """(coords (M, 2), keys (M,)) of the lattice points (xs[c], ys[r]) in the box
+    [x0, x1] x [y0, y1] whose cell is ``free_value``, row-major (so keys ``r * len(xs) + c``
+    come out sorted)."""
+    nx = xs.shape[0]
+    c_lo = nx
+    c_hi = -1
+    for c in range(nx):
+        if x0 <= xs[c] <= x1:
+            c_lo = min(c_lo, c)
+            c_hi = max(c_hi, c)
+    r_lo = ys.shape[0]
+    r_hi = -1
+    for r in range(ys.shape[0]):
+        if y0 <= ys[r] <= y1:
+            r_lo = min(r_lo, r)
+            r_hi = max(r_hi, r)
+    m = 0
+    for r in range(r_lo, r_hi + 1):
+        for c in range(c_lo, c_hi + 1):
+            if belief[ys[r], xs[c]] == free_value:
+                m += 1
+    coords = np.empty((m, 2), dtype=np.int64)
+    keys = np.empty(m, dtype=np.int64)
+    t = 0
+    for r in range(r_lo, r_hi + 1):
+        for c in range(c_lo, c_hi + 1):
+            if belief[ys[r], xs[c]] == free_value:
+                coords[t, 0] = xs[c]
+                coords[t, 1] = ys[r]
+                keys[t] = r * nx + c
+                t += 1
+    return coords, keys

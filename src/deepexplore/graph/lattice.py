@@ -139,16 +139,9 @@ class LatticeGraph:
         return idx
 
     def _free_lattice_in(self, belief: np.ndarray, box: Box) -> tuple[np.ndarray, np.ndarray]:
+        """(coords, keys) of the known-free lattice points in ``box``, keys sorted."""
         x0, x1, y0, y1 = box
-        cols = np.nonzero((self.xs >= x0) & (self.xs <= x1))[0]
-        rows = np.nonzero((self.ys >= y0) & (self.ys <= y1))[0]
-        if len(cols) == 0 or len(rows) == 0:
-            return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
-        sub = belief[np.ix_(self.ys[rows], self.xs[cols])] == FREE
-        r, c = np.nonzero(sub)  # row-major, so keys come out sorted
-        rr, cc = rows[r], cols[c]
-        coords = np.stack([self.xs[cc], self.ys[rr]], axis=1)
-        return coords, rr * len(self.xs) + cc
+        return kernels.free_lattice_in(belief, self.xs, self.ys, FREE, x0, x1, y0, y1)
 
     # ------------------------------------------------------------------ k-NN
     def _knn_rows(self, rows: np.ndarray) -> None:
