@@ -7,85 +7,125 @@
  * 16-lane head reductions compiled to serial add chains and its exp to scalar calls.
  *
  * Portability: only GCC/Clang vector extensions (no intrinsics), so the same source builds for
- * whatever the compiler's -march=native finds (AVX-512, AVX2, NEON ...). The exp is a
- * branch-free polynomial instead of libm, and the reductions are explicit trees, so the file
- * needs no -ffast-math (which would also switch the whole process to flush-to-zero when the
- * library is loaded).
+ * whatever the compiler's -march=native finds. Vectors are VW floats: 16 where the target has
+ * AVX-512, else 8 (one AVX2 register; 16-float vectors there split into register pairs whose
+ * cross-half shuffles made the kernel slower than torch's). The exp is a branch-free
+ * polynomial instead of libm, and the reductions are explicit trees, so the file needs no
+ * -ffast-math (which would also switch the whole process to flush-to-zero when the library
+ * is loaded).
  *
  * Layout: row i of q, k, v and out is node i's d = heads * dh features, heads contiguous
  * (the (N, d) projections viewed per head); ld* are row strides in floats, so q, k and v may
- * be column blocks of one fused (N, 3d) projection.
+ * be column blocks of one fused (N, 3d) projection. The Python side passes dh and d that are
+ * multiples of 16, so of VW.
  */
 #include <stdint.h>
 #include <string.h>
 
-typedef float v16 __attribute__((vector_size(64), aligned(4)));
-typedef int32_t i16v __attribute__((vector_size(64), aligned(4)));
+#if defined(__AVX512F__)
+#define VW 16
+#else
+#define VW 8
+#endif
 
-#define KMAX 64    /* neighbour slots per node (the Python side checks) */
-#define HMAX 16    /* heads */
-#define WMAX 4     /* 16-float blocks per head: dh <= 64 */
+typedef float vf __attribute__((vector_size(VW * 4), aligned(4)));
+typedef int32_t vi __attribute__((vector_size(VW * 4), aligned(4)));
 
-#define SHUF(x, y, ...) __builtin_shuffle((x), (y), (i16v){__VA_ARGS__})
-#define SPLAT(c) ((v16){c, c, c, c, c, c, c, c, c, c, c, c, c, c, c, c})
+#define KMAX 64          /* neighbour slots per node (the Python side checks) */
+#define HMAX 16          /* heads */
+#define WMAX (64 / VW)   /* vectors per head: dh <= 64 */
 
-static inline v16 select16(i16v m, v16 a, v16 b) { return (v16)(((i16v)a & m) | ((i16v)b & ~m)); }
-static inline v16 max16(v16 a, v16 b) { return select16(a > b, a, b); }
+#define SHUF(x, y, ...) __builtin_shuffle((x), (y), (vi){__VA_ARGS__})
+#define SHUF1(x, ...) __builtin_shuffle((x), (vi){__VA_ARGS__})
+#define SPLAT(c) ((vf){0} + (float)(c))
+
+static inline vf select_v(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
+static inline vf max_v(vf a, vf b) { return select_v(a > b, a, b); }
+
+#if VW == 16
+static const vi LANES = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+#define SUM4_LANES 4     /* sum4's results sit in lanes 0, 4, 8, 12 */
 
 /* Sums of four vectors, in lanes 0, 4, 8 and 12: 8 shuffles for 4 dot products, where four
  * separate trees take 16 and a plain loop is a 16-add dependency chain. */
-static inline v16 sum4(v16 a, v16 b, v16 c, v16 d)
+static inline vf sum4(vf a, vf b, vf c, vf d)
 {
-    v16 ab = SHUF(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23)
-           + SHUF(a, b, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
-    v16 cd = SHUF(c, d, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23)
-           + SHUF(c, d, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
-    v16 r = SHUF(ab, cd, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27)
-          + SHUF(ab, cd, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
-    r += SHUF(r, r, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
-    r += SHUF(r, r, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
+    vf ab = SHUF(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23)
+          + SHUF(a, b, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+    vf cd = SHUF(c, d, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23)
+          + SHUF(c, d, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+    vf r = SHUF(ab, cd, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27)
+         + SHUF(ab, cd, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
+    r += SHUF1(r, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
+    r += SHUF1(r, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
     return r;
 }
 
-static inline float sum1(v16 x)
+static inline vf halve_sum(vf x) { return x + SHUF1(x, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7); }
+static inline vf halve_max(vf x) { return max_v(x, SHUF1(x, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7)); }
+#define Q4(x) SHUF1(x, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11)
+#define Q2(x) SHUF1(x, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13)
+#define Q1(x) SHUF1(x, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14)
+#else
+static const vi LANES = {0, 1, 2, 3, 4, 5, 6, 7};
+#define SUM4_LANES 2     /* sum4's results sit in lanes 0, 2, 4, 6 */
+
+/* Sums of four vectors, in lanes 0, 2, 4 and 6 (7 shuffles for 4 dot products). */
+static inline vf sum4(vf a, vf b, vf c, vf d)
 {
-    x += SHUF(x, x, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
-    x += SHUF(x, x, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3);
-    x += SHUF(x, x, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1);
-    x += SHUF(x, x, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0);
+    vf ab = SHUF(a, b, 0, 1, 2, 3, 8, 9, 10, 11) + SHUF(a, b, 4, 5, 6, 7, 12, 13, 14, 15);
+    vf cd = SHUF(c, d, 0, 1, 2, 3, 8, 9, 10, 11) + SHUF(c, d, 4, 5, 6, 7, 12, 13, 14, 15);
+    vf r = SHUF(ab, cd, 0, 1, 4, 5, 8, 9, 12, 13) + SHUF(ab, cd, 2, 3, 6, 7, 10, 11, 14, 15);
+    r += SHUF1(r, 1, 0, 3, 2, 5, 4, 7, 6);
+    return r;
+}
+
+static inline vf halve_sum(vf x) { return x; }
+static inline vf halve_max(vf x) { return x; }
+#define Q4(x) SHUF1(x, 4, 5, 6, 7, 0, 1, 2, 3)
+#define Q2(x) SHUF1(x, 2, 3, 0, 1, 6, 7, 4, 5)
+#define Q1(x) SHUF1(x, 1, 0, 3, 2, 5, 4, 7, 6)
+#endif
+
+static inline float sum1(vf x)
+{
+    x = halve_sum(x);
+    x += Q4(x);
+    x += Q2(x);
+    x += Q1(x);
     return x[0];
 }
 
-static inline float max1(v16 x)
+static inline float max1(vf x)
 {
-    x = max16(x, SHUF(x, x, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7));
-    x = max16(x, SHUF(x, x, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3));
-    x = max16(x, SHUF(x, x, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1));
-    x = max16(x, SHUF(x, x, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1, 0));
+    x = halve_max(x);
+    x = max_v(x, Q4(x));
+    x = max_v(x, Q2(x));
+    x = max_v(x, Q1(x));
     return x[0];
 }
 
 /* exp(x) for x <= 0, relative error < 3e-7 (Cephes expf): n = round(x / ln 2), a degree-5
  * polynomial on the remainder, 2^n from the exponent bits. Below -87 it returns exp(-87). */
-static inline v16 exp_nonpositive(v16 x)
+static inline vf exp_nonpositive(vf x)
 {
-    x = max16(x, SPLAT(-87.f));
+    x = max_v(x, SPLAT(-87.f));
     /* float -> int conversion truncates towards zero, which for y - 0.5 <= -0.5 is round(y) */
-    i16v n = __builtin_convertvector(x * SPLAT(1.44269504088896341f) - SPLAT(0.5f), i16v);
-    v16 fn = __builtin_convertvector(n, v16);
-    v16 r = x - fn * SPLAT(0.693359375f) - fn * SPLAT(-2.12194440e-4f);
-    v16 p = SPLAT(1.9875691500e-4f);
+    vi n = __builtin_convertvector(x * SPLAT(1.44269504088896341f) - SPLAT(0.5f), vi);
+    vf fn = __builtin_convertvector(n, vf);
+    vf r = x - fn * SPLAT(0.693359375f) - fn * SPLAT(-2.12194440e-4f);
+    vf p = SPLAT(1.9875691500e-4f);
     p = p * r + SPLAT(1.3981999507e-3f);
     p = p * r + SPLAT(8.3334519073e-3f);
     p = p * r + SPLAT(4.1665795894e-2f);
     p = p * r + SPLAT(1.6666665459e-1f);
     p = p * r + SPLAT(5.0000001201e-1f);
     p = p * r * r + r + SPLAT(1.f);
-    return p * (v16)((n + 127) << 23);
+    return p * (vf)((n + 127) << 23);
 }
 
 /* One node: softmax over its real neighbours of q_i . k_j * scale, per head, times v_j.
- * W: 16-float blocks per head (dh = 16 W); always inlined so that each caller's constant
+ * W: vectors per head (dh = VW W); always inlined so that each caller's constant
  * heads and W unroll the loops. Rows are read through the (4-byte aligned) vector type. */
 static inline __attribute__((always_inline)) void
 attend_node(int64_t i, const float *q, int64_t ldq, const float *k, int64_t ldk, const float *v, int64_t ldv,
@@ -94,7 +134,7 @@ attend_node(int64_t i, const float *q, int64_t ldq, const float *k, int64_t ldk,
 {
     float s[HMAX][KMAX] __attribute__((aligned(64)));
     int32_t idx[KMAX];
-    const i16v lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+    const vi lane = LANES;
     int64_t m = 0;
     for (int64_t j = 0; j < kk; j++) {  /* the real neighbours, in slot order */
         idx[m] = nbr[i * kk + j];
@@ -102,49 +142,49 @@ attend_node(int64_t i, const float *q, int64_t ldq, const float *k, int64_t ldk,
     }
     float *oi = out + i * ldo;
     if (m == 0) {  /* no real neighbour (a padded node): it attends to itself */
-        memcpy(oi, v + i * ldv, (size_t)(heads * W * 16) * sizeof(float));
+        memcpy(oi, v + i * ldv, (size_t)(heads * W * VW) * sizeof(float));
         return;
     }
-    const v16 *qv = (const v16 *)(q + i * ldq);
+    const vf *qv = (const vf *)(q + i * ldq);
     for (int64_t j = 0; j < m; j++) {
-        const v16 *kv = (const v16 *)(k + (int64_t)idx[j] * ldk);
+        const vf *kv = (const vf *)(k + (int64_t)idx[j] * ldk);
         int64_t h = 0;
         for (; h + 4 <= heads; h += 4) {
-            v16 p0 = qv[h * W] * kv[h * W], p1 = qv[(h + 1) * W] * kv[(h + 1) * W];
-            v16 p2 = qv[(h + 2) * W] * kv[(h + 2) * W], p3 = qv[(h + 3) * W] * kv[(h + 3) * W];
+            vf p0 = qv[h * W] * kv[h * W], p1 = qv[(h + 1) * W] * kv[(h + 1) * W];
+            vf p2 = qv[(h + 2) * W] * kv[(h + 2) * W], p3 = qv[(h + 3) * W] * kv[(h + 3) * W];
             for (int64_t w = 1; w < W; w++) {
                 p0 += qv[h * W + w] * kv[h * W + w];
                 p1 += qv[(h + 1) * W + w] * kv[(h + 1) * W + w];
                 p2 += qv[(h + 2) * W + w] * kv[(h + 2) * W + w];
                 p3 += qv[(h + 3) * W + w] * kv[(h + 3) * W + w];
             }
-            v16 r = sum4(p0, p1, p2, p3);
+            vf r = sum4(p0, p1, p2, p3);
             s[h][j] = r[0];
-            s[h + 1][j] = r[4];
-            s[h + 2][j] = r[8];
-            s[h + 3][j] = r[12];
+            s[h + 1][j] = r[SUM4_LANES];
+            s[h + 2][j] = r[2 * SUM4_LANES];
+            s[h + 3][j] = r[3 * SUM4_LANES];
         }
         for (; h < heads; h++) {
-            v16 p = qv[h * W] * kv[h * W];
+            vf p = qv[h * W] * kv[h * W];
             for (int64_t w = 1; w < W; w++) p += qv[h * W + w] * kv[h * W + w];
             s[h][j] = sum1(p);
         }
     }
-    const int64_t chunks = (m + 15) / 16;
-    v16 acc[HMAX * WMAX];
+    const int64_t chunks = (m + VW - 1) / VW;
+    vf acc[HMAX * WMAX];
     for (int64_t h = 0; h < heads; h++) {
-        v16 *sh = (v16 *)s[h];
-        v16 top = SPLAT(-3.0e38f);
+        vf *sh = (vf *)s[h];
+        vf top = SPLAT(-3.0e38f);
         for (int64_t c = 0; c < chunks; c++) {
-            i16v live = (lane + (int32_t)(16 * c)) < (int32_t)m;
-            sh[c] = select16(live, sh[c] * scale, SPLAT(-3.0e38f));
-            top = max16(top, sh[c]);
+            vi live = (lane + (int32_t)(VW * c)) < (int32_t)m;
+            sh[c] = select_v(live, sh[c] * scale, SPLAT(-3.0e38f));
+            top = max_v(top, sh[c]);
         }
         const float mx = max1(top);
-        v16 total = SPLAT(0.f);
+        vf total = SPLAT(0.f);
         for (int64_t c = 0; c < chunks; c++) {
-            i16v live = (lane + (int32_t)(16 * c)) < (int32_t)m;
-            sh[c] = select16(live, exp_nonpositive(sh[c] - mx), SPLAT(0.f));
+            vi live = (lane + (int32_t)(VW * c)) < (int32_t)m;
+            sh[c] = select_v(live, exp_nonpositive(sh[c] - mx), SPLAT(0.f));
             total += sh[c];
         }
         const float inv = 1.f / sum1(total);
@@ -152,11 +192,11 @@ attend_node(int64_t i, const float *q, int64_t ldq, const float *k, int64_t ldk,
         for (int64_t w = 0; w < W; w++) acc[h * W + w] = SPLAT(0.f);
     }
     for (int64_t j = 0; j < m; j++) {
-        const v16 *vv = (const v16 *)(v + (int64_t)idx[j] * ldv);
+        const vf *vv = (const vf *)(v + (int64_t)idx[j] * ldv);
         for (int64_t h = 0; h < heads; h++)
             for (int64_t w = 0; w < W; w++) acc[h * W + w] += s[h][j] * vv[h * W + w];
     }
-    v16 *ov = (v16 *)oi;
+    vf *ov = (vf *)oi;
     for (int64_t t = 0; t < heads * W; t++) ov[t] = acc[t];
 }
 
@@ -168,12 +208,14 @@ int neighbour_attention(const float *q, int64_t ldq, const float *k, int64_t ldk
                         const int32_t *nbr, const uint8_t *mask, int64_t n, int64_t kk, int64_t heads,
                         int64_t dh, float scale, float *out, int64_t ldo)
 {
-    if (dh % 16 != 0 || dh > 16 * WMAX || dh <= 0 || heads > HMAX || heads <= 0 || kk > KMAX || kk < 0) return -1;
-    const int64_t W = dh / 16;
-    if (W == 1 && heads == 4) {
-        for (int64_t i = 0; i < n; i++) attend_node(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 4, 1, scale, out, ldo);
-    } else if (W == 1 && heads == 8) {
-        for (int64_t i = 0; i < n; i++) attend_node(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 8, 1, scale, out, ldo);
+    if (dh % 16 != 0 || dh > 64 || dh <= 0 || heads > HMAX || heads <= 0 || kk > KMAX || kk < 0) return -1;
+    const int64_t W = dh / VW;
+    if (dh == 16 && heads == 4) {
+        for (int64_t i = 0; i < n; i++)
+            attend_node(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 4, 16 / VW, scale, out, ldo);
+    } else if (dh == 16 && heads == 8) {
+        for (int64_t i = 0; i < n; i++)
+            attend_node(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 8, 16 / VW, scale, out, ldo);
     } else {
         for (int64_t i = 0; i < n; i++) attend_node(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, heads, W, scale, out, ldo);
     }
@@ -182,13 +224,13 @@ int neighbour_attention(const float *q, int64_t ldq, const float *k, int64_t ldk
 
 /* One row's mean and 1/std (two-pass variance, like torch). */
 static inline __attribute__((always_inline)) void
-row_moments(const v16 *xv, int64_t W, float inv_d, float eps, float *mean, float *rstd)
+row_moments(const vf *xv, int64_t W, float inv_d, float eps, float *mean, float *rstd)
 {
-    v16 acc = xv[0];
+    vf acc = xv[0];
     for (int64_t w = 1; w < W; w++) acc += xv[w];
     const float mu = sum1(acc) * inv_d;
-    v16 c = xv[0] - mu;
-    v16 sq = c * c;
+    vf c = xv[0] - mu;
+    vf sq = c * c;
     for (int64_t w = 1; w < W; w++) {
         c = xv[w] - mu;
         sq += c * c;
@@ -204,23 +246,23 @@ int layer_norm(const float *x, int64_t ldx, const float *weight, const float *bi
                float eps, float *out, int64_t ldo)
 {
     if (d % 16 != 0 || d <= 0 || d > 1024) return -1;
-    const int64_t W = d / 16;
+    const int64_t W = d / VW;
     const float inv_d = 1.f / (float)d;
-    const v16 *g = (const v16 *)weight, *b = (const v16 *)bias;
+    const vf *g = (const vf *)weight, *b = (const vf *)bias;
     int64_t i = 0;
     for (; i + 4 <= n; i += 4) {
         float mean[4], rstd[4];
-        for (int64_t r = 0; r < 4; r++) row_moments((const v16 *)(x + (i + r) * ldx), W, inv_d, eps, &mean[r], &rstd[r]);
+        for (int64_t r = 0; r < 4; r++) row_moments((const vf *)(x + (i + r) * ldx), W, inv_d, eps, &mean[r], &rstd[r]);
         for (int64_t r = 0; r < 4; r++) {
-            const v16 *xv = (const v16 *)(x + (i + r) * ldx);
-            v16 *ov = (v16 *)(out + (i + r) * ldo);
+            const vf *xv = (const vf *)(x + (i + r) * ldx);
+            vf *ov = (vf *)(out + (i + r) * ldo);
             for (int64_t w = 0; w < W; w++) ov[w] = (xv[w] - mean[r]) * rstd[r] * g[w] + b[w];
         }
     }
     for (; i < n; i++) {
         float mean, rstd;
-        const v16 *xv = (const v16 *)(x + i * ldx);
-        v16 *ov = (v16 *)(out + i * ldo);
+        const vf *xv = (const vf *)(x + i * ldx);
+        vf *ov = (vf *)(out + i * ldo);
         row_moments(xv, W, inv_d, eps, &mean, &rstd);
         for (int64_t w = 0; w < W; w++) ov[w] = (xv[w] - mean) * rstd * g[w] + b[w];
     }
@@ -236,10 +278,10 @@ int pool_attention(const float *mem, const float *qk, const uint8_t *mask, int64
                    int64_t heads, float scale, float *scores, float *out)
 {
     if (d % 16 != 0 || d <= 0 || d > 1024 || heads <= 0 || heads > HMAX) return -1;
-    const int64_t W = d / 16;
+    const int64_t W = d / VW;
     for (int64_t bi = 0; bi < batch; bi++) {
         const float *mb = mem + bi * n * d;
-        const v16 *qv = (const v16 *)(qk + bi * heads * d);
+        const vf *qv = (const vf *)(qk + bi * heads * d);
         const uint8_t *mk = mask + bi * n;
         float top[HMAX], total[HMAX];
         for (int64_t h = 0; h < heads; h++) top[h] = -3.0e38f;
@@ -247,24 +289,24 @@ int pool_attention(const float *mem, const float *qk, const uint8_t *mask, int64
         for (int64_t j = 0; j < n; j++) {
             if (!mk[j]) continue;
             live++;
-            const v16 *mv = (const v16 *)(mb + j * d);
+            const vf *mv = (const vf *)(mb + j * d);
             for (int64_t h = 0; h < heads; h++) {
-                v16 p = mv[0] * qv[h * W];
+                vf p = mv[0] * qv[h * W];
                 for (int64_t w = 1; w < W; w++) p += mv[w] * qv[h * W + w];
                 const float sc = sum1(p) * scale;
                 scores[j * heads + h] = sc;
                 top[h] = sc > top[h] ? sc : top[h];
             }
         }
-        v16 *ov = (v16 *)(out + bi * heads * d);
+        vf *ov = (vf *)(out + bi * heads * d);
         for (int64_t t = 0; t < heads * W; t++) ov[t] = SPLAT(0.f);
         if (live == 0) continue;
         for (int64_t h = 0; h < heads; h++) total[h] = 0.f;
         for (int64_t j = 0; j < n; j++) {
             if (!mk[j]) continue;
-            const v16 *mv = (const v16 *)(mb + j * d);
+            const vf *mv = (const vf *)(mb + j * d);
             for (int64_t h = 0; h < heads; h++) {
-                v16 e = exp_nonpositive(SPLAT(scores[j * heads + h] - top[h]));
+                vf e = exp_nonpositive(SPLAT(scores[j * heads + h] - top[h]));
                 total[h] += e[0];
                 for (int64_t w = 0; w < W; w++) ov[h * W + w] += e[0] * mv[w];
             }
