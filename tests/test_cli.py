@@ -39,6 +39,7 @@ def test_explore_max_steps_not_done(capsys):
     assert "NOT done" in out and "max_steps" in out
 
 
+@pytest.mark.slow  # an end-to-end run of ~10 s (.ci/run runs -m slow)
 def test_explore_large_profile_drives_continuously(tmp_path, capsys):
     """``--profile large`` explores in its own motion (Table II units), like ``benchmark``;
     ``--motion discrete`` still decides on arrival."""

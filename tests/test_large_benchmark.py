@@ -292,6 +292,7 @@ def test_shift_count_defaults_to_the_policy_alone_and_bad_counts_are_refused():
             make_planner("drl", shifts=bad)
 
 
+@pytest.mark.slow  # an end-to-end run of ~10 s (.ci/run runs -m slow)
 def test_policy_shifts_flag_reaches_the_planner_and_is_checked(tmp_path, capsys):
     j = tmp_path / "r.json"
 

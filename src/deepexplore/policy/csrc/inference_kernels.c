@@ -3,8 +3,10 @@
  * Why C: one encoder layer's neighbour attention, done with torch's sparse kernels, is an SDDMM,
  * a row softmax and an SpMM, three passes with per-call and per-row costs that dominate the
  * forward pass of a 200-260-node graph (~0.45 ms a layer against ~0.14 ms here). Fused, each
- * node's K neighbour rows are read once while they are in cache. numba did not get there: its
- * 16-lane head reductions compiled to serial add chains and its exp to scalar calls.
+ * node's K neighbour rows are read once while they are in cache. A fused numba kernel was no
+ * faster than torch's; here the head reductions are explicit shuffle trees (a plain loop is a
+ * 16-add dependency chain) and the exp a polynomial (libm's is a scalar call), which numba
+ * cannot express.
  *
  * Portability: only GCC/Clang vector extensions (no intrinsics), so the same source builds for
  * whatever the compiler's -march=native finds. Vectors are VW floats: 16 where the target has
