@@ -217,6 +217,22 @@ def test_without_a_compiler_the_networks_fall_back_with_one_warning(monkeypatch,
         native.layer_norm(torch.randn(3, 16), torch.ones(16), torch.zeros(16), 1e-5)
 
 
+@needs_kernels
+def test_a_cold_cache_builds_the_library_once_and_loads_it(monkeypatch, tmp_path) -> None:
+    monkeypatch.setattr(native._State, "lib", None)
+    monkeypatch.setattr(native._State, "checked", False)
+    monkeypatch.setenv("DEEPEXPLORE_NATIVE_CACHE", str(tmp_path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert native.available()
+    built = list(tmp_path.glob("inference_kernels-*.so"))
+    assert built == [native.library_path(native._compiler())]
+    assert not list(tmp_path.glob("*.tmp"))  # the temporary file was renamed, not left behind
+    x = torch.randn(5, 32)
+    torch.testing.assert_close(native.layer_norm(x, torch.ones(32), torch.zeros(32), 1e-5),
+                               F.layer_norm(x, (32,)), atol=2e-5, rtol=1e-5)
+
+
 def test_the_switch_turns_the_kernels_off_without_a_warning(monkeypatch) -> None:
     monkeypatch.setattr(native._State, "lib", None)
     monkeypatch.setattr(native._State, "checked", False)
