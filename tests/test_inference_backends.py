@@ -17,6 +17,7 @@ import torch
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.policy import native
 from deepexplore.policy.batch import collate, random_observation
 from deepexplore.policy.export import ATTENTION, ExportablePolicy, backend_available, example_inputs, make_runner
 from deepexplore.sim import Explorer
@@ -134,4 +135,8 @@ def test_backend_choices_are_checked():
     with pytest.raises(ValueError, match="runs fp32"):
         DRLPlanner(precision="int8", backend="onnx")
     planner = DRLPlanner(precision="fp32")
-    assert planner.backend == "torch" and planner.inference_path == "torch-fp32"
+    assert planner.backend == "torch"
+    # The shipped model's heads (d/H = 16) are the compiled kernels' layout: "+native" where they load.
+    assert planner.inference_path == ("torch-fp32+native" if native.available() else "torch-fp32")
+    planner.policy.compiled_kernels = False
+    assert planner.inference_path == "torch-fp32"

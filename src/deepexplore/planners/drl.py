@@ -21,6 +21,7 @@ from deepexplore.graph.observation import GraphObs
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
+from deepexplore.policy import native
 from deepexplore.policy.checkpoint import load_policy
 from deepexplore.policy.precision import resolve_precision
 from deepexplore.sim.explorer import Explorer
@@ -162,8 +163,8 @@ class DRLPlanner:
     precision; ``"onnx"`` / ``"openvino"`` run an fp32 export of the same network on ONNX
     Runtime / OpenVINO (:mod:`deepexplore.policy.export`, the optional ``fast`` extra), with
     ``precision`` then "auto" or "fp32". ``inference_path`` names what runs (e.g.
-    ``"torch-fp32"``, ``"onnx-1.31.1-slots"``) for benchmark records; docs/results.md has
-    which is fastest where.
+    ``"torch-fp32+native"``, ``"onnx-1.31.1-slots"``) for benchmark records; docs/results.md
+    has which is fastest where.
 
     **Training's hook.** ``chooser(sim, decision) -> slot``, if given, picks the slot acted on
     at every fresh decision (rule 4) instead of the policy; every other rule stays, so a
@@ -205,9 +206,19 @@ class DRLPlanner:
                              f"(drl:backend={backend},precision=fp32)")
         self.backend = backend
         self._forward = make_runner(self.policy, backend, threads=threads)  # the policy itself for torch
-        runner = self._forward
-        self.inference_path = (f"torch-{self.precision}" if backend == "torch"
-                               else f"{runner.backend}-{runner.version}-{runner.attention}")
+
+    @property
+    def inference_path(self) -> str:
+        """What runs the forward pass, for benchmark records: ``torch-fp32``, ``torch-int8`` (with
+        ``+native`` where the compiled CPU kernels of ``policy.native`` run in it) or
+        ``<runtime>-<version>-<attention>`` (e.g. ``onnx-1.31.1-slots``)."""
+        if self.backend != "torch":
+            runner = self._forward
+            return f"{runner.backend}-{runner.version}-{runner.attention}"
+        cfg = self.policy.cfg
+        compiled = (self.policy.compiled_kernels and next(self.policy.parameters()).device.type == "cpu"
+                    and native.supports(cfg.n_heads, cfg.embed_dim // cfg.n_heads))
+        return f"torch-{self.precision}" + ("+native" if compiled else "")
 
     def _setup(self, greedy: bool, seed: int, rarefaction: bool | None, keep_covered: bool, precision: str,
                shifts: int, chooser: Chooser | None) -> None:
