@@ -1,4 +1,5 @@
-"""Compiled CPU kernels for the policy's inference path: fused neighbour attention and LayerNorm.
+"""Compiled CPU kernels for the policy's inference path: fused neighbour attention, the decoder's
+pooling and LayerNorm.
 
 The C source (``csrc/inference_kernels.c``, which says why it is C) is compiled on first use
 with the machine's C compiler for the CPU at hand (``-march=native``), cached, and loaded
@@ -45,6 +46,7 @@ def arch_flag() -> str:
     """``-march=$DEEPEXPLORE_NATIVE_ARCH`` (default ``native``: the CPU at hand); e.g. ``haswell``
     builds the AVX2 code that a CPU without AVX-512 would run, to measure it on one with it."""
     return f"-march={os.environ.get('DEEPEXPLORE_NATIVE_ARCH', 'native').strip() or 'native'}"
+
 
 #: The kernels' size limits (``inference_kernels.c`` checks them too).
 MAX_NEIGHBOURS = 64
