@@ -11,6 +11,7 @@ from PIL import Image
 from deepexplore.cli import main
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_explore_writes_png_and_gif(tmp_path, capsys):
     png, gif = tmp_path / "run.png", tmp_path / "run.gif"
     rc = main(["explore", "--map", "generated:1", "--planner", "nearest", "--png", str(png), "--gif", str(gif)])

@@ -63,6 +63,7 @@ def test_deterministic():
     assert a == b
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_path_length_vs_nearest_and_utility(capsys):
     dist = {"nearest": [], "utility": [], "hierarchical": []}
     ms = []

@@ -365,6 +365,7 @@ def _mean_kl_to(policy: PolicyNet, reference: PolicyNet, obs: dict) -> float:
     return float(terms.sum(-1).mean())
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_anchor_kl_keeps_the_actor_near_its_warm_start_and_resumes_with_it() -> None:
     """The anchored actor moves less from its initial weights than the unanchored one on the same
     data; the anchor is the initial actor, and a checkpoint restores it (not the resumed actor)."""

@@ -76,6 +76,7 @@ def test_dagger_phase_learns_teacher_labels(tmp_path):
     assert sorted(f.name for f in (run / "dagger_data").iterdir()) == ["iter-00000.pt", "iter-00001.pt"]
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_distillation_from_a_policy_teacher(tmp_path):
     """teacher="drl:checkpoint=..." distils that policy into a student of another size: every
     decision the student meets is labelled with the teacher's probabilities on the student's own
@@ -234,6 +235,7 @@ class _GreedyUtilityPolicy(torch.nn.Module):
         return logits.masked_fill(~obs["neighbor_mask"][b, cur], float("-inf"))
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_drl_loop_guard_rescues_a_looping_policy():
     from deepexplore.planners.drl import DRLPlanner
     planner = DRLPlanner.from_policy(_GreedyUtilityPolicy())
@@ -333,6 +335,7 @@ def test_anchored_sac_from_a_warm_start_keeps_the_warm_start_across_a_resume(tmp
     assert any(not torch.equal(actor[k], v) for k, v in warm.items())  # while the actor has moved
 
 
+@pytest.mark.slow  # ~7-8 s end to end (.ci/run runs -m slow)
 def test_init_policy_widened_to_the_path_distance_feature(tmp_path):
     first = train(tiny_config(tmp_path / "a", dagger_iterations=1, teacher="nearest"))
     src = load_checkpoint(first / "policy.pt")
