@@ -195,6 +195,48 @@ def edge_csr(knn, edge_ok, coords, n, back):
     return indptr, indices[:e], lengths[:e]
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _heap_push(heap_d, heap_v, size, d, v):
+    """Push (d, v) onto the binary min-heap of its first ``size`` entries; returns the new size."""
+    i = size
+    while i > 0:
+        p = (i - 1) // 2
+        if heap_d[p] <= d:
+            break
+        heap_d[i] = heap_d[p]
+        heap_v[i] = heap_v[p]
+        i = p
+    heap_d[i] = d
+    heap_v[i] = v
+    return size + 1
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _heap_pop(heap_d, heap_v, size):
+    """(d, v, new size): the heap's smallest entry, removed (the last one sifts down from the root)."""
+    d = heap_d[0]
+    v = heap_v[0]
+    size -= 1
+    if size > 0:
+        ld = heap_d[size]
+        lv = heap_v[size]
+        i = 0
+        while True:
+            c = 2 * i + 1
+            if c >= size:
+                break
+            if c + 1 < size and heap_d[c + 1] < heap_d[c]:
+                c += 1
+            if heap_d[c] >= ld:
+                break
+            heap_d[i] = heap_d[c]
+            heap_v[i] = heap_v[c]
+            i = c
+        heap_d[i] = ld
+        heap_v[i] = lv
+    return d, v, size
+
+
 @nb.njit(cache=True, nogil=True)
 def path_lengths(indptr, indices, lengths, source):
     """Graph distances from ``source`` over a CSR edge-length matrix (Dijkstra, binary heap).
@@ -209,35 +251,13 @@ def path_lengths(indptr, indices, lengths, source):
     n = indptr.shape[0] - 1
     dist = np.full(n, np.inf)
     done = np.zeros(n, dtype=np.bool_)
+    # lazy deletion: a node is pushed at every improvement, its stale entries skipped when popped
     heap_d = np.empty(indices.shape[0] + 1, dtype=np.float64)
     heap_v = np.empty(indices.shape[0] + 1, dtype=np.int32)
-    size = 0
     dist[source] = 0.0
-    heap_d[0] = 0.0
-    heap_v[0] = source
-    size = 1
+    size = _heap_push(heap_d, heap_v, 0, 0.0, source)
     while size > 0:
-        d = heap_d[0]
-        u = heap_v[0]
-        # pop: move the last entry to the root and sift it down
-        size -= 1
-        if size > 0:
-            ld = heap_d[size]
-            lv = heap_v[size]
-            i = 0
-            while True:
-                c = 2 * i + 1
-                if c >= size:
-                    break
-                if c + 1 < size and heap_d[c + 1] < heap_d[c]:
-                    c += 1
-                if heap_d[c] >= ld:
-                    break
-                heap_d[i] = heap_d[c]
-                heap_v[i] = heap_v[c]
-                i = c
-            heap_d[i] = ld
-            heap_v[i] = lv
+        d, u, size = _heap_pop(heap_d, heap_v, size)
         if done[u]:
             continue
         done[u] = True
@@ -246,18 +266,7 @@ def path_lengths(indptr, indices, lengths, source):
             nd = d + lengths[e]
             if nd < dist[v]:
                 dist[v] = nd
-                # push (lazy: stale entries of v are skipped when popped)
-                i = size
-                size += 1
-                while i > 0:
-                    p = (i - 1) // 2
-                    if heap_d[p] <= nd:
-                        break
-                    heap_d[i] = heap_d[p]
-                    heap_v[i] = heap_v[p]
-                    i = p
-                heap_d[i] = nd
-                heap_v[i] = v
+                size = _heap_push(heap_d, heap_v, size, nd, v)
     return dist
 
 
