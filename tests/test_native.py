@@ -182,6 +182,92 @@ def test_shipped_models_choose_the_same_slots_with_both_kernels_on_simulator_sta
 
 
 @needs_kernels
+@pytest.mark.parametrize("n", [0, 1, 5, 6, 7, 13, 239])
+@pytest.mark.parametrize("k, m_panels", [(5, 1), (64, 3), (256, 2)])
+def test_packed_product_equals_torch_with_its_epilogues(n: int, k: int, m_panels: int) -> None:
+    """Every row tail (the micro-kernel takes 6 rows), strided input rows, bias, ReLU, accumulate."""
+    gen = torch.Generator().manual_seed(n * 1000 + k)
+    m = m_panels * native.panel_width()
+    a = torch.randn(n, k + 3, generator=gen)[:, :k]  # rows 3 floats apart from where k ends
+    w = torch.randn(k, m, generator=gen)
+    bias = torch.randn(m, generator=gen)
+    packed = native.pack_panels(w)
+    tol = dict(atol=1e-4 * k ** 0.5, rtol=1e-5)
+    torch.testing.assert_close(native.gemm(a, packed), a @ w, **tol)
+    torch.testing.assert_close(native.gemm(a, packed, bias, relu=True), torch.relu(a @ w + bias), **tol)
+    c = torch.randn(n, m, generator=gen)
+    expect = c + a @ w + bias
+    assert native.gemm(a, packed, bias, out=c, accumulate=True) is c
+    torch.testing.assert_close(c, expect, **tol)
+
+
+@needs_kernels
+def test_packed_product_refuses_what_it_cannot_compute() -> None:
+    nr = native.panel_width()
+    with pytest.raises(ValueError, match=f"multiple of {nr} output columns"):
+        native.pack_panels(torch.zeros(8, nr + 1))
+    packed = native.pack_panels(torch.zeros(8, nr))
+    with pytest.raises(ValueError, match="pack_panels of a \\(9, m\\)"):
+        native.gemm(torch.zeros(4, 9), packed)
+    with pytest.raises(ValueError, match="out is required"):
+        native.gemm(torch.zeros(4, 8), packed, accumulate=True)
+    with pytest.raises(ValueError, match="float32"):
+        native.gemm(torch.zeros(4, 8, dtype=torch.float64), packed)
+
+
+@needs_kernels
+@pytest.mark.parametrize("cfg", [NetConfig(embed_dim=64, n_heads=4, n_layers=3, ff_dim=256), NetConfig()])
+def test_the_one_call_encoder_equals_the_layer_by_layer_kernels(cfg) -> None:
+    """``encode_layers`` (the whole stack in one call) against the same kernels called per
+    operation, and against the modules, on a padded batch of real-size graphs."""
+    torch.manual_seed(4)
+    net = PolicyNet(cfg).eval()
+    rng = np.random.default_rng(4)
+    batch = collate([random_observation(rng, int(rng.integers(150, 260)), 20, critic=True) for _ in range(3)])
+    graph = NeighbourList.from_obs(batch)
+    feats = net.input_features(batch["node_features"])
+    with torch.no_grad():
+        trunk = net.inference_trunk()
+        assert trunk.fused is not None, "both shipped sizes must take the one-call encoder"
+        fused = trunk.encode(feats, graph)
+        trunk.fused = None
+        layered = trunk.encode(feats, graph)
+    torch.testing.assert_close(fused, layered, atol=2e-5, rtol=1e-5)
+    reference = net.encoder(feats, net.index(batch))
+    real = batch["node_mask"].bool()
+    torch.testing.assert_close(fused[real], reference[real], atol=1e-4, rtol=1e-4)
+
+
+@needs_kernels
+def test_the_one_call_encoder_checks_its_graph() -> None:
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(embed_dim=64, n_heads=4, n_layers=1, ff_dim=256)).eval()
+    with torch.no_grad():
+        weights = net.inference_trunk().fused
+    x = torch.zeros(4, 64)
+    mask = torch.ones(4, 2, dtype=torch.bool)
+    with pytest.raises(ValueError, match="must lie in \\[0, 4\\)"):
+        native.encode_layers(x, weights, torch.tensor([[0, 1], [2, 4], [0, 0], [1, 1]], dtype=torch.int32), mask)
+    with pytest.raises(ValueError, match="contiguous \\(n, 64\\) float32"):
+        native.encode_layers(torch.zeros(4, 32), weights, torch.zeros(4, 2, dtype=torch.int32), mask)
+    with pytest.raises(ValueError, match="int32 and bool"):
+        native.encode_layers(x, weights, torch.zeros(4, 2, dtype=torch.int64), mask)
+
+
+def test_int8_and_odd_sizes_keep_the_layer_by_layer_path() -> None:
+    """The one-call encoder is fp32 only, and needs d and ff multiples of the panel width."""
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(embed_dim=64, n_heads=4, n_layers=1, ff_dim=256)).eval()
+    net.inference_int8 = True
+    with torch.no_grad():
+        assert net.inference_trunk().fused is None
+    odd = PolicyNet(NetConfig(embed_dim=48, n_heads=3, n_layers=1, ff_dim=48 * 3)).eval()
+    with torch.no_grad():
+        trunk = odd.inference_trunk()
+    assert trunk.fused is None or native.panel_width() == 16
+
+
+@needs_kernels
 def test_neighbour_list_offsets_the_batch() -> None:
     nb = torch.tensor([[[1, 0], [0, 0]], [[1, 1], [0, 1]]])
     mask = torch.tensor([[[True, False], [True, False]], [[True, True], [False, True]]])

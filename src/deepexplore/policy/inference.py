@@ -95,6 +95,15 @@ class InferenceTrunk:
         #: weights on the CPU, a head layout the kernel takes, and the kernels built and loaded.
         self.compiled = compiled and enc.embed.weight.device.type == "cpu" and native.supports(heads, self.head_dim)
         self.layers = [self._pack(layer) for layer in enc.layers]
+        #: The whole encoder stack as one compiled call (:func:`native.encode_layers`), where
+        #: the kernels take its sizes; None otherwise (and for int8).
+        self.fused: native.EncoderWeights | None = None
+        if self.compiled and not int8 and self.layers and native.EncoderWeights.supports(
+                d, self.layers[0].fc1_t.shape[1], heads):
+            self.fused = native.EncoderWeights([
+                {"ln1_w": w.ln1[0], "ln1_b": w.ln1[1], "ln1_eps": w.ln1[2], "qkv_t": w.qkv_t, "out_t": w.out_t,
+                 "ln2_w": w.ln2[0], "ln2_b": w.ln2[1], "ln2_eps": w.ln2[2], "fc1_t": w.fc1_t, "fc1_b": w.fc1_b,
+                 "fc2_t": w.fc2_t, "fc2_b": w.fc2_b} for w in self.layers], heads)
         #: int8 weights per encoder layer, (q|k|v, fc1, fc2), when the attention's input
         #: projections and the feed-forward block run in int8 (see ``policy.int8``)
         quantized = int8_ops.QuantizedLinear.from_linear
@@ -175,6 +184,8 @@ class InferenceTrunk:
         b, n, _ = features.shape
         x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
         d = x.shape[1]
+        if self.fused is not None:
+            return native.encode_layers(x, self.fused, graph.neighbors, graph.mask, check=False).view(b, n, d)
         h = torch.empty_like(x)
         o = torch.empty_like(x)
         for i, w in enumerate(self.layers):

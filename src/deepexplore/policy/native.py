@@ -140,6 +140,12 @@ def _load() -> ctypes.CDLL:
     lib.layer_norm.restype = ctypes.c_int
     lib.pool_attention.argtypes = [_P, _P, _P, _I, _I, _I, _I, _F, _P, _P]
     lib.pool_attention.restype = ctypes.c_int
+    lib.panel_width.argtypes = []
+    lib.panel_width.restype = ctypes.c_int
+    lib.gemm_packed.argtypes = [_P, _I, _I, _I, _P, _I, _P, ctypes.c_int, ctypes.c_int, _P, _I]
+    lib.gemm_packed.restype = ctypes.c_int
+    lib.encode_layers.argtypes = [_P, _I, _I, _I, _I, _P, _P, _P, _P, _I, _I, _F, _P]
+    lib.encode_layers.restype = ctypes.c_int
     return lib
 
 
@@ -269,3 +275,107 @@ def pool_attention(mem: Tensor, qk: Tensor, node_mask: Tensor, scale: float, che
         raise ValueError(f"the pooling kernel takes d a multiple of 16 up to {MAX_LAYER_NORM} and up to "
                          f"{MAX_HEADS} heads; got d={d}, heads={heads}")
     return out
+
+
+def panel_width() -> int:
+    """The column count of one packed-weight panel (:func:`pack_panels`): 16 floats where the
+    kernels were built with 8-float vectors (AVX2), 32 with AVX-512."""
+    if not available():
+        raise RuntimeError(f"the compiled kernels are unavailable: {unavailable_reason()}")
+    return int(_State.lib.panel_width())
+
+
+def pack_panels(w_t: Tensor) -> Tensor:
+    """A (k, m) right operand packed for :func:`gemm` and :class:`EncoderWeights`: (m / NR, k, NR),
+    panel p holding columns [p NR, (p + 1) NR) row after row (NR = :func:`panel_width`)."""
+    k, m = w_t.shape
+    nr = panel_width()
+    if m % nr:
+        raise ValueError(f"the packed product takes a multiple of {nr} output columns, got {m}")
+    return w_t.detach().to(torch.float32).reshape(k, m // nr, nr).permute(1, 0, 2).contiguous()
+
+
+def gemm(a: Tensor, packed: Tensor, bias: Tensor | None = None, relu: bool = False, out: Tensor | None = None,
+         accumulate: bool = False) -> Tensor:
+    """``a @ W`` (+ ``bias``, then ReLU if ``relu``) for W packed by :func:`pack_panels`, written
+    to ``out`` (n, m), or added to it with ``accumulate`` (the residual stream's update)."""
+    n, k = a.shape
+    panels, pk, nr = packed.shape
+    lda = _rows(a, "a")
+    if pk != k or nr != panel_width() or not packed.is_contiguous() or packed.dtype != torch.float32:
+        raise ValueError(f"packed must be pack_panels of a ({k}, m) float32 weight, got shape {tuple(packed.shape)}")
+    m = panels * nr
+    if bias is not None and (bias.numel() != m or not bias.is_contiguous() or bias.dtype != torch.float32):
+        raise ValueError(f"bias must be {m} contiguous float32 values")
+    if out is None:
+        if accumulate:
+            raise ValueError("accumulate=True adds to out, so out is required")
+        out = torch.empty(n, m, dtype=torch.float32)
+    if tuple(out.shape) != (n, m):
+        raise ValueError(f"out must be ({n}, {m}), got {tuple(out.shape)}")
+    _State.lib.gemm_packed(a.data_ptr(), lda, n, k, packed.data_ptr(), m, bias.data_ptr() if bias is not None else None,
+                           int(relu), int(accumulate), out.data_ptr(), _rows(out, "out"))
+    return out
+
+
+class EncoderWeights:
+    """Encoder layers' weights packed for :func:`encode_layers`: the products' weights as panels
+    (:func:`pack_panels`) and the pointer table the C side walks (10 per layer), kept together
+    so that the tensors outlive the table."""
+
+    def __init__(self, layers: list[dict[str, Tensor | float]], n_heads: int):
+        """``layers``: per layer ``ln1_w``, ``ln1_b``, ``ln1_eps``, ``qkv_t`` (d, 3d: [W_q^T | W_k^T |
+        W_v^T]), ``out_t`` (d, d), ``ln2_w``, ``ln2_b``, ``ln2_eps``, ``fc1_t`` (d, ff), ``fc1_b``,
+        ``fc2_t`` (ff, d), ``fc2_b``."""
+        if not layers:
+            raise ValueError("an encoder needs at least one layer")
+        self.d, self.ff = layers[0]["fc1_t"].shape
+        self.n_layers, self.n_heads = len(layers), n_heads
+        self.scale = 1.0 / float(self.d // n_heads) ** 0.5
+        keep: list[Tensor] = []
+        pointers, eps = [], []
+        for w in layers:
+            vectors = {name: w[name].detach().to(torch.float32).contiguous()
+                       for name in ("ln1_w", "ln1_b", "ln2_w", "ln2_b", "fc1_b", "fc2_b")}
+            packed = [vectors["ln1_w"], vectors["ln1_b"], pack_panels(w["qkv_t"]), pack_panels(w["out_t"]),
+                      vectors["ln2_w"], vectors["ln2_b"], pack_panels(w["fc1_t"]), vectors["fc1_b"],
+                      pack_panels(w["fc2_t"]), vectors["fc2_b"]]
+            keep.extend(packed)
+            pointers.extend(t.data_ptr() for t in packed)
+            eps.extend((float(w["ln1_eps"]), float(w["ln2_eps"])))
+        self._tensors = keep
+        self._pointers = (ctypes.c_void_p * len(pointers))(*pointers)
+        self._eps = (ctypes.c_float * len(eps))(*eps)
+
+    @staticmethod
+    def supports(d: int, ff: int, n_heads: int) -> bool:
+        """Whether :func:`encode_layers` takes this size (and the kernels are available)."""
+        return (supports(n_heads, d // n_heads) and d == n_heads * (d // n_heads)
+                and d % panel_width() == 0 and ff % panel_width() == 0 and d <= MAX_LAYER_NORM)
+
+
+def encode_layers(x: Tensor, weights: EncoderWeights, neighbors: Tensor, mask: Tensor, check: bool = True) -> Tensor:
+    """All encoder layers on the residual stream ``x`` (n, d) contiguous float32, in place, in one
+    call: per layer ``x += attention(LN1(x) W_qkv) W_out`` over the neighbour lists (as
+    :func:`neighbour_attention`'s ``neighbors``/``mask``), then ``x += ReLU(LN2(x) W1 + b1) W2 + b2``.
+    ``check=False`` as for :func:`neighbour_attention`. Returns ``x``."""
+    n = x.shape[0]
+    if check:
+        if x.dtype != torch.float32 or not x.is_contiguous() or x.dim() != 2 or x.shape[1] != weights.d:
+            raise ValueError(f"x must be a contiguous (n, {weights.d}) float32 tensor, got {x.dtype} "
+                             f"{tuple(x.shape)}")
+        if (neighbors.dtype != torch.int32 or mask.dtype != torch.bool or neighbors.shape != mask.shape
+                or neighbors.dim() != 2 or neighbors.shape[0] != n or not neighbors.is_contiguous()
+                or not mask.is_contiguous()):
+            raise ValueError(f"neighbors and mask must be contiguous ({n}, K) int32 and bool")
+        if n and (int(neighbors.min()) < 0 or int(neighbors.max()) >= n):
+            raise ValueError(f"neighbour indices must lie in [0, {n})")
+    scratch = torch.empty(n * (5 * weights.d + weights.ff), dtype=torch.float32)
+    status = _State.lib.encode_layers(x.data_ptr(), n, weights.d, weights.ff, weights.n_layers, weights._pointers,
+                                      weights._eps, neighbors.data_ptr(), mask.data_ptr(), neighbors.shape[1],
+                                      weights.n_heads, weights.scale, scratch.data_ptr())
+    if status != 0:
+        raise ValueError(f"the encoder kernel takes d and ff multiples of {panel_width()}, head_dim a multiple of "
+                         f"16 up to {MAX_HEAD_DIM}, up to {MAX_HEADS} heads and {MAX_NEIGHBOURS} neighbour slots; got "
+                         f"d={weights.d}, ff={weights.ff}, heads={weights.n_heads}, K={neighbors.shape[1]}")
+    return x

@@ -41,6 +41,18 @@ typedef int32_t vi __attribute__((vector_size(VW * 4), aligned(4)));
 #define SHUF1(x, ...) __builtin_shuffle((x), (vi){__VA_ARGS__})
 #define SPLAT(c) ((vf){0} + (float)(c))
 
+/* Every lane = *p, one load-broadcast instruction (SPLAT's "0 + x" adds an instruction, as
+ * without -ffast-math 0 + x is not x for x = -0). */
+static inline vf broadcast(const float *p)
+{
+    const float x = *p;
+#if defined(__AVX512F__)
+    return (vf){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x};
+#else
+    return (vf){x, x, x, x, x, x, x, x};
+#endif
+}
+
 static inline vf select_v(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
 static inline vf max_v(vf a, vf b) { return select_v(a > b, a, b); }
 
@@ -317,6 +329,126 @@ int pool_attention(const float *mem, const float *qk, const uint8_t *mask, int64
             const float inv = 1.f / total[h];
             for (int64_t w = 0; w < W; w++) ov[h * W + w] *= inv;
         }
+    }
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Matrix products and the fused encoder.
+ *
+ * Why not MKL: at these sizes (a few hundred rows times 64-512) MKL runs at 65-80 GFLOP/s on
+ * one core, and this register-blocked product is about as fast; what a whole encoder layer in
+ * one call saves is the ~10 torch calls and Python steps around each layer's four products.
+ *
+ * Weights are packed once (deepexplore.policy.native.pack_panels) as panels of NR = 2 VW
+ * columns: panel p holds columns [p NR, (p + 1) NR) of the (k, m) right operand, row after row,
+ * so the micro-kernel reads NR contiguous floats per step of k. It keeps an MR x NR block of
+ * the output in registers (AVX2: 12 accumulators, two weight vectors and a broadcast of the
+ * 16 registers), and the products' epilogues add the bias, the ReLU or the residual in place.
+ */
+#define NR (2 * VW)
+#define MR 6
+
+/* rows (<= MR) x NR block of c (+)= a (rows, k) . panel (k, NR) [+ bias], then [ReLU]. */
+static inline __attribute__((always_inline)) void
+micro_kernel(const float *a, int64_t lda, const float *panel, int64_t k, const int rows, const float *bias,
+             int relu, int accumulate, float *c, int64_t ldc)
+{
+    vf acc0[MR], acc1[MR];
+    for (int r = 0; r < rows; r++) {
+        acc0[r] = SPLAT(0.f);
+        acc1[r] = SPLAT(0.f);
+    }
+    const vf *b = (const vf *)panel;
+    for (int64_t p = 0; p < k; p++) {
+        const vf b0 = b[2 * p], b1 = b[2 * p + 1];
+        for (int r = 0; r < rows; r++) {
+            const vf ar = broadcast(a + r * lda + p);
+            acc0[r] += ar * b0;
+            acc1[r] += ar * b1;
+        }
+    }
+    for (int r = 0; r < rows; r++) {
+        vf *cv = (vf *)(c + r * ldc);
+        vf v0 = acc0[r], v1 = acc1[r];
+        if (bias) {
+            v0 += ((const vf *)bias)[0];
+            v1 += ((const vf *)bias)[1];
+        }
+        if (accumulate) {
+            v0 += cv[0];
+            v1 += cv[1];
+        }
+        if (relu) {
+            v0 = max_v(v0, SPLAT(0.f));
+            v1 = max_v(v1, SPLAT(0.f));
+        }
+        cv[0] = v0;
+        cv[1] = v1;
+    }
+}
+
+/* c (n, m) = a (n, k) . B [+ bias (m)] [ReLU], or c += ... with accumulate; B packed as panels
+ * (pack_panels), m a multiple of NR. */
+static void gemm_panels(const float *a, int64_t lda, int64_t n, int64_t k, const float *packed, int64_t m,
+                        const float *bias, int relu, int accumulate, float *c, int64_t ldc)
+{
+    for (int64_t j = 0; j < m; j += NR) {
+        const float *panel = packed + j * k;
+        const float *bj = bias ? bias + j : 0;
+        int64_t i = 0;
+        for (; i + MR <= n; i += MR)
+            micro_kernel(a + i * lda, lda, panel, k, MR, bj, relu, accumulate, c + i * ldc + j, ldc);
+        const float *ai = a + i * lda;
+        float *ci = c + i * ldc + j;
+        switch (n - i) {  /* constant row counts, so each tail keeps its accumulators in registers */
+        case 5: micro_kernel(ai, lda, panel, k, 5, bj, relu, accumulate, ci, ldc); break;
+        case 4: micro_kernel(ai, lda, panel, k, 4, bj, relu, accumulate, ci, ldc); break;
+        case 3: micro_kernel(ai, lda, panel, k, 3, bj, relu, accumulate, ci, ldc); break;
+        case 2: micro_kernel(ai, lda, panel, k, 2, bj, relu, accumulate, ci, ldc); break;
+        case 1: micro_kernel(ai, lda, panel, k, 1, bj, relu, accumulate, ci, ldc); break;
+        default: break;
+        }
+    }
+}
+
+/* The panel width the packed weights must have (NR floats). */
+int panel_width(void) { return NR; }
+
+/* gemm_panels for the Python side (tests, and products outside the encoder); returns -1 when m is
+ * not a multiple of NR. */
+int gemm_packed(const float *a, int64_t lda, int64_t n, int64_t k, const float *packed, int64_t m,
+                const float *bias, int relu, int accumulate, float *c, int64_t ldc)
+{
+    if (m % NR != 0 || m <= 0 || k <= 0 || n < 0) return -1;
+    gemm_panels(a, lda, n, k, packed, m, bias, relu, accumulate, c, ldc);
+    return 0;
+}
+
+/* Pre-LayerNorm encoder layers on the residual stream x (n, d), in place:
+ *   x += attention(LN1(x) Wqkv) Wout;  x += ReLU(LN2(x) W1 + b1) W2 + b2
+ * weights: 10 pointers per layer (ln1 weight, ln1 bias, Wqkv packed (d, 3d), Wout packed
+ * (d, d), ln2 weight, ln2 bias, W1 packed (d, ff), b1, W2 packed (ff, d), b2), eps: 2 per layer.
+ * scratch: n (5 d + ff) floats. nbr/mask as neighbour_attention's. Requires d and ff multiples of
+ * NR and neighbour_attention's limits; returns -1 (x untouched) otherwise. */
+int encode_layers(float *x, int64_t n, int64_t d, int64_t ff, int64_t n_layers, const float *const *weights,
+                  const float *eps, const int32_t *nbr, const uint8_t *mask, int64_t kk, int64_t heads, float scale,
+                  float *scratch)
+{
+    const int64_t dh = heads > 0 ? d / heads : 0;
+    if (d % NR != 0 || ff % NR != 0 || d > 1024 || heads <= 0 || heads > HMAX || dh * heads != d || dh % 16 != 0
+        || dh > 64 || kk > KMAX || kk < 0 || n_layers < 0)
+        return -1;
+    float *h = scratch, *qkv = h + n * d, *o = qkv + n * 3 * d, *f = o + n * d;
+    for (int64_t l = 0; l < n_layers; l++) {
+        const float *const *w = weights + 10 * l;
+        layer_norm(x, d, w[0], w[1], n, d, eps[2 * l], h, d);
+        gemm_panels(h, d, n, d, w[2], 3 * d, 0, 0, 0, qkv, 3 * d);
+        neighbour_attention(qkv, 3 * d, qkv + d, 3 * d, qkv + 2 * d, 3 * d, nbr, mask, n, kk, heads, dh, scale, o, d);
+        gemm_panels(o, d, n, d, w[3], d, 0, 0, 1, x, d);
+        layer_norm(x, d, w[4], w[5], n, d, eps[2 * l + 1], h, d);
+        gemm_panels(h, d, n, d, w[6], ff, w[7], 1, 0, f, ff);
+        gemm_panels(f, ff, n, ff, w[8], d, w[9], 0, 1, x, d);
     }
     return 0;
 }
