@@ -16,7 +16,7 @@ from deepexplore.policy.attention import (
     neighbour_attention,
 )
 from deepexplore.policy.batch import belief_critic_observation, collate, random_observation
-from deepexplore.policy.network import NetConfig, PolicyNet, QNet, widen_input
+from deepexplore.policy.network import NetConfig, PolicyNet, QNet, pack_real_nodes, widen_input
 
 pytestmark = [pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta"),
               pytest.mark.usefixtures("one_thread")]  # tests/conftest.py
@@ -417,3 +417,50 @@ def test_the_compact_model_ships_by_name_and_explores():
     assert sum(p.numel() for p in net.parameters()) < 300_000  # 3 layers, d = 64
     result = run_discrete_episode(Explorer(generate_dungeon(3)), make_planner("drl:checkpoint=compact"))
     assert result.success
+
+
+def test_pack_real_nodes_renumbers_the_neighbours_into_one_graph() -> None:
+    # graph 0: nodes 0, 1 real (of 3); graph 1: nodes 0, 1, 2 real
+    obs = {
+        "node_features": torch.arange(6, dtype=torch.float32).view(2, 3, 1),
+        "node_mask": torch.tensor([[True, True, False], [True, True, True]]),
+        "neighbors": torch.tensor([[[0, 1], [1, 0], [0, 0]], [[0, 2], [1, 2], [2, 0]]]),
+        "neighbor_mask": torch.tensor([[[True, True], [True, False], [False, False]],
+                                       [[True, True], [True, True], [True, True]]]),
+    }
+    packed, rows = pack_real_nodes(obs)
+    assert rows.tolist() == [0, 1, 3, 4, 5]
+    assert packed["node_features"].view(-1).tolist() == [0.0, 1.0, 3.0, 4.0, 5.0]
+    assert packed["neighbors"][0].tolist() == [[0, 1], [1, 0], [2, 4], [3, 4], [4, 2]]
+    assert packed["neighbor_mask"][0].tolist() == [[True, True], [True, False], [True, True], [True, True],
+                                                   [True, True]]
+    assert pack_real_nodes({**obs, "node_mask": torch.ones(2, 3, dtype=torch.bool)}) is None  # nothing padded
+    assert pack_real_nodes({k: v[:1] for k, v in obs.items()}) is None  # one graph
+
+
+@pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
+def test_packed_batches_give_the_padded_batches_outputs_and_gradients(net_cls) -> None:
+    """Training's forward and backward pass on the real nodes only equal those on every padded row."""
+    torch.manual_seed(5)
+    net = net_cls(NetConfig(embed_dim=32, n_heads=4, n_layers=2, ff_dim=64))
+    rng = np.random.default_rng(5)
+    batch = collate([random_observation(rng, n, 20, critic=True) for n in (40, 7, 90, 2, 63)])
+    results = []
+    for pack in (True, False):
+        net.pack_batches = pack
+        net.zero_grad()
+        out = net(batch)
+        out[torch.isfinite(out)].square().sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in net.parameters()]))
+    (packed, packed_grads), (padded, padded_grads) = results
+    assert torch.equal(torch.isfinite(packed), torch.isfinite(padded))
+    finite = torch.isfinite(padded)
+    torch.testing.assert_close(packed[finite], padded[finite], atol=1e-5, rtol=1e-5)
+    for a, b in zip(packed_grads, padded_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    with torch.no_grad():  # and the inference path, compiled kernels or not
+        for pack in (True, False):
+            net.pack_batches = pack
+            results.append(net(batch))
+    torch.testing.assert_close(results[2][finite], padded[finite], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(results[3][finite], padded[finite], atol=1e-4, rtol=1e-4)

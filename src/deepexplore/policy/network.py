@@ -202,6 +202,9 @@ class _GraphTrunk(nn.Module):
         #: The packed path runs the compiled CPU kernels (``policy.native``) where they are available;
         #: False keeps torch's sparse kernels (the benchmarks' baseline, the tests' reference).
         self.compiled_kernels = True
+        #: Padded batches are encoded as one graph of their real nodes (:func:`pack_real_nodes`);
+        #: False encodes every padded row (the baseline of ``benchmarks/bench_training.py``).
+        self.pack_batches = True
         self._inference: tuple[tuple[Tensor, ...], list[int], tuple[bool, bool], InferenceTrunk] | None = None
 
     def __getstate__(self) -> dict:
@@ -276,22 +279,72 @@ class _GraphTrunk(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """(node features (B, N, d), h*c (B, d)); with ``fast`` through the packed weights.
 
-        ``fast`` runs the compiled CPU kernels where it can (``InferenceTrunk.neighbours``),
-        which need neither ``index`` nor the tiny-graph padding; otherwise torch's sparse
-        kernels run on ``index`` (built here when None)."""
+        A padded batch without ``index`` is encoded as one graph of its real nodes only
+        (:func:`pack_real_nodes`): training batches of 50-270-node graphs are ~25-50 % padding,
+        which the encoder's products would otherwise compute (and backpropagate) in full;
+        padded rows of the result are zeros. ``fast`` runs the compiled CPU kernels where it
+        can (``InferenceTrunk.neighbours``), which need neither ``index`` nor the tiny-graph
+        padding; otherwise torch's sparse kernels run on ``index`` (built here when None)."""
+        current = obs["current"].reshape(-1).to(torch.int64)
+        node_mask = obs["node_mask"].to(torch.bool)
+        packed = pack_real_nodes(obs) if index is None and self.pack_batches else None
+        if packed is None:
+            nodes, obs = self._encode(obs, index, fast)
+            node_mask = obs["node_mask"].to(torch.bool)  # with the tiny-graph padding, if any
+        else:
+            sub_obs, rows = packed
+            encoded, _ = self._encode(sub_obs, None, fast)
+            b, n = node_mask.shape
+            flat = encoded.new_zeros(b * n, encoded.shape[-1])
+            nodes = flat.index_copy(0, rows, encoded[0, : rows.numel()]).view(b, n, -1)
+        if fast is not None:
+            return nodes, fast.decode(nodes, current, node_mask)
+        current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
+        return nodes, self.decoder(nodes, current_h, node_mask)
+
+    def _encode(self, obs: Mapping[str, Tensor], index: NeighbourIndex | None,
+                fast: InferenceTrunk | None) -> tuple[Tensor, Mapping[str, Tensor]]:
+        """(encoded nodes, the observation they belong to: ``obs`` or its tiny-graph padding)."""
         graph = fast.neighbours(obs) if fast is not None else None
         if graph is None and index is None:
             obs = pad_tiny_graphs(obs, self.cfg.n_heads)
             index = self.index(obs)
-        current = obs["current"].reshape(-1).to(torch.int64)
-        node_mask = obs["node_mask"].to(torch.bool)
         features = self.input_features(obs["node_features"])
         if fast is not None:
-            nodes = fast.encode(features, graph if graph is not None else index)
-            return nodes, fast.decode(nodes, current, node_mask)
-        nodes = self.encoder(features, index)
-        current_h = _gather_rows(nodes, current.view(-1, 1)).squeeze(1)
-        return nodes, self.decoder(nodes, current_h, node_mask)
+            return fast.encode(features, graph if graph is not None else index), obs
+        return self.encoder(features, index), obs
+
+
+def pack_real_nodes(obs: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor] | None:
+    """A padded batch's real nodes as one graph: (observation (1, R, ...) with ``node_features``,
+    ``neighbors`` renumbered into it, ``neighbor_mask``, ``node_mask``; the R flat row indices
+    b * N + j they came from), or None where nothing is padded (one graph, or all full).
+
+    The encoder is row-wise apart from its neighbour attention, which never crosses graphs,
+    so the real nodes' encodings are those of the padded batch. Padded nodes are masked out of
+    every real node's neighbours; masked slots may point anywhere (they are renumbered to row 0
+    of the packed graph, or kept in range) and stay masked."""
+    node_mask = obs["node_mask"].to(torch.bool)
+    b, n = node_mask.shape
+    flat_mask = node_mask.reshape(-1)
+    rows = flat_mask.nonzero().squeeze(1)
+    r = rows.numel()
+    if b == 1 or r == b * n or r == 0:
+        return None
+    # Packed position of every flat row (padded rows map to their predecessor: only masked slots
+    # can point at them).
+    position = (torch.cumsum(flat_mask.to(torch.int64), 0) - 1).clamp_min(0)
+    neighbors = obs["neighbors"].to(torch.int64)
+    k = neighbors.shape[-1]
+    offset = (torch.arange(b, device=neighbors.device) * n).view(b, 1, 1)
+    flat_neighbours = (neighbors.clamp(0, n - 1) + offset).reshape(b * n, k)
+    packed = {
+        "node_features": obs["node_features"].reshape(b * n, -1)[rows].unsqueeze(0),
+        "neighbors": position[flat_neighbours[rows]].unsqueeze(0),
+        "neighbor_mask": obs["neighbor_mask"].to(torch.bool).reshape(b * n, k)[rows].unsqueeze(0),
+        "node_mask": torch.ones(1, r, dtype=torch.bool, device=node_mask.device),
+    }
+    return packed, rows
 
 
 class PolicyNet(_GraphTrunk):

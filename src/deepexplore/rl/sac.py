@@ -36,7 +36,6 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-from deepexplore.policy.attention import NeighbourIndex
 from deepexplore.policy.batch import belief_critic_observation, to_device
 from deepexplore.policy.network import NetConfig, PolicyNet, QNet
 from deepexplore.policy.precision import Precision
@@ -212,7 +211,6 @@ class SAC:
         warm-up with a frozen, e.g. behaviour-cloned, actor), of actor and temperature.
         Returns diagnostics (losses, entropy, alpha, Q means, gradient norms)."""
         cfg = self.config
-        heads = self.net_config.n_heads
         if self.device.type != "cpu":
             batch = to_device(batch, self.device)
         obs, critic_obs = batch["obs"], batch["critic_obs"]
@@ -225,18 +223,16 @@ class SAC:
 
         with torch.no_grad():
             next_probs, next_logp, _ = _log_policy(self.actor(next_obs))
-            next_index = NeighbourIndex.from_obs(next_critic_obs, heads)
-            tq = torch.min(self.target1(next_critic_obs, next_index), self.target2(next_critic_obs, next_index))
+            tq = torch.min(self.target1(next_critic_obs), self.target2(next_critic_obs))
             v_next = (next_probs * (tq - alpha * next_logp)).sum(dim=-1)
             target = reward + cfg.gamma**steps * (1.0 - done) * v_next
 
         # Each network's forward/backward in turn: peak memory holds one graph at a time.
         for opt in (self.actor_opt, self.critic1_opt, self.critic2_opt, self.alpha_opt):
             opt.zero_grad(set_to_none=True)
-        critic_index = NeighbourIndex.from_obs(critic_obs, heads)
         q_all, q_taken, q_losses = [], [], []
         for critic in (self.critic1, self.critic2):
-            q = critic(critic_obs, critic_index)
+            q = critic(critic_obs)  # each packs the batch's real nodes itself (network.pack_real_nodes)
             q_a = q.gather(1, action).squeeze(1)
             loss = 0.5 * (q_a - target).pow(2).mean()
             loss.backward()
