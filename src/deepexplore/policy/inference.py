@@ -179,8 +179,11 @@ class InferenceTrunk:
         return x.view(b, n, d)
 
     def _encode_compiled(self, features: Tensor, graph: NeighbourList) -> Tensor:
-        """:meth:`encode` with the fused attention and LayerNorm kernels: q, k and v come from one
-        (d, 3d) matmul (the kernel reads their column blocks in place), and no CSR pattern is built."""
+        """:meth:`encode` through the compiled kernels: the whole stack in one call
+        (:func:`native.encode_layers`) where the sizes allow, else layer by layer with the fused
+        attention and LayerNorm kernels between torch's matmuls (int8 too). Either way q, k and v
+        come from one (d, 3d) product whose column blocks the attention reads in place, and no
+        CSR pattern is built."""
         b, n, _ = features.shape
         x = torch.addmm(self.embed_b, features.reshape(b * n, -1), self.embed_t)
         d = x.shape[1]

@@ -1,5 +1,7 @@
-"""Compiled CPU kernels for the policy's inference path: fused neighbour attention, the decoder's
-pooling and LayerNorm.
+"""Compiled CPU kernels for the policy's inference path: the whole encoder stack in one call
+(:func:`encode_layers`, on weights packed by :class:`EncoderWeights`), and its parts on their
+own: fused neighbour attention, LayerNorm, the packed matrix product (:func:`gemm`), and the
+decoder's pooling.
 
 The C source (``csrc/inference_kernels.c``, which says why it is C) is compiled on first use
 with the machine's C compiler for the CPU at hand (``-march=native``), cached, and loaded
