@@ -65,6 +65,51 @@ def test_attention_equals_torch_kernels_and_dense_reference(heads: int, head_dim
 
 
 @needs_kernels
+@pytest.mark.parametrize("heads, head_dim", [(4, 16), (8, 16), (3, 16), (2, 32), (1, 64)])
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_attention_backward_equals_torch_kernels(heads: int, head_dim: int, duplicates: bool) -> None:
+    """Gradients of q, k and v through the compiled kernels (training's path) against autograd
+    through torch's sparse kernels, with duplicate neighbours and rows without any."""
+    gen = torch.Generator().manual_seed(heads * 10 + head_dim + duplicates)
+    n, k = 70, 20
+    d = heads * head_dim
+    nb, mask = _graph(gen, n, k, duplicates)
+    q, kk, v = (torch.randn(n, d, generator=gen).requires_grad_() for _ in range(3))
+    grad_out = torch.randn(n, d, generator=gen)
+    index = NeighbourIndex(nb.unsqueeze(0), mask.unsqueeze(0), heads)
+    ref = neighbour_attention(q.view(-1, head_dim), kk.view(-1, head_dim), v.view(-1, head_dim), index)
+    expect = torch.autograd.grad(ref.view(n, d), (q, kk, v), grad_out)
+    got = native.neighbour_attention_backward(q.detach(), kk.detach(), v.detach(), nb.to(torch.int32), mask, heads,
+                                              1.0 / head_dim ** 0.5, grad_out)
+    for name, a, b in zip("qkv", got, expect, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4, msg=lambda m, name=name: f"grad {name}: {m}")
+
+
+@needs_kernels
+@pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
+def test_training_path_gradients_equal_with_both_kernels(net_cls) -> None:
+    """A training step's forward and backward through the compiled attention equal torch's."""
+    torch.manual_seed(6)
+    net = net_cls(NetConfig(embed_dim=64, n_heads=4, n_layers=2, ff_dim=128))
+    rng = np.random.default_rng(6)
+    batch = collate([random_observation(rng, n, 20, critic=True) for n in (50, 3, 120, 1)])
+    assert net._compiled_training(batch)
+    results = []
+    for compiled in (True, False):
+        net.compiled_kernels = compiled
+        net.zero_grad()
+        out = net(batch)
+        out[torch.isfinite(out)].square().sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in net.parameters()]))
+    (a, grads_a), (b, grads_b) = results
+    finite = torch.isfinite(b)
+    assert torch.equal(torch.isfinite(a), finite)
+    torch.testing.assert_close(a[finite], b[finite], atol=1e-5, rtol=1e-4)
+    for ga, gb in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(ga, gb, atol=1e-4, rtol=1e-4)
+
+
+@needs_kernels
 def test_attention_reads_column_blocks_of_a_fused_projection_and_writes_into_out() -> None:
     gen = torch.Generator().manual_seed(5)
     n, k, heads, dh = 50, 12, 4, 16

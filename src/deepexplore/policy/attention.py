@@ -36,6 +36,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from deepexplore.policy import native
 from deepexplore.policy.precision import MixedLinear
 
 # torch warns once per process that sparse CSR support is "beta"; the ops used here
@@ -256,6 +257,26 @@ class _NeighbourAttentionFn(torch.autograd.Function):
         return gq, gk, gv, None, None
 
 
+class _CompiledNeighbourAttentionFn(torch.autograd.Function):
+    """The same attention through the compiled kernels (:mod:`deepexplore.policy.native`), forward
+    and backward; q, k, v (B*N, d) float32 CPU, heads contiguous within a row."""
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, graph: NeighbourList, n_heads: int, scale: float) -> Tensor:
+        out = native.neighbour_attention(q, k, v, graph.neighbors, graph.mask, n_heads, scale)
+        ctx.save_for_backward(q, k, v)
+        ctx.graph, ctx.n_heads, ctx.scale = graph, n_heads, scale
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        q, k, v = ctx.saved_tensors
+        graph: NeighbourList = ctx.graph
+        gq, gk, gv = native.neighbour_attention_backward(q, k, v, graph.neighbors, graph.mask, ctx.n_heads, ctx.scale,
+                                                         grad_out.contiguous())
+        return gq, gk, gv, None, None, None
+
+
 def neighbour_attention(
     q: Tensor, k: Tensor, v: Tensor, index: NeighbourIndex, scale: float | None = None
 ) -> Tensor:
@@ -306,8 +327,14 @@ class NeighbourAttention(nn.Module):
         self.v = MixedLinear(embed_dim, embed_dim, bias=False)
         self.out = MixedLinear(embed_dim, embed_dim, bias=False)
 
-    def forward(self, x: Tensor, index: NeighbourIndex) -> Tensor:
+    def forward(self, x: Tensor, index: NeighbourIndex | NeighbourList) -> Tensor:
+        """``index``: torch's sparse kernels run on a :class:`NeighbourIndex`, the compiled ones
+        (float32 on the CPU, a head layout ``native.supports``) on a :class:`NeighbourList`."""
         b, n, d = x.shape
+        if isinstance(index, NeighbourList):
+            q, k, v = (proj(x).view(b * n, d) for proj in (self.q, self.k, self.v))
+            o = _CompiledNeighbourAttentionFn.apply(q, k, v, index, self.n_heads, 1.0 / math.sqrt(self.head_dim))
+            return self.out(o.view(b, n, d))
         rows, dh = b * n * self.n_heads, self.head_dim
         if self.q.compute_dtype is not None:
             x = x.to(self.q.compute_dtype)  # cast once for the three projections

@@ -148,6 +148,9 @@ def _load() -> ctypes.CDLL:
     lib.gemm_packed.restype = ctypes.c_int
     lib.encode_layers.argtypes = [_P, _I, _I, _I, _I, _P, _P, _P, _P, _I, _I, _F, _P]
     lib.encode_layers.restype = ctypes.c_int
+    lib.neighbour_attention_backward.argtypes = [_P, _I, _P, _I, _P, _I, _P, _P, _I, _I, _I, _I, _F, _P, _I, _P, _I,
+                                                 _P, _I, _P, _I]
+    lib.neighbour_attention_backward.restype = ctypes.c_int
     return lib
 
 
@@ -188,6 +191,14 @@ def _rows(t: Tensor, name: str) -> int:
     return t.stride(0)
 
 
+def _check_graph(neighbors: Tensor, mask: Tensor, n: int) -> None:
+    if (neighbors.dtype != torch.int32 or mask.dtype != torch.bool or neighbors.shape != mask.shape
+            or neighbors.dim() != 2 or neighbors.shape[0] != n or not neighbors.is_contiguous()
+            or not mask.is_contiguous()):
+        raise ValueError(f"neighbors and mask must be contiguous ({n}, K) int32 and bool, got {neighbors.dtype} "
+                         f"{tuple(neighbors.shape)} and {mask.dtype} {tuple(mask.shape)}")
+
+
 def neighbour_attention(q: Tensor, k: Tensor, v: Tensor, neighbors: Tensor, mask: Tensor, n_heads: int,
                         scale: float, out: Tensor | None = None, check: bool = True) -> Tensor:
     """out (n, d): per head, softmax over node i's real neighbours of ``q_i . k_j * scale``, times v_j.
@@ -208,11 +219,7 @@ def neighbour_attention(q: Tensor, k: Tensor, v: Tensor, neighbors: Tensor, mask
     ldq, ldk, ldv = _rows(q, "q"), _rows(k, "k"), _rows(v, "v")
     if k.shape != q.shape or v.shape != q.shape:
         raise ValueError(f"q, k and v must have one shape, got {tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}")
-    if neighbors.dtype != torch.int32 or mask.dtype != torch.bool or not (neighbors.is_contiguous()
-                                                                           and mask.is_contiguous()):
-        raise ValueError("neighbors must be contiguous int32 and mask contiguous bool")
-    if neighbors.shape != mask.shape or neighbors.dim() != 2 or neighbors.shape[0] != n:
-        raise ValueError(f"neighbors and mask must be ({n}, K), got {tuple(neighbors.shape)} and {tuple(mask.shape)}")
+    _check_graph(neighbors, mask, n)
     if out is None:
         out = torch.empty(n, d, dtype=torch.float32)
     ldo = _rows(out, "out")
@@ -227,6 +234,32 @@ def neighbour_attention(q: Tensor, k: Tensor, v: Tensor, neighbors: Tensor, mask
                          f"{MAX_HEADS} heads and {MAX_NEIGHBOURS} neighbour slots; got d={d}, heads={n_heads}, "
                          f"K={neighbors.shape[1]}")
     return out
+
+
+def neighbour_attention_backward(q: Tensor, k: Tensor, v: Tensor, neighbors: Tensor, mask: Tensor, n_heads: int,
+                                 scale: float, grad_out: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(grad q, grad k, grad v) of :func:`neighbour_attention` for its output's gradient
+    ``grad_out`` (n, d), same arguments; the softmax weights are recomputed from q and k."""
+    n, d = q.shape
+    for name, t in (("q", q), ("k", k), ("v", v), ("grad_out", grad_out)):
+        if t.shape != (n, d):
+            raise ValueError(f"{name} must be ({n}, {d}), got {tuple(t.shape)}")
+        _rows(t, name)
+    _check_graph(neighbors, mask, n)
+    if not available():
+        raise RuntimeError(f"the compiled kernels are unavailable: {unavailable_reason()}")
+    gq = torch.empty(n, d, dtype=torch.float32)
+    gk = torch.zeros(n, d, dtype=torch.float32)
+    gv = torch.zeros(n, d, dtype=torch.float32)
+    status = _State.lib.neighbour_attention_backward(
+        q.data_ptr(), q.stride(0), k.data_ptr(), k.stride(0), v.data_ptr(), v.stride(0), neighbors.data_ptr(),
+        mask.data_ptr(), n, neighbors.shape[1], n_heads, d // n_heads, float(scale), grad_out.data_ptr(),
+        grad_out.stride(0), gq.data_ptr(), d, gk.data_ptr(), d, gv.data_ptr(), d)
+    if status != 0:
+        raise ValueError(f"the attention kernel takes head_dim a multiple of 16 up to {MAX_HEAD_DIM}, up to "
+                         f"{MAX_HEADS} heads and {MAX_NEIGHBOURS} neighbour slots; got d={d}, heads={n_heads}, "
+                         f"K={neighbors.shape[1]}")
+    return gq, gk, gv
 
 
 def layer_norm(x: Tensor, weight: Tensor, bias: Tensor, eps: float, out: Tensor | None = None,
@@ -366,10 +399,7 @@ def encode_layers(x: Tensor, weights: EncoderWeights, neighbors: Tensor, mask: T
         if x.dtype != torch.float32 or not x.is_contiguous() or x.dim() != 2 or x.shape[1] != weights.d:
             raise ValueError(f"x must be a contiguous (n, {weights.d}) float32 tensor, got {x.dtype} "
                              f"{tuple(x.shape)}")
-        if (neighbors.dtype != torch.int32 or mask.dtype != torch.bool or neighbors.shape != mask.shape
-                or neighbors.dim() != 2 or neighbors.shape[0] != n or not neighbors.is_contiguous()
-                or not mask.is_contiguous()):
-            raise ValueError(f"neighbors and mask must be contiguous ({n}, K) int32 and bool")
+        _check_graph(neighbors, mask, n)
         if n and (int(neighbors.min()) < 0 or int(neighbors.max()) >= n):
             raise ValueError(f"neighbour indices must lie in [0, {n})")
     scratch = torch.empty(n * (5 * weights.d + weights.ff), dtype=torch.float32)

@@ -49,7 +49,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deepexplore.graph.observation import to_tensors
-from deepexplore.policy.attention import NeighbourAttention, NeighbourIndex, pad_tiny_graphs
+from deepexplore.policy import native
+from deepexplore.policy.attention import NeighbourAttention, NeighbourIndex, NeighbourList, pad_tiny_graphs
 from deepexplore.policy.inference import InferenceTrunk
 from deepexplore.policy.precision import MixedLinear, Precision, set_precision
 
@@ -306,6 +307,8 @@ class _GraphTrunk(nn.Module):
                 fast: InferenceTrunk | None) -> tuple[Tensor, Mapping[str, Tensor]]:
         """(encoded nodes, the observation they belong to: ``obs`` or its tiny-graph padding)."""
         graph = fast.neighbours(obs) if fast is not None else None
+        if fast is None and index is None and self._compiled_training(obs):
+            index = NeighbourList.from_obs(obs)  # the compiled kernels' attention, forward and backward
         if graph is None and index is None:
             obs = pad_tiny_graphs(obs, self.cfg.n_heads)
             index = self.index(obs)
@@ -313,6 +316,16 @@ class _GraphTrunk(nn.Module):
         if fast is not None:
             return fast.encode(features, graph if graph is not None else index), obs
         return self.encoder(features, index), obs
+
+
+    def _compiled_training(self, obs: Mapping[str, Tensor]) -> bool:
+        """Whether the modules' path (training's) may run the compiled attention kernels: fp32 on
+        the CPU, a head layout they take, ``compiled_kernels`` on."""
+        feats = obs["node_features"]
+        cfg = self.cfg
+        return (self.compiled_kernels and self.precision == "fp32" and feats.device.type == "cpu"
+                and feats.dtype == torch.float32 and obs["neighbors"].shape[-1] <= native.MAX_NEIGHBOURS
+                and native.supports(cfg.n_heads, cfg.embed_dim // cfg.n_heads))
 
 
 def pack_real_nodes(obs: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor] | None:

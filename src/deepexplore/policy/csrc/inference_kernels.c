@@ -452,3 +452,118 @@ int encode_layers(float *x, int64_t n, int64_t d, int64_t ff, int64_t n_layers, 
     }
     return 0;
 }
+
+/* ---------------------------------------------------------------------------------------------
+ * The neighbour attention's backward pass, for training on the CPU.
+ *
+ * torch's version is two SpMMs with the transposed pattern, an SDDMM and a row softmax's
+ * backward, each a pass over the whole pattern with its own index arithmetic; here each node's
+ * K neighbour rows are read once for all of it. The softmax weights are recomputed from q and k
+ * (one more pass of dot products, cheaper than storing and re-reading them). Single-threaded,
+ * so the scatters into gk and gv need no atomics.
+ */
+
+/* s[h][j] = a_h . rows[idx[j]]_h for the m rows idx, heads of W vectors each. */
+static inline __attribute__((always_inline)) void
+head_dots(const vf *a, const float *rows, int64_t ld, const int32_t *idx, int64_t m, const int64_t heads,
+          const int64_t W, float s[HMAX][KMAX])
+{
+    for (int64_t j = 0; j < m; j++) {
+        const vf *r = (const vf *)(rows + (int64_t)idx[j] * ld);
+        for (int64_t h = 0; h < heads; h++) {
+            vf p = a[h * W] * r[h * W];
+            for (int64_t w = 1; w < W; w++) p += a[h * W + w] * r[h * W + w];
+            s[h][j] = sum1(p);
+        }
+    }
+}
+
+static inline __attribute__((always_inline)) void
+attend_node_backward(int64_t i, const float *q, int64_t ldq, const float *k, int64_t ldk, const float *v,
+                     int64_t ldv, const int32_t *nbr, const uint8_t *mask, int64_t kk, const int64_t heads,
+                     const int64_t W, float scale, const float *g, int64_t ldg, float *gq, int64_t ldgq,
+                     float *gk, int64_t ldgk, float *gv, int64_t ldgv)
+{
+    float w[HMAX][KMAX], gw[HMAX][KMAX];
+    int32_t idx[KMAX];
+    int64_t m = 0;
+    for (int64_t j = 0; j < kk; j++) {
+        idx[m] = nbr[i * kk + j];
+        m += mask[i * kk + j] != 0;
+    }
+    const int64_t d = heads * W;
+    const vf *gi = (const vf *)(g + i * ldg);
+    vf *gqi = (vf *)(gq + i * ldgq);
+    if (m == 0) {  /* the node attended to itself: out_i = v_i */
+        vf *gvi = (vf *)(gv + i * ldgv);
+        for (int64_t t = 0; t < d; t++) {
+            gvi[t] += gi[t];
+            gqi[t] = SPLAT(0.f);
+        }
+        return;
+    }
+    const vf *qi = (const vf *)(q + i * ldq);
+    head_dots(qi, k, ldk, idx, m, heads, W, w);
+    head_dots(gi, v, ldv, idx, m, heads, W, gw);
+    for (int64_t h = 0; h < heads; h++) {
+        float top = -3.0e38f;
+        for (int64_t j = 0; j < m; j++) {
+            w[h][j] *= scale;
+            top = w[h][j] > top ? w[h][j] : top;
+        }
+        float total = 0.f;
+        for (int64_t j = 0; j < m; j++) {
+            w[h][j] = exp_nonpositive(SPLAT(w[h][j] - top))[0];
+            total += w[h][j];
+        }
+        const float inv = 1.f / total;
+        float dot = 0.f;  /* sum_j w_j gw_j */
+        for (int64_t j = 0; j < m; j++) {
+            w[h][j] *= inv;
+            dot += w[h][j] * gw[h][j];
+        }
+        for (int64_t j = 0; j < m; j++) gw[h][j] = w[h][j] * (gw[h][j] - dot) * scale;  /* d score */
+    }
+    vf acc[HMAX * WMAX];
+    for (int64_t t = 0; t < d; t++) acc[t] = SPLAT(0.f);
+    for (int64_t j = 0; j < m; j++) {
+        const vf *kj = (const vf *)(k + (int64_t)idx[j] * ldk);
+        vf *gkj = (vf *)(gk + (int64_t)idx[j] * ldgk);
+        vf *gvj = (vf *)(gv + (int64_t)idx[j] * ldgv);
+        for (int64_t h = 0; h < heads; h++) {
+            const float ds = gw[h][j], wj = w[h][j];
+            for (int64_t t = h * W; t < (h + 1) * W; t++) {
+                acc[t] += ds * kj[t];
+                gkj[t] += ds * qi[t];
+                gvj[t] += wj * gi[t];
+            }
+        }
+    }
+    for (int64_t t = 0; t < d; t++) gqi[t] = acc[t];
+}
+
+/* Gradients of neighbour_attention's output: gq (written), gk and gv (added to: the caller
+ * zeroes them), for the output's gradient g (n, heads*dh). Arguments and limits as
+ * neighbour_attention's; returns -1 (nothing written) when a size is out of range. */
+int neighbour_attention_backward(const float *q, int64_t ldq, const float *k, int64_t ldk, const float *v,
+                                 int64_t ldv, const int32_t *nbr, const uint8_t *mask, int64_t n, int64_t kk,
+                                 int64_t heads, int64_t dh, float scale, const float *g, int64_t ldg, float *gq,
+                                 int64_t ldgq, float *gk, int64_t ldgk, float *gv, int64_t ldgv)
+{
+    if (dh % 16 != 0 || dh > 64 || dh <= 0 || heads > HMAX || heads <= 0 || kk > KMAX || kk < 0) return -1;
+    const int64_t W = dh / VW;
+    if (dh == 16 && heads == 4) {
+        for (int64_t i = 0; i < n; i++)
+            attend_node_backward(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 4, 16 / VW, scale, g, ldg, gq, ldgq, gk,
+                                 ldgk, gv, ldgv);
+    } else if (dh == 16 && heads == 8) {
+        for (int64_t i = 0; i < n; i++)
+            attend_node_backward(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, 8, 16 / VW, scale, g, ldg, gq, ldgq, gk,
+                                 ldgk, gv, ldgv);
+    } else {
+        for (int64_t i = 0; i < n; i++)
+            attend_node_backward(i, q, ldq, k, ldk, v, ldv, nbr, mask, kk, heads, W, scale, g, ldg, gq, ldgq, gk,
+                                 ldgk, gv, ldgv);
+    }
+    return 0;
+}
