@@ -103,7 +103,7 @@ class EncoderLayer(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dim)
         self.ff = FeedForward(embed_dim, ff_dim)
 
-    def forward(self, x: Tensor, index: NeighbourIndex) -> Tensor:
+    def forward(self, x: Tensor, index: NeighbourIndex | NeighbourList) -> Tensor:
         x = x + self.attn(self.norm1(x), index)
         return x + self.ff(self.norm2(x))
 
@@ -118,7 +118,7 @@ class Encoder(nn.Module):
             EncoderLayer(cfg.embed_dim, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.n_layers)
         )
 
-    def forward(self, features: Tensor, index: NeighbourIndex) -> Tensor:
+    def forward(self, features: Tensor, index: NeighbourIndex | NeighbourList) -> Tensor:
         h = self.embed(features)
         for layer in self.layers:
             h = layer(h, index)
