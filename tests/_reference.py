@@ -46,3 +46,14 @@ def assert_same_csr(a, b) -> None:
     np.testing.assert_array_equal(a.indptr, b.indptr)
     np.testing.assert_array_equal(a.indices, b.indices)
     assert a.data.tobytes() == b.data.tobytes()
+
+
+def outputs_and_gradients(net, batch):
+    """(the network's detached outputs on ``batch``, its parameters' gradients of the sum of the
+    squared finite outputs): one training-like forward and backward pass, for comparing paths."""
+    import torch
+
+    net.zero_grad()
+    out = net(batch)
+    out[torch.isfinite(out)].square().sum().backward()
+    return out.detach(), [p.grad.clone() for p in net.parameters()]

@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from _reference import outputs_and_gradients
 from deepexplore.graph.observation import to_tensors
 from deepexplore.policy import native
 from deepexplore.policy.attention import NeighbourIndex, NeighbourList, dense_masked_attention, neighbour_attention
@@ -86,6 +87,16 @@ def test_attention_backward_equals_torch_kernels(heads: int, head_dim: int, dupl
 
 
 @needs_kernels
+def test_attention_backward_refuses_mismatched_arguments() -> None:
+    nb, mask = torch.zeros(4, 2, dtype=torch.int32), torch.ones(4, 2, dtype=torch.bool)
+    x = torch.zeros(4, 16)
+    with pytest.raises(ValueError, match="grad_out must be \\(4, 16\\)"):
+        native.neighbour_attention_backward(x, x, x, nb, mask, 1, 0.25, torch.zeros(4, 8))
+    with pytest.raises(ValueError, match="int32 and bool"):
+        native.neighbour_attention_backward(x, x, x, nb.long(), mask, 1, 0.25, x)
+
+
+@needs_kernels
 @pytest.mark.parametrize("net_cls", [PolicyNet, QNet])
 def test_training_path_gradients_equal_with_both_kernels(net_cls) -> None:
     """A training step's forward and backward through the compiled attention equal torch's."""
@@ -97,10 +108,7 @@ def test_training_path_gradients_equal_with_both_kernels(net_cls) -> None:
     results = []
     for compiled in (True, False):
         net.compiled_kernels = compiled
-        net.zero_grad()
-        out = net(batch)
-        out[torch.isfinite(out)].square().sum().backward()
-        results.append((out.detach(), [p.grad.clone() for p in net.parameters()]))
+        results.append(outputs_and_gradients(net, batch))
     (a, grads_a), (b, grads_b) = results
     finite = torch.isfinite(b)
     assert torch.equal(torch.isfinite(a), finite)

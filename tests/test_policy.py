@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from _reference import outputs_and_gradients
 from deepexplore.graph.observation import CRITIC_KEYS, to_tensors, trim
 from deepexplore.policy.attention import (
     NeighbourAttention,
@@ -448,10 +449,7 @@ def test_packed_batches_give_the_padded_batches_outputs_and_gradients(net_cls) -
     results = []
     for pack in (True, False):
         net.pack_batches = pack
-        net.zero_grad()
-        out = net(batch)
-        out[torch.isfinite(out)].square().sum().backward()
-        results.append((out.detach(), [p.grad.clone() for p in net.parameters()]))
+        results.append(outputs_and_gradients(net, batch))
     (packed, packed_grads), (padded, padded_grads) = results
     assert torch.equal(torch.isfinite(packed), torch.isfinite(padded))
     finite = torch.isfinite(padded)
