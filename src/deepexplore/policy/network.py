@@ -204,7 +204,7 @@ class _GraphTrunk(nn.Module):
         #: False keeps torch's sparse kernels (the benchmarks' baseline, the tests' reference).
         self.compiled_kernels = True
         #: Padded batches are encoded as one graph of their real nodes (:func:`pack_real_nodes`);
-        #: False encodes every padded row (the baseline of ``benchmarks/bench_training.py``).
+        #: False encodes every padded row (the baseline of ``benchmarks/bench_sac_update.py``).
         self.pack_batches = True
         self._inference: tuple[tuple[Tensor, ...], list[int], tuple[bool, bool], InferenceTrunk] | None = None
 
@@ -316,7 +316,6 @@ class _GraphTrunk(nn.Module):
         if fast is not None:
             return fast.encode(features, graph if graph is not None else index), obs
         return self.encoder(features, index), obs
-
 
     def _compiled_training(self, obs: Mapping[str, Tensor]) -> bool:
         """Whether the modules' path (training's) may run the compiled attention kernels: fp32 on
