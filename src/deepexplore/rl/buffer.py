@@ -243,14 +243,15 @@ def pack_records(recs: list[dict]) -> dict[str, Any]:
         "n_nodes": torch.tensor([r["node_features"].shape[0] for r in recs], dtype=torch.int64),
     }
     for k in keys:
+        dtype = _widest(recs, k)  # found once per key: once per record would be quadratic in the pool size
         if k in NEIGHBOUR_KEYS:
             # Sparse graphs differ in neighbour width from graph to graph: pad with masked slots.
             width = max(r[k].shape[1] for r in recs)
-            arr = np.concatenate([_pad_slots(r[k].astype(_widest(recs, k), copy=False), width) for r in recs], axis=0)
+            arr = np.concatenate([_pad_slots(r[k].astype(dtype, copy=False), width) for r in recs], axis=0)
         elif k in NODE_KEYS:
-            arr = np.concatenate([r[k].astype(_widest(recs, k), copy=False) for r in recs], axis=0)
+            arr = np.concatenate([r[k].astype(dtype, copy=False) for r in recs], axis=0)
         else:
-            arr = np.stack([r[k].astype(_widest(recs, k), copy=False) for r in recs])
+            arr = np.stack([r[k].astype(dtype, copy=False) for r in recs])
         pool[k] = torch.from_numpy(np.ascontiguousarray(arr))
     return pool
 
