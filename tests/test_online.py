@@ -350,6 +350,36 @@ def test_a_goal_without_progress_is_blacklisted():
     assert engine.blacklist_m == [pytest.approx(goals[0])]
 
 
+class AlternatingPlanner:
+    """Chooses two frontier nodes in turn, one per decision: the flip of a nearest-frontier
+    choice as a robot passes the midpoint between two nodes, with no progress towards either."""
+
+    name = "alternating"
+
+    def reset(self, sim) -> None:
+        self.calls = 0
+
+    def plan(self, sim) -> int:
+        dist, _ = sim.graph.shortest_paths(sim.current)
+        cand = sim.frontier_candidates(np.isfinite(dist))
+        self.calls += 1
+        return int(cand[0] if self.calls % 2 else cand[-1])
+
+
+def test_goals_chosen_in_turn_without_progress_are_blacklisted():
+    """Two goals chosen in turn each keep their own progress record: the flip does not restart
+    the timeout, so one of them is blacklisted once progress_timeout has passed."""
+    robot = FakeRobot()
+    robot.scan()
+    engine = ExplorationEngine(EngineConfig(progress_timeout=30.0), planner=AlternatingPlanner())
+    plans = [engine.update(robot.grid(), robot.pose, stamp=t) for t in np.arange(0.0, 29.5, 0.5)]
+    assert len({tuple(np.round(p.goal, 3)) for p in plans}) == 2 and engine.stats["blacklisted"] == 0
+    for t in np.arange(29.5, 32.0, 0.5):  # the robot stands still: no progress towards either
+        plan = engine.update(robot.grid(), robot.pose, stamp=t)
+    assert engine.stats["blacklisted"] >= 1 and plan.status == "exploring"
+    assert engine.blacklist_m[0] in [pytest.approx(p.goal) for p in plans[:2]]
+
+
 def test_a_frontier_the_robot_cannot_clear_is_given_up_and_exploration_ends():
     """An unknown hole the robot's scans never resolve (the grid never changes): the robot
     goes there, stands at the goal, which is blacklisted after ARRIVED_S, and the engine

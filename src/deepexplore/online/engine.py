@@ -66,6 +66,12 @@ PROGRESS_M = 0.1
 #: scans from there did not clear the frontier, so waiting out progress_timeout gains nothing.
 #: Twice gmapping's map_update_interval (5 s), so that a map with the last scans in it can come.
 ARRIVED_S = 10.0
+#: Decisions a goal's progress record outlives its last choice by. A planner that alternates
+#: between goals (the nearest frontier seen from the robot's node flips as the robot passes the
+#: midpoint between two nodes) re-chooses each every other decision; with one record per goal
+#: that flip would restart the timeout at every decision and the robot would drive between them
+#: for ever. Three keeps such records alive and lets a goal left for good be forgotten.
+TRACK_DECISIONS = 3
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
@@ -97,7 +103,8 @@ class EngineConfig:
       path length, not straight-line distance, so that a detour around a rack is progress),
       and so is a goal the robot has stood at for ``ARRIVED_S`` (10 s, twice gmapping's map
       interval) that is still chosen (its scans from there do not clear it); None never
-      blacklists.
+      blacklists. Each goal chosen in the last ``TRACK_DECISIONS`` decisions keeps its own
+      record, so a planner that alternates between goals does not restart the timeout.
       Time is the ``stamp`` passed to ``update`` (else the monotonic clock).
     - ``blacklist_radius``: nodes and frontier cells this close to a blacklisted goal are
       skipped from then on.
@@ -253,6 +260,7 @@ class _Track:
     goal: tuple[float, float]
     best: float
     since: float
+    last: int  # the engine's update count when this goal was last chosen
     arrived: float | None = None
 
 
@@ -312,7 +320,7 @@ class ExplorationEngine:
         self._visited_m: set[tuple[float, float]] = set()
         self.blacklist_m: list[tuple[float, float]] = []
         self._start_m: tuple[float, float] | None = None
-        self._track: _Track | None = None
+        self._tracks: list[_Track] = []  # progress records of the recently chosen goals
         self._planner_stale = True
         self._cell_frontiers: FrontierMap | None = None
         self.stats = {"updates": 0, "rebuild: flip": 0, "rebuild: growth": 0, "rebuild: relocate": 0,
@@ -600,17 +608,21 @@ class ExplorationEngine:
         goal is due for the blacklist."""
         if self.config.progress_timeout is None:
             return True
-        tr = self._track
-        if tr is None or math.hypot(goal[0] - tr.goal[0], goal[1] - tr.goal[1]) > self.frame.resolution + 1e-9:
-            self._track = _Track(goal, d, now)
+        decision = self.stats["updates"]
+        self._tracks = [t for t in self._tracks if decision - t.last <= TRACK_DECISIONS]
+        tr = next((t for t in self._tracks
+                   if math.hypot(goal[0] - t.goal[0], goal[1] - t.goal[1]) <= self.frame.resolution + 1e-9), None)
+        if tr is None:
+            self._tracks.append(_Track(goal, d, now, decision))
             return True
+        tr.last = decision
         if d <= self.frame.resolution:
             tr.arrived = now if tr.arrived is None else tr.arrived
         if d < tr.best - PROGRESS_M:
             tr.best, tr.since = d, now
         if (now - tr.since >= self.config.progress_timeout
                 or (tr.arrived is not None and now - tr.arrived >= min(ARRIVED_S, self.config.progress_timeout))):
-            self._track = None
+            self._tracks.remove(tr)
             return False
         return True
 
@@ -625,7 +637,7 @@ class ExplorationEngine:
                     waypoint=wp, goal=goal, path=choice.path, source=choice.source, frontiers=frontiers)
 
     def _done(self, xy: tuple[float, float], counts: dict[str, int]) -> Plan:
-        self._track = None
+        self._tracks = []
         left = [f"{v} {k}" for k, v in counts.items() if k != "frontier" and v]
         reason = (f"no reachable frontier left for a robot of radius {self.config.robot_radius:g} m"
                   + (f" (frontier cells left out: {', '.join(left)})" if left else ""))
