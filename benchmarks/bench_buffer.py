@@ -38,14 +38,12 @@ def grown(source: ReplayBuffer, size: int) -> ReplayBuffer:
     """A buffer of ``size`` transitions: ``source``'s in turn, each with its own graph records."""
     out = ReplayBuffer(size, n_step=source.n_step, gamma=source.gamma)
     items = list(source._items)
-    copies: dict[int, dict] = {}
     for i in range(size):
         t = items[i % len(items)]
-        if i >= len(items):  # a repeat: fresh records (shared between its own fields as in the source)
-            if i % len(items) == 0:
-                copies = {}
-            t = t._replace(**{f: copies.setdefault(id(getattr(t, f)), copy.deepcopy(getattr(t, f)))
-                              for f in GRAPH_FIELDS})
+        if i % len(items) == 0 and i:  # a new repeat: fresh records, shared between transitions as in the source
+            memo: dict[int, object] = {}
+        if i >= len(items):
+            t = t._replace(**{f: copy.deepcopy(getattr(t, f), memo) for f in GRAPH_FIELDS})
         out._items.append(t)
     return out
 
