@@ -1,4 +1,5 @@
-"""Rollout planner: policy improvement over the utility planner by simulated rollouts."""
+"""Rollout planner: policy improvement over a base planner (utility, or a trained policy) by
+simulated rollouts."""
 
 from __future__ import annotations
 
@@ -32,9 +33,48 @@ def test_rollouts_shorten_the_base_planners_path(seed) -> None:
     assert improved.distance_cells <= base.distance_cells + 1e-9
 
 
+POLICY_BASE = "base='drl:checkpoint=compact'"
+
+
+def test_one_candidate_is_the_policy_base() -> None:
+    a = run_discrete_episode(Explorer(_small(1)), make_planner("drl:checkpoint=compact"))
+    planner = make_planner(f"rollout:candidates=1,{POLICY_BASE}")
+    b = run_discrete_episode(Explorer(_small(1)), planner)
+    assert planner.rollouts == 0
+    assert a.trajectory == b.trajectory and a.distance_cells == b.distance_cells
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_rollouts_shorten_the_policy_bases_path(seed) -> None:
+    """Every rollout continues a copy of the policy planner with its whole state (commitment,
+    loop guard), so the rollout planner is exactly one step of policy improvement: never longer
+    than its deterministic base."""
+    base = run_discrete_episode(Explorer(_small(seed)), make_planner("drl:checkpoint=compact"))
+    planner = make_planner(f"rollout:candidates=3,{POLICY_BASE}")
+    improved = run_discrete_episode(Explorer(_small(seed)), planner)
+    assert improved.success and base.success
+    assert planner.rollouts > 0
+    assert improved.distance_cells <= base.distance_cells + 1e-9
+
+
+def test_release_makes_a_policy_base_decide_afresh() -> None:
+    sim = Explorer(_small(1))
+    sim.reset()
+    planner = make_planner(f"rollout:candidates=2,{POLICY_BASE}")
+    planner.reset(sim)
+    assert planner.plan(sim) is not None
+    assert planner.goal_node(sim) is not None  # the waypoint the policy committed to
+    planner.release()
+    assert planner.goal_node(sim) is None
+
+
 def test_bad_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="candidates must be >= 1"):
         make_planner("rollout:candidates=0")
+    with pytest.raises(ValueError, match="itself a rollout planner"):
+        make_planner("rollout:base=rollout")
+    with pytest.raises(ValueError, match="neither ranks goals.*base=utility"):
+        make_planner("rollout:base=nearest")
 
 
 def test_continuous_motion_is_refused_before_any_episode() -> None:

@@ -283,6 +283,13 @@ class DRLPlanner:
         self._known_when_left[int(sim.graph.keys[sim.current])] = sim.known_reachable
         return target
 
+    def release(self) -> None:
+        """Drop the kept waypoint and any rescue, so that the next :meth:`plan` decides afresh
+        (rules 2-3 skipped once): for a teacher asked at the states of another planner's
+        trajectory, whose earlier plan the robot need not have followed."""
+        self._goal = None
+        self._rescue_key = None
+
     def goal_node(self, sim: Explorer) -> int | None:
         """The dense node the planner is committed to, or None."""
         return None if self._goal is None else int(sim.graph.index_of_key[self._goal[0]])

@@ -1,15 +1,25 @@
-"""Rollout planner: one step of policy improvement over the utility planner, by simulation.
+"""Rollout planner: one step of policy improvement over a base planner, by simulation.
 
-At every decision the base planner ranks its candidate goals; the distinct first steps towards
-the best ``candidates`` of them are tried, each in a copy of the episode that moves there and
-lets the base planner finish the exploration on the true map; the first step with the shortest
-total path wins (ties go to the base planner's own choice, so the planner is never worse than
-its base on the rollouts it measured). This is the classic rollout algorithm (Bertsekas'
-"rollout", one step of policy iteration with Monte-Carlo evaluation): its cost-to-go estimates
-use the ground truth, so like the oracle it is *privileged* -- a teacher for imitation and a
-yardstick, not a competitor of the belief-only planners. Its choices differ from the base's
-only where the base's own future would be measurably shorter, which keeps them closer to what
-a policy that sees the belief alone can imitate than the oracle's map-wide tour.
+At every decision the base planner's best few first steps are tried, each in a copy of the
+episode that takes that step and lets the base planner finish the exploration on the true map;
+the first step with the shortest total path wins (ties go to the base planner's own choice, so
+the planner is never worse than its base on the rollouts it measured). This is the classic
+rollout algorithm (Bertsekas' "rollout", one step of policy iteration with Monte-Carlo
+evaluation): its cost-to-go estimates use the ground truth, so like the oracle it is
+*privileged* -- a teacher for imitation and a yardstick, not a competitor of the belief-only
+planners. Its choices differ from the base's only where the base's own future would be
+measurably shorter, which keeps them closer to what a policy that sees the belief alone can
+imitate than the oracle's map-wide tour.
+
+Two kinds of base (``base``, a planner spec):
+
+- a **goal-ranking planner** (``utility``, the default, with ``potential_scale=1.0``): the
+  candidates are the first steps towards its best-ranked goals (``ranked_targets``);
+- a **trained policy** (``drl:checkpoint=...``): the candidates are the policy's best slots at
+  each fresh decision, and the rollout planner acts *through* the policy's own acting rules
+  (``DRLPlanner``'s ``chooser`` hook: rescue, commitment and loop guard as the policy ships),
+  only the slot is chosen by the rollouts. Improving on the learned policy itself, rather than
+  on a classical planner, is what makes imitation of this teacher expert iteration.
 
 Cost: ``candidates`` rollouts of the rest of the episode per decision (~0.1-0.4 s on a
 640 x 480 Dungeon map), so it is meant for labelling, not for real-time planning.
@@ -18,10 +28,48 @@ Cost: ``candidates`` rollouts of the rest of the episode per decision (~0.1-0.4 
 from __future__ import annotations
 
 import copy
+import math
+
+import torch
 
 from deepexplore.planners.base import first_step_towards
-from deepexplore.planners.utility import UtilityFrontierPlanner
+from deepexplore.planners.drl import Decision, DRLPlanner
 from deepexplore.sim.explorer import Explorer
+
+
+class _FirstSlot:
+    """A chooser that takes ``slot`` at the first decision and the policy's own slot after it:
+    a rollout of "this slot now, then the policy"."""
+
+    def __init__(self, slot: int):
+        self.slot: int | None = slot
+
+    def reset(self, sim: Explorer) -> None:
+        pass
+
+    def __call__(self, sim: Explorer, decision: Decision) -> int:
+        slot, self.slot = self.slot, None
+        return decision.slot if slot is None else slot
+
+
+class _RolloutChooser:
+    """The DRL base's chooser: the best of the policy's top slots by rollouts."""
+
+    def __init__(self, owner: "RolloutPlanner"):
+        self.owner = owner
+
+    def reset(self, sim: Explorer) -> None:
+        pass
+
+    def __call__(self, sim: Explorer, decision: Decision) -> int:
+        logits = decision.logits
+        order = [decision.slot] + [int(s) for s in torch.argsort(logits, descending=True)
+                                   if int(s) != decision.slot]
+        slots = [s for s in order[: self.owner.candidates] if math.isfinite(float(logits[s]))]
+        if len(slots) <= 1:
+            return decision.slot
+        lengths = [self.owner._policy_rollout(sim, s) for s in slots]
+        return slots[min(range(len(slots)), key=lambda i: (lengths[i], i))]
 
 
 class RolloutPlanner:
@@ -29,22 +77,74 @@ class RolloutPlanner:
 
     name = "rollout"
 
-    def __init__(self, candidates: int = 4, potential_scale: float = 1.0, gain_scale: float = 1.0,
-                 patience: int = 5, max_rollout_steps: int | None = None):
+    def __init__(self, candidates: int = 4, base: str = "utility:potential_scale=1.0",
+                 max_rollout_steps: int | None = None):
+        from deepexplore.planners import make_planner, parse_planner_spec  # the registry imports this module
+
         if candidates < 1:
             raise ValueError(f"rollout candidates must be >= 1, got {candidates}")
+        if parse_planner_spec(base)[0] == "rollout":
+            raise ValueError(f"rollout base {base!r} is itself a rollout planner: give a planner to improve on, "
+                             "e.g. base=utility or base='drl:checkpoint=compact'")
         self.candidates = int(candidates)
-        self.base_settings = dict(potential_scale=potential_scale, gain_scale=gain_scale, patience=patience)
+        self.base_spec = base
         self.max_rollout_steps = max_rollout_steps
+        self._make_base = lambda: make_planner(base)
+        self.base = self._make_base()  # a policy base loads its checkpoint once, here
+        self.policy_base = isinstance(self.base, DRLPlanner)
+        if not self.policy_base and not hasattr(self.base, "ranked_targets"):
+            raise ValueError(f"rollout base {base!r} neither ranks goals (ranked_targets) nor is a trained "
+                             "policy: use base=utility or base='drl:checkpoint=PATH'")
+        if self.policy_base:
+            self.base.chooser = _RolloutChooser(self)
 
     def reset(self, sim: Explorer) -> None:
-        self.base = UtilityFrontierPlanner(**self.base_settings)
+        if not self.policy_base:
+            self.base = self._make_base()  # a fresh blacklist and goal per episode
         self.base.reset(sim)
         self.rollouts = 0
         self._goal: int | None = None
 
+    def release(self) -> None:
+        """Drop a policy base's kept waypoint, so that the next decision is made afresh (a DAgger
+        teacher labelling the states of another planner's trajectory)."""
+        if self.policy_base:
+            self.base.release()
+
+    def goal_node(self, sim: Explorer) -> int | None:
+        """The goal whose first step the last decision took (the base's own goal if it kept it)."""
+        return self.base.goal_node(sim) if self.policy_base else self._goal
+
+    # ------------------------------------------------------------------ rollouts
+    def _finish(self, trial: Explorer, runner) -> float:
+        """Let ``runner`` finish ``trial`` as the benchmark plays it; the episode's total path."""
+        limit = trial.config.max_steps if self.max_rollout_steps is None else trial.steps + self.max_rollout_steps
+        while not trial.done and trial.steps < limit:
+            nxt = runner.plan(trial)
+            if nxt is None:
+                nxt = trial.rescue_step()
+            if nxt is None:
+                break
+            trial.move_to(nxt)
+        self.rollouts += 1
+        # An unfinished rollout is charged as if the rest cost the whole map again.
+        return trial.travel_distance + (0.0 if trial.done else float(sum(trial.map.shape)) * 4)
+
+    @staticmethod
+    def _trial(sim: Explorer) -> Explorer:
+        # The ground-truth map is read-only: share it instead of copying it per rollout.
+        return copy.deepcopy(sim, memo={id(sim.map): sim.map})
+
+    def _policy_rollout(self, sim: Explorer, slot: int) -> float:
+        """Total path if the policy base takes ``slot`` at this decision and acts greedily after."""
+        base = self.base
+        # The copy shares the network (read-only) and replays this decision with the slot forced.
+        shared = {id(base.policy): base.policy, id(base._forward): base._forward,
+                  id(base.chooser): _FirstSlot(slot)}
+        return self._finish(self._trial(sim), copy.deepcopy(base, memo=shared))
+
     def _first_steps(self, sim: Explorer) -> list[int]:
-        """Distinct first steps towards the base planner's best goals, its own choice first."""
+        """Distinct first steps towards a goal-ranking base's best goals, its own choice first."""
         ranked, _, pred = self.base.ranked_targets(sim)
         steps: list[int] = []
         self._goals: list[int] = []  # the goal each first step was found for
@@ -57,33 +157,21 @@ class RolloutPlanner:
                     break
         return steps
 
-    def goal_node(self, sim: Explorer) -> int | None:
-        """The goal whose first step the last decision took (the base's own goal if it kept it)."""
-        return self._goal
-
-    def _rollout_length(self, sim: Explorer, step: int) -> float:
-        """Total path of the episode if the robot moves to ``step`` and the base finishes it."""
-        # The ground-truth map is read-only: share it instead of copying it per rollout.
-        trial = copy.deepcopy(sim, memo={id(sim.map): sim.map})
-        base = copy.deepcopy(self.base)  # with its blacklist and current goal
+    def _step_rollout(self, sim: Explorer, step: int) -> float:
+        """Total path if the robot moves to ``step`` and a goal-ranking base finishes it."""
+        trial = self._trial(sim)
         trial.move_to(step)
-        limit = trial.config.max_steps if self.max_rollout_steps is None else trial.steps + self.max_rollout_steps
-        while not trial.done and trial.steps < limit:
-            nxt = base.plan(trial)
-            if nxt is None:
-                break
-            trial.move_to(nxt)
-        self.rollouts += 1
-        # An unfinished rollout is charged as if the rest cost the whole map again.
-        return trial.travel_distance + (0.0 if trial.done else float(sum(trial.map.shape)) * 4)
+        return self._finish(trial, copy.deepcopy(self.base))  # with its blacklist and current goal
 
     def plan(self, sim: Explorer) -> int | None:
+        if self.policy_base:
+            return self.base.plan(sim)  # the rollouts run in its chooser, at fresh decisions
         steps = self._first_steps(sim)
         if not steps:
             self._goal = None
             return self.base.plan(sim)
         if len(steps) > 1:
-            lengths = [self._rollout_length(sim, s) for s in steps]
+            lengths = [self._step_rollout(sim, s) for s in steps]
             best = min(range(len(steps)), key=lambda i: (lengths[i], i))
         else:
             best = 0

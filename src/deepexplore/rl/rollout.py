@@ -78,7 +78,10 @@ class DaggerChooser:
     rarefied graph the sparse neighbour most on the way to its goal
     (:func:`sparse_teacher_slot`; the goal is the teacher's ``goal_node`` where it has one,
     else its next step). Where no label exists (the teacher sees nothing left, or no sparse
-    neighbour is closer to its goal) the policy acts and nothing is recorded.
+    neighbour is closer to its goal) the policy acts and nothing is recorded. A teacher that
+    keeps waypoints between decisions and can drop them (``release()``: a policy, or a rollout
+    planner over one) is released first, so its label is a fresh decision at the student's
+    state, not the rest of a plan made at a state the student has left.
 
     A policy teacher (distillation: a ``drl`` planner loaded from a checkpoint) scores the
     student's own observation, dense or sparse alike (``DRLPlanner.slot_logits``: its network,
@@ -106,6 +109,9 @@ class DaggerChooser:
         return int(torch.argmax(probs)), probs.numpy().astype(np.float32)
 
     def label(self, sim: Explorer, decision: Decision) -> int | None:
+        release = getattr(self.teacher, "release", None)
+        if release is not None:  # a teacher that keeps waypoints: decide afresh at the student's state
+            release()
         step = self.teacher.plan(sim)
         if step is None:
             return None

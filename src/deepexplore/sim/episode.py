@@ -28,7 +28,7 @@ from typing import Callable, Literal, Protocol
 import numpy as np
 
 from deepexplore.config import SimConfig, check_motion
-from deepexplore.graph.lattice import first_step_towards, lattice_axes
+from deepexplore.graph.lattice import lattice_axes
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.continuous import ContinuousExplorer
 from deepexplore.sim.explorer import Explorer
@@ -162,16 +162,6 @@ def _planner_name(planner) -> str:
 
 
 # ------------------------------------------------------------------------------ discrete
-def _rescue_step(sim: Explorer) -> int | None:
-    """When the planner finds nothing on its graph: the first step towards the frontier that
-    the graph missed (``Explorer.anchor_frontier`` adds the nodes), or None if none is left."""
-    node = sim.anchor_frontier()
-    if node is None or node == sim.current:
-        return None
-    _, pred = sim.graph.shortest_paths(sim.current)
-    return first_step_towards(pred, sim.current, node)
-
-
 def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
                          on_step: Callable[[Explorer], None] | None = None) -> EpisodeResult:
     """Explore until done, until the planner gives up, or for ``max_steps`` decisions.
@@ -194,7 +184,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         t0 = time.perf_counter()
         target = planner.plan(sim)
         if target is None:
-            target = _rescue_step(sim)
+            target = sim.rescue_step()
         times.append(time.perf_counter() - t0 + update_s)
         if target is None:
             reason = "no_target"

@@ -24,6 +24,7 @@ from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.anchors import anchor_frontier
 from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph, node_features
+from deepexplore.graph.lattice import first_step_towards
 from deepexplore.graph.observation import GraphObs
 from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.sensing.belief import FREE, OCCUPIED, new_belief
@@ -331,6 +332,15 @@ class Explorer:
         if node is not None:
             self.anchor_rescues += 1
         return node
+
+    def rescue_step(self) -> int | None:
+        """When the planner finds nothing on its graph: the first step towards the frontier that
+        the graph missed (:meth:`anchor_frontier` adds the nodes), or None if none is left."""
+        node = self.anchor_frontier()
+        if node is None or node == self.current:
+            return None
+        _, pred = self.graph.shortest_paths(self.current)
+        return first_step_towards(pred, self.current, node)
 
     def neighbour_nodes(self) -> np.ndarray:
         """Node indices of the collision-free neighbours of the robot's node (itself included)."""
