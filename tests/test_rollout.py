@@ -82,3 +82,30 @@ def test_continuous_motion_is_refused_before_any_episode() -> None:
     from deepexplore.config import LARGE
     with pytest.raises(ValueError, match="rollout.*only in discrete motion.*--motion discrete"):
         run_benchmark(["nearest", "rollout"], ["office:100"], config=LARGE, progress=False)
+
+
+def test_a_dagger_teacher_labels_afresh_where_the_student_went_its_own_way() -> None:
+    """A policy-based rollout teacher keeps its waypoint between its own decisions; asked by
+    DAgger at a state the student reached by another step, it must decide from there, not
+    continue towards the waypoint it chose at the state before."""
+    import numpy as np
+
+    from deepexplore.rl.rollout import DaggerChooser
+
+    start = Explorer(_small(4))
+    start.reset()
+    teacher = make_planner(f"rollout:candidates=1,{POLICY_BASE}")
+    student = make_planner("drl:checkpoint=compact")
+    fresh = make_planner("drl:checkpoint=compact")
+    for away in start.neighbour_nodes():
+        sim = Explorer(_small(4))
+        sim.reset()
+        chooser = DaggerChooser(teacher, beta=0.0, rng=np.random.default_rng(0), tolerance=0.0)
+        chooser.reset(sim)
+        if int(away) in (teacher.plan(sim), sim.current):
+            continue
+        sim.move_to(int(away))
+        student.reset(sim)
+        decision = student.decide(sim)
+        fresh.reset(sim)
+        assert decision.node(chooser.label(sim, decision)) == fresh.plan(sim)
