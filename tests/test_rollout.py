@@ -109,3 +109,44 @@ def test_a_dagger_teacher_labels_afresh_where_the_student_went_its_own_way() -> 
         decision = student.decide(sim)
         fresh.reset(sim)
         assert decision.node(chooser.label(sim, decision)) == fresh.plan(sim)
+
+
+def test_the_improved_policy_keeps_near_ties_and_moves_mass_to_clearly_shorter_slots() -> None:
+    import numpy as np
+    import torch
+
+    from deepexplore.planners.rollout import improved_policy
+
+    logits = torch.tensor([2.0, 1.0, 0.0, float("-inf")])
+    base = torch.softmax(logits, -1).numpy()
+    same = improved_policy(logits, [0, 1, 2], [500.0, 500.0, 500.0], temperature=10.0)
+    assert np.allclose(same, base, atol=1e-6) and same[3] == 0
+    # Slot 1 is 30 cells shorter than slot 0: three temperatures, so it takes the lead.
+    better = improved_policy(logits, [0, 1], [530.0, 500.0], temperature=10.0)
+    assert better.argmax() == 1 and np.isclose(better.sum(), 1.0) and better[3] == 0
+    # A slot not rolled out counts as the longest measured one.
+    assert np.isclose(better[2] / better[0], base[2] / base[0])
+    # Colder, the target follows the rollouts alone.
+    assert improved_policy(logits, [0, 1], [530.0, 500.0], temperature=0.1)[1] > 0.999
+
+
+def test_a_policy_based_rollout_teacher_gives_dagger_soft_targets() -> None:
+    import numpy as np
+
+    from deepexplore.rl.rollout import DaggerChooser
+
+    sim = Explorer(_small(2))
+    sim.reset()
+    teacher = make_planner(f"rollout:candidates=3,{POLICY_BASE}")
+    chooser = DaggerChooser(teacher, beta=0.0, rng=np.random.default_rng(0), tolerance=0.0)
+    student = make_planner("drl:checkpoint=compact")
+    student.chooser = chooser
+    run_discrete_episode(sim, student)
+    assert chooser.samples and all(len(sample) == 3 for sample in chooser.samples)
+    for obs, label, probs in chooser.samples:
+        # The label is the rollouts' pick; the target may still prefer a near-tied slot the
+        # base ranked higher (within a few temperatures), so the label need only carry mass.
+        assert np.isclose(probs.sum(), 1.0) and probs[label] > 0
+        assert probs.shape == (obs["neighbors"].shape[1],)
+    # Soft where the rollouts graded the slots: not every target is one-hot.
+    assert any(probs.max() < 0.99 for _, _, probs in chooser.samples)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import torch
 
 from deepexplore.planners.base import first_step_towards
@@ -53,23 +54,43 @@ class _FirstSlot:
 
 
 class _RolloutChooser:
-    """The DRL base's chooser: the best of the policy's top slots by rollouts."""
+    """The DRL base's chooser: the best of the policy's top slots by rollouts. ``last`` keeps
+    the latest decision's ``(decision, slots, lengths, chosen slot)`` for the soft targets."""
 
     def __init__(self, owner: "RolloutPlanner"):
         self.owner = owner
+        self.last: tuple[Decision, list[int], list[float], int] | None = None
 
     def reset(self, sim: Explorer) -> None:
-        pass
+        self.last = None
 
     def __call__(self, sim: Explorer, decision: Decision) -> int:
         logits = decision.logits
         order = [decision.slot] + [int(s) for s in torch.argsort(logits, descending=True)
                                    if int(s) != decision.slot]
         slots = [s for s in order[: self.owner.candidates] if math.isfinite(float(logits[s]))]
-        if len(slots) <= 1:
-            return decision.slot
-        lengths = [self.owner._policy_rollout(sim, s) for s in slots]
-        return slots[min(range(len(slots)), key=lambda i: (lengths[i], i))]
+        lengths = [self.owner._policy_rollout(sim, s) for s in slots] if len(slots) > 1 else [0.0]
+        chosen = slots[min(range(len(slots)), key=lambda i: (lengths[i], i))]
+        self.last = (decision, slots, lengths, chosen)
+        return chosen
+
+
+def improved_policy(logits: torch.Tensor, slots: list[int], lengths: list[float], temperature: float) -> np.ndarray:
+    """The base policy re-weighted by its rollouts: ``pi(a) ∝ pi0(a) exp(-(L_a - min L) / T)``.
+
+    ``pi0`` is the softmax of the base's ``logits``; ``L_a`` the rollout length of slot ``a``,
+    the longest measured one for slots not rolled out (no rollout showed them any better).
+    This is the KL-regularised step of policy improvement (the maximiser of
+    ``E_pi[-L] - T KL(pi || pi0)``): near-ties keep the base's preferences, and only a rollout
+    that is shorter by several ``T`` (cells) moves the mass. As a DAgger target it teaches what
+    the rollouts found without flattening the ranking the base already had.
+    """
+    cost = np.full(logits.shape[0], max(lengths), dtype=np.float64)
+    cost[slots] = lengths
+    score = torch.log_softmax(logits.double(), -1).numpy() - (cost - min(lengths)) / temperature
+    score = np.where(np.isfinite(score), score, -np.inf)
+    p = np.exp(score - score.max())
+    return (p / p.sum()).astype(np.float32)
 
 
 class RolloutPlanner:
@@ -78,7 +99,7 @@ class RolloutPlanner:
     name = "rollout"
 
     def __init__(self, candidates: int = 4, base: str = "utility:potential_scale=1.0",
-                 max_rollout_steps: int | None = None):
+                 max_rollout_steps: int | None = None, temperature: float = 10.0):
         from deepexplore.planners import make_planner, parse_planner_spec  # the registry imports this module
 
         if candidates < 1:
@@ -86,7 +107,10 @@ class RolloutPlanner:
         if parse_planner_spec(base)[0] == "rollout":
             raise ValueError(f"rollout base {base!r} is itself a rollout planner: give a planner to improve on, "
                              "e.g. base=utility or base='drl:checkpoint=compact'")
+        if not temperature > 0:
+            raise ValueError(f"rollout temperature must be > 0 (cells of path), got {temperature}")
         self.candidates = int(candidates)
+        self.temperature = float(temperature)
         self.base_spec = base
         self.max_rollout_steps = max_rollout_steps
         self._make_base = lambda: make_planner(base)
@@ -96,7 +120,8 @@ class RolloutPlanner:
             raise ValueError(f"rollout base {base!r} neither ranks goals (ranked_targets) nor is a trained "
                              "policy: use base=utility or base='drl:checkpoint=PATH'")
         if self.policy_base:
-            self.base.chooser = _RolloutChooser(self)
+            self._chooser = _RolloutChooser(self)
+            self.base.chooser = self._chooser
 
     def reset(self, sim: Explorer) -> None:
         if not self.policy_base:
@@ -110,6 +135,24 @@ class RolloutPlanner:
         teacher labelling the states of another planner's trajectory)."""
         if self.policy_base:
             self.base.release()
+
+    def slot_targets(self, obs, label: int) -> np.ndarray:
+        """A DAgger target over ``obs``'s slots for the step labelled ``label``: with a policy
+        base whose last decision was made on these slots and picked ``label``, that
+        decision's :func:`improved_policy` (temperature ``temperature``); otherwise (a goal-
+        ranking base, or a step that a rule other than the decision chose) one-hot."""
+        width = obs.neighbors.shape[1]
+        last = self._chooser.last if self.policy_base else None
+        if last is not None:
+            decision, slots, lengths, chosen = last
+            cur = int(obs.current)
+            same = (chosen == label and decision.obs.neighbors.shape[1] == width
+                    and np.array_equal(decision.obs.neighbors[int(decision.obs.current)], obs.neighbors[cur]))
+            if same:
+                return improved_policy(decision.logits, slots, lengths, self.temperature)
+        onehot = np.zeros(width, dtype=np.float32)
+        onehot[label] = 1.0
+        return onehot
 
     def goal_node(self, sim: Explorer) -> int | None:
         """The goal whose first step the last decision took (the base's own goal if it kept it)."""
@@ -165,6 +208,7 @@ class RolloutPlanner:
 
     def plan(self, sim: Explorer) -> int | None:
         if self.policy_base:
+            self._chooser.last = None
             return self.base.plan(sim)  # the rollouts run in its chooser, at fresh decisions
         steps = self._first_steps(sim)
         if not steps:

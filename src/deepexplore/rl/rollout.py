@@ -81,7 +81,9 @@ class DaggerChooser:
     neighbour is closer to its goal) the policy acts and nothing is recorded. A teacher that
     keeps waypoints between decisions and can drop them (``release()``: a policy, or a rollout
     planner over one) is released first, so its label is a fresh decision at the student's
-    state, not the rest of a plan made at a state the student has left.
+    state, not the rest of a plan made at a state the student has left. A teacher that grades
+    the slots as well (``slot_targets(obs, label)``: the rollout planner's re-weighted base
+    policy, one-hot where it has none) gives each sample that target, ``(obs, label, probs)``.
 
     A policy teacher (distillation: a ``drl`` planner loaded from a checkpoint) scores the
     student's own observation, dense or sparse alike (``DRLPlanner.slot_logits``: its network,
@@ -133,7 +135,11 @@ class DaggerChooser:
             label = self.label(sim, decision)
             if label is None:
                 return decision.slot
-            self.samples.append((decision.obs.compact(), label))
+            targets = getattr(self.teacher, "slot_targets", None)
+            if targets is None:
+                self.samples.append((decision.obs.compact(), label))
+            else:  # a teacher that grades the slots (a rollout planner): its soft target too
+                self.samples.append((decision.obs.compact(), label, targets(decision.obs, label)))
         self.agree += decision.greedy_slot == label
         return label if self.rng.random() < self.beta else decision.greedy_slot
 
