@@ -1,4 +1,5 @@
-"""Scores SAC snapshots on the wider validation set: a table and a learning-curve picture.
+"""Scores a training run's snapshots on the wider validation set: a table and a learning-curve
+picture (SAC here; the expert-iteration record reuses it with ``--xlabel``).
 
     python results/2026-12-22-sac-continued/rescore.py RUN_LABEL=DUNGEON.json,GENERATED.json ... \
         --out curve.png --csv scores.csv
@@ -40,6 +41,7 @@ def main() -> None:
                    help="the warm start's means, for records that do not hold it")
     p.add_argument("--out", help="learning-curve picture (PNG)")
     p.add_argument("--csv", help="every snapshot's scores")
+    p.add_argument("--xlabel", default="SAC updates", help="the picture's x axis (what the snapshots count)")
     args = p.parse_args()
     rows, warm = [], args.warm
     for spec in args.runs:
@@ -81,7 +83,7 @@ def main() -> None:
             ax.plot(*zip(*pts), marker="o", ms=3, label=label)
         ax.axhline(0.0, color="grey", lw=1, label="warm start (compact)")
         ax.axhline(-3.0, color="grey", lw=1, ls="--", label="RL bar, -3 %")
-        ax.set_xlabel("SAC updates")
+        ax.set_xlabel(args.xlabel)
         ax.set_ylabel("path vs warm start, % (mean of 2 slices)")
         ax.set_title("Validation: 100 Dungeon + 200 generated maps")
         ax.legend(fontsize=8)
