@@ -248,3 +248,56 @@ def test_distillation_loss_moves_the_student_to_the_teacher_probabilities():
     assert a["bc/loss"] == pytest.approx(b["bc/loss"], rel=1e-5)
     for p, q in zip(net.parameters(), twin.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+@pytest.mark.parametrize("loss_kind", ["cross_entropy", "log_mse"])
+def test_disagreeing_targets_of_one_state_meet_at_their_arithmetic_or_geometric_mean(loss_kind):
+    """One belief, two rollout targets: slot 0 far better on one map, slot 1 good on both. The
+    cross-entropy's student settles at the targets' arithmetic mean and picks slot 0; the log-space
+    regression's at their normalised geometric mean and picks slot 1, better on average."""
+    import torch
+
+    from deepexplore.graph.observation import OBS_KEYS
+    from deepexplore.policy.batch import collate
+    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.rl.imitation import bc_update
+
+    obs, _ = _sample(0, n_nodes=6, k=3)
+    obs["neighbor_mask"][:] = True
+    p = np.array([[0.9698, 0.03, 0.0002], [0.0002, 0.6, 0.3998]], dtype=np.float32)
+    batch = collate([obs, obs], OBS_KEYS)
+    labels = torch.tensor(p.argmax(1))
+    targets = torch.tensor(p)
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(embed_dim=16, n_heads=2, n_layers=1, ff_dim=32))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(300):
+        bc_update(net, opt, [(batch, labels, targets)], grad_clip=1e9, loss_kind=loss_kind)
+    with torch.no_grad():
+        got = torch.softmax(net(batch).float(), -1)[0].numpy()
+    if loss_kind == "cross_entropy":
+        want = p.mean(0)
+    else:
+        want = np.sqrt(p[0] * p[1])
+        want /= want.sum()
+    np.testing.assert_allclose(got, want, atol=0.03)
+    assert int(got.argmax()) == (0 if loss_kind == "cross_entropy" else 1)
+
+
+def test_log_mse_needs_teacher_probabilities():
+    import torch
+
+    from deepexplore.graph.observation import OBS_KEYS
+    from deepexplore.policy.batch import collate
+    from deepexplore.policy.network import NetConfig, PolicyNet
+    from deepexplore.rl.imitation import bc_update
+
+    obs, label = _sample(0)
+    obs["neighbor_mask"][:] = True
+    net = PolicyNet(NetConfig(embed_dim=16, n_heads=2, n_layers=1, ff_dim=32))
+    part = (collate([obs], OBS_KEYS), torch.tensor([label]))
+    with pytest.raises(ValueError, match="needs a teacher with probabilities"):
+        bc_update(net, torch.optim.SGD(net.parameters(), lr=0.1), [part], grad_clip=1.0, loss_kind="log_mse")
+    with pytest.raises(ValueError, match="not one of"):
+        bc_update(net, torch.optim.SGD(net.parameters(), lr=0.1), [part], grad_clip=1.0, loss_kind="mse")

@@ -177,6 +177,11 @@ def test_config_rejects_bad_values(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA GPU is usable here.*--device cpu"):
             tiny_config(tmp_path, device="cuda").validate()
+    with pytest.raises(ValueError, match="--bc-loss must be one of"):
+        tiny_config(tmp_path, bc_loss="mse").validate()
+    with pytest.raises(ValueError, match="gives labels only"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="utility", bc_loss="log_mse").validate()
+    tiny_config(tmp_path, dagger_iterations=1, teacher="drl:checkpoint=compact", bc_loss="log_mse").validate()
     with pytest.raises(ValueError, match="--anchor-kl must be >= 0"):
         tiny_config(tmp_path, anchor_kl=-1.0).validate()
     with pytest.raises(ValueError, match="ties the actor to its warm start"):

@@ -11,6 +11,7 @@ import torch
 from deepexplore.config import PROFILES
 from deepexplore.maps import MapError, list_map_specs
 from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
+from deepexplore.rl.imitation import BC_LOSSES
 from deepexplore.rl.sac import SACConfig
 
 # The SAC defaults (the paper's §IV-C values) are defined once, in SACConfig.
@@ -86,6 +87,10 @@ class TrainConfig:
     # depend on where a floor lies, but a policy taught on small floors near the origin does.
     augment_shift: bool = False
     bc_lr: float = 1e-4
+    # How soft targets are taught (rl/imitation.py): "cross_entropy", or "log_mse", the
+    # regression of the logits on the targets' log-probabilities (their geometric mean where
+    # the targets of one belief disagree, the risk-neutral choice for a rollout teacher's).
+    bc_loss: str = "cross_entropy"
     bc_batch: int = 64
     dagger_max_steps: int = 200
     # --- SAC (paper §IV-C) ---
@@ -147,7 +152,11 @@ class TrainConfig:
                                  "(it scores the student's own graph, so the drl variants mean nothing here)")
             # Unknown names or settings, and a policy teacher's missing or damaged checkpoint, fail
             # here, before any work.
-            make_planner(self.teacher)
+            teacher = make_planner(self.teacher)
+            if self.bc_loss == "log_mse" and not (name == "drl" or getattr(teacher, "policy_base", False)):
+                raise ValueError(f"--bc-loss log_mse regresses on a teacher's probabilities over the slots, and "
+                                 f"--teacher {self.teacher!r} gives labels only: use a policy teacher ('drl:...', "
+                                 "\"rollout:base='drl:...'\") or --bc-loss cross_entropy")
             check_planner_motion(self.teacher, PROFILES[self.profile].motion)
 
     def validate(self) -> None:
@@ -156,6 +165,8 @@ class TrainConfig:
             raise ValueError(f"--profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
         if self.critic not in ("ground_truth", "belief"):
             raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
+        if self.bc_loss not in BC_LOSSES:
+            raise ValueError(f"--bc-loss must be one of {', '.join(BC_LOSSES)}, got {self.bc_loss!r}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
         self._validate_teacher()

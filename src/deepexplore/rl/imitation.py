@@ -10,10 +10,18 @@ see ``rl/rollout.py``): a sample then also carries the teacher's action probabil
 slots (``(obs, label, probs)`` instead of ``(obs, label)``), and the loss is the cross-entropy
 to those probabilities (the KL divergence from the teacher up to its constant entropy), which
 tells the student how the teacher ranks every slot, not only which one it picks.
+
+With ``loss="log_mse"`` the soft targets are matched in log space instead: the student's
+centred logits regress on the centred log-probabilities. Where the same belief gets different
+targets (a rollout teacher's, which hang on the unseen map), the cross-entropy's optimum is
+their arithmetic mean, which favours a slot that is *sometimes* far better; the regression's
+is their geometric mean, ``log pi0 - E[L - min L] / T`` for the rollout teacher's targets: the
+slot that is better *on average*, the risk-neutral step of policy improvement.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections import deque
 from pathlib import Path
@@ -29,6 +37,10 @@ from deepexplore.policy.checkpoint import load_checkpoint, save_atomic
 from deepexplore.rl.buffer import pack_records, unpack_records
 
 SHARD_FORMAT = "deepexplore-dagger-shard-v1"
+BC_LOSSES = ("cross_entropy", "log_mse")
+# log_mse floors the targets' log-probabilities here: below it a slot is "never", and how far
+# below it is not worth fitting (the policy's logits span 2 * tanh_clip = 20 in all).
+LOG_TARGET_FLOOR = math.log(1e-4)
 _SHARD_NAME = re.compile(r"iter-(\d+)\.pt$")
 
 
@@ -224,12 +236,35 @@ def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     return -torch.where(targets > 0, targets * logp, torch.zeros_like(logp)).sum()
 
 
-def bc_update(policy, optimizer, parts: list[tuple], grad_clip: float) -> dict[str, float]:
-    """One cross-entropy step of the actor towards the teacher, over a batch given as separately
-    collated parts (``ImitationDataset.sample``): the loss is the mean over all samples, exactly
-    as if they had been one batch. A part ``(graphs, labels)`` is taught the teacher's slots, a
-    part ``(graphs, labels, targets)`` the teacher's probabilities (distillation); accuracy is
-    agreement with ``labels`` either way."""
+def log_mse(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Summed over a batch: the mean squared error, over each sample's valid slots (finite
+    logits), between the centred logits and the centred log-targets (floored at
+    ``LOG_TARGET_FLOOR`` below the sample's largest). Centring makes it blind to the constant
+    that softmax ignores."""
+    valid = torch.isfinite(logits)
+    n_valid = valid.sum(-1).clamp_min(1)
+    log_t = torch.log(targets.clamp_min(1e-30))
+    log_t = log_t - log_t.masked_fill(~valid, float("-inf")).amax(-1, keepdim=True)
+    log_t = log_t.clamp_min(LOG_TARGET_FLOOR)
+
+    def centred(x: torch.Tensor) -> torch.Tensor:
+        x = torch.where(valid, x, torch.zeros_like(x))
+        return torch.where(valid, x - (x.sum(-1, keepdim=True) / n_valid.unsqueeze(-1)), torch.zeros_like(x))
+
+    err = centred(logits) - centred(log_t)
+    return ((err * err).sum(-1) / n_valid).sum()
+
+
+def bc_update(policy, optimizer, parts: list[tuple], grad_clip: float,
+              loss_kind: str = "cross_entropy") -> dict[str, float]:
+    """One step of the actor towards the teacher, over a batch given as separately collated parts
+    (``ImitationDataset.sample``): the loss is the mean over all samples, exactly as if they had
+    been one batch. A part ``(graphs, labels)`` is taught the teacher's slots by cross-entropy, a
+    part ``(graphs, labels, targets)`` the teacher's probabilities (distillation), by
+    cross-entropy or, with ``loss_kind="log_mse"``, by :func:`log_mse`; accuracy is agreement
+    with ``labels`` either way."""
+    if loss_kind not in BC_LOSSES:
+        raise ValueError(f"imitation loss {loss_kind!r} is not one of {', '.join(BC_LOSSES)}")
     total = sum(len(part[1]) for part in parts)
     device = next(policy.parameters()).device
     if device.type != "cpu":  # a learner on a GPU; the parts were collated on the CPU
@@ -238,8 +273,13 @@ def bc_update(policy, optimizer, parts: list[tuple], grad_clip: float) -> dict[s
     correct = entropy = 0.0
     for batch, labels, *soft in parts:
         logits = policy(batch).float()
-        if soft:
+        if soft and loss_kind == "log_mse":
+            loss = loss + log_mse(logits, soft[0]) / total
+        elif soft:
             loss = loss + soft_cross_entropy(logits, soft[0]) / total
+        elif loss_kind == "log_mse":
+            raise ValueError("the log_mse imitation loss needs a teacher with probabilities over the slots "
+                             "(a policy or a policy-based rollout teacher); use --bc-loss cross_entropy")
         else:
             loss = loss + F.cross_entropy(logits, labels, reduction="sum") / total
         with torch.no_grad():

@@ -471,7 +471,7 @@ class TrainingRun:
                 # stays undone, so a resume collects it again and makes all its updates.
                 return
             parts = dataset.sample(cfg.bc_batch, self.rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
-            for k, v in bc_update(self.actor, self.bc_opt, parts, cfg.bc_grad_clip).items():
+            for k, v in bc_update(self.actor, self.bc_opt, parts, cfg.bc_grad_clip, cfg.bc_loss).items():
                 stats.setdefault(k, []).append(v)
             counters.bc_updates += 1
         self.version += 1
