@@ -38,6 +38,13 @@ def test_sac_phase_updates_and_checkpoints(tmp_path):
     assert any((run / "tb").iterdir())
 
 
+def test_a_run_directory_linked_to_storage_not_made_yet(tmp_path):
+    link = tmp_path / "run"
+    link.symlink_to(tmp_path / "storage" / "run3")
+    train(tiny_config(tmp_path, sac_episodes=1))
+    assert (tmp_path / "storage" / "run3" / "checkpoint.pt").is_file()
+
+
 def test_resume_continues_counters_and_weights(tmp_path):
     run = train(tiny_config(tmp_path, sac_episodes=3))
     first = load_checkpoint(run / "checkpoint.pt")
