@@ -72,7 +72,8 @@ def _stack_targets(samples: list[tuple]) -> torch.Tensor | None:
     width = max(len(sample[2]) for sample in samples)
     out = torch.zeros(len(samples), width, dtype=torch.float32)
     for i, sample in enumerate(samples):
-        out[i, : len(sample[2])] = torch.as_tensor(sample[2], dtype=torch.float32)
+        # A copy: the probabilities may be a read-only view (from the Ray object store).
+        out[i, : len(sample[2])] = torch.from_numpy(np.array(sample[2], dtype=np.float32))
     return out
 
 
