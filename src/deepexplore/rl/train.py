@@ -267,8 +267,8 @@ class TrainingRun:
                              "--run-dir")
         self.cfg = cfg
         cfg.validate()
-        # A run directory may be a link to storage elsewhere whose target is not made yet.
-        (run.resolve() if run.is_symlink() else run).mkdir(parents=True, exist_ok=True)
+        # resolve(): a run directory may be a link to storage elsewhere whose target is not made yet.
+        run.resolve().mkdir(parents=True, exist_ok=True)
         cfg.save(run / "config.json")
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
         torch.set_num_threads(cfg.learner_threads)
