@@ -55,6 +55,7 @@ def drop_timing(records):
     ("--csv", "/nonexistent/a.csv", "directory /nonexistent does not exist"),
     ("--json", "{tmp}", "is a directory"),
     ("--plot", "{tmp}/box.xyz", "unsupported file type '.xyz'"),
+    ("--coverage", "{tmp}/cov.xyz", "unsupported file type '.xyz'"),
     ("--trajectories", "/nonexistent/t.png", "does not exist"),
     ("--records", "{tmp}", "is a directory"),
 ])

@@ -211,8 +211,8 @@ def cmd_explore(args) -> int:
 
 # Where each benchmark output goes, in the order they are written: the JSON first, so a failing
 # CSV or figure cannot cost the records.
-BENCH_OUTPUTS = ("--json", "--csv", "--plot", "--trajectories")
-FIGURE_OUTPUTS = ("--plot", "--trajectories")
+BENCH_OUTPUTS = ("--json", "--csv", "--plot", "--coverage", "--trajectories")
+FIGURE_OUTPUTS = ("--plot", "--coverage", "--trajectories")
 MAX_WORKERS_PER_CPU = 4  # beyond this, more workers only add memory (~450 MB each) and contention
 
 
@@ -284,12 +284,13 @@ def _write_benchmark_outputs(args, records: list[dict], rows: list[dict], specs:
                              outputs: dict[str, Path]) -> int:
     """Write each output asked for, each on its own: one failing does not stop the others.
     Returns how many failed."""
-    from deepexplore.bench import plot, write_csv, write_json
+    from deepexplore.bench import plot, plot_coverage, write_csv, write_json
 
     writers = {
-        "--json": lambda p: write_json(records, rows, p, per_step=args.json_steps),
+        "--json": lambda p: write_json(records, rows, p, per_step=args.json_steps, coverage="--coverage" in outputs),
         "--csv": lambda p: write_csv(records, p),
         "--plot": lambda p: plot(records, p, title=f"{args.maps}: {len(specs)} maps"),
+        "--coverage": lambda p: plot_coverage(records, p, title=f"{args.maps}: {len(specs)} maps"),
         "--trajectories": lambda p: _write_trajectories(records, specs[0], p, args.profile),
     }
     failed = 0
@@ -320,11 +321,13 @@ def _report_errors(records: list[dict]) -> int:
 
 
 def _benchmark_report(args, records, planners, specs, outputs, log, t0, workers) -> int:
-    from deepexplore.bench import format_table, summarize
+    from deepexplore.bench import format_coverage_table, format_table, summarize
 
     baseline = "nearest" if "nearest" in planners else None
     rows = summarize(records, baseline=baseline)
     print(format_table(rows, baseline=baseline))
+    if args.coverage is not None:
+        print(format_coverage_table(records))
     motion = args.motion or PROFILES[args.profile].motion
     print(f"{len(specs)} maps x {len(planners)} planners ({args.profile} profile, {motion} motion) in "
           f"{time.time() - t0:.1f} s with {workers} worker(s)")
@@ -482,13 +485,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also keep every step's planning time in the JSON (large: ~40 KB per large-profile "
                         "run; without it each episode keeps its median and p95)")
     b.add_argument("--plot", default=None, help="box plot of path lengths (PNG)")
+    b.add_argument("--coverage", default=None, metavar="PNG",
+                   help="explored share against distance driven, the mean of each planner's episodes "
+                        "shaded between the quartiles (the paper's large-scale comparison figure); also "
+                        "prints the distance each planner needed to reach 50/80/90/95 %% and keeps the "
+                        "curves in --json")
     b.add_argument("--trajectories", default=None, metavar="PNG",
                    help="trajectory comparison on the first map: one panel per planner with its path, "
                         "length and time (the paper's Fig. 5)")
     b.add_argument("--records", default=None, metavar="JSONL",
                    help="log each finished episode to this file as it ends, and skip the episodes it already "
                         "holds (same settings), so an interrupted or failed run resumes where it stopped. "
-                        "Default: OUT.partial.jsonl beside the first of --json/--csv/--plot/--trajectories, "
+                        "Default: OUT.partial.jsonl beside the first of --json/--csv/--plot/--coverage/--trajectories, "
                         "deleted once every output is written and no episode failed; with no output file, "
                         "no log. Output paths are checked before the first episode; files are written "
                         "atomically, the JSON first")

@@ -4,8 +4,9 @@ Two kinds of episode, as the profile runs them (``SimConfig.motion``, overridabl
 ``discrete`` (decide on arrival at a neighbour node; Table I's path length and decision
 time) and ``continuous`` (drive while replanning every ``replan_period_s``; Table II's
 distance, makespan, per-step planning time and m^2 explored per metre and per second).
-Records of both kinds are flat dicts; per-step planning times and trajectories ride along
-as lists for the summary and the trajectory figure (CSV has neither, JSON the planning times).
+Records of both kinds are flat dicts; per-step planning times, trajectories and coverage
+curves ride along as lists for the summary and the figures (CSV has none of them, JSON, where asked, the
+planning times and the coverage curves).
 
 Nothing computed is lost: every input is checked before the first episode, each (map,
 planner) episode is a job of its own whose record goes to the record log
@@ -48,8 +49,9 @@ from deepexplore.sim.explorer import check_profile_fits
 
 # Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
 # of thousands of points) and, unless asked for (``per_step``), the per-step planning times
-# (~40 KB per large-profile run; the records keep their median and p95).
-LIST_KEYS = ("planning_ms", "trajectory")
+# (~40 KB per large-profile run; the records keep their median and p95) and the coverage
+# curves (up to ~200 points an episode, see CoverageCurve).
+LIST_KEYS = ("planning_ms", "trajectory", "coverage")
 #: ``motion`` of episodes played through the robot engine (``benchmark --motion engine``).
 ENGINE = "engine"
 JSON_DROPPED = ("trajectory",)
@@ -466,10 +468,12 @@ def write_csv(records: list[dict], path: str | Path) -> None:
         w.writerows(flat)
 
 
-def write_json(records: list[dict], rows: list[dict], path: str | Path, per_step: bool = False) -> None:
+def write_json(records: list[dict], rows: list[dict], path: str | Path, per_step: bool = False,
+               coverage: bool = False) -> None:
     """Summary rows and per-episode records, written atomically; ``per_step`` keeps every step's
-    planning time (needed to pool the per-step statistics of several files later)."""
-    dropped = JSON_DROPPED if per_step else LIST_KEYS
+    planning time (needed to pool the per-step statistics of several files later), ``coverage``
+    the coverage curves (to redraw the coverage figure from the file)."""
+    dropped = JSON_DROPPED + (() if per_step else ("planning_ms",)) + (() if coverage else ("coverage",))
     write_text_atomic(path, json.dumps({"summary": rows, "episodes": _without(records, dropped)}, indent=1))
 
 
@@ -491,5 +495,92 @@ def plot(records: list[dict], path: str | Path, title: str = "") -> None:
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     with atomic_output(path, suffix=Path(path).suffix or ".png") as tmp:  # no suffix: matplotlib's PNG
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+
+
+#: The explored shares at which ``coverage_curves`` notes the mean distance driven so far.
+COVERAGE_MARKS = (0.5, 0.8, 0.9, 0.95)
+
+
+def coverage_curves(records: list[dict], grid_points: int = 200) -> dict[str, dict]:
+    """Per planner, the explored share of its episodes on a common distance grid.
+
+    Each episode's curve is a step function of the distance driven, held at its last share
+    after the episode ended, so that a planner's mean at distance d covers every episode.
+    Returns ``{planner: {"distance": (G,), "mean", "q25", "q75": (G,), "episodes": n,
+    "end": mean final distance, "to": {share: mean distance when it was first reached}}}``
+    for the shares of ``COVERAGE_MARKS`` (None where an episode never reached it); episodes
+    without a curve (error records, the robot engine's) are left out, and a planner with
+    none is missing.
+    """
+    ran = [r for r in records if not is_error(r) and r.get("coverage")]
+    if not ran:
+        return {}
+    longest = max(r["coverage"][-1][0] for r in ran)
+    grid = np.linspace(0.0, longest, grid_points)
+    out: dict[str, dict] = {}
+    for planner in dict.fromkeys(r["planner"] for r in ran):
+        rows, ends, reached = [], [], {m: [] for m in COVERAGE_MARKS}
+        for r in ran:
+            if r["planner"] != planner:
+                continue
+            d, e = np.asarray(r["coverage"], dtype=float).T
+            rows.append(e[np.clip(np.searchsorted(d, grid, side="right") - 1, 0, None)])
+            ends.append(d[-1])
+            for m in COVERAGE_MARKS:
+                reached[m].append(d[np.argmax(e >= m)] if (e >= m).any() else np.nan)
+        shares = np.array(rows)
+        to = {m: None if np.isnan(v).any() else float(np.mean(v)) for m, v in reached.items()}
+        out[planner] = {"distance": grid, "mean": shares.mean(0), "q25": np.percentile(shares, 25, axis=0),
+                        "q75": np.percentile(shares, 75, axis=0), "episodes": len(rows),
+                        "end": float(np.mean(ends)), "to": to}
+    return out
+
+
+def format_coverage_table(records: list[dict]) -> str:
+    """Mean distance driven until each share of ``COVERAGE_MARKS`` was explored, and to the end,
+    per planner ("-" where some episode never got there)."""
+    curves = coverage_curves(records)
+    if not curves:
+        return "no coverage curves (error records and robot-engine episodes have none)"
+    unit = "m" if is_continuous(records) else "cells"
+    width = _name_width([{"planner": p} for p in curves], 10)
+    head = f"{'planner':<{width}} " + " ".join(f"{'to ' + format(m, '.0%'):>9}" for m in COVERAGE_MARKS)
+    lines = [f"distance driven ({unit}) until the share of the reachable free area was explored",
+             head + f" {'to the end':>11}  episodes"]
+    for planner, c in curves.items():
+        cells = " ".join(f"{'-' if c['to'][m] is None else format(c['to'][m], '.1f'):>9}" for m in COVERAGE_MARKS)
+        lines.append(f"{planner:<{width}} {cells} {c['end']:>11.1f}  {c['episodes']:>8}")
+    return "\n".join(lines)
+
+
+def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> None:
+    """Explored share against distance driven, one line per planner (the mean over its
+    episodes, shaded between the quartiles), like the paper's large-scale comparison figure;
+    written atomically. Raises ValueError when no record has a curve."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = coverage_curves(records)
+    if not curves:
+        raise ValueError("no episode record has a coverage curve (error records and robot-engine "
+                         "episodes have none); run the benchmark in discrete or continuous motion")
+    unit = "m" if is_continuous(records) else "cells"
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for planner, c in curves.items():
+        (line,) = ax.plot(c["distance"], 100 * c["mean"], lw=1.6,
+                          label=f"{planner} (mean end {c['end']:.0f} {unit})")
+        ax.fill_between(c["distance"], 100 * c["q25"], 100 * c["q75"], color=line.get_color(), alpha=0.15, lw=0)
+    ax.set_xlabel(f"distance driven ({unit})")
+    ax.set_ylabel("explored, % of the reachable free area")
+    n = max(c["episodes"] for c in curves.values())
+    ax.set_title(title or f"{n} maps")
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path, suffix=Path(path).suffix or ".png") as tmp:
         fig.savefig(tmp, dpi=120)
     plt.close(fig)

@@ -12,7 +12,8 @@ play the same episodes:
 
 Both return one :class:`EpisodeResult`, always in metres and seconds, with the cells and
 steps that the small profile reports beside them and the continuous-only metrics left None
-in discrete episodes.
+in discrete episodes. Both keep the episode's :class:`CoverageCurve` (the explored share
+against the distance driven), which the benchmark draws (``--coverage``).
 
 Planners never import this module. The continuous loop's oscillation guard needs a planner
 to hand control to; the caller passes it in (``fallback``, the nearest-frontier planner
@@ -33,10 +34,38 @@ from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.continuous import ContinuousExplorer
 from deepexplore.sim.explorer import Explorer
 
-__all__ = ["EpisodeResult", "GoalPlanner", "OscillationGuard", "make_explorer", "play_episode",
+__all__ = ["CoverageCurve", "EpisodeResult", "GoalPlanner", "OscillationGuard", "make_explorer", "play_episode",
            "run_continuous_episode", "run_discrete_episode"]
 
 Motion = Literal["discrete", "continuous"]
+
+
+class CoverageCurve:
+    """The explored share of the reachable free area against the distance driven, in cells.
+
+    A point is kept where the share has grown by at least ``step`` since the last kept one, so
+    a large-profile episode (thousands of replanning ticks) keeps a few hundred points; the
+    start and the end are always kept. Two planners of equal path length can differ here: one
+    that sees most of the map early and then drives far for the pockets it left has the
+    higher curve and the longer tail.
+    """
+
+    def __init__(self, step: float = 0.005):
+        self.step = step
+        self.points: list[tuple[float, float]] = []
+
+    def add(self, sim: Explorer) -> None:
+        """Note the simulator's state after a scan (reset, a move, a drive)."""
+        explored = sim.explored_ratio
+        if not self.points or explored - self.points[-1][1] >= self.step:
+            self.points.append((float(sim.travel_distance), float(explored)))
+
+    def finish(self, sim: Explorer) -> list[tuple[float, float]]:
+        """The curve with the episode's last state as its end point."""
+        end = (float(sim.travel_distance), float(sim.explored_ratio))
+        if not self.points or self.points[-1] != end:
+            self.points.append(end)
+        return self.points
 
 
 class GoalPlanner(Protocol):
@@ -74,6 +103,9 @@ class EpisodeResult:
     planning_s: list[float] = field(repr=False, default_factory=list)  # one per decision
     setup_s: float = 0.0  # planner.reset (the oracle plans its whole tour there)
     trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
+    # (distance driven in cells, explored share) pairs, see CoverageCurve; empty where the
+    # loop does not keep one (the robot engine's episodes).
+    coverage: list[tuple[float, float]] = field(repr=False, default_factory=list)
     makespan_s: float | None = None  # driving + idle + planning
     drive_s: float | None = None
     think_s: float | None = None
@@ -111,6 +143,12 @@ class EpisodeResult:
         """m^2 explored per second of makespan (Table II)."""
         return self.explored_m2 / self.makespan_s if self.makespan_s else 0.0
 
+    def _coverage_record(self, unit: float) -> dict:
+        """``coverage`` in the record's distance unit (cells discrete, metres continuous)."""
+        if not self.coverage:
+            return {}
+        return {"coverage": [[round(d * unit, 2), round(e, 5)] for d, e in self.coverage]}
+
     def record(self) -> dict:
         """The benchmark's flat record: Table I's columns (distance in cells) for a discrete
         episode, Table II's (metres, seconds) for a continuous one."""
@@ -120,7 +158,7 @@ class EpisodeResult:
                     "steps": self.steps, "explored": round(self.explored, 5), "success": self.success,
                     "planning_ms_median": round(ms_median, 4), "planning_ms_p95": round(ms_p95, 4),
                     "setup_ms": round(1e3 * self.setup_s, 2), "end_reason": self.end_reason,
-                    "rescues": self.rescues}
+                    "rescues": self.rescues, **self._coverage_record(1.0)}
         return {
             "map": self.map, "planner": self.planner, "distance_m": round(self.distance_m, 2),
             "makespan_s": round(self.makespan_s, 2), "explored_m2": round(self.explored_m2, 1),
@@ -130,7 +168,7 @@ class EpisodeResult:
             "replans": self.decisions, "waypoint_changes": self.waypoint_changes,
             "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
             "reroutes": self.reroutes, "escapes": self.escapes, "end_reason": self.end_reason,
-            "rescues": self.rescues,
+            "rescues": self.rescues, **self._coverage_record(self.distance_m / max(self.distance_cells, 1e-12)),
             **({} if self.explored_disc is None else {"explored_disc": round(self.explored_disc, 5)}),
         }
 
@@ -174,6 +212,8 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
     t_setup = time.perf_counter()
     planner.reset(sim)
     setup_s = time.perf_counter() - t_setup
+    coverage = CoverageCurve()
+    coverage.add(sim)
     times: list[float] = []
     reason = "done"
     update_s = 0.0
@@ -192,6 +232,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         t1 = time.perf_counter()
         sim.move_to(int(target))
         update_s = time.perf_counter() - t1
+        coverage.add(sim)
         if on_step is not None:
             on_step(sim)
     m = sim.cell_size_m
@@ -200,7 +241,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         distance_m=sim.travel_distance * m, distance_cells=sim.travel_distance, explored=sim.explored_ratio,
         explored_m2=sim.known_reachable * m * m, success=sim.done, end_reason=reason, decisions=len(times),
         steps=sim.steps, planning_s=times, setup_s=setup_s, trajectory=list(sim.trajectory),
-        rescues=sim.anchor_rescues,
+        coverage=coverage.finish(sim), rescues=sim.anchor_rescues,
     )
 
 
@@ -324,6 +365,8 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
     planner.reset(sim)
     fallback.reset(sim)
     guard = OscillationGuard(fallback, guard_window)
+    coverage = CoverageCurve()
+    coverage.add(sim)
     planning: list[float] = []
     escapes = 0
     reason = "done"
@@ -370,6 +413,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
             sim.clock = max(sim.clock, max_time_s)  # out of time (only planning time was left)
             continue
         driven, arrived = sim.drive(budget)
+        coverage.add(sim)
         dt = driven / speed
         sim.clock += dt
         sim.drive_time += dt
@@ -389,7 +433,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
         distance_m=cfg.metres(sim.travel_distance), distance_cells=sim.travel_distance,
         explored=sim.explored_ratio, explored_m2=sim.known_reachable * cfg.resolution ** 2, success=sim.done,
         end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=list(sim.trajectory),
-        makespan_s=sim.clock, drive_s=sim.drive_time, think_s=sim.think_time,
+        coverage=coverage.finish(sim), makespan_s=sim.clock, drive_s=sim.drive_time, think_s=sim.think_time,
         waypoint_changes=guard.changes, guard_fired=guard.fired,
         planner_guard_fired=int(getattr(planner, "guard_fired", 0)), reroutes=sim.reroutes, escapes=escapes,
         rescues=sim.anchor_rescues,
