@@ -558,7 +558,8 @@ def format_coverage_table(records: list[dict]) -> str:
 def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> None:
     """Explored share against distance driven, one line per planner (the mean over its
     episodes, shaded between the quartiles), like the paper's large-scale comparison figure;
-    written atomically. Raises ValueError when no record has a curve."""
+    a second panel enlarges the last 15 %, where planners that explore at the same pace part
+    (the pockets left behind). Written atomically; raises ValueError when no record has a curve."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -568,19 +569,28 @@ def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> Non
         raise ValueError("no episode record has a coverage curve (error records and robot-engine "
                          "episodes have none); run the benchmark in discrete or continuous motion")
     unit = "m" if is_continuous(records) else "cells"
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, (ax, tail) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [3, 2]})
     for planner, c in curves.items():
-        (line,) = ax.plot(c["distance"], 100 * c["mean"], lw=1.6,
-                          label=f"{planner} (mean end {c['end']:.0f} {unit})")
-        ax.fill_between(c["distance"], 100 * c["q25"], 100 * c["q75"], color=line.get_color(), alpha=0.15, lw=0)
+        for a in (ax, tail):
+            (line,) = a.plot(c["distance"], 100 * c["mean"], lw=1.6,
+                             label=f"{planner} (mean end {c['end']:.0f} {unit})")
+            a.fill_between(c["distance"], 100 * c["q25"], 100 * c["q75"], color=line.get_color(), alpha=0.15, lw=0)
     ax.set_xlabel(f"distance driven ({unit})")
     ax.set_ylabel("explored, % of the reachable free area")
     n = max(c["episodes"] for c in curves.values())
     ax.set_title(title or f"{n} maps")
     ax.set_ylim(0, 101)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
+    # The tail: from where the first planner's mean passes 85 % to the longest episode's end.
+    starts = [c["distance"][np.argmax(c["mean"] >= 0.85)] for c in curves.values() if (c["mean"] >= 0.85).any()]
+    if starts:
+        tail.set_xlim(min(starts), curves[next(iter(curves))]["distance"][-1])
+    tail.set_ylim(85, 100.5)
+    tail.set_xlabel(f"distance driven ({unit})")
+    tail.set_title("the last 15 %")
+    for a in (ax, tail):
+        a.grid(alpha=0.3)
     fig.tight_layout()
     with atomic_output(path, suffix=Path(path).suffix or ".png") as tmp:
-        fig.savefig(tmp, dpi=120)
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
