@@ -39,6 +39,8 @@ def main() -> None:
     p.add_argument("runs", nargs="+", help="LABEL=DUNGEON.json,GENERATED.json")
     p.add_argument("--warm", nargs=2, type=float, metavar=("DUNGEON", "GENERATED"),
                    help="the warm start's means, for records that do not hold it")
+    p.add_argument("--warm-planner", default=WARM,
+                   help=f"the planner spec of the warm start in the records (default {WARM})")
     p.add_argument("--out", help="learning-curve picture (PNG)")
     p.add_argument("--csv", help="every snapshot's scores")
     p.add_argument("--xlabel", default="SAC updates", help="the picture's x axis (what the snapshots count)")
@@ -47,10 +49,10 @@ def main() -> None:
     for spec in args.runs:
         label, files = spec.split("=", 1)
         dun, gen = (means(f) for f in files.split(","))
-        if WARM in dun:
-            warm = (dun[WARM][0], gen[WARM][0])
+        if args.warm_planner in dun:
+            warm = (dun[args.warm_planner][0], gen[args.warm_planner][0])
         if warm is None:
-            raise SystemExit(f"{label}: the records hold no warm start ({WARM}); pass --warm D G")
+            raise SystemExit(f"{label}: the records hold no warm start ({args.warm_planner}); pass --warm D G")
         for planner, (d, ds) in dun.items():
             u = updates_of(planner)
             if u is None:
@@ -81,7 +83,8 @@ def main() -> None:
         for label in dict.fromkeys(r["run"] for r in rows):
             pts = sorted((r["updates"], 100 * r["score"]) for r in rows if r["run"] == label)
             ax.plot(*zip(*pts), marker="o", ms=3, label=label)
-        ax.axhline(0.0, color="grey", lw=1, label="warm start (compact)")
+        ax.axhline(0.0, color="grey", lw=1,
+                   label="warm start (compact)" if args.warm_planner == WARM else "warm start")
         ax.axhline(-3.0, color="grey", lw=1, ls="--", label="RL bar, -3 %")
         ax.set_xlabel(args.xlabel)
         ax.set_ylabel("path vs warm start, % (mean of 2 slices)")
