@@ -501,6 +501,8 @@ def plot(records: list[dict], path: str | Path, title: str = "") -> None:
 
 #: The explored shares at which ``coverage_curves`` notes the mean distance driven so far.
 COVERAGE_MARKS = (0.5, 0.8, 0.9, 0.95)
+#: The explored share from which ``plot_coverage``'s second panel enlarges the curves.
+COVERAGE_TAIL_FROM = 0.85
 
 
 def coverage_curves(records: list[dict], grid_points: int = 200) -> dict[str, dict]:
@@ -558,8 +560,9 @@ def format_coverage_table(records: list[dict]) -> str:
 def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> None:
     """Explored share against distance driven, one line per planner (the mean over its
     episodes, shaded between the quartiles), like the paper's large-scale comparison figure;
-    a second panel enlarges the last 15 %, where planners that explore at the same pace part
-    (the pockets left behind). Written atomically; raises ValueError when no record has a curve."""
+    a second panel enlarges the curves above ``COVERAGE_TAIL_FROM``, where planners that
+    explore at the same pace part (the pockets left behind). Written atomically; raises
+    ValueError when no record has a curve."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -581,13 +584,15 @@ def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> Non
     ax.set_title(title or f"{n} maps")
     ax.set_ylim(0, 101)
     ax.legend(loc="lower right", fontsize=8)
-    # The tail: from where the first planner's mean passes 85 % to the longest episode's end.
-    starts = [c["distance"][np.argmax(c["mean"] >= 0.85)] for c in curves.values() if (c["mean"] >= 0.85).any()]
+    # The tail: from where the first planner's mean passes the tail's share to the end of the
+    # common distance grid (the longest episode's end).
+    starts = [c["distance"][np.argmax(c["mean"] >= COVERAGE_TAIL_FROM)] for c in curves.values()
+              if (c["mean"] >= COVERAGE_TAIL_FROM).any()]
     if starts:
-        tail.set_xlim(min(starts), curves[next(iter(curves))]["distance"][-1])
-    tail.set_ylim(85, 100.5)
+        tail.set_xlim(min(starts), c["distance"][-1])
+    tail.set_ylim(100 * COVERAGE_TAIL_FROM, 100.5)
     tail.set_xlabel(f"distance driven ({unit})")
-    tail.set_title("the last 15 %")
+    tail.set_title(f"the last {1 - COVERAGE_TAIL_FROM:.0%}")
     for a in (ax, tail):
         a.grid(alpha=0.3)
     fig.tight_layout()
