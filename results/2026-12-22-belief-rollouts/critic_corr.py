@@ -70,7 +70,8 @@ for i in sorted({r["map"] for r in rows}):
         sim.move_to(nxt)
         step += 1
 n = len(gain_q)
-print(f"{checkpoint['counters']['sac_updates']} updates: {n} of {len(rows)} decisions replayed; critic vs -L_true: Spearman {np.nanmean(rank_q):.3f}, "
+print(f"{checkpoint['counters']['sac_updates']} updates: {n} of {len(rows)} decisions replayed; "
+      f"critic vs -L_true: Spearman {np.nanmean(rank_q):.3f}, "
       f"best slot agrees {agree_q / n:.2f}, acting on it saves {np.mean(gain_q):+.1f} px/decision; "
       f"the policy's own logits vs -L_true: Spearman {np.nanmean(rank_pi):.3f}; where the true gain > 20 px "
       f"the critic finds the best slot {sum(big)} of {len(big)}; spread of Q over the slots, median "
