@@ -82,6 +82,7 @@ def main() -> None:
     p.add_argument("--out", help="the evaluations as JSON")
     args = p.parse_args()
     torch.manual_seed(args.seed)
+    torch.set_num_threads(1)  # one core per fit: two fits run side by side on this machine
     rng = np.random.default_rng(args.seed)
     obs, graphs, slots, lengths, maps = load(args.data, args.view)
     names = np.unique(maps.numpy())
