@@ -5,8 +5,8 @@ From the repository root, for validation maps FIRST..LAST-1 (offset 5463 of dung
 
     python results/2026-12-22-belief-rollouts/belief_corr.py FIRST LAST SAMPLES [BAND [true]]
 
-The compact policy drives; at every third fresh decision its 4 best slots are rolled out on
-the true map (``true``, the rollout teacher's lengths) and on SAMPLES imagined maps each
+The compact policy drives; at every third move where it decides afresh, its 4 best slots are
+rolled out on the true map (``true``, the rollout teacher's lengths) and on SAMPLES imagined maps each
 (``imag``, their mean). BAND (cells) keeps the imagined cells within that distance of the
 known free space, the rest occupied; ``true`` fills the unknown from the map itself instead
 of a donor (a control: the true map, but only near what is known).
@@ -14,16 +14,13 @@ of a donor (a control: the true map, but only near what is known).
 import json
 import sys
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
-from belief_rollout import BeliefRollout
+from belief_rollout import BeliefRollout, drive
 
 from deepexplore.config import SMALL
 from deepexplore.maps import list_map_specs, load_map
 from deepexplore.planners import make_planner
-from deepexplore.planners.rollout import RolloutPlanner
+from deepexplore.planners.rollout import RolloutPlanner, candidate_slots
 from deepexplore.sim.episode import make_explorer
 
 specs = list_map_specs("../shared/maps/dungeon-train")
@@ -41,26 +38,12 @@ for i in range(int(sys.argv[1]), int(sys.argv[2])):
     imag.flip = not own
     for planner in (pol, true_r, imag):
         planner.reset(sim)
-    captured = {}
-    def chooser(s, decision, captured=captured):
-        captured["d"] = decision
-        return decision.slot
-    pol.chooser = chooser
-    step = 0
-    while not sim.done and step < 300:
-        captured.clear()
-        nxt = pol.plan(sim)
-        if nxt is None:
-            break
-        d = captured.get("d")
-        if d is not None and step % 3 == 0:
-            logits = d.logits
-            order = [d.slot] + [int(s) for s in torch.argsort(logits, descending=True) if int(s) != d.slot]
-            slots = [s for s in order[:4] if np.isfinite(float(logits[s]))]
-            if len(slots) > 1:
-                lt = [true_r._policy_rollout(sim, s) for s in slots]
-                li = [imag._policy_rollout(sim, s) for s in slots]
-                rows.append({"map": i, "step": step, "slots": slots, "true": lt, "imag": li})
-                print(json.dumps(rows[-1]), flush=True)
-        sim.move_to(nxt)
-        step += 1
+    for step, d in drive(sim, pol):
+        if d is None or step % 3:
+            continue
+        slots = candidate_slots(d, 4)
+        if len(slots) > 1:
+            lt = [true_r._policy_rollout(sim, s) for s in slots]
+            li = [imag._policy_rollout(sim, s) for s in slots]
+            rows.append({"map": i, "step": step, "slots": slots, "true": lt, "imag": li})
+            print(json.dumps(rows[-1]), flush=True)

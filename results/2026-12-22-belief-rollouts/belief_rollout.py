@@ -21,6 +21,27 @@ from deepexplore.sensing import FREE, UNKNOWN
 from deepexplore.sim.explorer import reachable_free
 
 
+def drive(sim, policy, max_steps=300):
+    """Drive ``policy`` (a ``drl`` planner, reset on ``sim``) greedily to the end of the episode;
+    yield ``(step, decision)`` before each move, ``decision`` None where it kept its waypoint."""
+    captured = {}
+
+    def chooser(s, decision):
+        captured["d"] = decision
+        return decision.slot
+
+    policy.chooser = chooser
+    step = 0
+    while not sim.done and step < max_steps:
+        captured.clear()
+        nxt = policy.plan(sim)
+        if nxt is None:
+            break
+        yield step, captured.get("d")
+        sim.move_to(nxt)
+        step += 1
+
+
 class BeliefRollout(RolloutPlanner):
     name = "belief-rollout"
 

@@ -7,6 +7,7 @@ ranking is compared with -L_true.
 """
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -19,6 +20,9 @@ from deepexplore.planners import make_planner
 from deepexplore.policy.batch import collate
 from deepexplore.policy.network import NetConfig, QNet
 from deepexplore.sim.episode import make_explorer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from belief_rollout import drive  # noqa: E402  (the probe's driver, beside this script)
 
 rows = [json.loads(line) for line in open(sys.argv[1])]
 checkpoint = torch.load(sys.argv[2], weights_only=True, map_location="cpu")
@@ -36,22 +40,9 @@ for i in sorted({r["map"] for r in rows}):
     sim = make_explorer(load_map(specs[5463 + i]), SMALL)
     pol = make_planner("drl:checkpoint=compact,precision=fp32")
     pol.reset(sim)
-    captured = {}
-
-    def chooser(s, decision, captured=captured):
-        captured["d"] = decision
-        return decision.slot
-
-    pol.chooser = chooser
-    step = 0
-    while not sim.done and step < 300:
-        captured.clear()
-        nxt = pol.plan(sim)
-        if nxt is None:
-            break
+    for step, d in drive(sim, pol):
         r = wanted.get((i, step))
         if r is not None:
-            d = captured["d"]
             cobs = compact_record(sim.critic_observation(d.obs))
             with torch.no_grad():
                 batch = collate([cobs], CRITIC_KEYS)
@@ -67,8 +58,6 @@ for i in sorted({r["map"] for r in rows}):
             if t[0] - t.min() > 20:
                 big.append(int(np.argmax(qs) == np.argmin(t)))
             gain_q.append(t[0] - t[int(np.argmax(qs))])
-        sim.move_to(nxt)
-        step += 1
 n = len(gain_q)
 print(f"{checkpoint['counters']['sac_updates']} updates: {n} of {len(rows)} decisions replayed; "
       f"critic vs -L_true: Spearman {np.nanmean(rank_q):.3f}, "

@@ -13,14 +13,13 @@ slots and their path lengths (cells), the map and the step. Written atomically e
 import argparse
 import time
 
-import numpy as np
 import torch
 
 from deepexplore.config import SMALL
 from deepexplore.graph.observation import compact_record
 from deepexplore.maps import list_map_specs, load_map
 from deepexplore.planners import make_planner
-from deepexplore.planners.rollout import RolloutPlanner
+from deepexplore.planners.rollout import RolloutPlanner, candidate_slots
 from deepexplore.policy.batch import belief_critic_observation
 from deepexplore.policy.checkpoint import save_atomic
 from deepexplore.rl.buffer import pack_records
@@ -52,9 +51,7 @@ def label_map(spec: str, every: int, teacher: RolloutPlanner) -> list[dict]:
         d = captured.get("d")
         if d is not None:
             fresh += 1
-            logits = d.logits
-            order = [d.slot] + [int(s) for s in torch.argsort(logits, descending=True) if int(s) != d.slot]
-            slots = [s for s in order[:CANDIDATES] if np.isfinite(float(logits[s]))]
+            slots = candidate_slots(d, CANDIDATES)
             if len(slots) > 1 and fresh % every == 0:
                 lengths = [teacher._policy_rollout(sim, s) for s in slots]
                 pad = CANDIDATES - len(slots)

@@ -53,6 +53,14 @@ class _FirstSlot:
         return decision.slot if slot is None else slot
 
 
+def candidate_slots(decision: Decision, n: int) -> list[int]:
+    """The slots a rollout tries at ``decision``: the policy's own slot first, then its next
+    best by logit, up to ``n`` in all, valid (finite-logit) slots only."""
+    logits = decision.logits
+    order = [decision.slot] + [int(s) for s in torch.argsort(logits, descending=True) if int(s) != decision.slot]
+    return [s for s in order[:n] if math.isfinite(float(logits[s]))]
+
+
 class _RolloutChooser:
     """The DRL base's chooser: the best of the policy's top slots by rollouts. ``last`` keeps
     the latest decision's ``(decision, slots, lengths, chosen slot)`` for the soft targets."""
@@ -65,10 +73,7 @@ class _RolloutChooser:
         self.last = None
 
     def __call__(self, sim: Explorer, decision: Decision) -> int:
-        logits = decision.logits
-        order = [decision.slot] + [int(s) for s in torch.argsort(logits, descending=True)
-                                   if int(s) != decision.slot]
-        slots = [s for s in order[: self.owner.candidates] if math.isfinite(float(logits[s]))]
+        slots = candidate_slots(decision, self.owner.candidates)
         lengths = [self.owner._policy_rollout(sim, s) for s in slots] if len(slots) > 1 else [0.0]
         chosen = slots[min(range(len(slots)), key=lambda i: (lengths[i], i))]
         self.last = (decision, slots, lengths, chosen)
