@@ -589,7 +589,7 @@ def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> Non
     starts = [c["distance"][np.argmax(c["mean"] >= COVERAGE_TAIL_FROM)] for c in curves.values()
               if (c["mean"] >= COVERAGE_TAIL_FROM).any()]
     if starts:
-        tail.set_xlim(min(starts), c["distance"][-1])
+        tail.set_xlim(min(starts), next(iter(curves.values()))["distance"][-1])
     tail.set_ylim(100 * COVERAGE_TAIL_FROM, 100.5)
     tail.set_xlabel(f"distance driven ({unit})")
     tail.set_title(f"the last {1 - COVERAGE_TAIL_FROM:.0%}")
