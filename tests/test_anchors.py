@@ -84,11 +84,24 @@ def test_lattice_misses_the_door_and_the_rescue_goes_through():
     lower = g.coords[: g.n, 1] > 10
     dist, _ = g.shortest_paths(0)
     assert lower.any() and not np.isfinite(dist[: g.n][lower]).any(), "the lattice should miss the door"
-    sim = Explorer(m, LARGE)
+    sim = Explorer(m, LARGE.with_(connect_gaps=False))
     result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
     assert result.end_reason == "done" and result.explored >= 0.99
     assert result.rescues >= 1 and sim.graph.num_anchors >= 1
     assert result.record()["rescues"] == result.rescues
+    assert result.record()["fallback_decisions"] == result.fallback_decisions >= 1
+
+
+def test_the_door_becomes_graph_nodes_that_the_planner_chooses():
+    """With ``connect_gaps`` (the large profile's default) the door off the lattice is joined by
+    anchors as soon as the room behind it is seen: the planner drives through it itself."""
+    sim = Explorer(two_rooms(), LARGE)
+    result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
+    assert result.end_reason == "done" and result.explored >= 0.99
+    assert result.gap_anchors >= 1 and result.rescues == 0 and result.fallback_decisions == 0
+    lower = sim.graph.coords[: sim.graph.n, 1] > 10
+    dist, _ = sim.graph.shortest_paths(0)
+    assert lower.any() and np.isfinite(dist[: sim.graph.n][lower]).all()
 
 
 def test_anchors_keep_every_edge_and_every_edge_is_clear_its_own_way():
@@ -109,12 +122,12 @@ def test_incremental_graph_with_anchors_equals_a_rebuild():
     sim = make_explorer(load_map(FLOOR), LARGE, motion="discrete")
     result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
     g = sim.graph
-    assert result.rescues > 0 and g.num_anchors > 0
+    assert result.gap_anchors > 0 and g.num_anchors > 0
     anchors = g.coords[: g.n][g.keys[: g.n] > g.num_lattice]
-    ref = InformativeGraph(sim.map.shape, sim.map.start, LARGE)
+    ref = InformativeGraph(sim.map.shape, sim.map.start, sim.config)
     ref.add_anchors(sim.belief, anchors)
     ref.visited_keys[:] = g.visited_keys
-    ref.rebuild_all(sim.belief, FrontierMap(sim.belief, LARGE.frontier_block))
+    ref.rebuild_all(sim.belief, FrontierMap(sim.belief, sim.config.frontier_block))
     assert ref.state_by_key() == g.state_by_key()
     # The reverse anchor edges are in the edge-length matrix, as in the edge list.
     assert len(g._back) > 0

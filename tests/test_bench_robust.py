@@ -342,7 +342,8 @@ def test_end_reason_in_json_and_csv(argv, tmp_path):
     [episode] = json.loads(j.read_text())["episodes"]
     with c.open() as f:
         [row] = list(csv.DictReader(f))
-    assert episode["end_reason"] == row["end_reason"] in ("max_steps", "max_time")
+    # discrete: max_steps; the large profile's default motion (the robot engine): max_decisions
+    assert episode["end_reason"] == row["end_reason"] in ("max_steps", "max_decisions")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -87,7 +87,7 @@ def test_drl_without_rarefaction_runs(tiny):
 def test_sparse_drl_in_discrete_sim_steps_along_dense_edges(tiny):
     """Where only neighbours are valid waypoints, the sparse choice becomes its first dense edge
     (move_to raises on anything else)."""
-    sim = Explorer(tiny, LARGE)
+    sim = Explorer(tiny, LARGE.with_(connect_gaps=False))  # lattice edges only: each one 2 m long
     planner = make_planner("drl")
     res = run_discrete_episode(sim, planner, max_steps=40)
     assert planner.sparse and res.steps == 40 or res.success
@@ -131,7 +131,7 @@ def test_large_benchmark_cli_end_to_end(tmp_path, capsys):
                "--csv", str(c), "--json", str(j), "--trajectories", str(t)])
     out = capsys.readouterr().out
     assert rc == 0, out
-    for word in ("distance m", "makespan s", "plan s/step", "m²/m", "m²/s", "continuous motion"):
+    for word in ("distance m", "makespan s", "plan s/step", "m²/m", "m²/s", "engine motion", "fallback"):
         assert word in out
     with c.open() as f:
         rows = list(csv.DictReader(f))

@@ -128,7 +128,7 @@ def test_ros_row_order_origin_and_metres_round_trip():
     data[3, 50] = 100  # ROS row 3 -> y = origin_y + 0.175; column 50 -> x = origin_x + 2.525
     origin = (-1.2, 3.6, 0.0)
     grid = OccupancyGrid(data, 0.05, origin)
-    engine = ExplorationEngine(EngineConfig(planner="nearest"))
+    engine = ExplorationEngine(EngineConfig(planner="nearest", planning_cell=0.4))
     engine.update(grid, (-0.5, 4.5))
     frame = engine.frame
     x, y = origin[0] + 50.5 * 0.05, origin[1] + 3.5 * 0.05
@@ -238,6 +238,7 @@ def test_incremental_update_equals_a_rebuild():
     st = engine.state
     g = st.graph
     ref = InformativeGraph(st.belief.shape, tuple(g.coords[g.index_of_key[g.extra_key]]), engine.sim_config)
+    ref.add_anchors(st.belief, g.coords[: g.n][g.keys[: g.n] > g.num_lattice])  # the gaps it joined
     ref.visited_keys[:] = g.visited_keys
     h, w = st.belief.shape
     ref.update_all(st.belief, st.frontiers, (0, w - 1, 0, h - 1))
@@ -412,9 +413,10 @@ def test_done_in_a_known_room_and_return_to_start():
 def test_frontier_behind_a_narrow_gap_is_not_reachable_for_a_wide_robot():
     b = room(known=True)
     b[:, 80] = OCCUPIED
-    b[55:65, 80] = FREE  # a 0.5 m gap in the wall at x = 4 m
+    b[53:67, 80] = FREE  # a 0.7 m gap in the wall at x = 4 m
     b[:, 100:-1] = UNKNOWN  # unknown beyond it
     grid = OccupancyGrid.from_belief(b, 0.05, (0.0, 0.0))
+    # 0.1 m planning cells (from the 0.05 m grid): a 0.4 m wide robot fits, a 0.9 m one does not
     narrow = ExplorationEngine(EngineConfig(robot_radius=0.2)).update(grid, (2.0, 3.0))
     wide = ExplorationEngine(EngineConfig(robot_radius=0.45)).update(grid, (2.0, 3.0))
     assert narrow.status == "exploring"

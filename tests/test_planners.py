@@ -163,7 +163,8 @@ def test_run_episode_records():
     assert result.planning_s_p95 >= result.planning_s_median
     rec = result.record()
     assert list(rec) == ["map", "planner", "distance", "steps", "explored", "success", "planning_ms_median",
-                         "planning_ms_p95", "setup_ms", "end_reason", "rescues", "coverage"]
+                         "planning_ms_p95", "setup_ms", "end_reason", "rescues", "decisions",
+                         "fallback_decisions", "gap_anchors", "loop", "coverage"]
     assert rec["planner"] == "nearest" and rec["map"] == sim.map.name
     assert rec["steps"] == result.steps and rec["success"] is True and rec["rescues"] == 0
     assert rec["distance"] == pytest.approx(result.distance_cells, abs=0.01)

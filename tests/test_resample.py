@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from deepexplore.cli import main
-from deepexplore.config import LARGE, SMALL
+from deepexplore.config import LARGE, SMALL, planning_cell
 from deepexplore.maps import GridMap, MapError, load_map, save_ros_map
 from deepexplore.planners import NearestFrontierPlanner, make_planner
 from deepexplore.sim.episode import make_explorer, play_episode
@@ -65,14 +65,38 @@ def test_small_profile_takes_any_map_unchanged():
     assert fit_to_profile(m, SMALL) is m
 
 
+COARSE = LARGE.with_(planning_cell=0.4)  # the profile's own 0.4 m cells, whatever the map
+
+
+def test_planning_cell_is_chosen_from_the_map_and_the_robot():
+    """Lengths stay in metres; the cell is the coarsest multiple of the map's cell up to half
+    the robot's radius (0.1 m for 0.2 m), never finer than the map and never above 0.4 m."""
+    assert planning_cell(0.05, 0.2, 0.4) == pytest.approx(0.1)
+    assert planning_cell(0.03, 0.2, 0.4) == pytest.approx(0.09)
+    assert planning_cell(0.04491, 0.2, 0.4) == pytest.approx(0.08982)
+    assert planning_cell(0.4, 0.2, 0.4) == 0.4 and planning_cell(0.2, 0.2, 0.4) == 0.2
+    assert planning_cell(0.05, 1.0, 0.4) == pytest.approx(0.4) and planning_cell(0.05, 0.0, 0.4) == pytest.approx(0.4)
+    fine = LARGE.for_map(0.05)
+    assert fine.resolution == pytest.approx(0.1) and LARGE.for_map(0.4) is LARGE
+    for key in ("sensor_range", "node_spacing", "sparse_radius", "utility_margin", "coord_scale"):
+        assert getattr(fine, key) * fine.resolution == pytest.approx(getattr(LARGE, key) * LARGE.resolution)
+    assert fine.num_rays >= 4 * LARGE.num_rays and fine.utility_threshold == 4 * LARGE.utility_threshold
+    assert fine.for_map(0.05) == fine  # idempotent: a simulator and the engine agree on it
+    assert LARGE.with_(planning_cell=0.2).for_map(0.05).resolution == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="planning_cell"):
+        LARGE.with_(planning_cell=-1.0)
+    sim = make_explorer(room_with_door(0.1), LARGE)
+    assert sim.map.resolution == 0.1 and sim.config.resolution == 0.1
+
+
 def test_fine_map_is_resampled_and_explored():
     fine = room_with_door(0.1)
-    coarse = fit_to_profile(fine, LARGE)
+    coarse = fit_to_profile(fine, COARSE)
     assert coarse.resolution == 0.4 and coarse.meta["resampled_from"] == 0.1
     assert coarse.shape == (15, 40) and tuple(coarse.origin) == (0.0, 0.0)
     assert coarse.free[coarse.start[1], coarse.start[0]]
     assert _fine_cells_all_free(fine, coarse)
-    sim = make_explorer(fine, LARGE)
+    sim = make_explorer(fine, COARSE)
     assert sim.map.resolution == 0.4
     result = play_episode(sim, make_planner("nearest"), fallback=NearestFrontierPlanner())
     assert result.success and result.explored > 0.95
@@ -91,7 +115,7 @@ def test_resampling_never_opens_a_wall(seed):
     origin = (float(rng.uniform(-5, 5)), float(rng.uniform(-5, 5)))
     fine = GridMap(free=free, start=(w // 2, h // 2), resolution=res, origin=origin, name="noise")
     try:
-        coarse = fit_to_profile(fine, LARGE)
+        coarse = fit_to_profile(fine, COARSE)
     except MapError as e:  # a start with no free coarse cell nearby is a refusal, never a wall opened
         assert "--start" in str(e)
         return
@@ -104,7 +128,7 @@ def test_start_moves_to_nearest_free_cell_or_is_refused():
     free = fine.free.copy()
     # a start in a 0.3 m pocket next to the wall: its coarse cell is not free, one nearby is
     near = GridMap(free=free, start=(5, 5), resolution=0.1, origin=(0.0, 0.0), name="room")
-    c = fit_to_profile(near, LARGE)
+    c = fit_to_profile(near, COARSE)
     assert c.free[c.start[1], c.start[0]]
     assert math.dist(((c.start[0] + 0.5) * 0.4, (c.start[1] + 0.5) * 0.4), (0.55, 0.55)) <= 1.0
     # a free pocket 2 m from any open space: refused, naming the start and --start
@@ -113,7 +137,7 @@ def test_start_moves_to_nearest_free_cell_or_is_refused():
     free[:, 55:] = True
     lone = GridMap(free=free, start=(30, 30), resolution=0.1, origin=(0.0, 0.0), name="lone")
     with pytest.raises(MapError, match=r"start \(30, 30\).*--start"):
-        fit_to_profile(lone, LARGE)
+        fit_to_profile(lone, COARSE)
 
 
 def test_pixel_maps_still_refused_by_the_large_profile():
@@ -124,10 +148,11 @@ def test_pixel_maps_still_refused_by_the_large_profile():
 def test_explore_cli_resamples_a_saved_ros_map(tmp_path, capsys):
     path = tmp_path / "room.yaml"
     save_ros_map(room_with_door(0.1), path)
-    rc = main(["explore", "--profile", "large", "--map", str(path), "--planner", "nearest"])
+    rc = main(["explore", "--map", str(path), "--planner", "nearest"])  # a metric map: the large profile
     out = capsys.readouterr().out
     assert rc == 0, out
-    assert "resampled     from 0.1 m to 0.4 m cells" in out and "(40 x 15 cells)" in out
+    assert "(160 x 60 cells)" in out and "planning on" not in out  # 0.1 m is already the planning cell
+    assert "motion        engine" in out and "(done)" in out
 
 
 def test_explore_cli_no_resample_line_at_profile_resolution(capsys):
@@ -137,11 +162,9 @@ def test_explore_cli_no_resample_line_at_profile_resolution(capsys):
 
 @pytest.mark.skipif(not TB3.exists(), reason="shared/maps/ros/tb3_sandbox.yaml not available")
 def test_explore_tb3_sandbox_at_005(capsys):
-    rc = main(["explore", "--profile", "large", "--map", str(TB3), "--start", "191,191", "--planner", "nearest"])
+    rc = main(["explore", "--map", str(TB3), "--start", "191,191", "--planner", "nearest"])
     out = capsys.readouterr().out
-    # The sandbox's 0.2 m pillar grid leaves 0.4 m corridors between pillars at 0.4 m cells: the
-    # 2 m node lattice sees most of it but may not reach every nook (then "NOT done", rc 1).
-    assert rc in (0, 1), out
-    assert "resampled     from 0.05 m to 0.4 m cells" in out and "(48 x 48 cells)" in out
+    assert rc == 0, out
+    assert "planning on   0.1 m cells (the map's 0.05 m resampled" in out and "(384 x 384 cells)" in out
     explored = float(out.split("explored")[1].split("%")[0])
-    assert explored > 80
+    assert explored >= 99

@@ -409,9 +409,10 @@ def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
                            fallback=NearestFrontierPlanner())
     assert ep["success"] and ep["samples"]
     # Executed on the sparse graph, with the planner's commitment to each sparse waypoint, the
-    # teacher's labels drive within 30 % of the teacher itself (24 % longer on this floor: the
-    # teacher replans every tick, the committed planner only on arrival).
-    assert ep["distance"] <= 1.3 * teacher.distance_m
+    # teacher's labels drive within 60 % of the teacher itself (52 % longer on this floor: the
+    # teacher replans every tick, the committed planner only on arrival; the teacher gains more
+    # from the anchors through doors off the lattice, 192 -> 159 m, than the committed labels).
+    assert ep["distance"] <= 1.6 * teacher.distance_m
     for obs, label in ep["samples"]:
         cur = int(obs["current"])
         assert obs["neighbor_mask"][cur, label] and obs["neighbors"][cur, label] != cur

@@ -11,8 +11,9 @@
 <launch>
   <arg name="node_name" default="explore"/>          <!-- topics are /<node_name>/status etc. -->
   <arg name="planner" default="nearest"/>            <!-- nearest | utility | hierarchical | drl -->
-  <arg name="profile" default="large"/>              <!-- large: plan on 0.4 m cells -->
+  <arg name="profile" default="large"/>              <!-- large: metric, lengths in m -->
   <arg name="robot_radius" default="0.2"/>           <!-- m -->
+  <arg name="planning_cell" default="0.0"/>          <!-- m; 0 = from the map and robot_radius -->
   <arg name="planner_frequency" default="1.0"/>      <!-- Hz -->
   <arg name="progress_timeout" default="30.0"/>      <!-- s; 0 = never blacklist -->
   <arg name="min_frontier_size" default="0.0"/>      <!-- m -->
@@ -34,6 +35,7 @@
     <param name="planner" value="$(arg planner)"/>
     <param name="profile" value="$(arg profile)"/>
     <param name="robot_radius" value="$(arg robot_radius)"/>
+    <param name="planning_cell" value="$(arg planning_cell)"/>
     <param name="planner_frequency" value="$(arg planner_frequency)"/>
     <param name="progress_timeout" value="$(arg progress_timeout)"/>
     <param name="min_frontier_size" value="$(arg min_frontier_size)"/>

@@ -142,55 +142,100 @@ def _check_picture_outputs(args) -> None:
 
 
 def _explore_setup(args):
-    """(map, planner, simulator, picture scale) of ``explore``; bad input raises a ValueError
-    (MapError, SpecError, CheckpointError, OutputPathError) or FileNotFoundError."""
+    """(map, planner, profile, motion, simulator or None, picture scale) of ``explore``; bad
+    input raises a ValueError (MapError, SpecError, CheckpointError, OutputPathError) or
+    FileNotFoundError. The engine's episodes have no simulator (``online.closedloop``)."""
+    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
     from deepexplore.maps import load_map
-    from deepexplore.planners import make_planner
+    from deepexplore.online.engine import PRIVILEGED_PLANNERS
+    from deepexplore.planners import make_planner, parse_planner_spec
     from deepexplore.sim.episode import make_explorer
+    from deepexplore.sim.explorer import fit_to_profile
 
     _check_picture_outputs(args)
     gridmap = load_map(args.map, start=_parse_start(args.start))
+    config = PROFILES[args.profile or profile_for_resolution(gridmap.resolution)]
     planner_name = args.planner or _default_planner()
+    motion = args.motion or default_motion(config)
+    privileged = parse_planner_spec(planner_name)[0] in PRIVILEGED_PLANNERS
+    if motion == ENGINE_MOTION and privileged:
+        if args.motion is not None:
+            raise ValueError(f"--motion engine runs what a robot runs; planner {planner_name!r} reads the ground "
+                             f"truth, which a robot does not have: use --motion continuous (the simulator)")
+        motion = config.motion  # the simulator, the one loop that holds the ground truth
     planner = make_planner(planner_name, **_planner_kwargs(args, [planner_name]).get(planner_name, {}))
-    sim = make_explorer(gridmap, PROFILES[args.profile], args.motion)
-    gridmap = sim.map  # resampled to the profile's cell size where it had another
-    return gridmap, planner, sim, _picture_scale(args.scale, gridmap.width, gridmap.height)
+    if motion == ENGINE_MOTION:
+        sim = None
+        planned = fit_to_profile(gridmap, config)  # the planning grid's size, for the picture scale
+    else:
+        sim = make_explorer(gridmap, config, motion)
+        planned = sim.map  # resampled to the profile's cell size where it had another
+    return gridmap, planner, config, motion, sim, _picture_scale(args.scale, planned.width, planned.height)
 
 
-def cmd_explore(args) -> int:
-    from deepexplore.outputs import atomic_output
+def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
+    """(result, frames, final frame or None) of ``explore``'s episode."""
+    from deepexplore.config import ENGINE_MOTION
+    from deepexplore.online.closedloop import run_engine_episode
     from deepexplore.planners import make_planner
     from deepexplore.sim.episode import play_episode
-    from deepexplore.viz import render_frame, save_gif, save_png
+    from deepexplore.viz import render_frame
 
-    config = PROFILES[args.profile]
-    try:
-        gridmap, planner, sim, scale = _explore_setup(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     frames: list[np.ndarray] = []
+    if motion == ENGINE_MOTION:
+        last: list = []
+
+        def keep(view) -> None:
+            last[:] = [view]
+            if args.gif:
+                frames.append(render_frame(view, scale))
+
+        cap = None if args.max_steps is None else 4 * args.max_steps
+        result = run_engine_episode(gridmap, planner, config, max_decisions=cap, on_step=keep)
+        return result, frames, render_frame(last[0], scale) if last and args.png else None
     on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
     if args.gif:
         frames.append(render_frame(sim, scale))
+    result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps, on_step=on_step)
+    return result, frames, render_frame(sim, scale) if args.png else None
+
+
+def cmd_explore(args) -> int:
+    from deepexplore.config import ENGINE_MOTION
+    from deepexplore.outputs import atomic_output
+    from deepexplore.viz import save_gif, save_png
+
     try:
-        result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps,
-                              on_step=on_step)
+        gridmap, planner, config, motion, sim, scale = _explore_setup(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        result, frames, final = _explore_episode(args, gridmap, planner, config, motion, sim, scale)
     except KeyboardInterrupt:
         print("interrupted: the episode did not finish; nothing written", file=sys.stderr)
         return 130
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
-    if "resampled_from" in gridmap.meta:
-        print(f"resampled     from {gridmap.meta['resampled_from']:g} m to {gridmap.resolution:g} m cells")
+    planned = config.for_map(gridmap.resolution)
+    if planned.metric and abs(planned.resolution - gridmap.resolution) > 1e-9:
+        print(f"planning on   {planned.resolution:g} m cells (the map's {gridmap.resolution:g} m resampled; "
+              f"robot radius {planned.robot_radius:g} m)")
     print(f"planner       {planner.name}")
     ending = "done" if result.success else "NOT done: " + result.end_reason
-    if result.continuous:
+    if motion == ENGINE_MOTION:
+        print(f"motion        engine (what a robot runs: the planning engine on a simulated robot at "
+              f"{config.robot_speed:g} m/s)")
+    elif result.continuous:
         print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
+    if result.continuous:
         print(f"path length   {result.distance_m:.1f} m")
         print(f"makespan      {result.makespan_s:.1f} s (planning {result.think_s:.1f} s)")
-        guard = result.guard_fired + result.planner_guard_fired
-        print(f"replans       {result.decisions} (oscillation guard fired {guard} times)")
-        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m² "
+        guard = (result.guard_fired or 0) + (result.planner_guard_fired or 0)
+        print(f"decisions     {result.decisions} ({result.fallback_decisions} not the planner's; "
+              f"guards fired {guard} times)")
+        disc = ("" if result.explored_disc is None
+                else f"; {100 * result.explored_disc:.2f} % of what the robot's disc reaches")
+        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m²{disc} "
               f"({ending})")
     else:
         metres = f" ({result.distance_m:.1f} m)" if gridmap.resolution != 1.0 else ""
@@ -200,7 +245,7 @@ def cmd_explore(args) -> int:
     print(f"planning ms   median {1e3 * result.planning_s_median:.2f}, p95 {1e3 * result.planning_s_p95:.2f}")
     if args.png:
         with atomic_output(args.png) as tmp:  # never a half-written picture where one is expected
-            save_png(render_frame(sim, scale), tmp)
+            save_png(final, tmp)
         print(f"wrote {args.png}")
     if args.gif:
         with atomic_output(args.gif) as tmp:
@@ -263,8 +308,28 @@ def _benchmark_inputs(args):
     specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
     if not specs:
         raise ValueError(f"--maps {args.maps} has no maps after --offset {args.offset}; lower --offset")
+    _benchmark_profile_and_motion(args, planners, specs[0])
     outputs = _benchmark_outputs(args)
     return planners, specs, outputs, _records_path(outputs)
+
+
+def _benchmark_profile_and_motion(args, planners: list[str], first_spec: str) -> None:
+    """Fill in ``args.profile`` (from the first map's resolution) and ``args.motion`` (the
+    profile's default) where they were not given."""
+    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
+    from deepexplore.maps import load_map
+    from deepexplore.online.engine import PRIVILEGED_PLANNERS
+    from deepexplore.planners import parse_planner_spec
+
+    if args.profile is None:
+        args.profile = profile_for_resolution(load_map(first_spec).resolution)
+    if args.motion is None:
+        args.motion = default_motion(PROFILES[args.profile])
+        privileged = [p for p in planners if parse_planner_spec(p)[0] in PRIVILEGED_PLANNERS]
+        if args.motion == ENGINE_MOTION and privileged:
+            raise ValueError(f"{', '.join(privileged)} read(s) the ground truth, which the robot engine (the default "
+                             f"motion on the {args.profile!r} profile: what a robot runs) does not have; give "
+                             f"--motion continuous to run every planner in the simulator, or leave it out")
 
 
 def _write_trajectories(records: list[dict], spec: str, path: Path, profile: str) -> None:
@@ -328,7 +393,7 @@ def _benchmark_report(args, records, planners, specs, outputs, log, t0, workers)
     print(format_table(rows, baseline=baseline))
     if args.coverage is not None:
         print(format_coverage_table(records))
-    motion = args.motion or PROFILES[args.profile].motion
+    motion = args.motion
     print(f"{len(specs)} maps x {len(planners)} planners ({args.profile} profile, {motion} motion) in "
           f"{time.time() - t0:.1f} s with {workers} worker(s)")
     errors = _report_errors(records)
@@ -406,7 +471,7 @@ def cmd_plan(args) -> int:
     try:
         pose = parse_pose(args.pose)
         engine = ExplorationEngine(EngineConfig(planner=args.planner, profile=args.profile,
-                                                robot_radius=args.robot_radius))
+                                                robot_radius=args.robot_radius, planning_cell=args.planning_cell))
         grid = load_occupancy_grid(args.map)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -421,6 +486,17 @@ def cmd_train(args) -> int:
     return train_main(args)
 
 
+PROFILE_HELP = ("small: the paper's Table I setting, in pixels (default for Dungeon PNGs and generated:SEED); "
+                "large: metric, the paper's §V-B (default for every metric map: ROS YAML, office, forest; "
+                "lengths in metres, planned on cells chosen from the map's resolution and the robot's 0.2 m "
+                "radius: 0.4 m on a 0.4 m map, 0.1 m on a 0.05 m one, so that doors stay open)")
+MOTION_HELP = ("engine: what a robot runs, the planning engine (deepexplore.online) deciding for a simulated "
+               "robot that drives each plan (default on metric profiles; oracle and rollout, which read the "
+               "ground truth, run in the simulator instead); discrete: decide on arrival at each node (default "
+               "on the small profile); continuous: the simulator drives and replans every replan_period_s "
+               "(Table II metrics, the paper's large-scale setting; every planner, oracle and rollout included)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="deepexplore", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -432,13 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--map", default="generated:0",
                    help="generated:SEED, a Dungeon PNG, or a ROS map YAML (default: generated:0)")
     e.add_argument("--start", default=None, help="start cell X,Y (overrides the map's marker)")
-    e.add_argument("--profile", default="small", choices=sorted(PROFILES),
-                   help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
-                        "rarefaction)")
-    e.add_argument("--motion", default=None, choices=["discrete", "continuous"],
-                   help="discrete: decide on arrival at each node; continuous: drive and replan every "
-                        "replan_period_s, reporting metres and seconds (default: the profile's, continuous "
-                        "for large)")
+    e.add_argument("--profile", default=None, choices=sorted(PROFILES),
+                   help=PROFILE_HELP)
+    e.add_argument("--motion", default=None, choices=["discrete", "continuous", "engine"],
+                   help=MOTION_HELP)
     e.add_argument("--max-steps", type=_whole(1), default=None,
                    help="cap: decisions (discrete) or this many edges' worth of driving time (continuous); "
                         "default: the profile's")
@@ -466,14 +539,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=_worker_flag, default=1,
                    help="parallel worker processes: at most one per episode, and a warning beyond the CPUs "
                         f"(at most {MAX_WORKERS_PER_CPU} per CPU)")
-    b.add_argument("--profile", default="small", choices=sorted(PROFILES),
-                   help="small: the paper's Table I setting; large: §V-B (0.4 m cells, continuous motion, "
-                        "rarefaction)")
+    b.add_argument("--profile", default=None, choices=sorted(PROFILES),
+                   help=PROFILE_HELP + "; chosen from the first map")
     b.add_argument("--motion", default=None, choices=["discrete", "continuous", "engine"],
-                   help="discrete: decide on arrival at each node; continuous: drive and replan every "
-                        "replan_period_s, Table II metrics (default: the profile's, continuous for large); "
-                        "engine: what a robot runs, the belief-only engine (deepexplore.online) planning "
-                        "for a simulated robot that drives each waypoint (no oracle or rollout)")
+                   help=MOTION_HELP)
     b.add_argument("--max-steps", type=_whole(1), default=None,
                    help="cap per episode: decisions (discrete) or this many edges' worth of driving time "
                         "(continuous); default: the profile's max_steps")
@@ -518,8 +587,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robot pose X,Y[,YAW] in metres in the map frame (--pose=-1.5,2 when X is negative)")
     pl.add_argument("--planner", default="nearest", help="nearest | utility | hierarchical | drl (default: nearest)")
     pl.add_argument("--profile", default="large", choices=sorted(PROFILES),
-                    help="planning grid: large (0.4 m cells, the default) or small (the map's own cells)")
+                    help="planning grid: large (metric, the default: cells chosen from the map and the robot's "
+                         "radius, see --planning-cell) or small (the map's own cells)")
     pl.add_argument("--robot-radius", type=float, default=0.2, help="robot radius in metres (default 0.2)")
+    pl.add_argument("--planning-cell", type=float, default=None, metavar="M",
+                    help="planning cell in metres (default: the coarsest whole multiple of the map's cell that is at "
+                         "most half the robot radius and at most 0.4 m: 0.1 m for a 0.2 m robot on a 0.05 m map)")
     pl.add_argument("--json", action="store_true", help="print the plan as one JSON object")
     pl.set_defaults(func=cmd_plan)
     return p

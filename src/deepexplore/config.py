@@ -3,9 +3,13 @@ large-scale profile of its §V-B, both in cells of their own grid."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 MOTIONS = ("discrete", "continuous")
+#: The motion of episodes played through the robot engine on a simulated robot
+#: (``online.closedloop``): what a robot runs. Not a simulator motion (``SimConfig.motion``).
+ENGINE_MOTION = "engine"
 
 
 def check_motion(motion: str) -> str:
@@ -129,9 +133,24 @@ class SimConfig:
     # Whether the ``drl`` planner feeds its policy the rarefied graph (graph/rarefaction.py)
     # rather than the dense one.
     rarefaction: bool = False
+    # The robot as a disc (metres; 0: a point, the paper's pixel setting). On a metric profile
+    # it sets the planning cell (:func:`planning_cell`) and what counts as reachable: the area
+    # a disc of this radius can cover (``sensing.reach.disc_reachable``).
+    robot_radius: float = 0.0
+    # Whether the graph joins what the lattice leaves apart: a lattice node that the robot can
+    # reach on the grid but not on the graph (a door or passage off the lattice) gets a chain of
+    # anchor nodes through the gap (graph/anchors.py, ``connect_reachable``). Metric profiles.
+    connect_gaps: bool = False
+    # Metric profiles: the planning cell in metres, or None to choose it from each map and the
+    # robot's radius (:meth:`for_map`, :func:`planning_cell`).
+    planning_cell: float | None = None
 
     def __post_init__(self) -> None:
         check_motion(self.motion)
+        c = self.planning_cell
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            raise ValueError(f"planning_cell must be a finite length > 0 metres (or None: chosen from each map), "
+                             f"got {c!r}")
 
     @property
     def utility_range(self) -> float:
@@ -149,6 +168,49 @@ class SimConfig:
     def with_(self, **changes) -> "SimConfig":
         return replace(self, **changes)
 
+    @property
+    def metric(self) -> bool:
+        """Whether the profile's lengths are metres on cells of ``resolution`` m (the small
+        profile's 1.0 means it counts in cells of whatever map it runs on: pixels)."""
+        return self.resolution != 1.0
+
+    def at_cell(self, cell_m: float) -> "SimConfig":
+        """This metric profile on ``cell_m``-metre cells, every length kept in metres.
+
+        The lengths counted in cells (:data:`CELL_LENGTHS`) scale by ``resolution / cell_m``;
+        so do the feature scales (a coordinate in cells, a utility in frontier cells per metre
+        of frontier with 1-cell frontier blocks), so that the policy reads the same features at
+        any cell size, and the ray count (rays stay under half a cell apart at the range). The
+        node spacing is rounded to whole cells."""
+        if not self.metric:
+            raise ValueError(f"the {self.name!r} profile counts in cells (resolution 1), it has no metric cell size")
+        if not (math.isfinite(cell_m) and cell_m > 0):
+            raise ValueError(f"the planning cell must be a finite length > 0 metres, got {cell_m!r}")
+        if abs(cell_m - self.resolution) <= 1e-9 * self.resolution:
+            return self
+        f = self.resolution / cell_m
+        changes: dict = {"resolution": float(cell_m)}
+        for key in CELL_LENGTHS:
+            value = getattr(self, key)
+            if value is None:
+                continue
+            changes[key] = max(1, int(round(value * f))) if isinstance(value, int) else float(value) * f
+        if self.node_spacing is not None:
+            # Whole cells: the lattice then keeps its place in metres when a robot's grid grows
+            # (the engine aligns its planning frame to it).
+            changes["node_spacing"] = float(max(1, round(self.node_spacing * f)))
+        changes["num_rays"] = max(self.num_rays, int(math.ceil(self.num_rays * f)))
+        return replace(self, **changes)
+
+    def for_map(self, map_resolution: float) -> "SimConfig":
+        """The profile as it runs on a map of ``map_resolution`` m cells: metric profiles plan
+        on :func:`planning_cell` of the map and the robot's radius; the small one as it is."""
+        if not self.metric or map_resolution == 1.0:
+            return self
+        if self.planning_cell is not None:
+            return self.at_cell(self.planning_cell)
+        return self.at_cell(planning_cell(map_resolution, self.robot_radius, self.resolution))
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -162,6 +224,28 @@ class SimConfig:
                 f"unknown profile {name!r}; choose one of {', '.join(profile_names())}"
             ) from None
         return base.with_(**changes) if changes else base
+
+
+#: SimConfig fields counted in cells of the profile's grid (``SimConfig.at_cell`` rescales them).
+CELL_LENGTHS = ("sensor_range", "max_wall_cells", "node_spacing", "sparse_radius", "utility_margin",
+                "utility_threshold", "coord_scale", "utility_scale")
+
+
+def planning_cell(map_resolution: float, robot_radius: float, coarsest: float) -> float:
+    """The planning cell (metres) for a map of ``map_resolution`` m cells and a disc robot.
+
+    Planning cells are free only where every map cell they cover is free (a wall never opens)
+    and are then inflated by the robot's radius r, so a gap of width w stays open once it
+    holds a whole free cell beyond r from both sides; with cells of size c, at the worst
+    offset, that needs w >= 2 r + 2 c. At c = 0.4 m and r = 0.2 m that is 1.2 m, and ordinary
+    doors (0.8-0.9 m) close; at c = r / 2 it is 3 r = 0.6 m. So: the coarsest whole multiple of
+    the map's cell that is at most r / 2 and at most ``coarsest`` (the profile's own cell),
+    and never finer than the map's cell (nothing finer is known)."""
+    if not (math.isfinite(map_resolution) and map_resolution > 0):
+        raise ValueError(f"map resolution must be a finite length > 0 metres, got {map_resolution!r}")
+    target = min(float(coarsest), float(robot_radius) / 2.0) if robot_radius > 0 else float(coarsest)
+    multiple = max(1, int(math.floor(target / map_resolution + 1e-6)))
+    return multiple * float(map_resolution)
 
 
 SMALL = SimConfig()
@@ -187,9 +271,25 @@ LARGE = SimConfig(
     robot_speed=2.0,          # m/s = 5 cells/s
     motion="continuous",
     rarefaction=True,
+    robot_radius=0.2,         # m: sets 0.1 m planning cells on 0.05 m maps (doors stay open)
+    connect_gaps=True,
 )
 
 PROFILES: dict[str, SimConfig] = {"small": SMALL, "large": LARGE}
+
+
+def profile_for_resolution(resolution: float) -> str:
+    """The profile a map gets by default: ``small`` (the paper's pixel setting) for maps in
+    pixels (resolution 1: Dungeon PNGs, ``generated:SEED``), ``large`` (metric, lengths in
+    metres, the planning cell chosen from the map) for every metric map at any resolution."""
+    return "small" if resolution == 1.0 else "large"
+
+
+def default_motion(config: SimConfig) -> str:
+    """How ``explore`` and ``benchmark`` run a profile by default: metric profiles through the
+    robot engine (:data:`ENGINE_MOTION`, what a robot runs), the pixel profile in its own
+    motion (discrete, the paper's Table I)."""
+    return ENGINE_MOTION if config.metric else config.motion
 
 
 def profile_names() -> list[str]:

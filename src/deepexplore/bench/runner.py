@@ -39,6 +39,7 @@ from tqdm import tqdm
 from deepexplore.bench.records import RecordLog, is_error
 from deepexplore.config import SMALL, SimConfig, check_motion
 from deepexplore.maps import load_map
+from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.closedloop import run_engine_episode
 from deepexplore.online.engine import PRIVILEGED_PLANNERS
 from deepexplore.outputs import atomic_output, write_text_atomic
@@ -148,9 +149,11 @@ def _run_job(job: Job) -> dict:
         if job.motion == ENGINE:
             max_decisions = None if job.max_steps is None else 4 * job.max_steps
             result = run_engine_episode(gridmap, planner, job.config, max_decisions=max_decisions)
+            played_on = None  # the engine's trajectory is in metres
         else:
             sim = make_explorer(gridmap, job.config, job.motion)
             result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=job.max_steps)
+            played_on = sim.map
     except Exception as e:  # reported in the record, the table and the exit code
         return error_record(job.map_spec, job.planner, e)
     rec = result.record()
@@ -160,8 +163,20 @@ def _run_job(job: Job) -> dict:
     if result.continuous:
         rec["planning_ms"] = [round(1e3 * t, 3) for t in result.planning_s]
     if job.keep_trajectory:
-        rec["trajectory"] = result.trajectory
+        rec["trajectory"] = trajectory_on_map(result.trajectory, gridmap, played_on)
     return rec
+
+
+def trajectory_on_map(trajectory: list, gridmap: GridMap, played_on: GridMap | None) -> list[list[float]]:
+    """The robot's path in cells of ``gridmap`` (the map as given), whatever grid it was
+    played on: ``played_on`` (the simulator's map, resampled where the profile plans on other
+    cells), or None for a path in metres (the robot engine's)."""
+    if played_on is gridmap:
+        return [[float(x), float(y)] for x, y in trajectory]
+    points = np.asarray(trajectory, dtype=np.float64).reshape(-1, 2)
+    if played_on is not None:
+        points = played_on.metres_of(points)
+    return np.round(gridmap.cells_of(points), 3).tolist()
 
 
 def error_record(map_spec: str, planner: str, error: BaseException) -> dict:
@@ -336,7 +351,8 @@ def _continuous_stats(rs: list[dict]) -> dict:
     if not rs:
         return {**{f"{k}_{s}": float("nan") for k in keys for s in ("mean", "std")},
                 **{f"planning_ms_{s}": float("nan") for s in ("mean", "std", "median", "p95")},
-                "steps": 0, "guard_fired_mean": float("nan")}
+                "steps": 0, "guard_fired_mean": float("nan"), "fallback_share": float("nan"),
+                "explored_disc_mean": float("nan")}
     row = {}
     for key in keys:
         v = np.array([r[key] for r in rs], dtype=float)
@@ -344,9 +360,21 @@ def _continuous_stats(rs: list[dict]) -> dict:
     steps = np.concatenate([np.asarray(r["planning_ms"], dtype=float) for r in rs])
     row.update(planning_ms_mean=float(steps.mean()), planning_ms_std=float(steps.std()),
                planning_ms_median=float(np.median(steps)),
-               planning_ms_p95=float(np.percentile(steps, 95)), steps=int(steps.size),
-               guard_fired_mean=float(np.mean([r["guard_fired"] + r.get("planner_guard_fired", 0) for r in rs])))
+               planning_ms_p95=float(np.percentile(steps, 95)), steps=int(steps.size))
+    guards = [[r.get(k) for k in ("guard_fired", "planner_guard_fired") if r.get(k) is not None] for r in rs]
+    row["guard_fired_mean"] = float(np.mean([sum(g) for g in guards])) if all(guards) else float("nan")
+    row.update(_decision_stats(rs))
     return row
+
+
+def _decision_stats(rs: list[dict]) -> dict:
+    """The share of decisions not made by the planner (rescue, guard, escape, grid fallback)
+    over every decision of the episodes, and the mean disc coverage; NaN where not recorded."""
+    counted = [r for r in rs if r.get("fallback_decisions") is not None and r.get("decisions")]
+    share = (sum(r["fallback_decisions"] for r in counted) / sum(r["decisions"] for r in counted)
+             if counted else float("nan"))
+    disc = [r["explored_disc"] for r in rs if r.get("explored_disc") is not None]
+    return {"fallback_share": float(share), "explored_disc_mean": float(np.mean(disc)) if disc else float("nan")}
 
 
 def _discrete_stats(rs: list[dict]) -> dict:
@@ -430,6 +458,10 @@ def format_table(rows: list[dict], baseline: str | None = "nearest") -> str:
     return "\n".join(lines + _error_note(rows))
 
 
+def _maybe(value: float, fmt: str) -> str:
+    return "—" if not np.isfinite(value) else fmt.format(value)
+
+
 def _format_continuous(rows: list[dict], baseline: str | None) -> str:
     def pm(r, key, fmt):
         return f"{format(r[key + '_mean'], fmt)} ± {format(r[key + '_std'], fmt)}"
@@ -437,7 +469,7 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
     key = "vs_" + (baseline or "")
     cols = [("planner", _name_width(rows, 12)), ("success", 8), ("distance m", 17), ("makespan s", 17),
             ("plan s/step", 15), ("median ms", 9), ("p95 ms", 8), ("m²/m", 12), ("m²/s", 12), ("guard", 6),
-            ("dist vs " + (baseline or "-"), 16)]
+            ("fallback", 8), ("disc %", 7), ("dist vs " + (baseline or "-"), 16)]
     head = " ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(cols))
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -446,7 +478,8 @@ def _format_continuous(rows: list[dict], baseline: str | None) -> str:
         cells = [r["planner"], f"{100 * r['success']:.0f} %", pm(r, "distance_m", ".0f"),
                  pm(r, "makespan_s", ".0f"), plan, f"{r['planning_ms_median']:.1f}",
                  f"{r['planning_ms_p95']:.1f}", pm(r, "m2_per_m", ".2f"), pm(r, "m2_per_s", ".2f"),
-                 f"{r['guard_fired_mean']:.1f}", vs]
+                 _maybe(r["guard_fired_mean"], "{:.1f}"), _maybe(100 * r["fallback_share"], "{:.1f} %"),
+                 _maybe(100 * r["explored_disc_mean"], "{:.2f}"), vs]
         lines.append(" ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}"
                               for i, (c, (_, w)) in enumerate(zip(cells, cols, strict=True))))
     return "\n".join(lines + _error_note(rows))

@@ -66,7 +66,15 @@ def anchor_frontier(graph: InformativeGraph, belief: np.ndarray, frontiers: Fron
     if (steps > 0).any():
         steps[steps == 0] = np.inf  # the robot's own cell: its scans did not clear it
     target = tuple(int(v) for v in cells[int(np.argmin(steps))])
-    path = grid_path(parent, belief.shape, target)
+    return anchor_path(graph, belief, frontiers, grid_path(parent, belief.shape, target), current, spacing)
+
+
+def anchor_path(graph: InformativeGraph, belief: np.ndarray, frontiers: FrontierMap, path: np.ndarray,
+                current: int, spacing: float) -> int | None:
+    """Add anchors along the grid ``path`` (L, 2) from the robot to its last cell; return the
+    node at that cell once the graph can route there from ``current``, else None. String-pulled
+    anchors first, one per path cell when those do not join it."""
+    target = (int(path[-1, 0]), int(path[-1, 1]))
     for chain in (string_pull(belief, path, max(1.0, spacing / 2.0)), path[1:]):
         graph.add_anchors_all(belief, frontiers, chain)
         node = graph.node_at(*target)
@@ -75,3 +83,50 @@ def anchor_frontier(graph: InformativeGraph, belief: np.ndarray, frontiers: Fron
         if node >= 0 and np.isfinite(graph.shortest_paths(current)[0][node]):
             return node
     return None
+
+#: Chains :func:`connect_reachable` adds in one call at most: each joins a whole lattice
+#: component (a room seen through its door), so a scan rarely needs more than one or two.
+MAX_CHAINS = 8
+
+
+def connect_reachable(graph: InformativeGraph, belief: np.ndarray, frontiers: FrontierMap,
+                      robot_cell: tuple[int, int], current: int, spacing: float,
+                      max_chains: int = MAX_CHAINS) -> int:
+    """Join to the robot's part of the graph every node that the robot can reach on the grid
+    but not on the graph; return how many anchors were added.
+
+    The lattice misses doors and passages off its lines: the room behind such a door is known,
+    its lattice nodes link to each other, but no straight k-NN edge crosses the wall to them,
+    so every planner sees the room as out of reach and only the rescue (or the engine's grid
+    fallback) ever gets the robot there. Here each such node, nearest to the robot on the grid
+    first, gets a chain of anchors along the shortest grid path from the nearest node the
+    graph does reach: string-pulled (:func:`string_pull`, at most half a lattice spacing
+    apart), or one per cell when that still does not join them. A chain joins the node's whole
+    lattice component, so later nodes of the same room need none. The chain runs through the
+    gap itself: the door becomes graph nodes that the planners choose and the policy sees.
+    """
+    x0, y0 = int(robot_cell[0]), int(robot_cell[1])
+    dist, _ = grid_reach(belief, x0, y0)
+    added = 0
+    for _ in range(max_chains):
+        c = graph.coords[: graph.n]
+        on_grid = dist[c[:, 1], c[:, 0]] >= 0
+        joined = np.isfinite(graph.path_lengths(current))
+        loose = np.nonzero(on_grid & ~joined)[0]
+        if len(loose) == 0:
+            break
+        v = int(loose[np.argmin(dist[c[loose, 1], c[loose, 0]])])
+        from_v, parent = grid_reach(belief, int(c[v, 0]), int(c[v, 1]))
+        inside = np.nonzero(joined)[0]
+        steps = from_v[c[inside, 1], c[inside, 0]].astype(np.float64)
+        steps[steps < 0] = np.inf
+        if not np.isfinite(steps).any():
+            break
+        u = int(inside[np.argmin(steps)])
+        path = grid_path(parent, belief.shape, (int(c[u, 0]), int(c[u, 1])))[::-1]  # u ... v
+        before = graph.n
+        joined_v = anchor_path(graph, belief, frontiers, path, current, spacing)
+        added += graph.n - before
+        if joined_v is None:
+            break  # the graph cannot route there even cell by cell (directed edges): left to the rescue
+    return added

@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import dijkstra
 from deepexplore.config import SimConfig
 from deepexplore.graph import kernels
 from deepexplore.sensing.belief import FREE
-from deepexplore.sensing.raycast import segment_clear
+from deepexplore.sensing.raycast import segments_clear
 
 Box = tuple[int, int, int, int]  # inclusive (x0, x1, y0, y1) in cells
 
@@ -263,11 +263,15 @@ class LatticeGraph:
             self._back = np.zeros((0, 2), dtype=np.int64)
             return
         anchors = np.nonzero(self.keys[: self.n] > self.num_lattice)[0]
-        pairs = [(int(j), int(a)) for a in anchors for j in self.knn[a, : self.knn_count[a]] if j != a]
+        slots = np.arange(self.k)[None, :] < self.knn_count[anchors][:, None]
+        j = self.knn[anchors][slots]
+        a = np.broadcast_to(anchors[:, None], slots.shape)[slots]
+        keep = j != a
+        code = np.unique(j[keep] * self.n + a[keep])  # (j, a) pairs, once each, sorted by j then a
+        pairs = np.stack([code // self.n, code % self.n], axis=1)
         c = self.coords
-        self._back = np.asarray([(j, a) for j, a in sorted(set(pairs))
-                                 if segment_clear(belief, c[j, 0], c[j, 1], c[a, 0], c[a, 1])],
-                                dtype=np.int64).reshape(-1, 2)
+        clear = segments_clear(belief, c[pairs[:, 0]], c[pairs[:, 1]]) if len(pairs) else np.zeros(0, bool)
+        self._back = np.ascontiguousarray(pairs[clear], dtype=np.int64).reshape(-1, 2)
 
     def edges(self) -> np.ndarray:
         """(E, 2) array of directed edges (i, j), self-loops excluded."""

@@ -66,3 +66,18 @@ class GridMap:
     @property
     def shape(self) -> tuple[int, int]:
         return self.free.shape  # type: ignore[return-value]
+
+    def metres_of(self, cells: np.ndarray) -> np.ndarray:
+        """(N, 2) map-frame points (metres) of the (N, 2) cell coordinates (x, y), fractional
+        allowed; a cell's integer coordinates are its centre."""
+        c = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+        r = float(self.resolution)
+        return np.stack([self.origin[0] + (c[:, 0] + 0.5) * r,
+                         self.origin[1] + (self.height - c[:, 1] - 0.5) * r], axis=1)
+
+    def cells_of(self, points: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`metres_of`: (N, 2) fractional cell coordinates (x, y)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        r = float(self.resolution)
+        return np.stack([(p[:, 0] - self.origin[0]) / r - 0.5,
+                         self.height - (p[:, 1] - self.origin[1]) / r - 0.5], axis=1)

@@ -24,17 +24,21 @@ cells, which planning on coarser cells gives up part of in clutter.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from deepexplore.config import SimConfig
+from deepexplore.graph.informative import InformativeGraph
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.engine import EngineConfig, ExplorationEngine
 from deepexplore.online.simrobot import SimRobot
 from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE
+from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sim.episode import EpisodeResult
-from deepexplore.sim.explorer import fit_to_profile, reachable_free
+from deepexplore.sim.explorer import fit_to_profile, on_fine_cells, robot_reachable
 
 
 def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
@@ -45,26 +49,38 @@ def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
     between desks holds no whole 0.4 m cell at most offsets), so this is smaller than what a
     disc could reach on the fine map; the episode reports both."""
     coarse = fit_to_profile(gridmap, config)
-    reach = reachable_free(coarse, 8 if config.resolution == 1.0 else 4)
-    if coarse is gridmap:
-        return reach
-    h, w = gridmap.free.shape
-    r, R = float(gridmap.resolution), float(coarse.resolution)
-    ox, oy = gridmap.origin[0], gridmap.origin[1]
-    cx, cy = coarse.origin[0], coarse.origin[1]
-    hc, wc = reach.shape
-    cols = np.floor((ox + (np.arange(w) + 0.5) * r - cx) / R).astype(np.int64)
-    rows = hc - 1 - np.floor((oy + (h - np.arange(h) - 0.5) * r - cy) / R).astype(np.int64)
-    ok_c, ok_r = (cols >= 0) & (cols < wc), (rows >= 0) & (rows < hc)
-    out = np.zeros((h, w), dtype=bool)
-    out[np.ix_(ok_r, ok_c)] = reach[np.ix_(rows[ok_r], cols[ok_c])]
-    return out
+    return on_fine_cells(robot_reachable(coarse, config.for_map(gridmap.resolution)), coarse, gridmap)
 
 
-def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConfig, *, robot_radius: float = 0.2,
-                       max_decisions: int | None = None, seed: int = 0) -> EpisodeResult:
+@dataclass
+class EngineView:
+    """An engine episode as :func:`deepexplore.viz.render_frame` draws it: the engine's planning
+    belief, frontiers and graph, and the robot's path and position in planning cells."""
+
+    belief: np.ndarray
+    frontiers: FrontierMap
+    graph: InformativeGraph
+    trajectory: list[tuple[float, float]]
+    position: tuple[float, float]
+
+    @classmethod
+    def of(cls, engine: ExplorationEngine, trajectory_m: list[tuple[float, float]]) -> "EngineView":
+        f, st = engine.frame, engine.state
+        pts = np.asarray(trajectory_m, dtype=np.float64).reshape(-1, 2)
+        cells = np.stack([(pts[:, 0] - f.corner[0]) / f.resolution - 0.5,
+                          f.shape[0] - (pts[:, 1] - f.corner[1]) / f.resolution - 0.5], axis=1)
+        path = [(float(x), float(y)) for x, y in cells]
+        return cls(st.belief, st.frontiers, st.graph, path, path[-1])
+
+
+def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConfig, *,
+                       robot_radius: float | None = None, max_decisions: int | None = None,
+                       seed: int = 0, on_step: Callable[[EngineView], None] | None = None) -> EpisodeResult:
     """One episode of ``planner`` (a spec, or a planner object) through the engine on
-    ``gridmap``; see the module docstring. ``max_decisions`` defaults to ``4 * config.max_steps``."""
+    ``gridmap``; see the module docstring. ``robot_radius`` defaults to the profile's
+    (``config.robot_radius``), ``max_decisions`` to ``4 * config.max_steps``. ``on_step``,
+    if given, sees the episode after every plan and once more at its end (pictures)."""
+    robot_radius = float(config.robot_radius if robot_radius is None else robot_radius)
     res = float(gridmap.resolution) if gridmap.resolution != 1.0 else 1.0
     sensor_m = config.metres(config.sensor_range) if config.resolution != 1.0 else config.sensor_range * res
     # Rays no further apart than half a cell at the sensor's range, as the profile's own lidar
@@ -73,6 +89,7 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     robot = SimRobot(gridmap, upsample=1, sensor_range_m=sensor_m, num_rays=num_rays, seed=seed,
                      robot_radius=robot_radius)
     fine_reachable = robot.reachable
+    config = config.with_(robot_radius=robot_radius) if config.metric else config
     robot.reachable = planning_reachable(gridmap, config) & robot.free
     spec = planner if isinstance(planner, str) else getattr(planner, "name", type(planner).__name__)
     engine = ExplorationEngine(EngineConfig(planner=spec if isinstance(planner, str) else "nearest",
@@ -93,24 +110,32 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         if plan.status != "exploring":
             reason = "done" if plan.status == "done" else f"stuck: {plan.reason}"
             break
-        fallbacks += plan.source == "fallback"
+        fallbacks += plan.source != "planner"
+        if on_step is not None:
+            on_step(EngineView.of(engine, trajectory))
         driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
         distance += driven
         drive_s += driven / speed
         if driven < 1e-9:
             idle_s += period
+    if on_step is not None and engine.state is not None:
+        on_step(EngineView.of(engine, trajectory))
     think_s = float(sum(planning))
     explored = robot.explored
     known = robot.belief == FREE
     explored_disc = float((known & fine_reachable).sum() / max(1, fine_reachable.sum()))
+    guard = getattr(engine.planner, "guard_fired", None)
+    # The engine decides on every update; the last one (done or stuck) is counted too, as the
+    # simulator's loops count the decision that found nothing left.
     return EpisodeResult(
         map=gridmap.name, planner=spec, motion="continuous", distance_m=distance, distance_cells=distance / res,
         explored=explored, explored_m2=explored * float(robot.reachable.sum()) * robot.resolution ** 2,
         success=reason == "done" and explored >= (config.done_explored_ratio or 0.99),
         end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=trajectory,
-        makespan_s=drive_s + idle_s + think_s, drive_s=drive_s, think_s=think_s, waypoint_changes=0, guard_fired=0,
-        planner_guard_fired=0, reroutes=0, escapes=0, rescues=fallbacks, explored_disc=explored_disc)
-
+        makespan_s=drive_s + idle_s + think_s, drive_s=drive_s, think_s=think_s,
+        planner_guard_fired=None if guard is None else int(guard), rescues=int(engine.stats["rescue"]),
+        fallback_decisions=fallbacks, gap_anchors=int(engine.stats["gap anchors"]), explored_disc=explored_disc,
+        loop="engine")
 
 def _drive(robot: SimRobot, path: list[tuple[float, float]], waypoint: tuple[float, float],
            trajectory: list[tuple[float, float]], tolerance: float) -> float:

@@ -19,8 +19,12 @@ semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in
 4. **decides**: ``done`` when no frontier (of at least ``min_frontier_size``, not
    blacklisted) is reachable from the robot on the planning grid (4-connected free cells,
    i.e. for a disc of ``robot_radius``); otherwise the planner's waypoint on the graph or,
-   where the planner sees nothing it can reach on the graph, the nearest reachable frontier
-   by a grid search (``source="fallback"``). A goal the robot made no progress towards for
+   where the planner sees nothing it can reach on the graph, the simulator's rescue (anchor
+   nodes along the grid path to the nearest reachable frontier, and the planner asked again),
+   and only where the graph cannot route there even so, the nearest reachable frontier by a
+   grid search (``source="fallback"``). Before deciding, nodes the robot reaches on the grid but
+   not on the graph are joined to it through their gap (a door off the lattice), as in the
+   simulator (:func:`deepexplore.graph.anchors.connect_reachable`). A goal the robot made no progress towards for
    ``progress_timeout`` seconds is blacklisted (explore_lite's rule) and the engine decides
    again at once.
 
@@ -40,6 +44,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from deepexplore.config import PROFILES, SimConfig
+from deepexplore.graph.anchors import anchor_path, connect_reachable
 from deepexplore.graph.informative import InformativeGraph
 from deepexplore.planners import make_planner, parse_planner_spec
 from deepexplore.planners.base import Planner
@@ -55,7 +60,7 @@ from deepexplore.sensing.occupancy import (
 )
 from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
-from deepexplore.sim.explorer import Explorer
+from deepexplore.sim.explorer import Explorer, lattice_spacing
 
 #: Planners that read the ground truth: a robot has none, so the engine refuses them.
 PRIVILEGED_PLANNERS = frozenset({"oracle", "rollout"})
@@ -110,6 +115,11 @@ class EngineConfig:
       skipped from then on.
     - ``return_to_start``: once done, the waypoint is the first pose the engine saw
       (explore_lite's ``return_to_init``) until the robot is back.
+    - ``planning_cell``: the planning grid's cell in metres; None (the default) chooses it
+      from the first grid's resolution and ``robot_radius``
+      (:func:`deepexplore.config.planning_cell`: 0.1 m for a 0.2 m robot on a 0.05 m map,
+      where 0.4 m cells would close doors). The profile's lengths stay in metres
+      (:meth:`~deepexplore.config.SimConfig.at_cell`).
 
     The engine does not loop: call ``update`` at your planning rate (explore_lite's
     ``planner_frequency``; about 1 Hz suits a robot at 0.5 m/s).
@@ -124,6 +134,7 @@ class EngineConfig:
     progress_timeout: float | None = 30.0
     blacklist_radius: float = 1.0
     return_to_start: bool = False
+    planning_cell: float | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -138,13 +149,24 @@ class EngineConfig:
                 raise ValueError(f"{key} must be a finite number >= 0 (metres), got {value!r}")
         if not 0.0 < self.free_fraction <= 1.0:
             raise ValueError(f"free_fraction must be in (0, 1], got {self.free_fraction!r}")
+        c = self.planning_cell
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            raise ValueError(f"planning_cell must be a finite length > 0 metres (or None: chosen from the map), "
+                             f"got {c!r}")
         t = self.progress_timeout
         if t is not None and not (isinstance(t, (int, float)) and t > 0):
             raise ValueError(f"progress_timeout must be > 0 seconds (or None: never blacklist), got {t!r}")
 
     @property
     def sim_config(self) -> SimConfig:
-        return PROFILES[self.profile]
+        """The profile with this robot's radius and planning cell (before any grid is seen)."""
+        return PROFILES[self.profile].with_(robot_radius=float(self.robot_radius), planning_cell=self.planning_cell)
+
+    def planning_config(self, grid_resolution: float) -> SimConfig:
+        """The profile as the engine plans with it on a grid of ``grid_resolution`` m cells:
+        metric profiles on ``planning_cell`` (or the cell chosen from the grid and the robot),
+        the small profile on the grid's own cells."""
+        return self.sim_config.for_map(grid_resolution)
 
 
 @dataclass
@@ -157,7 +179,8 @@ class Plan:
     to; ``path``: points from the robot to the goal (graph nodes, or grid cells every node
     spacing). ``status``: ``exploring``, ``done`` (no reachable frontier left for the robot's
     disc; with ``return_to_start`` the waypoint is the start) or ``stuck`` (``reason`` says
-    why). ``source``: ``planner``, ``fallback`` (grid search) or ``return``. ``graph_update``:
+    why). ``source``: ``planner``, ``rescue`` (the planner found nothing; anchors laid to the
+    nearest reachable frontier, the robot heads for it), ``fallback`` (grid search) or ``return``. ``graph_update``:
     what step 3 did (``init``, ``unchanged``, ``incremental``, ``rebuild: flip``,
     ``rebuild: growth``, ``rebuild: relocate``). ``frontiers``: reachable frontier cells that
     count for done. Times in seconds: resampling, graph update, decision and the whole call.
@@ -237,6 +260,10 @@ class _Graph(InformativeGraph):
         self._paths = None
         return super().update(belief, box)
 
+    def add_anchors(self, belief: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        self._paths = None
+        return super().add_anchors(belief, cells)
+
     def rebuild(self, belief: np.ndarray) -> None:
         super().rebuild(belief)
         self._paths = None
@@ -305,9 +332,8 @@ class ExplorationEngine:
         self.planner = planner if planner is not None else make_planner(self.config.planner)
         if getattr(self.planner, "name", "") in PRIVILEGED_PLANNERS:
             raise ValueError(f"planner {self.planner.name!r} reads the ground-truth map, which a robot does not have")
-        self.sim_config = self.config.sim_config
-        node_spacing = self.sim_config.node_spacing
-        self._align = int(node_spacing) if node_spacing is not None and float(node_spacing).is_integer() else 1
+        self.sim_config = self.config.sim_config  # set to the planning cell's by the first grid
+        self._align = 1
         self.reset()
 
     def reset(self) -> None:
@@ -324,7 +350,7 @@ class ExplorationEngine:
         self._planner_stale = True
         self._cell_frontiers: FrontierMap | None = None
         self.stats = {"updates": 0, "rebuild: flip": 0, "rebuild: growth": 0, "rebuild: relocate": 0,
-                      "incremental": 0, "blacklisted": 0, "fallback": 0}
+                      "incremental": 0, "blacklisted": 0, "gap anchors": 0, "rescue": 0, "fallback": 0}
 
     # ------------------------------------------------------------------ the call
     def update(self, grid: OccupancyGrid, pose: Sequence[float], stamp: float | None = None) -> Plan:
@@ -349,6 +375,7 @@ class ExplorationEngine:
             return self._finish(Plan("stuck", note), t0, t1, t1)
         kind = self._sync(frame, belief, cell)
         kind = self._locate(cell, kind)
+        self._join_gaps(cell)
         self._mark_visited()
         t2 = time.perf_counter()
         plan = self._decide(now, xy, cell)
@@ -367,9 +394,11 @@ class ExplorationEngine:
     def _frame_for(self, grid: OccupancyGrid) -> PlanningFrame:
         if self._anchor is None:
             self._anchor = (grid.origin[0], grid.origin[1])
-            res = self.sim_config.resolution
-            self._resolution = float(res) if res != 1.0 else grid.resolution
+            self.sim_config = cfg = self.config.planning_config(grid.resolution)
+            self._resolution = float(cfg.resolution) if cfg.metric else grid.resolution
             self._kernel = inflation_kernel(self.config.robot_radius, self._resolution)
+            spacing = cfg.node_spacing
+            self._align = int(spacing) if spacing is not None and float(spacing).is_integer() else 1
         return frame_covering(grid, self._resolution, self._anchor, self._align)
 
     def _snap(self, belief: np.ndarray, frame: PlanningFrame,
@@ -457,6 +486,17 @@ class ExplorationEngine:
         st.position = cell
         st.at_node = bool(np.abs(g.coords[node] - np.asarray(cell)).max() <= 1)
         return kind
+
+    def _spacing(self) -> float:
+        return lattice_spacing(self.frame.shape, self.sim_config)
+
+    def _join_gaps(self, cell: tuple[int, int]) -> None:
+        """The simulator's rule (``Explorer.join_gaps``): nodes the robot reaches on the grid
+        but not on the graph get anchors through the gap (a door off the lattice)."""
+        if self.sim_config.connect_gaps:
+            st = self.state
+            self.stats["gap anchors"] += connect_reachable(st.graph, st.belief, st.frontiers, cell, st.current,
+                                                           self._spacing())
 
     def _nearest_clear_node(self, cell: tuple[int, int]) -> int | None:
         st = self.state
@@ -568,21 +608,41 @@ class ExplorationEngine:
                              f"{self.config.progress_timeout:g} s; {len(self.blacklist_m)} goals blacklisted")
 
     def _choose(self, dist: np.ndarray, parent: np.ndarray, targets: np.ndarray) -> _Choice:
-        """The planner's waypoint on the graph, else the nearest reachable frontier on the grid."""
+        """The planner's waypoint on the graph. Where it finds none, the simulator's rescue: anchor
+        nodes along the grid path to the nearest reachable frontier target, and the planner asks
+        again on that graph (``source="planner"``), else the robot heads for the anchored node
+        (``"rescue"``). Where the graph cannot route there even so, the nearest reachable
+        frontier on the grid (``"fallback"``)."""
+        choice = self._planner_choice()
+        if choice is not None:
+            return choice
         st = self.state
-        g = st.graph
-        node = self.planner.plan(st)
-        if node is not None and 0 <= node < g.n and node != st.current:
-            goal = self.planner.goal_node(st) if hasattr(self.planner, "goal_node") else None
-            goal = int(node) if goal is None or not 0 <= goal < g.n else int(goal)
-            return _Choice(tuple(g.coords[node]), tuple(g.coords[goal]), self._graph_path(goal), "planner")
-        self.stats["fallback"] += 1
         steps = dist[targets[:, 1], targets[:, 0]].astype(np.float64)
         if (steps > 0).any():
             steps[steps == 0] = np.inf  # the robot's own cell is a frontier its scans did not clear: later
         i = int(np.argmin(steps))
         target = (int(targets[i, 0]), int(targets[i, 1]))
+        path = grid_path(parent, st.belief.shape, target)
+        node = anchor_path(st.graph, st.belief, st.frontiers, path, st.current, self._spacing())
+        if node is not None and node != st.current:
+            self.stats["rescue"] += 1
+            choice = self._planner_choice()
+            if choice is not None:
+                return choice
+            xy = tuple(st.graph.coords[node])
+            return _Choice(xy, xy, self._graph_path(node), "rescue")
+        self.stats["fallback"] += 1
         return _Choice(target, target, self._grid_path(parent, target), "fallback")
+
+    def _planner_choice(self) -> _Choice | None:
+        st = self.state
+        g = st.graph
+        node = self.planner.plan(st)
+        if node is None or not 0 <= node < g.n or node == st.current:
+            return None
+        goal = self.planner.goal_node(st) if hasattr(self.planner, "goal_node") else None
+        goal = int(node) if goal is None or not 0 <= goal < g.n else int(goal)
+        return _Choice(tuple(g.coords[node]), tuple(g.coords[goal]), self._graph_path(goal), "planner")
 
     def _graph_path(self, goal: int) -> list[tuple[float, float]]:
         g = self.state.graph
@@ -630,8 +690,9 @@ class ExplorationEngine:
         f = self.frame
         wp, goal = f.world_of(*choice.waypoint), f.world_of(*choice.goal)
         d = math.hypot(goal[0] - xy[0], goal[1] - xy[1])
-        how = "graph planner " + getattr(self.planner, "name", "?") if choice.source == "planner" else (
-            "grid fallback (the planner found no target on its graph)")
+        how = {"planner": "graph planner " + getattr(self.planner, "name", "?"),
+               "rescue": "rescue (the planner found no target; anchor nodes laid to the nearest frontier)",
+               }.get(choice.source, "grid fallback (the planner found no target on its graph)")
         return Plan("exploring", f"{how}: frontier goal at ({goal[0]:.2f}, {goal[1]:.2f}), {d:.1f} m away; "
                                  f"{frontiers} reachable frontier cells",
                     waypoint=wp, goal=goal, path=choice.path, source=choice.source, frontiers=frontiers)

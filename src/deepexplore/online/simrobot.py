@@ -11,30 +11,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN, new_belief
 from deepexplore.sensing.lidar import scan
 from deepexplore.sensing.occupancy import OccupancyGrid, inflation_kernel
-
-
-def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray | None) -> np.ndarray:
-    """The free cells a disc robot starting at ``start`` ((x, y)) can cover: the centres it
-    can reach (free cells whose disc, ``kernel`` of :func:`inflation_kernel`, is all free,
-    4-connected to the start) swept by the disc. ``kernel`` None: a robot no wider than a
-    cell, the 4-connected free cells themselves."""
-    centres = free if kernel is None else ndimage.binary_erosion(free, structure=kernel, border_value=0)
-    x, y = start
-    if not centres[y, x]:
-        ys, xs = np.nonzero(centres)
-        if len(ys) == 0:
-            raise ValueError(f"no free cell clears a disc of this radius on the {free.shape[1]} x {free.shape[0]} map")
-        i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
-        x, y = int(xs[i]), int(ys[i])
-    labels, _ = ndimage.label(centres, structure=ndimage.generate_binary_structure(2, 1))
-    reach = labels == labels[y, x]
-    return reach if kernel is None else ndimage.binary_dilation(reach, structure=kernel) & free
+from deepexplore.sensing.reach import disc_reachable
 
 
 class SimRobot:

@@ -101,8 +101,9 @@ class PlannerParams(_Params):
     """``deepexplore_planner``'s parameters (docs/robot.md, "Parameters of the node")."""
 
     planner: str = "nearest"            # nearest | utility | hierarchical | drl [:KEY=VALUE,...]
-    profile: str = "large"              # the planning grid: large (0.4 m cells) | small (the map's cells)
+    profile: str = "large"              # the planning grid: large (metric) | small (the map's cells)
     robot_radius: float = 0.2           # m; the engine inflates obstacles by it
+    planning_cell: float = 0.0          # m; 0 = chosen from the map and robot_radius (0.1 on a 0.05 m map)
     min_frontier_size: float = 0.0      # m (explore_lite: 0.5, which leaves rooms at 0.4 m cells)
     progress_timeout: float = 30.0      # s; 0: never blacklist a goal (explore_lite)
     return_to_init: bool = False        # drive back to the first pose when done (explore_lite)
@@ -146,6 +147,7 @@ class PlannerParams(_Params):
         _non_negative("goal_tolerance", self.goal_tolerance, "metres")
         for key in ("robot_radius", "min_frontier_size", "snap_radius", "blacklist_radius"):
             _non_negative(key, getattr(self, key), "metres")
+        _non_negative("planning_cell", self.planning_cell, "metres (0: chosen from the map)")
         if not 0.0 < self.free_fraction <= 1.0:
             raise ParamError(f"~free_fraction must be in (0, 1], got {self.free_fraction!r}")
         if not 0.0 <= self.free_thresh < self.occupied_thresh <= 1.0:
@@ -167,7 +169,8 @@ class PlannerParams(_Params):
     def engine_config(self) -> EngineConfig:
         """The :class:`EngineConfig` these parameters describe."""
         return EngineConfig(planner=self.planner, profile=self.profile, robot_radius=self.robot_radius,
-                            min_frontier_size=self.min_frontier_size, free_fraction=self.free_fraction,
+                            planning_cell=self.planning_cell or None, min_frontier_size=self.min_frontier_size,
+                            free_fraction=self.free_fraction,
                             snap_radius=self.snap_radius,
                             progress_timeout=self.progress_timeout if self.progress_timeout > 0 else None,
                             blacklist_radius=self.blacklist_radius, return_to_start=self.return_to_init)

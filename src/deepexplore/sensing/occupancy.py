@@ -315,13 +315,23 @@ def inflation_kernel(robot_radius: float, resolution: float) -> np.ndarray | Non
     return kernel if kernel.sum() > 1 else None
 
 
+_EIGHT_U8 = np.ones((3, 3), dtype=np.uint8)
+
+
 def inflate(belief: np.ndarray, kernel: np.ndarray | None) -> np.ndarray:
     """``belief`` with every free cell that a robot centred there would overlap an occupied
-    cell from (``kernel``, see :func:`inflation_kernel`) marked occupied. Unknown cells stay
-    unknown, so frontiers keep their place."""
+    cell from (``kernel``, see :func:`inflation_kernel`) marked occupied, lone occupied cells
+    (no occupied 8-neighbour) left uninflated. Unknown cells stay unknown, so frontiers keep
+    their place."""
     if kernel is None:
         return belief
-    near = ndimage.binary_dilation(belief == OCCUPIED, structure=kernel)
+    occupied = belief == OCCUPIED
+    # A lone occupied cell (no occupied 8-neighbour) stays occupied but is not inflated: it is
+    # SLAM speckle or a post thinner than a cell, and inflating it would let one noisy cell
+    # close a corridor (at 0.1 m cells a 0.2 m robot's disc turns it into a 0.5 m block).
+    # Walls and furniture are connected runs of cells and are inflated in full.
+    count = ndimage.convolve(occupied.view(np.uint8), _EIGHT_U8, mode="constant")
+    near = ndimage.binary_dilation(occupied & (count > 1), structure=kernel)
     out = belief.copy()
     out[near & (belief == FREE)] = OCCUPIED
     return out

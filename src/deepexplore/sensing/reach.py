@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from scipy import ndimage
 
 from deepexplore.sensing.belief import FREE, UNKNOWN
 
@@ -67,3 +68,21 @@ def edge_cells(belief: np.ndarray, dist: np.ndarray) -> np.ndarray:
     touch[:, :-1] |= unknown[:, 1:]
     ys, xs = np.nonzero(touch & (dist >= 0))
     return np.stack([xs, ys], axis=1).astype(np.int64)
+
+
+def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray | None) -> np.ndarray:
+    """The free cells a disc robot starting at ``start`` ((x, y)) can cover: the centres it
+    can reach (free cells whose disc, ``kernel`` of :func:`deepexplore.sensing.occupancy.inflation_kernel`, is all free,
+    4-connected to the start) swept by the disc. ``kernel`` None: a robot no wider than a
+    cell, the 4-connected free cells themselves."""
+    centres = free if kernel is None else ndimage.binary_erosion(free, structure=kernel, border_value=0)
+    x, y = start
+    if not centres[y, x]:
+        ys, xs = np.nonzero(centres)
+        if len(ys) == 0:
+            raise ValueError(f"no free cell clears a disc of this radius on the {free.shape[1]} x {free.shape[0]} map")
+        i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
+        x, y = int(xs[i]), int(ys[i])
+    labels, _ = ndimage.label(centres, structure=ndimage.generate_binary_structure(2, 1))
+    reach = labels == labels[y, x]
+    return reach if kernel is None else ndimage.binary_dilation(reach, structure=kernel) & free

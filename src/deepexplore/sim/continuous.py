@@ -146,6 +146,7 @@ class ContinuousExplorer(Explorer):
         self.waypoint: int | None = None
         self.motion_log: list[Motion] = []
         super().reset()
+        self.join_gaps()
         self.pose = (float(self.position[0]), float(self.position[1]))
         self.trajectory = [self.pose]
         self.sense_s = 0.0
@@ -383,5 +384,6 @@ class ContinuousExplorer(Explorer):
         self.travel_distance += driven
         t0 = time.perf_counter()
         self.graph.flush_utility()
+        self.join_gaps()
         self.sense_s += time.perf_counter() - t0
         return driven, (self.edge is None and not self.route)

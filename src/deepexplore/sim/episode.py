@@ -114,12 +114,20 @@ class EpisodeResult:
     planner_guard_fired: int | None = None  # the planner's own loop guard, where it has one (drl)
     reroutes: int | None = None  # see ContinuousExplorer.reroutes
     escapes: int | None = None  # routes over reversed edges out of a one-way region
-    # Decisions the loop took because the planner found nothing on its graph while a frontier
-    # was still reachable on the grid (Explorer.anchor_frontier, graph/anchors.py).
+    # Times the loop laid anchor nodes to a frontier because the planner found nothing on its
+    # graph while one was still reachable on the grid (graph/anchors.py: Explorer.anchor_frontier,
+    # the engine's rescue).
     rescues: int = 0
-    # Engine episodes (online.closedloop): the known share of what a disc of the robot's
-    # radius could reach on the map's own cells, beside ``explored`` (the planning grid's).
+    # Decisions whose waypoint did not come from the planner: the rescue's, the oscillation
+    # guard's fallback planner, an escape, the engine's grid fallback. None where not counted.
+    fallback_decisions: int | None = None
+    # Anchor nodes laid through doors and passages the lattice missed (Explorer.join_gaps).
+    gap_anchors: int | None = None
+    # Metric profiles: the known share of what a disc of the robot's radius can reach on the
+    # map's own cells, beside ``explored`` (of the planning grid's reachable area).
     explored_disc: float | None = None
+    # Which loop played it: "simulator" (this module) or "engine" (online.closedloop).
+    loop: str = "simulator"
 
     @property
     def continuous(self) -> bool:
@@ -158,7 +166,7 @@ class EpisodeResult:
                     "steps": self.steps, "explored": round(self.explored, 5), "success": self.success,
                     "planning_ms_median": round(ms_median, 4), "planning_ms_p95": round(ms_p95, 4),
                     "setup_ms": round(1e3 * self.setup_s, 2), "end_reason": self.end_reason,
-                    "rescues": self.rescues, **self._coverage_record(1.0)}
+                    "rescues": self.rescues, **self._decision_record(), **self._coverage_record(1.0)}
         return {
             "map": self.map, "planner": self.planner, "distance_m": round(self.distance_m, 2),
             "makespan_s": round(self.makespan_s, 2), "explored_m2": round(self.explored_m2, 1),
@@ -168,9 +176,17 @@ class EpisodeResult:
             "replans": self.decisions, "waypoint_changes": self.waypoint_changes,
             "guard_fired": self.guard_fired, "planner_guard_fired": self.planner_guard_fired,
             "reroutes": self.reroutes, "escapes": self.escapes, "end_reason": self.end_reason,
-            "rescues": self.rescues, **self._coverage_record(self.distance_m / max(self.distance_cells, 1e-12)),
-            **({} if self.explored_disc is None else {"explored_disc": round(self.explored_disc, 5)}),
+            "rescues": self.rescues, **self._decision_record(),
+            **self._coverage_record(self.distance_m / max(self.distance_cells, 1e-12)),
         }
+
+    def _decision_record(self) -> dict:
+        """The fields every record has: who made the decisions, and the loop."""
+        out = {"decisions": self.decisions, "fallback_decisions": self.fallback_decisions,
+               "gap_anchors": self.gap_anchors, "loop": self.loop}
+        if self.explored_disc is not None:
+            out["explored_disc"] = round(self.explored_disc, 5)
+        return out
 
 
 def make_explorer(gridmap: GridMap, config: SimConfig, motion: str | None = None) -> Explorer:
@@ -217,6 +233,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
     times: list[float] = []
     reason = "done"
     update_s = 0.0
+    fallbacks = 0
     while not sim.done:
         if sim.steps >= max_steps:
             reason = "max_steps"
@@ -225,6 +242,7 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         target = planner.plan(sim)
         if target is None:
             target = sim.rescue_step()
+            fallbacks += target is not None
         times.append(time.perf_counter() - t0 + update_s)
         if target is None:
             reason = "no_target"
@@ -241,7 +259,8 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
         distance_m=sim.travel_distance * m, distance_cells=sim.travel_distance, explored=sim.explored_ratio,
         explored_m2=sim.known_reachable * m * m, success=sim.done, end_reason=reason, decisions=len(times),
         steps=sim.steps, planning_s=times, setup_s=setup_s, trajectory=list(sim.trajectory),
-        coverage=coverage.finish(sim), rescues=sim.anchor_rescues,
+        coverage=coverage.finish(sim), rescues=sim.anchor_rescues, fallback_decisions=fallbacks,
+        gap_anchors=sim.gap_anchors, explored_disc=sim.explored_disc,
     )
 
 
@@ -317,26 +336,30 @@ def _edge_seconds(config: SimConfig, shape: tuple[int, int]) -> float:
     return spacing / config.speed_cells
 
 
-def _choose_target(sim: ContinuousExplorer, planner, guard: OscillationGuard, decision: int) -> int | None:
-    """The node to drive to now: the guard's held fallback, else the planner's (guarded)
-    waypoint, else the fallback's goal when the planner has none."""
+def _choose_target(sim: ContinuousExplorer, planner, guard: OscillationGuard,
+                   decision: int) -> tuple[int | None, bool]:
+    """(node to drive to now, whether the planner chose it): the guard's held fallback, else
+    the planner's (guarded) waypoint, else the fallback's goal when the planner has none."""
     target = guard.held_target(sim)
     if target is not None:
-        return target
+        return target, False
     w = planner.plan(sim)
     if w is None:
-        return guard.fallback_target(sim)
-    return guard.filter(sim, int(w), decision)
+        return guard.fallback_target(sim), False
+    fired = guard.fired
+    target = guard.filter(sim, int(w), decision)
+    return target, guard.fired == fired
 
 
-def _route_to(sim: ContinuousExplorer, target: int | None, guard: OscillationGuard):
-    """(route, target): the route to ``target``, or to the fallback's goal when it is out of
-    reach; (None, target) when neither can be reached."""
+def _route_to(sim: ContinuousExplorer, target: int | None, by_planner: bool, guard: OscillationGuard):
+    """(route, target, by_planner): the route to ``target``, or to the fallback's goal when it
+    is out of reach; (None, target, ...) when neither can be reached."""
     route = None if target is None else sim.route_from_pose(target)
     if route is None and target is not None:
         target = guard.fallback_target(sim)
+        by_planner = False
         route = None if target is None else sim.route_from_pose(target)
-    return route, target
+    return route, target, by_planner
 
 
 def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPlanner,
@@ -368,7 +391,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
     coverage = CoverageCurve()
     coverage.add(sim)
     planning: list[float] = []
-    escapes = 0
+    escapes = fallbacks = 0
     reason = "done"
     while not sim.done:
         if sim.clock >= max_time_s:
@@ -382,7 +405,8 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
         # straight back into the one-way region it is leaving.
         if not (sim.route_reversible and sim.route):
             t0 = time.perf_counter()
-            route, target = _route_to(sim, _choose_target(sim, planner, guard, len(planning)), guard)
+            route, target, by_planner = _route_to(sim, *_choose_target(sim, planner, guard, len(planning)), guard)
+            planned = target
             think = time.perf_counter() - t0 + sim.sense_s
             sim.sense_s = 0.0
             planning.append(think)
@@ -405,6 +429,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
                     break
                 route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
                 target = route[-1]
+            fallbacks += not by_planner or escaping or target != planned
             sim.waypoint = target
             sim.set_route(route, reversible=escaping)
         # ---------------------------------------------------------------- drive
@@ -436,5 +461,6 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
         coverage=coverage.finish(sim), makespan_s=sim.clock, drive_s=sim.drive_time, think_s=sim.think_time,
         waypoint_changes=guard.changes, guard_fired=guard.fired,
         planner_guard_fired=int(getattr(planner, "guard_fired", 0)), reroutes=sim.reroutes, escapes=escapes,
-        rescues=sim.anchor_rescues,
+        rescues=sim.anchor_rescues, fallback_decisions=fallbacks, gap_anchors=sim.gap_anchors,
+        explored_disc=sim.explored_disc,
     )

@@ -21,16 +21,17 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.config import SMALL, SimConfig
-from deepexplore.graph.anchors import anchor_frontier
+from deepexplore.graph.anchors import anchor_frontier, connect_reachable
 from deepexplore.graph.ground_truth import GroundTruthGraph
 from deepexplore.graph.informative import InformativeGraph, node_features
 from deepexplore.graph.lattice import first_step_towards
 from deepexplore.graph.observation import GraphObs
 from deepexplore.maps.gridmap import GridMap, MapError
-from deepexplore.sensing.belief import FREE, OCCUPIED, new_belief
+from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
-from deepexplore.sensing.occupancy import OccupancyGrid, frame_covering, resample
+from deepexplore.sensing.occupancy import OccupancyGrid, frame_covering, inflation_kernel, resample
+from deepexplore.sensing.reach import disc_reachable
 
 
 class InvalidMoveError(ValueError):
@@ -63,6 +64,19 @@ def reachable_free(gridmap: GridMap, connectivity: int = 8) -> np.ndarray:
     return labels == labels[gridmap.start[1], gridmap.start[0]]
 
 
+def robot_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
+    """What the robot of ``config`` can ever reach and must map on ``gridmap`` (at the profile's
+    cell): on a metric profile the area a disc of ``robot_radius`` covers from the start
+    (4-connected centres, :func:`deepexplore.sensing.reach.disc_reachable`), on the pixel
+    profile the 8-connected free cells (the paper's point robot)."""
+    if not config.metric:
+        return reachable_free(gridmap, 8)
+    kernel = inflation_kernel(config.robot_radius, config.resolution)
+    if kernel is None:
+        return reachable_free(gridmap, 4)
+    return disc_reachable(gridmap.free, gridmap.start, kernel)
+
+
 def lattice_spacing(shape: tuple[int, int], config: SimConfig) -> float:
     """The larger distance in cells between neighbouring lattice lines on a map of ``shape``."""
     if config.node_spacing is not None:
@@ -75,10 +89,11 @@ START_SNAP_M = 1.0  # how far (metres) a start may move to the nearest free cell
 
 
 def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
-    """``gridmap`` at the profile's cell size: the same object when it already is (or when the
-    profile counts in cells, ``config.resolution == 1``, as the small profile does), else its
-    ground truth resampled onto ``config.resolution``-metre cells whose lattice starts at the
-    map's origin (lower-left corner).
+    """``gridmap`` at the profile's planning cell for it (``config.for_map``: a metric profile
+    plans on a cell chosen from the map's resolution and the robot's radius): the same object
+    when it already is (or when the profile counts in cells, ``config.resolution == 1``, as the
+    small profile does), else its ground truth resampled onto that cell, the lattice of cells
+    starting at the map's origin (lower-left corner).
 
     The resampling is conservative, so a wall never opens: a coarse cell is free only if
     every fine cell it overlaps (by a positive area) is free; a coarse cell reaching past the
@@ -91,6 +106,7 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     (``resolution == 1``, the package's unit for Dungeon maps) has no metric size and is
     refused.
     """
+    config = config.for_map(gridmap.resolution)
     R = float(config.resolution)
     r = float(gridmap.resolution)
     if R == 1.0 or abs(r - R) <= 1e-6 * R:
@@ -114,6 +130,31 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     meta = dict(gridmap.meta)
     meta["resampled_from"] = r
     return GridMap(free=free, start=(col, row), resolution=R, origin=frame.corner, name=gridmap.name, meta=meta)
+
+
+def on_fine_cells(coarse_values: np.ndarray, coarse: GridMap, fine: GridMap) -> np.ndarray:
+    """A boolean array of ``coarse``'s cells (a map resampled from ``fine`` by
+    :func:`fit_to_profile`) seen on ``fine``'s cells: each fine cell takes the value of the
+    coarse cell holding its centre (False outside the coarse map)."""
+    if coarse is fine or coarse.shape == fine.shape and coarse.resolution == fine.resolution:
+        return coarse_values.astype(bool)
+    h, w = fine.free.shape
+    r, R = float(fine.resolution), float(coarse.resolution)
+    ox, oy = fine.origin[0], fine.origin[1]
+    cx, cy = coarse.origin[0], coarse.origin[1]
+    hc, wc = coarse_values.shape
+    cols = np.floor((ox + (np.arange(w) + 0.5) * r - cx) / R).astype(np.int64)
+    rows = hc - 1 - np.floor((oy + (h - np.arange(h) - 0.5) * r - cy) / R).astype(np.int64)
+    ok_c, ok_r = (cols >= 0) & (cols < wc), (rows >= 0) & (rows < hc)
+    out = np.zeros((h, w), dtype=bool)
+    out[np.ix_(ok_r, ok_c)] = coarse_values[np.ix_(rows[ok_r], cols[ok_c])]
+    return out
+
+
+def disc_reachable_on(gridmap: GridMap, robot_radius: float) -> np.ndarray:
+    """What a disc of ``robot_radius`` metres can cover from the start on ``gridmap``'s own cells
+    (the yardstick of ``explored_disc``: it does not depend on the planning cell)."""
+    return disc_reachable(gridmap.free, gridmap.start, inflation_kernel(robot_radius, float(gridmap.resolution)))
 
 
 def _snap_start(free: np.ndarray, frame, xy: tuple[float, float], cell: tuple[int, int],
@@ -158,6 +199,7 @@ def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
       map, so on a big map its nodes lie further apart than the sensor reaches; the first
       scan then holds no node to move to and the episode ends at once (``no_target``).
     """
+    config = config.for_map(gridmap.resolution)
     gridmap = fit_to_profile(gridmap, config)
     spacing = lattice_spacing(gridmap.shape, config)
     if spacing > config.sensor_range:
@@ -214,11 +256,16 @@ class Explorer:
     far_waypoints: bool = False
 
     def __init__(self, gridmap: GridMap, config: SimConfig = SMALL) -> None:
+        # A metric profile plans on the cell that the map and the robot's radius call for
+        # (config.planning_cell); ``self.config`` is the profile at that cell.
+        config = config.for_map(gridmap.resolution)
+        self.source_map = gridmap  # as given, before resampling (explored_disc reads its cells)
+        self._disc_reach: np.ndarray | None = None
         gridmap = fit_to_profile(gridmap, config)
         check_profile_fits(gridmap, config)
         self.map = gridmap
         self.config = config
-        self.reachable = reachable_free(gridmap, 8 if config.resolution == 1.0 else 4)
+        self.reachable = robot_reachable(gridmap, config)
         self.num_reachable = int(self.reachable.sum())
         self._gt_graph: GroundTruthGraph | None = None
         self.reset()
@@ -234,6 +281,7 @@ class Explorer:
         self.steps = 0
         self.trajectory: list[tuple[int, int]] = [self.position]
         self.anchor_rescues = 0  # times anchor_frontier found a frontier the graph had missed
+        self.gap_anchors = 0  # anchor nodes join_gaps laid through doors and passages off the lattice
         self.graph = InformativeGraph(self.map.shape, self.position, cfg)
         self.current = 0
         self.frontiers: FrontierMap | None = None
@@ -258,7 +306,19 @@ class Explorer:
             observed = int((before & ~self.frontiers.frontier[by0:by1, bx0:bx1]).sum())
         self.graph.update_all(self.belief, self.frontiers, box)
         self.current = max(0, self.graph.node_at(*self.position))
+        self.join_gaps()
         return observed
+
+    def join_gaps(self) -> int:
+        """Where the profile says so (``connect_gaps``), join to the graph every node the robot
+        can reach on the grid but not on the graph (a door off the lattice:
+        :func:`deepexplore.graph.anchors.connect_reachable`); the anchors added."""
+        if not self.config.connect_gaps:
+            return 0
+        spacing = lattice_spacing(self.map.shape, self.config)
+        added = connect_reachable(self.graph, self.belief, self.frontiers, self.position, self.current, spacing)
+        self.gap_anchors += added
+        return added
 
     def move_to(self, node: int) -> MoveResult:
         """Drive to neighbour ``node`` of the current node, scan, update; return what happened."""
@@ -288,6 +348,20 @@ class Explorer:
     @property
     def explored_ratio(self) -> float:
         return self.known_reachable / max(1, self.num_reachable)
+
+    @property
+    def explored_disc(self) -> float | None:
+        """Metric profiles: the known share (free or occupied, at the planning cell) of what a disc
+        of ``robot_radius`` can reach on the map's own cells; None on the pixel profile. Beside
+        ``explored_ratio`` (of the planning grid's own reachable area) it shows what planning on
+        coarser cells gave up: space behind gaps that the planning grid closed."""
+        if not self.config.metric:
+            return None
+        if self._disc_reach is None:
+            self._disc_reach = disc_reachable_on(self.source_map, self.config.robot_radius)
+        known = on_fine_cells(self.belief != UNKNOWN, self.map, self.source_map)
+        reach = self._disc_reach
+        return float((known & reach).sum() / max(1, reach.sum()))
 
     @property
     def done(self) -> bool:
