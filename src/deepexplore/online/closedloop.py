@@ -93,7 +93,8 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     robot.reachable = planning_reachable(gridmap, config) & robot.free
     spec = planner if isinstance(planner, str) else getattr(planner, "name", type(planner).__name__)
     engine = ExplorationEngine(EngineConfig(planner=spec if isinstance(planner, str) else "nearest",
-                                            profile=config.name, robot_radius=robot_radius),
+                                            profile=config.name, robot_radius=robot_radius,
+                                            planning_cell=config.planning_cell),
                                planner=None if isinstance(planner, str) else planner)
     cap = 4 * config.max_steps if max_decisions is None else int(max_decisions)
     speed, period = float(config.robot_speed), float(config.replan_period_s)
