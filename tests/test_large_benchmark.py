@@ -315,3 +315,45 @@ def test_policy_shifts_flag_reaches_the_planner_and_is_checked(tmp_path, capsys)
             main(["benchmark", "--profile", "large", "--policy-shifts", bad])
         assert e.value.code == 2
         assert "--policy-shifts: must be a whole number >= 1" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- defaults on metric maps
+FINE_KNOBS = "door_lattice=0,width_m=24,height_m=16,corridors_x=1,corridors_y=1,resolution=0.05"
+FINE = f"office:1:{FINE_KNOBS}"
+
+
+def test_metric_maps_default_to_the_large_profile_and_the_robot_engine(tmp_path, capsys):
+    """No --profile, no --motion: a metric map runs what a robot runs (the engine), planned on
+    cells chosen from the map (0.1 m here), and every record says who made its decisions."""
+    j = tmp_path / "r.json"
+    assert main(["benchmark", "--maps", f"office:1-1:{FINE_KNOBS}", "--n", "1", "--planners", "nearest",
+                 "--json", str(j)]) == 0
+    out = capsys.readouterr().out
+    assert "large profile, engine motion" in out
+    [e] = json.loads(j.read_text())["episodes"]
+    assert e["loop"] == "engine" and e["end_reason"] == "done" and e["explored_disc"] >= 0.99
+    assert e["decisions"] > 0 and 0 <= e["fallback_decisions"] <= 0.05 * e["decisions"]
+    assert e["waypoint_changes"] is None and e["reroutes"] is None  # not measured by the engine: not 0
+    # A planner that reads the ground truth needs the simulator: said, with the flag to give.
+    assert main(["benchmark", "--maps", "office:1-1:" + KNOBS, "--n", "1", "--planners", "nearest,oracle"]) == 2
+    assert "--motion continuous" in capsys.readouterr().err
+
+
+def test_trajectories_are_drawn_on_the_map_as_given():
+    """A path played on resampled cells (the simulator) or in metres (the engine) comes back in
+    the cells of the map as loaded, so the figure draws it at its size, where it was."""
+    from deepexplore.bench.runner import trajectory_on_map
+    from deepexplore.config import LARGE
+    from deepexplore.sim.episode import make_explorer
+    fine = load_map(FINE)
+    sim = make_explorer(fine, LARGE.with_(planning_cell=0.4))
+    assert sim.map.shape != fine.shape
+    path = [sim.map.start, (sim.map.start[0] + 10, sim.map.start[1])]
+    cells = np.asarray(trajectory_on_map(path, fine, sim.map))
+    assert np.allclose(cells[1] - cells[0], [80, 0], atol=1e-6)  # 10 cells of 0.4 m = 80 of 0.05 m
+    start_m = fine.metres_of(np.array([fine.start]))[0]
+    assert np.abs(fine.metres_of(cells[:1])[0] - start_m).max() <= 0.4
+    metres = [tuple(start_m), (start_m[0] + 2.0, start_m[1] - 1.0)]
+    back = np.asarray(trajectory_on_map(metres, fine, None))
+    assert np.allclose(back[0], fine.start) and np.allclose(back[1] - back[0], [40, 20])
+    assert trajectory_on_map(path, sim.map, sim.map) == [[float(x), float(y)] for x, y in path]

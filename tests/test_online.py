@@ -173,6 +173,37 @@ def test_inflation_by_the_robot_radius():
     assert (inflate(u, k)[0] == UNKNOWN).all()  # unknown stays unknown
 
 
+def test_speckle_is_not_inflated_but_walls_are():
+    """One occupied cell alone (SLAM speckle, a chair leg) blocks itself only; a wall, a
+    connected run of occupied cells, is inflated by the robot's disc."""
+    b = np.full((21, 21), FREE, dtype=np.uint8)
+    b[10, 10] = OCCUPIED
+    b[3, 2:8] = OCCUPIED
+    out = inflate(b, inflation_kernel(0.2, 0.1))
+    assert (out == OCCUPIED).sum() - (b == OCCUPIED).sum() > 0
+    assert out[10, 10] == OCCUPIED and out[10, 9] == FREE and out[9, 10] == FREE
+    assert out[5, 4] == OCCUPIED and out[6, 4] == FREE  # two cells under the wall: within 0.2 m
+
+
+@pytest.mark.parametrize("gap_m, fits", [(0.45, True), (0.5, True), (0.35, False)])
+def test_the_planning_grid_keeps_every_gap_the_robot_fits_through(gap_m, fits):
+    """On 0.1 m planning cells over a 0.05 m grid, a 0.4 m wide robot passes a wall gap as soon
+    as it fits at the grid's resolution (2 r + one grid cell), wherever the gap lies against
+    the planning cells; inflating on the planning cells themselves would need 0.6 m."""
+    for offset in range(2):
+        b = room(8.0, 6.0, 0.05)
+        n = round(gap_m / 0.05)
+        b[:, 80] = OCCUPIED
+        b[50 + offset:50 + offset + n, 80] = FREE
+        b[:, 100:-1] = UNKNOWN
+        grid = OccupancyGrid.from_belief(b, 0.05, (0.0, 0.0))
+        plan = ExplorationEngine(EngineConfig(robot_radius=0.2)).update(grid, (2.0, 3.0))
+        assert plan.status == ("exploring" if fits else "done"), (offset, plan.reason)
+    engine = ExplorationEngine(EngineConfig(robot_radius=0.2))
+    engine.update(grid, (2.0, 3.0))
+    assert engine.frame.resolution == pytest.approx(0.1)
+
+
 # ---------------------------------------------------------------------------- closed loops
 
 
@@ -247,7 +278,9 @@ def test_incremental_update_equals_a_rebuild():
 
 def test_a_free_cell_turning_occupied_rebuilds_and_growth_keeps_the_guidepost():
     robot = FakeRobot()
-    engine = ExplorationEngine(EngineConfig(planner="nearest"))
+    # 0.4 m cells: every visited node is a lattice node here (at finer cells the robot's own cell,
+    # a rebuilt graph's extra node, can be visited too, and does not outlive the next rebuild)
+    engine = ExplorationEngine(EngineConfig(planner="nearest", planning_cell=0.4))
     for step in range(8):
         robot.scan()
         plan = engine.update(robot.grid(), robot.pose, stamp=float(step))

@@ -5,12 +5,12 @@
 resolution scans with the profile's lidar and publishes its belief as an OccupancyGrid; the
 engine plans from that grid and the pose alone (no ground truth); the robot drives the plan's
 path up to the waypoint, scanning at every point of it, and the loop goes on until the engine
-says ``done`` or ``stuck``. ``deepexplore benchmark --through-engine`` runs its episodes so,
+says ``done`` or ``stuck``. ``deepexplore benchmark --motion engine`` (the default on metric maps) runs its episodes so,
 for the planners a robot can run (nearest, utility, hierarchical, drl).
 
 Metres and seconds: distance is the length of the driven polylines, the makespan that
 distance at the profile's ``robot_speed`` plus the engine's planning time plus one
-``replan_period_s`` for each plan the robot did not move on (the engine's clock, which its
+``replan_period_s`` for each plan the robot moved less than a planning cell on (the engine's clock, which its
 progress timeout and goal blacklist read, is this simulated time); explored % is of
 the area a disc of ``robot_radius`` can reach (:meth:`SimRobot.reachable`). It differs from
 the simulator's own continuous episode (``sim.episode``) in what a robot stack differs in:
@@ -117,7 +117,11 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
         distance += driven
         drive_s += driven / speed
-        if driven < 1e-9:
+        if driven < engine.frame.resolution:
+            # At its goal already (a step shorter than a planning cell): the robot waits for the
+            # next planning cycle, as a robot whose planner runs on a timer does. Without the wait a
+            # robot shuttling between two cells next to a frontier its scans cannot clear would
+            # spend hundreds of decisions before the engine's clock reached its ARRIVED_S rule.
             idle_s += period
     if on_step is not None and engine.state is not None:
         on_step(EngineView.of(engine, trajectory))

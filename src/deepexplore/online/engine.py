@@ -5,7 +5,10 @@
 semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in metres, and
 
 1. **resamples** the grid conservatively onto the profile's planning grid (a wall never
-   opens) and inflates obstacles by ``robot_radius``; the result is the planning belief;
+   opens; the planning cell chosen from the grid's resolution and ``robot_radius``) and blocks
+   the planning cells that hold no place where a disc of ``robot_radius`` fits, judged on the
+   grid's own cells (:func:`~deepexplore.sensing.occupancy.planning_belief`); the result is
+   the planning belief;
 2. **snaps** the robot to the nearest free planning cell within ``snap_radius`` (it may sit
    in an inflated obstacle, or on cells SLAM has not marked yet), or reports ``stuck``;
 3. **brings the frontiers and the informative graph up to date**: incrementally in the box
@@ -54,9 +57,7 @@ from deepexplore.sensing.occupancy import (
     OccupancyGrid,
     PlanningFrame,
     frame_covering,
-    inflate,
-    inflation_kernel,
-    resample,
+    planning_belief,
 )
 from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
@@ -342,7 +343,6 @@ class ExplorationEngine:
         self.frame: PlanningFrame | None = None
         self._anchor: tuple[float, float] | None = None
         self._resolution = 0.0
-        self._kernel: np.ndarray | None = None
         self._visited_m: set[tuple[float, float]] = set()
         self.blacklist_m: list[tuple[float, float]] = []
         self._start_m: tuple[float, float] | None = None
@@ -364,7 +364,7 @@ class ExplorationEngine:
         xy = _pose_xy(pose)
         now = time.monotonic() if stamp is None else float(stamp)
         frame = self._frame_for(grid)
-        belief = inflate(resample(grid, frame, self.config.free_fraction), self._kernel)
+        belief = planning_belief(grid, frame, self.config.free_fraction, self.config.robot_radius)
         t1 = time.perf_counter()
         if xy is None:
             return self._finish(Plan("stuck", f"the pose {tuple(pose)!r} is not finite"), t0, t1, t1)
@@ -396,7 +396,6 @@ class ExplorationEngine:
             self._anchor = (grid.origin[0], grid.origin[1])
             self.sim_config = cfg = self.config.planning_config(grid.resolution)
             self._resolution = float(cfg.resolution) if cfg.metric else grid.resolution
-            self._kernel = inflation_kernel(self.config.robot_radius, self._resolution)
             spacing = cfg.node_spacing
             self._align = int(spacing) if spacing is not None and float(spacing).is_integer() else 1
         return frame_covering(grid, self._resolution, self._anchor, self._align)
@@ -459,6 +458,7 @@ class ExplorationEngine:
         graph = _Graph(frame.shape, cell, cfg)
         h, w = frame.shape
         graph.update_all(belief, frontiers, (0, w - 1, 0, h - 1))
+        self._keep_anchors(graph, belief, frontiers, frame)
         if self.state is None:
             self.state = BeliefState(cfg, belief, frontiers, graph)
         else:
@@ -467,6 +467,24 @@ class ExplorationEngine:
         self._planner_stale = True
         self._remark_visited()
         self._mark_blacklisted()
+
+    def _keep_anchors(self, graph: InformativeGraph, belief: np.ndarray, frontiers: FrontierMap,
+                      frame: PlanningFrame) -> None:
+        """Lay the old graph's anchor nodes (doors joined, rescues) again in the rebuilt one, at
+        the same places in metres where they are still free: a rebuild (SLAM flipped a cell, the
+        grid grew) then changes the graph only where the map changed, not wherever the gaps
+        would be joined again from the robot's new position."""
+        old = self.state.graph if self.state is not None else None
+        if old is None or not old.num_anchors:
+            return
+        anchors = old.coords[: old.n][old.keys[: old.n] > old.num_lattice]
+        cells = np.asarray([frame.cell_of(x, y) for x, y in self.frame.world_of_cells(anchors)], dtype=np.int64)
+        h, w = frame.shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < w) & (cells[:, 1] >= 0) & (cells[:, 1] < h)
+        cells = cells[inside]
+        cells = cells[belief[cells[:, 1], cells[:, 0]] == FREE]
+        if len(cells):
+            graph.add_anchors_all(belief, frontiers, cells)
 
     def _locate(self, cell: tuple[int, int], kind: str) -> str:
         """Set the robot's node: the nearest node a clear segment from the robot reaches,
@@ -495,8 +513,10 @@ class ExplorationEngine:
         but not on the graph get anchors through the gap (a door off the lattice)."""
         if self.sim_config.connect_gaps:
             st = self.state
-            self.stats["gap anchors"] += connect_reachable(st.graph, st.belief, st.frontiers, cell, st.current,
-                                                           self._spacing())
+            added = connect_reachable(st.graph, st.belief, st.frontiers, cell, st.current, self._spacing())
+            if added:
+                self.stats["gap anchors"] += added
+                self._remark_visited()  # anchors laid again after a rebuild keep their guidepost
 
     def _nearest_clear_node(self, cell: tuple[int, int]) -> int | None:
         st = self.state

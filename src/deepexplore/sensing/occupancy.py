@@ -297,6 +297,91 @@ def resample(grid: OccupancyGrid, frame: PlanningFrame, free_fraction: float = 0
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def _clear_centres(cls, half_widths):
+    """Known-free cells (``cls`` 1) from which a disc (rows ``-n..n`` of half-width
+    ``half_widths[dy + n]`` cells) meets no *solid* occupied cell: an occupied cell with an
+    occupied 8-neighbour (a lone one is speckle, see :func:`inflate`). Row prefix sums make
+    each test one subtraction per disc row."""
+    h, w = cls.shape
+    n = (half_widths.shape[0] - 1) // 2
+    pre = np.zeros((h, w + 1), dtype=np.int32)
+    for y in range(h):
+        for x in range(w):
+            solid = 0
+            if cls[y, x] == 2:
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        yy, xx = y + dy, x + dx
+                        if (dy or dx) and 0 <= yy < h and 0 <= xx < w and cls[yy, xx] == 2:
+                            solid = 1
+            pre[y, x + 1] = pre[y, x] + solid
+    ok = np.zeros((h, w), dtype=np.bool_)
+    for y in range(h):
+        for x in range(w):
+            if cls[y, x] != 1:
+                continue
+            good = True
+            for dy in range(-n, n + 1):
+                yy = y + dy
+                if yy < 0 or yy >= h:
+                    continue
+                hw = half_widths[dy + n]
+                a, b = max(0, x - hw), min(w, x + hw + 1)
+                if pre[yy, b] - pre[yy, a] > 0:
+                    good = False
+                    break
+            ok[y, x] = good
+    return ok
+
+
+@nb.njit(cache=True, nogil=True)
+def _cells_holding(ok, yptr, yidx, xj0, xj1, hc, wc):
+    """Planning cells (image order) that some ``True`` fine cell of ``ok`` overlaps."""
+    h, w = ok.shape
+    out = np.zeros((hc, wc + 1), dtype=np.bool_)
+    for y in range(h):
+        for t in range(yptr[y], yptr[y + 1]):
+            ry = hc - 1 - yidx[t]
+            for x in range(w):
+                if ok[y, x]:
+                    out[ry, xj0[x]] = True
+                    out[ry, xj1[x]] = True
+    return out[:, :wc]
+
+
+def planning_belief(grid: OccupancyGrid, frame: PlanningFrame, free_fraction: float, robot_radius: float) -> np.ndarray:
+    """The belief a disc robot of ``robot_radius`` plans on: :func:`resample`, then each free
+    planning cell that holds no place where the robot's centre fits, judged on the grid's own
+    cells, marked occupied.
+
+    Inflating on the planning cells themselves (:func:`inflate`) counts each obstacle as
+    the whole planning cell it touches and places centres only at planning-cell centres, so a
+    gap loses up to two planning cells: at 0.1 m cells a 0.2 m robot needs 0.6 m where it
+    fits through 0.45 m. Here a fine cell is a valid centre when it is known free and the
+    robot's disc around it meets no occupied fine cell (lone occupied cells excepted, as in
+    :func:`inflate`), and a planning cell stays free when any fine cell in it is one, so the
+    planning grid keeps every gap that the robot fits through at the grid's resolution. A
+    grid coarser than the planning cells is inflated on the planning cells."""
+    out = resample(grid, frame, free_fraction)
+    r = grid.resolution
+    if r > frame.resolution * (1 + 1e-9):
+        return inflate(out, inflation_kernel(robot_radius, frame.resolution))
+    kernel = inflation_kernel(robot_radius, r)
+    if kernel is None:
+        return out
+    half_widths = (kernel.sum(axis=1) // 2).astype(np.int64)
+    cls = _classes(*grid.thresholds)[grid.data.view(np.uint8)]
+    ok = _clear_centres(cls, half_widths)
+    hc, wc = frame.shape
+    h, w = grid.data.shape
+    yptr, yidx, _ = _axis_table(h, grid.origin[1], r, hc, frame.corner[1], frame.resolution)
+    xj0, _, xj1, _ = _axis_pairs(w, grid.origin[0], r, wc, frame.corner[0], frame.resolution)
+    holds = _cells_holding(ok, yptr, yidx, xj0, xj1, hc, wc)
+    out[(out == FREE) & ~holds] = OCCUPIED
+    return out
+
+
 def inflation_kernel(robot_radius: float, resolution: float) -> np.ndarray | None:
     """Boolean structuring element of the cells whose square comes closer than
     ``robot_radius`` to the centre cell's centre, or None when only the centre does.
