@@ -42,26 +42,37 @@ def test_explore_max_steps_not_done(capsys):
 
 @pytest.mark.slow  # an end-to-end run of ~10 s (.ci/run runs -m slow)
 def test_explore_large_profile_drives_continuously(tmp_path, capsys):
-    """``--profile large`` explores in its own motion (Table II units), like ``benchmark``;
-    ``--motion discrete`` still decides on arrival."""
+    """``--motion continuous`` explores in the simulator's continuous motion (Table II units);
+    a metric map with no flag runs through the robot engine, pictures included; ``--motion
+    discrete`` still decides on arrival."""
     office = "office:5:width_m=40,height_m=30"
+    gif, png = tmp_path / "engine.gif", tmp_path / "engine.png"
+    rc = main(["explore", "--map", office, "--planner", "nearest", "--gif", str(gif), "--png", str(png)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "motion        engine" in out and "(done)" in out
+    fields = {line[:14].strip(): line[14:] for line in out.splitlines()}
+    decisions = int(fields["decisions"].split()[0])
+    with Image.open(gif) as im, Image.open(png) as final:
+        assert im.size == final.size == (400, 300)  # the 0.4 m planning grid at the default scale
+        assert decisions // 2 < im.n_frames <= decisions + 1
     gif = tmp_path / "run.gif"
-    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--gif", str(gif)])
+    rc = main(["explore", "--profile", "large", "--motion", "continuous", "--map", office, "--planner", "nearest",
+               "--gif", str(gif)])
     out = capsys.readouterr().out
     assert rc == 0 and "motion        continuous (2 m/s, replanning every 0.8 s)" in out
     fields = {line[:14].strip(): line[14:] for line in out.splitlines()}
     metres, seconds = float(fields["path length"].split()[0]), float(fields["makespan"].split()[0])
     assert fields["path length"].endswith(" m") and "m²" in fields["explored"] and "(done)" in fields["explored"]
     assert seconds >= metres / 2.0  # at 2 m/s, plus waiting for plans
-    replans = int(fields["replans"].split()[0])
+    replans = int(fields["decisions"].split()[0])
     with Image.open(gif) as im:
         assert im.size == (400, 300)  # 100 x 75 cells drawn at the default scale, 4
         # The start, then a frame per replanning tick (the GIF writer merges identical ones).
         assert replans > 20 and replans // 2 < im.n_frames <= replans + 2
 
     png = tmp_path / "run.png"
-    rc = main(["explore", "--profile", "large", "--map", office, "--planner", "nearest", "--max-steps", "3",
-               "--png", str(png), "--scale", "2"])
+    rc = main(["explore", "--profile", "large", "--motion", "continuous", "--map", office, "--planner", "nearest",
+               "--max-steps", "3", "--png", str(png), "--scale", "2"])
     out = capsys.readouterr().out
     assert rc == 1 and "NOT done: max_time" in out
     with Image.open(png) as im:
