@@ -325,12 +325,15 @@ FINE = f"office:1:{FINE_KNOBS}"
 def test_metric_maps_default_to_the_large_profile_and_the_robot_engine(tmp_path, capsys):
     """No --profile, no --motion: a metric map runs what a robot runs (the engine), planned on
     cells chosen from the map (0.1 m here), and every record says who made its decisions."""
-    j = tmp_path / "r.json"
+    j, cov = tmp_path / "r.json", tmp_path / "coverage.png"
     assert main(["benchmark", "--maps", f"office:1-1:{FINE_KNOBS}", "--n", "1", "--planners", "nearest",
-                 "--json", str(j)]) == 0
+                 "--json", str(j), "--coverage", str(cov)]) == 0
     out = capsys.readouterr().out
-    assert "large profile, engine motion" in out
+    assert "large profile, engine motion" in out and cov.exists()
     [e] = json.loads(j.read_text())["episodes"]
+    curve = np.asarray(e["coverage"])
+    assert curve[0, 1] == 0 and curve[-1, 1] == pytest.approx(e["explored"], abs=1e-5)
+    assert curve[-1, 0] == pytest.approx(e["distance_m"], abs=0.01) and (np.diff(curve[:, 0]) >= 0).all()
     assert e["loop"] == "engine" and e["end_reason"] == "done" and e["explored_disc"] >= 0.99
     assert e["decisions"] > 0 and 0 <= e["fallback_decisions"] <= 0.05 * e["decisions"]
     assert e["waypoint_changes"] is None and e["reroutes"] is None  # not measured by the engine: not 0

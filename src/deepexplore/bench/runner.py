@@ -37,7 +37,7 @@ import torch
 from tqdm import tqdm
 
 from deepexplore.bench.records import RecordLog, is_error
-from deepexplore.config import SMALL, SimConfig, check_motion
+from deepexplore.config import ENGINE_MOTION, SMALL, SimConfig, check_motion
 from deepexplore.maps import load_map
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.closedloop import run_engine_episode
@@ -54,7 +54,7 @@ from deepexplore.sim.explorer import check_profile_fits
 # curves (up to ~200 points an episode, see CoverageCurve).
 LIST_KEYS = ("planning_ms", "trajectory", "coverage")
 #: ``motion`` of episodes played through the robot engine (``benchmark --motion engine``).
-ENGINE = "engine"
+ENGINE = ENGINE_MOTION
 JSON_DROPPED = ("trajectory",)
 
 
@@ -546,7 +546,7 @@ def coverage_curves(records: list[dict], grid_points: int = 200) -> dict[str, di
     Returns ``{planner: {"distance": (G,), "mean", "q25", "q75": (G,), "episodes": n,
     "end": mean final distance, "to": {share: mean distance when it was first reached}}}``
     for the shares of ``COVERAGE_MARKS`` (None where an episode never reached it); episodes
-    without a curve (error records, the robot engine's) are left out, and a planner with
+    without a curve (error records) are left out, and a planner with
     none is missing.
     """
     ran = [r for r in records if not is_error(r) and r.get("coverage")]
@@ -578,7 +578,7 @@ def format_coverage_table(records: list[dict]) -> str:
     per planner ("-" where some episode never got there)."""
     curves = coverage_curves(records)
     if not curves:
-        return "no coverage curves (error records and robot-engine episodes have none)"
+        return "no coverage curves (error records have none)"
     unit = "m" if is_continuous(records) else "cells"
     width = _name_width([{"planner": p} for p in curves], 10)
     head = f"{'planner':<{width}} " + " ".join(f"{'to ' + format(m, '.0%'):>9}" for m in COVERAGE_MARKS)
@@ -602,8 +602,7 @@ def plot_coverage(records: list[dict], path: str | Path, title: str = "") -> Non
 
     curves = coverage_curves(records)
     if not curves:
-        raise ValueError("no episode record has a coverage curve (error records and robot-engine "
-                         "episodes have none); run the benchmark in discrete or continuous motion")
+        raise ValueError("no episode record has a coverage curve (only error records: no episode ran)")
     unit = "m" if is_continuous(records) else "cells"
     fig, (ax, tail) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [3, 2]})
     for planner, c in curves.items():

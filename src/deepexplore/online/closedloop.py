@@ -37,7 +37,7 @@ from deepexplore.online.simrobot import SimRobot
 from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE
 from deepexplore.sensing.frontiers import FrontierMap
-from deepexplore.sim.episode import EpisodeResult
+from deepexplore.sim.episode import CoverageCurve, EpisodeResult
 from deepexplore.sim.explorer import fit_to_profile, on_fine_cells, robot_reachable
 
 
@@ -102,6 +102,8 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     distance = drive_s = idle_s = 0.0
     trajectory = [robot.pose]
     reason, fallbacks = "max_decisions", 0
+    coverage = CoverageCurve()
+    coverage.add_point(0.0, robot.explored)
     for _ in range(cap):
         robot.scan()
         # The stamp is simulated time, which the engine's progress timeout reads: a robot that
@@ -117,6 +119,7 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
         distance += driven
         drive_s += driven / speed
+        coverage.add_point(distance / res, robot.explored)
         if driven < engine.frame.resolution:
             # At its goal already (a step shorter than a planning cell): the robot waits for the
             # next planning cycle, as a robot whose planner runs on a timer does. Without the wait a
@@ -137,7 +140,8 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         explored=explored, explored_m2=explored * float(robot.reachable.sum()) * robot.resolution ** 2,
         success=reason == "done" and explored >= (config.done_explored_ratio or 0.99),
         end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=trajectory,
-        makespan_s=drive_s + idle_s + think_s, drive_s=drive_s, think_s=think_s,
+        coverage=coverage.finish_at(distance / res, explored), makespan_s=drive_s + idle_s + think_s,
+        drive_s=drive_s, think_s=think_s,
         planner_guard_fired=None if guard is None else int(guard), rescues=int(engine.stats["rescue"]),
         fallback_decisions=fallbacks, gap_anchors=int(engine.stats["gap anchors"]), explored_disc=explored_disc,
         loop="engine")

@@ -56,13 +56,20 @@ class CoverageCurve:
 
     def add(self, sim: Explorer) -> None:
         """Note the simulator's state after a scan (reset, a move, a drive)."""
-        explored = sim.explored_ratio
+        self.add_point(sim.travel_distance, sim.explored_ratio)
+
+    def add_point(self, distance_cells: float, explored: float) -> None:
+        """Note a state of any loop: the distance driven (cells) and the explored share."""
         if not self.points or explored - self.points[-1][1] >= self.step:
-            self.points.append((float(sim.travel_distance), float(explored)))
+            self.points.append((float(distance_cells), float(explored)))
 
     def finish(self, sim: Explorer) -> list[tuple[float, float]]:
         """The curve with the episode's last state as its end point."""
-        end = (float(sim.travel_distance), float(sim.explored_ratio))
+        return self.finish_at(sim.travel_distance, sim.explored_ratio)
+
+    def finish_at(self, distance_cells: float, explored: float) -> list[tuple[float, float]]:
+        """The curve with (``distance_cells``, ``explored``) as its end point."""
+        end = (float(distance_cells), float(explored))
         if not self.points or self.points[-1] != end:
             self.points.append(end)
         return self.points
@@ -103,8 +110,7 @@ class EpisodeResult:
     planning_s: list[float] = field(repr=False, default_factory=list)  # one per decision
     setup_s: float = 0.0  # planner.reset (the oracle plans its whole tour there)
     trajectory: list[tuple[float, float]] = field(repr=False, default_factory=list)
-    # (distance driven in cells, explored share) pairs, see CoverageCurve; empty where the
-    # loop does not keep one (the robot engine's episodes).
+    # (distance driven in cells, explored share) pairs, see CoverageCurve.
     coverage: list[tuple[float, float]] = field(repr=False, default_factory=list)
     makespan_s: float | None = None  # driving + idle + planning
     drive_s: float | None = None
