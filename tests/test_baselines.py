@@ -220,6 +220,19 @@ def test_tare_local_replans_every_step_and_covers_the_local_frontier():
     assert p.stats["replans"] >= 0.9 * p.stats["decisions"] and p.stats["guard"] <= 2
 
 
+def test_tare_local_with_no_finite_tour_goes_to_the_nearest_candidate(monkeypatch):
+    """On a directed graph (anchor nodes) the chosen viewpoints can be out of each other's
+    reach, every tour infinite: the planner then heads for the nearest candidate, as in the
+    end game, rather than failing."""
+    import deepexplore.planners.tare_local as tare_local
+    monkeypatch.setattr(tare_local, "path_length", lambda cost, start, order: float("inf"))
+    sim = Explorer(generate_dungeon(25), SMALL)
+    p = TareLocalPlanner()
+    p.reset(sim)
+    target = p.plan(sim)
+    assert target is not None and sim.graph.is_neighbour(sim.current, int(target))
+
+
 def test_tare_local_loop_guard_ends_a_shuttle():
     """Dungeon test map img_4972 (a file of the shared set, skipped without it): without the
     guard the exit flipped sides at every step and the robot shuttled between two nodes until

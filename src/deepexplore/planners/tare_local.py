@@ -184,6 +184,10 @@ class TareLocalPlanner(HierarchicalPlanner):
             length = path_length(cost, 0, order)
             if length < best_len - 1e-9:
                 best, best_len = [nodes[i - 1] for i in order], length
+        if best is None:
+            # No tour is finite: the graph is directed, and anchor nodes (doors joined, rescues)
+            # can leave a chosen viewpoint unreachable from another. The nearest candidate then.
+            return [int(cand_near[np.lexsort((cand_near, dist[cand_near]))[0]])]
         if exit_node is not None:
             best = best[:-1]
         self._prev_keys = [int(g.keys[v]) for v in best]
