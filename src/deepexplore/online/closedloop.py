@@ -9,16 +9,15 @@ says ``done`` or ``stuck``. ``deepexplore benchmark --motion engine`` (the defau
 for the planners a robot can run (nearest, utility, hierarchical, drl).
 
 Metres and seconds: distance is the length of the driven polylines, the makespan that
-distance at the profile's ``robot_speed`` plus the engine's planning time plus one
-``replan_period_s`` for each plan the robot moved less than a planning cell on (the engine's clock, which its
-progress timeout and goal blacklist read, is this simulated time); explored % is of
-the area a disc of ``robot_radius`` can reach (:meth:`SimRobot.reachable`). It differs from
-the simulator's own continuous episode (``sim.episode``) in what a robot stack differs in:
-the robot goes to each waypoint before it asks again (a planning rate tied to arrival), and
-the engine decides done on the belief (no frontier left it can reach), not on the ground truth.
-``explored`` is of the planning grid's reachable area, as in the simulator's episodes
-(:func:`planning_reachable`); ``explored_disc`` of what a disc could reach on the map's own
-cells, which planning on coarser cells gives up part of in clutter.
+distance at the profile's ``robot_speed`` plus the engine's planning time plus, for each
+plan the robot reached in less than ``replan_period_s``, the wait for the next planning cycle
+(the engine's clock, which its progress timeout and goal blacklist read, is this simulated
+time). It differs from the simulator's own continuous episode (``sim.episode``) in what a
+robot stack differs in: the robot goes to each waypoint before it asks again, and the engine
+decides done on the belief (no frontier left that the robot can reach), not on the ground
+truth (99 % of the reachable area, which no robot knows). ``explored`` is of the planning
+grid's reachable area (:func:`planning_reachable`), ``explored_disc`` of what a disc of
+``robot_radius`` can reach on the map's own cells.
 """
 
 from __future__ import annotations
@@ -120,12 +119,11 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         distance += driven
         drive_s += driven / speed
         coverage.add_point(distance / res, robot.explored)
-        if driven < engine.frame.resolution:
-            # At its goal already (a step shorter than a planning cell): the robot waits for the
-            # next planning cycle, as a robot whose planner runs on a timer does. Without the wait a
-            # robot shuttling between two cells next to a frontier its scans cannot clear would
-            # spend hundreds of decisions before the engine's clock reached its ARRIVED_S rule.
-            idle_s += period
+        # The planner runs on a timer, as the ROS node does (one cycle per replan_period_s):
+        # a plan reached sooner waits for the next cycle. The engine's progress and arrival rules
+        # count seconds; without the wait a robot shuttling between two nearby nodes would make
+        # hundreds of decisions before they fired.
+        idle_s += max(0.0, period - driven / speed)
     if on_step is not None and engine.state is not None:
         on_step(EngineView.of(engine, trajectory))
     think_s = float(sum(planning))
