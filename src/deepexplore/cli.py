@@ -532,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "other baselines nbvp, tare-local, dsvp (seeded: NAME:seed=N)")
     b.add_argument("--maps", default="generated",
                    help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'; "
-                        "for --profile large: 'office', 'forest' or 'office:A-B' (0.4 m cells)")
+                        "metric: 'office', 'forest' or 'office:A-B' (0.4 m cells; the large profile)")
     b.add_argument("--n", type=_whole(1), default=100, help="number of maps (first N after --offset)")
     b.add_argument("--offset", type=_whole(0), default=0,
                    help="skip this many maps of the set first (held-out slices)")

@@ -32,7 +32,9 @@ class SimConfig:
     simulation (§V-B) on a 0.4 m grid: sensor range 20 m = 50 cells, node spacing 2 m = 5
     cells, k = 5 in the dense graph (the node itself and its 4 lattice neighbours), k = 10 in
     the sparse graph, sparse radius D_th = 12 m = 30 cells, a replan every 0.8 s, 2 m/s.
-    The settings the paper leaves open are chosen so that the policy trained on the small
+    Its values below are for 0.4 m cells; on a map with finer cells it runs on the planning
+    cell of :func:`planning_cell` (:meth:`for_map`), every length rescaled to keep its metres
+    (:meth:`at_cell`). The settings the paper leaves open are chosen so that the policy trained on the small
     profile sees node features on the same scale. The yardstick is the sensor range, the one
     length both settings share (80 cells small, 50 cells large; ratio 5/8):
 
