@@ -307,27 +307,6 @@ def test_a_planner_shuttling_on_the_spot_loses_its_goal():
     assert engine.stats["shuttles"] == 1 and engine.stats["blacklisted"] >= 1 and step < 3 * SHUTTLE_DECISIONS - 1
 
 
-def test_a_robot_stepping_to_and_fro_within_a_node_spacing_is_a_shuttle_too():
-    """Each decision another goal, none of them timing out, the robot driven a few cells up and
-    down without the known area growing: after SHUTTLE_DECISIONS the rule fires; a robot
-    driving the same number of decisions one way across known space does not trip it."""
-    from deepexplore.online.engine import SHUTTLE_DECISIONS, _Choice
-    grid = OccupancyGrid.from_belief(room(8.0, 6.0), 0.05, (0.0, 0.0))
-    engine = ExplorationEngine(EngineConfig(planner="nearest"))
-    engine.update(grid, (2.0, 3.0))
-    st = engine.state
-    row = st.position[1]
-    fired = []
-    for x in [20, 22, 24, 23, 21, 22, 24, 25, 23, 21]:
-        st.position = (x, row)
-        fired.append(engine._shuttling(_Choice((x + 2, row), (x + 2, row), [], "planner")))
-    assert fired.index(True) == SHUTTLE_DECISIONS - 1
-    engine._shuttle.clear()
-    for i in range(2 * SHUTTLE_DECISIONS):
-        st.position = (5 + 3 * i, row)  # one way, 0.3 m a decision: out of a 2 m box after 7
-        assert not engine._shuttling(_Choice((8 + 3 * i, row), (8 + 3 * i, row), [], "planner"))
-
-
 def test_a_free_cell_turning_occupied_rebuilds_and_growth_keeps_the_guidepost():
     robot = FakeRobot()
     # 0.4 m cells: every visited node is a lattice node here (at finer cells the robot's own cell,

@@ -78,9 +78,9 @@ ARRIVED_S = 10.0
 #: that flip would restart the timeout at every decision and the robot would drive between them
 #: for ever. Three keeps such records alive and lets a goal left for good be forgotten.
 TRACK_DECISIONS = 3
-#: Decisions, driven without the known area growing, after which the robot counts as shuttling
-#: (:meth:`ExplorationEngine._shuttling`).
-SHUTTLE_DECISIONS = 8
+#: Decisions over which waypoints alternating between two places without the known area growing
+#: count as a shuttle (:meth:`ExplorationEngine._shuttling`).
+SHUTTLE_DECISIONS = 6
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
@@ -712,28 +712,25 @@ class ExplorationEngine:
         return True
 
     def _shuttling(self, choice: _Choice) -> bool:
-        """Whether, over the last ``SHUTTLE_DECISIONS`` decisions, the robot has been driven but
-        its known reachable area did not grow, either back and forth between two places it
-        reached in turn, or to and fro within one node spacing (seen: the policy on the dense
-        graph stepping 0.2 m up and down a corridor for thousands of decisions, each time to
-        another goal, so that no goal's progress record ran out). Its goal then goes to the
-        blacklist, as one without progress does. Eight decisions outlast a map update of
-        gmapping (5 s) at 1 Hz, so a robot waiting for SLAM to publish its last scans does not
-        count, nor does one crossing known space to a far frontier (it goes one way)."""
+        """Whether the last ``SHUTTLE_DECISIONS`` waypoints alternate between two places that the
+        robot reached in turn while its known reachable area did not grow: a planner sending the
+        robot back and forth on the spot (seen: the policy on the dense graph, between two nodes 0.3 m apart,
+        for thousands of decisions). Its goal then goes to the blacklist, as one without
+        progress does. Six decisions outlast a map update of gmapping (5 s) at 1 Hz, so a robot
+        waiting for SLAM to publish its last scans does not count."""
         st = self.state
         h = self._shuttle
-        h.append((tuple(int(v) for v in choice.waypoint), tuple(int(v) for v in st.position),
-                  int(st.known_reachable)))
+        h.append((tuple(int(v) for v in choice.waypoint), tuple(int(v) for v in st.position), int(st.known_reachable)))
         del h[:-SHUTTLE_DECISIONS]
-        if len(h) < SHUTTLE_DECISIONS or h[0][2] != h[-1][2]:
+        if len(h) < SHUTTLE_DECISIONS:
             return False
-        places = [w for w, _, _ in h]
-        cells = np.asarray([c for _, c, _ in h])
+        places = [p for p, _, _ in h]
         alternating = places[0] != places[1] and all(places[i] == places[i - 2] for i in range(2, len(places)))
-        reached = all(max(abs(h[i][1][0] - h[i - 1][0][0]), abs(h[i][1][1] - h[i - 1][0][1])) <= 2
-                      for i in range(1, len(h)))
-        span = int((cells.max(axis=0) - cells.min(axis=0)).max())
-        if (alternating and reached) or 0 < span <= self._spacing():
+        # ... and driven: the robot was at the previous waypoint at each decision (a robot still
+        # standing while its planner flips between goals is the progress timeout's case)
+        driven = all(max(abs(h[i][1][0] - h[i - 1][0][0]), abs(h[i][1][1] - h[i - 1][0][1])) <= 2
+                     for i in range(1, len(h)))
+        if alternating and driven and h[0][2] == h[-1][2]:
             h.clear()
             self.stats["shuttles"] += 1
             return True
