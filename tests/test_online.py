@@ -276,37 +276,6 @@ def test_incremental_update_equals_a_rebuild():
     assert ref.state_by_key() == g.state_by_key()
 
 
-def test_a_planner_shuttling_on_the_spot_loses_its_goal():
-    """Waypoints alternating between two places while the known area does not grow: the goal
-    goes to the blacklist after SHUTTLE_DECISIONS decisions, as one without progress would."""
-    from deepexplore.online.engine import SHUTTLE_DECISIONS
-
-    class Shuttle:
-        name = "shuttle"
-        pair: list[int] = []
-
-        def reset(self, sim):
-            pass
-
-        def plan(self, sim):
-            g = sim.graph
-            if not self.pair:
-                self.pair = [int(sim.current), int(sim.neighbour_nodes()[1])]
-            a, b = (g.coords[self.pair[0]], g.coords[self.pair[1]])
-            here = g.coords[sim.current]
-            return int(g.node_at(*(b if (here == a).all() else a)))
-
-    robot = FakeRobot()
-    engine = ExplorationEngine(EngineConfig(planner="nearest"), planner=Shuttle())
-    for step in range(3 * SHUTTLE_DECISIONS):
-        robot.scan()
-        plan = engine.update(robot.grid(), robot.pose, stamp=float(step))
-        if engine.stats["shuttles"]:
-            break
-        robot.move_to(plan.waypoint)
-    assert engine.stats["shuttles"] == 1 and engine.stats["blacklisted"] >= 1 and step < 3 * SHUTTLE_DECISIONS - 1
-
-
 def test_a_free_cell_turning_occupied_rebuilds_and_growth_keeps_the_guidepost():
     robot = FakeRobot()
     # 0.4 m cells: every visited node is a lattice node here (at finer cells the robot's own cell,

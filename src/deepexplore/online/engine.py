@@ -78,9 +78,6 @@ ARRIVED_S = 10.0
 #: that flip would restart the timeout at every decision and the robot would drive between them
 #: for ever. Three keeps such records alive and lets a goal left for good be forgotten.
 TRACK_DECISIONS = 3
-#: Decisions over which waypoints alternating between two places without the known area growing
-#: count as a shuttle (:meth:`ExplorationEngine._shuttling`).
-SHUTTLE_DECISIONS = 6
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
@@ -350,12 +347,10 @@ class ExplorationEngine:
         self.blacklist_m: list[tuple[float, float]] = []
         self._start_m: tuple[float, float] | None = None
         self._tracks: list[_Track] = []  # progress records of the recently chosen goals
-        self._shuttle: list[tuple] = []  # (waypoint cell, robot cell, known area) per decision
         self._planner_stale = True
         self._cell_frontiers: FrontierMap | None = None
         self.stats = {"updates": 0, "rebuild: flip": 0, "rebuild: growth": 0, "rebuild: relocate": 0,
-                      "incremental": 0, "blacklisted": 0, "gap anchors": 0, "rescue": 0, "fallback": 0,
-                      "shuttles": 0}
+                      "incremental": 0, "blacklisted": 0, "gap anchors": 0, "rescue": 0, "fallback": 0}
 
     # ------------------------------------------------------------------ the call
     def update(self, grid: OccupancyGrid, pose: Sequence[float], stamp: float | None = None) -> Plan:
@@ -622,7 +617,7 @@ class ExplorationEngine:
                 return self._done(xy, counts)
             choice = self._choose(dist, parent, targets)
             goal_m = self.frame.world_of(*choice.goal)
-            if self._progress_ok(goal_m, _path_length(xy, choice.path), now) and not self._shuttling(choice):
+            if self._progress_ok(goal_m, _path_length(xy, choice.path), now):
                 return self._exploring(choice, xy, len(targets))
             self.blacklist_m.append(goal_m)
             self.stats["blacklisted"] += 1
@@ -710,31 +705,6 @@ class ExplorationEngine:
             self._tracks.remove(tr)
             return False
         return True
-
-    def _shuttling(self, choice: _Choice) -> bool:
-        """Whether the last ``SHUTTLE_DECISIONS`` waypoints alternate between two places that the
-        robot reached in turn while its known reachable area did not grow: a planner sending the
-        robot back and forth on the spot (seen: the policy on the dense graph, between two nodes 0.3 m apart,
-        for thousands of decisions). Its goal then goes to the blacklist, as one without
-        progress does. Six decisions outlast a map update of gmapping (5 s) at 1 Hz, so a robot
-        waiting for SLAM to publish its last scans does not count."""
-        st = self.state
-        h = self._shuttle
-        h.append((tuple(int(v) for v in choice.waypoint), tuple(int(v) for v in st.position), int(st.known_reachable)))
-        del h[:-SHUTTLE_DECISIONS]
-        if len(h) < SHUTTLE_DECISIONS:
-            return False
-        places = [p for p, _, _ in h]
-        alternating = places[0] != places[1] and all(places[i] == places[i - 2] for i in range(2, len(places)))
-        # ... and driven: the robot was at the previous waypoint at each decision (a robot still
-        # standing while its planner flips between goals is the progress timeout's case)
-        driven = all(max(abs(h[i][1][0] - h[i - 1][0][0]), abs(h[i][1][1] - h[i - 1][0][1])) <= 2
-                     for i in range(1, len(h)))
-        if alternating and driven and h[0][2] == h[-1][2]:
-            h.clear()
-            self.stats["shuttles"] += 1
-            return True
-        return False
 
     def _exploring(self, choice: _Choice, xy: tuple[float, float], frontiers: int) -> Plan:
         f = self.frame
