@@ -147,8 +147,8 @@ def _explore_setup(args):
     FileNotFoundError. The engine's episodes have no simulator (``online.closedloop``)."""
     from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
     from deepexplore.maps import load_map
-    from deepexplore.online.engine import PRIVILEGED_PLANNERS
-    from deepexplore.planners import make_planner, parse_planner_spec
+    from deepexplore.online.engine import privileged
+    from deepexplore.planners import make_planner
     from deepexplore.sim.episode import make_explorer
     from deepexplore.sim.explorer import fit_to_profile
 
@@ -157,8 +157,7 @@ def _explore_setup(args):
     config = PROFILES[args.profile or profile_for_resolution(gridmap.resolution)]
     planner_name = args.planner or _default_planner()
     motion = args.motion or default_motion(config)
-    privileged = parse_planner_spec(planner_name)[0] in PRIVILEGED_PLANNERS
-    if motion == ENGINE_MOTION and privileged:
+    if motion == ENGINE_MOTION and privileged([planner_name]):
         if args.motion is not None:
             raise ValueError(f"--motion engine runs what a robot runs; planner {planner_name!r} reads the ground "
                              f"truth, which a robot does not have: use --motion continuous (the simulator)")
@@ -318,16 +317,15 @@ def _benchmark_profile_and_motion(args, planners: list[str], first_spec: str) ->
     profile's default) where they were not given."""
     from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
     from deepexplore.maps import load_map
-    from deepexplore.online.engine import PRIVILEGED_PLANNERS
-    from deepexplore.planners import parse_planner_spec
+    from deepexplore.online.engine import privileged
 
     if args.profile is None:
         args.profile = profile_for_resolution(load_map(first_spec).resolution)
     if args.motion is None:
         args.motion = default_motion(PROFILES[args.profile])
-        privileged = [p for p in planners if parse_planner_spec(p)[0] in PRIVILEGED_PLANNERS]
-        if args.motion == ENGINE_MOTION and privileged:
-            raise ValueError(f"{', '.join(privileged)} read(s) the ground truth, which the robot engine (the default "
+        refused = privileged(planners)
+        if args.motion == ENGINE_MOTION and refused:
+            raise ValueError(f"{', '.join(refused)} read(s) the ground truth, which the robot engine (the default "
                              f"motion on the {args.profile!r} profile: what a robot runs) does not have; give "
                              f"--motion continuous to run every planner in the simulator, or leave it out")
 

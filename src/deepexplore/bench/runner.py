@@ -41,9 +41,9 @@ from deepexplore.config import ENGINE_MOTION, SMALL, SimConfig, check_motion
 from deepexplore.maps import load_map
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.closedloop import run_engine_episode
-from deepexplore.online.engine import PRIVILEGED_PLANNERS
+from deepexplore.online.engine import privileged
 from deepexplore.outputs import atomic_output, write_text_atomic
-from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
+from deepexplore.planners import check_planner_motion, make_planner
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import check_profile_fits
@@ -291,7 +291,7 @@ def run_benchmark(
     planner_kwargs = planner_kwargs or {}
     _check_run(planners, map_specs, planner_kwargs, workers)
     if motion == ENGINE:
-        refused = [p for p in planners if parse_planner_spec(p)[0] in PRIVILEGED_PLANNERS]
+        refused = privileged(planners)
         if refused:
             raise ValueError(f"--motion engine runs what a robot runs; {', '.join(refused)} read(s) the ground "
                              f"truth, which a robot does not have: leave it out")

@@ -30,7 +30,7 @@ import numpy as np
 from deepexplore.graph.informative import InformativeGraph
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.raycast import segment_clear
-from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
+from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach, nearest_target
 
 
 def string_pull(belief: np.ndarray, path: np.ndarray, max_len: float) -> np.ndarray:
@@ -62,10 +62,7 @@ def anchor_frontier(graph: InformativeGraph, belief: np.ndarray, frontiers: Fron
     cells = edge_cells(belief, dist)
     if len(cells) == 0:
         return None
-    steps = dist[cells[:, 1], cells[:, 0]].astype(np.float64)
-    if (steps > 0).any():
-        steps[steps == 0] = np.inf  # the robot's own cell: its scans did not clear it
-    target = tuple(int(v) for v in cells[int(np.argmin(steps))])
+    target = nearest_target(dist, cells)
     return anchor_path(graph, belief, frontiers, grid_path(parent, belief.shape, target), current, spacing)
 
 

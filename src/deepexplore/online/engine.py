@@ -60,12 +60,19 @@ from deepexplore.sensing.occupancy import (
     planning_belief,
 )
 from deepexplore.sensing.raycast import segment_clear
-from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach
+from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach, nearest_target
 from deepexplore.sim.explorer import Explorer, lattice_spacing
 
 #: Planners that read the ground truth: a robot has none, so the engine refuses them.
 PRIVILEGED_PLANNERS = frozenset({"oracle", "rollout"})
 STATUSES = ("exploring", "done", "stuck")
+
+
+def privileged(specs: Sequence[str]) -> list[str]:
+    """The planner specs among ``specs`` whose planner reads the ground truth (the engine refuses them)."""
+    return [p for p in specs if parse_planner_spec(p)[0] in PRIVILEGED_PLANNERS]
+
+
 #: How much closer (metres) the robot must get to its goal to count as progress (SLAM poses jitter).
 PROGRESS_M = 0.1
 #: Seconds a robot may stand at its goal (within one planning cell) while it stays a goal: its
@@ -162,12 +169,6 @@ class EngineConfig:
     def sim_config(self) -> SimConfig:
         """The profile with this robot's radius and planning cell (before any grid is seen)."""
         return PROFILES[self.profile].with_(robot_radius=float(self.robot_radius), planning_cell=self.planning_cell)
-
-    def planning_config(self, grid_resolution: float) -> SimConfig:
-        """The profile as the engine plans with it on a grid of ``grid_resolution`` m cells:
-        metric profiles on ``planning_cell`` (or the cell chosen from the grid and the robot),
-        the small profile on the grid's own cells."""
-        return self.sim_config.for_map(grid_resolution)
 
 
 @dataclass
@@ -394,7 +395,8 @@ class ExplorationEngine:
     def _frame_for(self, grid: OccupancyGrid) -> PlanningFrame:
         if self._anchor is None:
             self._anchor = (grid.origin[0], grid.origin[1])
-            self.sim_config = cfg = self.config.planning_config(grid.resolution)
+            # Metric profiles plan on the cell chosen from this grid and the robot (or planning_cell).
+            self.sim_config = cfg = self.config.sim_config.for_map(grid.resolution)
             self._resolution = float(cfg.resolution) if cfg.metric else grid.resolution
             spacing = cfg.node_spacing
             self._align = int(spacing) if spacing is not None and float(spacing).is_integer() else 1
@@ -637,11 +639,7 @@ class ExplorationEngine:
         if choice is not None:
             return choice
         st = self.state
-        steps = dist[targets[:, 1], targets[:, 0]].astype(np.float64)
-        if (steps > 0).any():
-            steps[steps == 0] = np.inf  # the robot's own cell is a frontier its scans did not clear: later
-        i = int(np.argmin(steps))
-        target = (int(targets[i, 0]), int(targets[i, 1]))
+        target = nearest_target(dist, targets)
         path = grid_path(parent, st.belief.shape, target)
         node = anchor_path(st.graph, st.belief, st.frontiers, path, st.current, self._spacing())
         if node is not None and node != st.current:

@@ -57,6 +57,16 @@ def grid_path(parent: np.ndarray, shape: tuple[int, int], target: tuple[int, int
     return np.stack([flat % w, flat // w], axis=1)
 
 
+def nearest_target(dist: np.ndarray, cells: np.ndarray) -> tuple[int, int]:
+    """The cell (x, y) of ``cells`` ((M, 2), reached by the search) fewest steps from its
+    source, the source's own cell last: a frontier there is one its scans did not clear."""
+    steps = dist[cells[:, 1], cells[:, 0]].astype(np.float64)
+    if (steps > 0).any():
+        steps[steps == 0] = np.inf
+    i = int(np.argmin(steps))
+    return int(cells[i, 0]), int(cells[i, 1])
+
+
 def edge_cells(belief: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """(M, 2) cells (x, y), row-major, that the search reached and that touch an unknown cell
     (4-neighbours): where a robot's scan can still reveal something."""

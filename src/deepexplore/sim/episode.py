@@ -357,15 +357,14 @@ def _choose_target(sim: ContinuousExplorer, planner, guard: OscillationGuard,
     return target, guard.fired == fired
 
 
-def _route_to(sim: ContinuousExplorer, target: int | None, by_planner: bool, guard: OscillationGuard):
-    """(route, target, by_planner): the route to ``target``, or to the fallback's goal when it
-    is out of reach; (None, target, ...) when neither can be reached."""
+def _route_to(sim: ContinuousExplorer, target: int | None, guard: OscillationGuard):
+    """(route, target): the route to ``target``, or to the fallback's goal when it is out of
+    reach; (None, target) when neither can be reached."""
     route = None if target is None else sim.route_from_pose(target)
     if route is None and target is not None:
         target = guard.fallback_target(sim)
-        by_planner = False
         route = None if target is None else sim.route_from_pose(target)
-    return route, target, by_planner
+    return route, target
 
 
 def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPlanner,
@@ -411,8 +410,8 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
         # straight back into the one-way region it is leaving.
         if not (sim.route_reversible and sim.route):
             t0 = time.perf_counter()
-            route, target, by_planner = _route_to(sim, *_choose_target(sim, planner, guard, len(planning)), guard)
-            planned = target
+            chosen, by_planner = _choose_target(sim, planner, guard, len(planning))
+            route, target = _route_to(sim, chosen, guard)
             think = time.perf_counter() - t0 + sim.sense_s
             sim.sense_s = 0.0
             planning.append(think)
@@ -435,7 +434,7 @@ def run_continuous_episode(sim: ContinuousExplorer, planner, *, fallback: GoalPl
                     break
                 route = [sim.edge.b if sim.forward else sim.edge.a]  # finish the edge, then ask again
                 target = route[-1]
-            fallbacks += not by_planner or escaping or target != planned
+            fallbacks += not by_planner or escaping or target != chosen
             sim.waypoint = target
             sim.set_route(route, reversible=escaping)
         # ---------------------------------------------------------------- drive
