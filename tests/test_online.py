@@ -365,6 +365,9 @@ def test_engine_config_is_checked():
         EngineConfig(robot_radius=-1.0)
     with pytest.raises(ValueError, match="progress_timeout"):
         EngineConfig(progress_timeout=0)
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"planning_cell must be a finite length > 0 metres"):
+            EngineConfig(planning_cell=bad)
     with pytest.raises(ValueError, match="unknown planner"):
         ExplorationEngine(EngineConfig(planner="nosuch"))
 
@@ -524,6 +527,12 @@ def test_cli_plan_reports_bad_input(tmp_path, capsys):
     assert "X,Y" in capsys.readouterr().err
     assert main(["plan", "--map", str(tmp_path / "none.yaml"), "--pose", "1,2", "--planner", "oracle"]) == 2
     assert "ground-truth" in capsys.readouterr().err
+    assert main(["plan", "--map", str(tmp_path / "none.yaml"), "--pose", "1,2", "--planning-cell", "0"]) == 2
+    assert "planning_cell must be a finite length > 0" in capsys.readouterr().err
+    # A ground-truth planner through the engine, asked for by name: refused, with the motion to use.
+    office = "office:1:width_m=40,height_m=30,corridors_x=1,corridors_y=1"
+    assert main(["explore", "--map", office, "--planner", "oracle", "--motion", "engine"]) == 2
+    assert "--motion continuous" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------- benchmark through the engine

@@ -155,6 +155,7 @@ def test_planner_params_mirror_explore_lite_and_build_the_engine_config():
     ("pose_source", "gps", r"~pose_source must be tf .* or odom"),
     ("robot_base_frame", "/base_link", r"~robot_base_frame must be a TF frame name without a leading '/'"),
     ("profile", "huge", r"~profile 'huge' is unknown"),
+    ("planning_cell", -0.1, r"~planning_cell must be >= 0"),
     ("free_thresh", 0.9, r"~free_thresh .* < ~occupied_thresh"),
 ])
 def test_bad_planner_params_name_the_param_and_the_fix(name, value, match):
