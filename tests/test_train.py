@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -13,7 +15,7 @@ from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
 from deepexplore.policy.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from deepexplore.rl.config import TrainConfig
-from deepexplore.rl.train import train
+from deepexplore.rl.train import add_train_arguments, train
 from deepexplore.sim import Explorer
 from deepexplore.sim.episode import run_discrete_episode
 
@@ -513,3 +515,16 @@ def test_eval_spec_plays_the_benchmark_and_snapshots_keep_every_checkpoint(tmp_p
     assert json.loads((run / "eval_baseline.json").read_text())["specs"] == [other]
     with pytest.raises(ValueError, match="--eval-spec"):
         tiny_config(tmp_path, eval_spec="office:9-3").validate()
+
+
+def test_train_help_explains_every_option():
+    """`deepexplore train --help` says what each option does, not only its default: every flag has a
+    help text beyond "(default: ...)", and every TrainConfig field has a flag."""
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    actions = {a.dest: a for a in p._actions if a.dest != "help"}
+    for f in dataclasses.fields(TrainConfig):
+        assert f.name in actions, f"--{f.name.replace('_', '-')} has no flag"
+    for a in actions.values():
+        text = (a.help or "").split("(default:")[0].strip()
+        assert len(text) > 10, f"{a.option_strings[0]} has no help text: {a.help!r}"

@@ -36,95 +36,105 @@ def check_device(device: str) -> torch.device:
     return dev
 
 
+def option(default, text: str, *, factory=None):
+    """A TrainConfig field with its one-line help ``text``: what `deepexplore train --help` prints
+    for the field's flag (``--field-name``), kept beside the field so that it is written once."""
+    if factory is not None:
+        return field(default_factory=factory, metadata={"help": text})
+    return field(default=default, metadata={"help": text})
+
+
 @dataclass
 class TrainConfig:
     # --- run ---
-    run_dir: str = "runs/drl"
-    seed: int = 0
-    maps: str = "generated"          # "generated" or a directory of maps
-    holdout: int = 200               # last maps of a directory kept out of training (validation + test)
-    profile: str = "small"
-    workers: int = 2                 # Ray rollout actors; 0 = everything in this process
-    address: str | None = None       # an existing Ray cluster ("auto" or host:port); None = local
-    learner_threads: int = 1
-    # Where the learner's networks and updates run ("cpu", "cuda", "cuda:1"); the rollout actors,
-    # the evaluation and every saved file stay on the CPU, so a run may resume on another device.
-    device: str = "cpu"
-    precision: str = "auto"          # bf16 matmuls where the CPU has AMX, else fp32
-    init_policy: str | None = None   # start the actor from this policy checkpoint (e.g. the shipped model)
-    max_hours: float = 1.0           # wall-clock budget of this invocation (resume to continue)
-    checkpoint_minutes: float = 5.0
-    eval_minutes: float = 10.0
-    eval_maps: int = 20              # validation maps (held out) for the greedy evaluation
-    # A map set to evaluate on instead (e.g. "office:300-309"), played as `deepexplore benchmark`
-    # plays it (the profile's motion). For stages whose training maps differ from the maps the
-    # model is meant for: on small office floors the held-out floors' score stayed flat while
-    # full-size floors got 20 % shorter.
-    eval_spec: str | None = None
-    # Keep the policy of every checkpoint as snapshots/policy-UPDATES.pt, to pick one later by
-    # an evaluation the training loop does not run (each is ~6 MB).
-    snapshots: bool = False
+    run_dir: str = option("runs/drl", "directory of the run: config, checkpoint, logs, policy.pt (resume from it)")
+    seed: int = option(0, "random seed of the map sampling, the networks' initial weights and the workers")
+    maps: str = option("generated", "training maps: 'generated' (procedural seeds) or a directory of map files")
+    holdout: int = option(200, "last maps of a --maps directory kept out of training (validation and test)")
+    profile: str = option("small", "simulator profile of the episodes: small (pixels) or large (metric floors)")
+    workers: int = option(2, "Ray rollout actors; 0 plays every episode in this process")
+    address: str | None = option(None, "an existing Ray cluster ('auto' or host:port); unset starts a local one")
+    learner_threads: int = option(1, "torch threads of the learner (its updates) in this process")
+    # The rollout actors, the evaluation and every saved file stay on the CPU, so a run may resume
+    # on another device.
+    device: str = option("cpu", "where the learner's networks and updates run: cpu, cuda or cuda:N")
+    precision: str = option("auto", "matmul precision of the networks in training: fp32, bf16 or auto (bf16 where AMX)")
+    init_policy: str | None = option(None, "start the actor from this policy checkpoint (e.g. the shipped model)")
+    max_hours: float = option(1.0, "wall-clock budget of this invocation in hours (resume to continue)")
+    checkpoint_minutes: float = option(5.0, "minutes between checkpoints of the run")
+    eval_minutes: float = option(10.0, "minutes between greedy evaluations (one more runs at the end)")
+    eval_maps: int = option(20, "held-out validation maps of the greedy evaluation")
+    # For stages whose training maps differ from the maps the model is meant for: on small office
+    # floors the held-out floors' score stayed flat while full-size floors got 20 % shorter.
+    eval_spec: str | None = option(None, "a map set to evaluate on instead (e.g. office:300-309), played as "
+                                         "benchmark plays it")
+    snapshots: bool = option(False, "keep the policy of every checkpoint as snapshots/policy-UPDATES.pt "
+                                    "(~6 MB each), to pick one later")
     # --- warm start by imitation (DAgger); 0 iterations = SAC only ---
-    dagger_iterations: int = 0
-    # A planner spec, e.g. "utility:potential_scale=1.0"; or a trained policy, "drl" (the shipped
-    # model) or "drl:checkpoint=PATH,precision=fp32": then DAgger is distillation, the student
-    # (`net`, from scratch unless init_policy) matching the teacher network's action
-    # probabilities on the states the student visits (rl/rollout.py DaggerChooser).
-    teacher: str = "oracle"
-    dagger_episodes: int = 8         # episodes collected per iteration
-    dagger_updates: int = 100        # actor updates per iteration
-    dagger_beta0: float = 1.0        # teacher-driven share of steps in iteration 0 ...
-    dagger_beta_decay: float = 0.7   # ... multiplied by this every iteration
-    dagger_dataset: int = 40_000     # FIFO capacity, samples
-    # Rehearsal: directories of earlier runs' DAgger shards (RUN/dagger_data, comma-separated);
-    # this share of every imitation batch is drawn from their newest rehearsal_samples labels
-    # (each), so a stage on new maps or another profile keeps what the model already does well.
-    rehearsal_data: str | None = None
-    rehearsal_fraction: float = 0.5
-    rehearsal_samples: int = 40_000
-    # Translate each imitation sample's node coordinates by a random offset that keeps them in
-    # the small profile's map box ([0, 1] x [0, 0.75] in feature units): exploration does not
-    # depend on where a floor lies, but a policy taught on small floors near the origin does.
-    augment_shift: bool = False
-    bc_lr: float = 1e-4
-    # How soft targets are taught (rl/imitation.py): "cross_entropy", or "log_mse", the
-    # regression of the logits on the targets' log-probabilities (their geometric mean where
+    dagger_iterations: int = option(0, "DAgger (imitation) iterations before SAC; 0 = no imitation")
+    # A trained policy as teacher ("drl" or "drl:checkpoint=PATH,precision=fp32") makes DAgger a
+    # distillation: the student (`net`, from scratch unless init_policy) matches the teacher
+    # network's action probabilities on the states the student visits (rl/rollout.py DaggerChooser).
+    teacher: str = option("oracle", "DAgger teacher: a planner spec (e.g. utility:potential_scale=1.0, "
+                                    "rollout) or a policy (drl, drl:checkpoint=PATH)")
+    dagger_episodes: int = option(8, "episodes collected per DAgger iteration")
+    dagger_updates: int = option(100, "actor (behaviour-cloning) updates per DAgger iteration")
+    dagger_beta0: float = option(1.0, "share of decisions the teacher drives in DAgger iteration 0")
+    dagger_beta_decay: float = option(0.7, "factor on the teacher's share (beta) after every DAgger iteration")
+    dagger_dataset: int = option(40_000, "capacity of the DAgger dataset in samples (oldest dropped first)")
+    # Each rehearsal directory contributes its newest rehearsal_samples labels, so a stage on new
+    # maps or another profile keeps what the model already does well.
+    rehearsal_data: str | None = option(None, "earlier runs' DAgger shards to rehearse (RUN/dagger_data, "
+                                              "comma-separated)")
+    rehearsal_fraction: float = option(0.5, "share of every imitation batch drawn from --rehearsal-data, in [0, 1)")
+    rehearsal_samples: int = option(40_000, "newest labels kept from each --rehearsal-data directory")
+    # The offset keeps the coordinates in the small profile's map box ([0, 1] x [0, 0.75] in
+    # feature units): exploration does not depend on where a floor lies, but a policy taught on
+    # small floors near the origin does.
+    augment_shift: bool = option(False, "translate each imitation sample's node coordinates by a random offset")
+    bc_lr: float = option(1e-4, "learning rate of the behaviour-cloning (DAgger) updates")
+    # log_mse regresses the logits on the targets' log-probabilities (their geometric mean where
     # the targets of one belief disagree, the risk-neutral choice for a rollout teacher's).
-    bc_loss: str = "cross_entropy"
-    bc_batch: int = 64
-    dagger_max_steps: int = 200
+    bc_loss: str = option("cross_entropy", "how soft targets are taught: cross_entropy or log_mse")
+    bc_batch: int = option(64, "batch size of the behaviour-cloning updates")
+    dagger_max_steps: int = option(200, "decision cap of a DAgger episode")
     # --- SAC (paper §IV-C) ---
-    sac_episodes: int = 0            # SAC episodes to run after the warm start (0 = none)
-    critic: str = "ground_truth"     # "ground_truth" (privileged) or "belief" (ARiADNE ablation)
-    batch_size: int = _SAC.batch_size
-    buffer_size: int = _SAC.buffer_size
-    learning_starts: int = _SAC.learning_starts
-    actor_lr: float = _SAC.actor_lr
-    critic_lr: float = _SAC.critic_lr
-    alpha_lr: float = _SAC.alpha_lr
-    gamma: float = _SAC.gamma
-    # Critic targets over n decisions (1 = the paper's). With gamma = 1 and up to 128-decision
-    # episodes, 1-step targets need far more updates than a CPU run makes to carry the
-    # finishing reward back (see rl/buffer.py).
-    n_step: int = 1
-    episode_steps: int = 128
-    updates_per_episode: int = _SAC.updates_per_episode
-    target_update_every: int = _SAC.target_update_every
-    target_entropy_scale: float = _SAC.target_entropy_scale   # target entropy = scale * log(K)
-    # log of the initial temperature. The default (alpha = 0.135) flattened a warm-started policy
-    # in ~100 updates (entropy 0.43 -> 2.9 of log 20 = 3.0: the critic's Q barely differs
-    # between actions early on, so the entropy bonus dominates); fine-tuning wants it far lower.
-    init_log_alpha: float = _SAC.init_log_alpha
-    critic_warmup_updates: int = 0       # after a warm start: train critics with the actor frozen
-    # c > 0 adds c * KL(pi || warm start) to the actor loss (rl/sac.py): improve the warm start
-    # by the critics' Q in soft steps instead of following critics that rank actions roughly.
-    anchor_kl: float = _SAC.anchor_kl
-    grad_clip: float | None = _SAC.grad_clip  # None = the authors' norms (actor 100, critics 20000)
-    bc_grad_clip: float = 10.0
-    reward_distance_scale: float = 1 / 64
-    reward_frontier_scale: float = 1 / 50
-    reward_finish: float = 20.0
-    net: dict = field(default_factory=dict)  # NetConfig overrides (embed_dim, n_layers, ...)
+    sac_episodes: int = option(0, "SAC episodes to run after the warm start (0 = none)")
+    critic: str = option("ground_truth", "SAC critic's view: ground_truth (privileged) or belief (the ARiADNE "
+                                         "ablation)")
+    batch_size: int = option(_SAC.batch_size, "SAC batch size (transitions per update)")
+    buffer_size: int = option(_SAC.buffer_size, "replay buffer capacity in transitions")
+    learning_starts: int = option(_SAC.learning_starts, "transitions in the buffer before the first SAC update")
+    actor_lr: float = option(_SAC.actor_lr, "learning rate of the SAC actor")
+    critic_lr: float = option(_SAC.critic_lr, "learning rate of the SAC critics")
+    alpha_lr: float = option(_SAC.alpha_lr, "learning rate of the SAC temperature (alpha)")
+    gamma: float = option(_SAC.gamma, "discount factor of the SAC targets")
+    # With gamma = 1 and up to 128-decision episodes, 1-step targets need far more updates than
+    # a CPU run makes to carry the finishing reward back (see rl/buffer.py).
+    n_step: int = option(1, "critic targets over N decisions (1 = the paper's one-step targets)")
+    episode_steps: int = option(128, "decision cap of a SAC episode")
+    updates_per_episode: int = option(_SAC.updates_per_episode, "SAC updates after each collected episode")
+    target_update_every: int = option(_SAC.target_update_every, "SAC updates between hard copies of the "
+                                                                "critics to their targets")
+    target_entropy_scale: float = option(_SAC.target_entropy_scale, "target entropy as a multiple of log(K), "
+                                                                    "K the action slots")
+    # The default (alpha = 0.135) flattened a warm-started policy in ~100 updates (entropy 0.43 ->
+    # 2.9 of log 20 = 3.0: the critic's Q barely differs between actions early on, so the entropy
+    # bonus dominates); fine-tuning wants it far lower.
+    init_log_alpha: float = option(_SAC.init_log_alpha, "log of the initial SAC temperature")
+    critic_warmup_updates: int = option(0, "after a warm start, first train the critics this many updates "
+                                           "with the actor frozen")
+    # Improves the warm start by the critics' Q in soft steps instead of following critics that
+    # rank actions roughly (rl/sac.py).
+    anchor_kl: float = option(_SAC.anchor_kl, "C > 0 adds C * KL(actor || warm start) to the actor loss; "
+                                              "0 = the paper's SAC")
+    grad_clip: float | None = option(_SAC.grad_clip, "one gradient-norm bound for actor and critics; unset = "
+                                                     "the authors' (actor 100, critics 20000)")
+    bc_grad_clip: float = option(10.0, "gradient-norm bound of the behaviour-cloning updates")
+    reward_distance_scale: float = option(1 / 64, "SAC reward per unit of distance driven (subtracted)")
+    reward_frontier_scale: float = option(1 / 50, "SAC reward per newly observed frontier cell")
+    reward_finish: float = option(20.0, "SAC reward for finishing the exploration")
+    net: dict = option(None, "NetConfig overrides as JSON, e.g. '{\"n_layers\": 4}'", factory=dict)
 
     def rehearsal_dirs(self) -> list[str]:
         return [d.strip() for d in (self.rehearsal_data or "").split(",") if d.strip()]

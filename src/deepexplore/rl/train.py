@@ -691,14 +691,15 @@ def _flag_value(text: str) -> bool:
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="a config JSON (e.g. a run's config.json); flags override it")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == "net":
-            continue
+    for f in dataclasses.fields(TrainConfig):  # each field's help is its metadata (rl/config.py)
         flag = "--" + f.name.replace("_", "-")
+        if f.name == "net":
+            p.add_argument(flag, default=None, help=f.metadata["help"])
+            continue
         kind = {"int": int, "float": float, "str": str, "str | None": str,
                 "float | None": float, "bool": _flag_value}.get(str(f.type), str)
-        p.add_argument(flag, type=kind, default=None, help=f"(default: {f.default})")
-    p.add_argument("--net", default=None, help='NetConfig overrides as JSON, e.g. \'{"n_layers": 4}\'')
+        default = "unset" if f.default is None else f.default
+        p.add_argument(flag, type=kind, default=None, help=f"{f.metadata['help']} (default: {default})")
 
 
 def config_from_args(args) -> tuple[TrainConfig, set[str]]:
