@@ -82,7 +82,7 @@ def main() -> None:
         fig, ax = plt.subplots(figsize=(6.4, 4))
         for label in dict.fromkeys(r["run"] for r in rows):
             pts = sorted((r["updates"], 100 * r["score"]) for r in rows if r["run"] == label)
-            ax.plot(*zip(*pts), marker="o", ms=3, label=label)
+            ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=label)
         ax.axhline(0.0, color="grey", lw=1,
                    label="warm start (compact)" if args.warm_planner == WARM else "warm start")
         ax.axhline(-3.0, color="grey", lw=1, ls="--", label="RL bar, -3 %")
