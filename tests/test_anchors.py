@@ -89,7 +89,9 @@ def test_lattice_misses_the_door_and_the_rescue_goes_through():
     assert result.end_reason == "done" and result.explored >= 0.99
     assert result.rescues >= 1 and sim.graph.num_anchors >= 1
     assert result.record()["rescues"] == result.rescues
-    assert result.record()["fallback_decisions"] == result.fallback_decisions >= 1
+    # The decision path (sim.stepper.decide): after the rescue anchors the door, the planner is
+    # asked again and chooses on the anchored graph, so its decisions stay its own.
+    assert result.record()["fallback_decisions"] == result.fallback_decisions == 0
 
 
 def test_the_door_becomes_graph_nodes_that_the_planner_chooses():

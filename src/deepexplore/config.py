@@ -176,6 +176,14 @@ class SimConfig:
         profile's 1.0 means it counts in cells of whatever map it runs on: pixels)."""
         return self.resolution != 1.0
 
+    def covered(self, known: int, reachable: int) -> bool:
+        """The coverage criterion, the one test of done and of success in every loop: ``known``
+        of the ``reachable`` free cells are known, and at most ``done_unknown_cells`` are left
+        (the paper's pixel criterion) or, where set, the share reaches ``done_explored_ratio``."""
+        if self.done_explored_ratio is not None:
+            return known / max(1, reachable) >= self.done_explored_ratio
+        return reachable - known <= self.done_unknown_cells
+
     def at_cell(self, cell_m: float) -> "SimConfig":
         """This metric profile on ``cell_m``-metre cells, every length kept in metres.
 

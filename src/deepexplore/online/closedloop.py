@@ -129,14 +129,17 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     think_s = float(sum(planning))
     explored = robot.explored
     known = robot.belief == FREE
+    # The coverage criterion of every loop (SimConfig.covered), on the robot's own cells.
+    reachable = int(robot.reachable.sum())
+    known_reachable = int((known & robot.reachable).sum())
     explored_disc = float((known & fine_reachable).sum() / max(1, fine_reachable.sum()))
     guard = getattr(engine.planner, "guard_fired", None)
     # The engine decides on every update; the last one (done or stuck) is counted too, as the
     # simulator's loops count the decision that found nothing left.
     return EpisodeResult(
         map=gridmap.name, planner=spec, motion="continuous", distance_m=distance, distance_cells=distance / res,
-        explored=explored, explored_m2=explored * float(robot.reachable.sum()) * robot.resolution ** 2,
-        success=reason == "done" and explored >= (config.done_explored_ratio or 0.99),
+        explored=explored, explored_m2=known_reachable * robot.resolution ** 2,
+        success=reason == "done" and config.covered(known_reachable, reachable),
         end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=trajectory,
         coverage=coverage.finish_at(distance / res, explored), makespan_s=drive_s + idle_s + think_s,
         drive_s=drive_s, think_s=think_s,

@@ -62,6 +62,7 @@ from deepexplore.sensing.occupancy import (
 from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach, nearest_target
 from deepexplore.sim.explorer import Explorer, lattice_spacing
+from deepexplore.sim.stepper import decide
 
 #: Planners that read the ground truth: a robot has none, so the engine refuses them.
 PRIVILEGED_PLANNERS = frozenset({"oracle", "rollout"})
@@ -635,21 +636,24 @@ class ExplorationEngine:
         again on that graph (``source="planner"``), else the robot heads for the anchored node
         (``"rescue"``). Where the graph cannot route there even so, the nearest reachable
         frontier on the grid (``"fallback"``)."""
-        choice = self._planner_choice()
-        if choice is not None:
-            return choice
         st = self.state
-        target = nearest_target(dist, targets)
-        path = grid_path(parent, st.belief.shape, target)
-        node = anchor_path(st.graph, st.belief, st.frontiers, path, st.current, self._spacing())
-        if node is not None and node != st.current:
+
+        def rescue() -> int | None:
+            path = grid_path(parent, st.belief.shape, nearest_target(dist, targets))
+            node = anchor_path(st.graph, st.belief, st.frontiers, path, st.current, self._spacing())
+            if node is None or node == st.current:
+                return None
             self.stats["rescue"] += 1
-            choice = self._planner_choice()
-            if choice is not None:
-                return choice
-            xy = tuple(st.graph.coords[node])
-            return _Choice(xy, xy, self._graph_path(node), "rescue")
+            return node
+
+        choice, source = decide(self._planner_choice, rescue)
+        if source == "planner":
+            return choice
+        if source == "rescue":
+            xy = tuple(st.graph.coords[choice])
+            return _Choice(xy, xy, self._graph_path(choice), "rescue")
         self.stats["fallback"] += 1
+        target = nearest_target(dist, targets)
         return _Choice(target, target, self._grid_path(parent, target), "fallback")
 
     def _planner_choice(self) -> _Choice | None:

@@ -36,6 +36,7 @@ import torch
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.drl import Decision, DRLPlanner
 from deepexplore.sim.explorer import Explorer
+from deepexplore.sim.stepper import Stepper
 
 
 class _FirstSlot:
@@ -166,14 +167,8 @@ class RolloutPlanner:
     # ------------------------------------------------------------------ rollouts
     def _finish(self, trial: Explorer, runner) -> float:
         """Let ``runner`` finish ``trial`` as the benchmark plays it; the episode's total path."""
-        limit = trial.config.max_steps if self.max_rollout_steps is None else trial.steps + self.max_rollout_steps
-        while not trial.done and trial.steps < limit:
-            nxt = runner.plan(trial)
-            if nxt is None:
-                nxt = trial.rescue_step()
-            if nxt is None:
-                break
-            trial.move_to(nxt)
+        limit = None if self.max_rollout_steps is None else trial.steps + self.max_rollout_steps
+        Stepper(trial, runner, max_steps=limit).run()
         self.rollouts += 1
         # An unfinished rollout is charged as if the rest cost the whole map again.
         return trial.travel_distance + (0.0 if trial.done else float(sum(trial.map.shape)) * 4)

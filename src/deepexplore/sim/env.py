@@ -16,6 +16,7 @@ from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.maps.spec import load_map
 from deepexplore.sim.explorer import Explorer
+from deepexplore.sim.stepper import Stepper
 from deepexplore.viz import render_frame
 
 
@@ -29,8 +30,11 @@ class ExplorationEnv(gym.Env):
     Observation: the informative graph as fixed-size padded arrays (see ``observation_space``).
     Action: ``Discrete(K)``, an index into ``neighbors[current]``; slots with
     ``neighbor_mask[current] == False`` are invalid and raise ``InvalidActionError``.
-    Reward (paper §IV-C): ``-distance * a + observed_frontiers * b``, plus ``r_f`` when
-    exploration finishes. ``info["critic_observation"]`` is the ground-truth graph for the
+    Reward (paper §IV-C): ``-distance * a + observed_frontiers * b``, plus ``r_f`` when the
+    coverage criterion is met. ``terminated`` follows the episode core's end rule
+    (:class:`~deepexplore.sim.stepper.Stepper`, as the benchmark's episodes): covered, or
+    nothing left that the robot can reach (no node sees a frontier and the rescue anchors
+    none); ``truncated`` is the ``max_steps`` budget. ``info["critic_observation"]`` is the ground-truth graph for the
     privileged critic (set ``critic_info=False`` to skip building it).
 
     Maps: ``map_sampler(rng) -> GridMap`` draws a map per episode, or ``gridmap`` fixes one;
@@ -134,6 +138,7 @@ class ExplorationEnv(gym.Env):
                     f"map {gridmap.name!r} is {gridmap.width} x {gridmap.height} cells, but this env's "
                     f"observation space was sized for {w} x {h}; pass map_shape=(height, width)")
             self.sim = Explorer(gridmap, self.config)
+        self._stepper = Stepper(self.sim, max_steps=self.max_steps)
         return self._observe()
 
     def step(self, action):
@@ -147,12 +152,14 @@ class ExplorationEnv(gym.Env):
         if not (0 <= a < mask.shape[1]) or not mask[sim.current, a]:
             valid = np.nonzero(mask[sim.current])[0].tolist()
             raise InvalidActionError(f"action {a} is not a valid neighbour slot of node {sim.current}; valid: {valid}")
-        result = sim.move_to(int(neighbors[sim.current, a]))
-        terminated = sim.done or sim.exhausted
+        result = self._stepper.advance(int(neighbors[sim.current, a]))
+        # The episode core's end rule (sim/stepper.py): over once covered, or once nothing the
+        # robot can reach is left to see; the finish reward is for coverage alone.
+        terminated = sim.done or not self._stepper.targets_left()
         reward = -result.distance * self.reward_distance_scale + result.observed_frontiers * self.reward_frontier_scale
-        if terminated:
+        if sim.done:
             reward += self.reward_finish
-        truncated = not terminated and sim.steps >= self.max_steps
+        truncated = not terminated and self._stepper.end_reason() == "max_steps"
         self._episode_over = terminated or truncated
         obs, info = self._observe()
         return obs, float(reward), bool(terminated), bool(truncated), info

@@ -33,6 +33,7 @@ from deepexplore.graph.lattice import lattice_axes
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.continuous import ContinuousExplorer
 from deepexplore.sim.explorer import Explorer
+from deepexplore.sim.stepper import Stepper
 
 __all__ = ["CoverageCurve", "EpisodeResult", "GoalPlanner", "OscillationGuard", "make_explorer", "play_episode",
            "run_continuous_episode", "run_discrete_episode"]
@@ -229,43 +230,35 @@ def run_discrete_episode(sim: Explorer, planner, max_steps: int | None = None,
     Planning time covers the planner's decision and the simulator's graph/frontier update
     that the decision needs (the scan-and-update on arrival), i.e. the cost of one decision.
     """
-    max_steps = sim.config.max_steps if max_steps is None else max_steps
     sim.reset()
     t_setup = time.perf_counter()
     planner.reset(sim)
     setup_s = time.perf_counter() - t_setup
+    stepper = Stepper(sim, planner, max_steps)
     coverage = CoverageCurve()
     coverage.add(sim)
     times: list[float] = []
-    reason = "done"
     update_s = 0.0
-    fallbacks = 0
-    while not sim.done:
-        if sim.steps >= max_steps:
-            reason = "max_steps"
-            break
+    while stepper.end_reason() is None:
         t0 = time.perf_counter()
-        target = planner.plan(sim)
-        if target is None:
-            target = sim.rescue_step()
-            fallbacks += target is not None
+        target = stepper.choose()
         times.append(time.perf_counter() - t0 + update_s)
         if target is None:
-            reason = "no_target"
             break
         t1 = time.perf_counter()
-        sim.move_to(int(target))
+        stepper.advance(target)
         update_s = time.perf_counter() - t1
         coverage.add(sim)
         if on_step is not None:
             on_step(sim)
+    reason = stepper.end_reason()
     m = sim.cell_size_m
     return EpisodeResult(
         map=sim.map.name, planner=_planner_name(planner), motion="discrete",
         distance_m=sim.travel_distance * m, distance_cells=sim.travel_distance, explored=sim.explored_ratio,
-        explored_m2=sim.known_reachable * m * m, success=sim.done, end_reason=reason, decisions=len(times),
+        explored_m2=sim.known_reachable * m * m, success=sim.done, end_reason=reason, decisions=stepper.decisions,
         steps=sim.steps, planning_s=times, setup_s=setup_s, trajectory=list(sim.trajectory),
-        coverage=coverage.finish(sim), rescues=sim.anchor_rescues, fallback_decisions=fallbacks,
+        coverage=coverage.finish(sim), rescues=sim.anchor_rescues, fallback_decisions=stepper.fallback_decisions,
         gap_anchors=sim.gap_anchors, explored_disc=sim.explored_disc,
     )
 

@@ -365,10 +365,8 @@ class Explorer:
 
     @property
     def done(self) -> bool:
-        """The coverage criterion: few enough reachable free cells left unknown."""
-        if self.config.done_explored_ratio is not None:
-            return self.explored_ratio >= self.config.done_explored_ratio
-        return self.unknown_reachable <= self.config.done_unknown_cells
+        """The coverage criterion (:meth:`SimConfig.covered`) on the ground truth."""
+        return self.config.covered(self.known_reachable, self.num_reachable)
 
     @property
     def exhausted(self) -> bool:
