@@ -80,7 +80,7 @@ def run_map(gridmap, critic: bool, rebuild_every: int, max_steps: int):
     """One nearest-frontier episode: (nodes, wall ms, CPU ms) per step, (nodes, rebuild ms) samples."""
     sim = Explorer(gridmap, SMALL)
     if critic:
-        _ = sim.ground_truth_graph  # built once per map, not per step
+        _ = sim.ground_truth.graph  # built once per map, not per step
     planner = NearestFrontierPlanner()
     planner.reset(sim)
     steps, rebuilds = [], []

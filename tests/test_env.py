@@ -198,7 +198,7 @@ def test_critic_observation(gridmap):
     rng = np.random.default_rng(1)
     for _step in range(6):
         crit = info["critic_observation"]
-        gt = sim.ground_truth_graph
+        gt = sim.ground_truth.graph
         feats = crit["node_features"]
         assert feats.shape == (gt.n, 4)
         assert gt.n > sim.graph.n

@@ -454,7 +454,7 @@ def test_non_default_map_and_config_explores():
     for x, y in set(sim.trajectory):
         near |= (xx - x) ** 2 + (yy - y) ** 2 <= 51 ** 2
     assert not (sim.belief != 127)[~near].any()
-    gt = sim.ground_truth_graph
+    gt = sim.ground_truth.graph
     assert gt.neighbors.shape[1] == 8
 
 
@@ -463,7 +463,7 @@ def test_non_default_map_and_config_explores():
 def test_ground_truth_graph(seed, config):
     gm = generate_dungeon(seed) if config is SMALL else small_map(seed)
     sim = Explorer(gm, config)
-    gt = sim.ground_truth_graph
+    gt = sim.ground_truth.graph
     assert isinstance(gt, GroundTruthGraph)
     xs, ys = lattice_axes(gm.shape, config)
     want = {(int(x), int(y)) for y in ys for x in xs if sim.reachable[y, x]} | {gm.start}

@@ -354,7 +354,7 @@ def test_privileged_planner_objects_are_refused_and_the_state_has_no_ground_trut
     robot.scan()
     engine = ExplorationEngine(EngineConfig(planner="nearest"))
     engine.update(robot.grid(), robot.pose)
-    for name in ("map", "reachable", "ground_truth_graph", "num_reachable", "done"):
+    for name in ("map", "reachable", "ground_truth", "num_reachable", "done"):
         assert not hasattr(engine.state, name)
 
 

@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from deepexplore.config import PROFILES, SimConfig
 from deepexplore.graph.anchors import anchor_path, connect_reachable
 from deepexplore.graph.informative import InformativeGraph
-from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners import make_planner, parse_planner_spec, planners_with
 from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE, UNKNOWN
 from deepexplore.sensing.frontiers import FrontierMap
@@ -64,8 +64,9 @@ from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach, nearest
 from deepexplore.sim.explorer import Explorer, lattice_spacing
 from deepexplore.sim.stepper import decide
 
-#: Planners that read the ground truth: a robot has none, so the engine refuses them.
-PRIVILEGED_PLANNERS = frozenset({"oracle", "rollout"})
+#: Planners that read the ground truth (their class says ``privileged = True``): a robot has
+#: none, so the engine refuses them.
+PRIVILEGED_PLANNERS = planners_with("privileged")
 STATUSES = ("exploring", "done", "stuck")
 
 
@@ -226,6 +227,13 @@ class BeliefState:
     """
 
     far_waypoints = True
+
+    @property
+    def ground_truth(self):
+        # AttributeError, so that hasattr() reads "no such door", with a message for whoever tries.
+        raise AttributeError("a robot's belief state has no ground truth: only the simulator's Explorer "
+                             "has one, for privileged planners (oracle, rollout); plan with a belief-only planner")
+
     frontier_candidates = Explorer.frontier_candidates
     neighbour_nodes = Explorer.neighbour_nodes
     observation = Explorer.observation

@@ -32,9 +32,16 @@ PLANNERS: dict[str, Callable[..., Planner]] = {
 }
 
 
-# Planners that simulate the rest of the episode node by node on a copy of the discrete
-# simulator; in continuous motion (the large profile) there is no such copy to step.
-DISCRETE_ONLY_PLANNERS = frozenset({"rollout"})
+def planners_with(capability: str) -> frozenset[str]:
+    """The names of the registered planners whose class sets ``capability`` True: ``privileged``
+    (reads the ground truth through ``sim.ground_truth``; a robot has none) or ``discrete_only``
+    (simulates ahead on forks of the discrete simulator, which continuous motion has not)."""
+    def cls(factory):
+        return factory.func if isinstance(factory, partial) else factory
+    return frozenset(name for name, factory in PLANNERS.items() if getattr(cls(factory), capability, False))
+
+
+DISCRETE_ONLY_PLANNERS = planners_with("discrete_only")
 
 
 def check_planner_motion(spec: str, motion: str) -> None:

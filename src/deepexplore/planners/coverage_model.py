@@ -81,24 +81,25 @@ class CoverageModel:
     def __init__(self, sim: Explorer, directed: bool = True) -> None:
         cfg = sim.config
         self.thr = int(cfg.done_unknown_cells)
-        self.gt = sim.ground_truth_graph.graph
+        truth = sim.ground_truth
+        self.gt = truth.graph.graph
         gt = self.gt
         n = gt.n
-        h, w = sim.map.shape
-        self.reach_flat = np.flatnonzero(sim.reachable)
+        h, w = truth.map.shape
+        self.reach_flat = np.flatnonzero(truth.reachable)
         self.R = len(self.reach_flat)
         self.cell_of_flat = np.full(h * w, -1, dtype=np.int64)
         self.cell_of_flat[self.reach_flat] = np.arange(self.R)
-        belief = new_belief(sim.map.shape)
+        belief = new_belief(truth.map.shape)
         row = np.zeros(self.R, dtype=bool)
         vis = np.zeros((n, (self.R + 63) // 64), dtype=np.uint64)
         for i in range(n):
             p = (int(gt.coords[i, 0]), int(gt.coords[i, 1]))
-            scan(belief, sim.map.free, sim.reachable, p, cfg.sensor_range, cfg.num_rays,
+            scan(belief, truth.map.free, truth.reachable, p, cfg.sensor_range, cfg.num_rays,
                  cfg.max_wall_cells)
-            x0, x1, y0, y1 = scan_bounds(p, cfg.sensor_range, sim.map.shape)
+            x0, x1, y0, y1 = scan_bounds(p, cfg.sensor_range, truth.map.shape)
             win = belief[y0:y1 + 1, x0:x1 + 1]
-            ys, xs = np.nonzero((win == FREE) & sim.reachable[y0:y1 + 1, x0:x1 + 1])
+            ys, xs = np.nonzero((win == FREE) & truth.reachable[y0:y1 + 1, x0:x1 + 1])
             ids = self.cell_of_flat[(ys + y0) * w + xs + x0]
             row[ids] = True
             vis[i] = pack_bits(row)

@@ -73,6 +73,7 @@ class OraclePlanner:
     """
 
     name = "oracle"
+    privileged = True  # reads sim.ground_truth: the true map and its graph
 
     def __init__(self, tsp_time: float = 0.5, swaps: bool = True, lns_iters: int = 100,
                  path_aware: bool = True, lams=(None, 5.0, 20.0, 80.0), seed: int = 0,

@@ -103,6 +103,8 @@ class RolloutPlanner:
     """Best of the base planner's top first steps, judged by rollouts on the true map."""
 
     name = "rollout"
+    privileged = True  # steps forks of the episode on the true map (sim.ground_truth.fork)
+    discrete_only = True  # and those forks are of the discrete simulator
 
     def __init__(self, candidates: int = 4, base: str = "utility:potential_scale=1.0",
                  max_rollout_steps: int | None = None, temperature: float = 10.0):
@@ -175,8 +177,7 @@ class RolloutPlanner:
 
     @staticmethod
     def _trial(sim: Explorer) -> Explorer:
-        # The ground-truth map is read-only: share it instead of copying it per rollout.
-        return copy.deepcopy(sim, memo={id(sim.map): sim.map})
+        return sim.ground_truth.fork()
 
     def _policy_rollout(self, sim: Explorer, slot: int) -> float:
         """Total path if the policy base takes ``slot`` at this decision and acts greedily after."""

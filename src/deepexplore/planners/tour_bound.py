@@ -74,7 +74,7 @@ def visibility_graph_distances(sim: Explorer, model: CoverageModel) -> np.ndarra
     n = gt.n
     c = gt.coords[:n].astype(np.int64)
     ii, jj = np.nonzero(~np.eye(n, dtype=bool))
-    ok = segments_clear(ground_truth_belief(sim.reachable), c[ii], c[jj])
+    ok = segments_clear(ground_truth_belief(sim.ground_truth.reachable), c[ii], c[jj])
     ii, jj = ii[ok], jj[ok]
     w = np.hypot(*(c[ii] - c[jj]).T.astype(float))
     return dijkstra(csr_matrix((w, (ii, jj)), shape=(n, n)), directed=True)

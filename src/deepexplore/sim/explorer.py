@@ -15,6 +15,7 @@ episode would end at once, "done" with a path of 0.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -248,6 +249,41 @@ def check_start_not_sealed(sim: "Explorer") -> None:
         f"--start {int(xs[i])},{int(ys[i])}")
 
 
+class GroundTruth:
+    """The one door to what only the simulator knows, for the privileged planners (those whose
+    class says ``privileged = True``: the oracle, the rollout teacher): the true map, its
+    reachable cells, the ground-truth graph, and forks of the episode to simulate ahead on. A
+    robot has none; the engine's belief state refuses the door (``online.engine.BeliefState``).
+    The privileged critic reads the ground-truth graph through it as well
+    (:meth:`Explorer.critic_observation`)."""
+
+    def __init__(self, sim: "Explorer") -> None:
+        self._sim = sim
+
+    @property
+    def map(self) -> GridMap:
+        """The true map, as the simulator plans on it (resampled to the profile's cell)."""
+        return self._sim.map
+
+    @property
+    def reachable(self) -> np.ndarray:
+        """The free cells the robot can reach (bool, the map's shape)."""
+        return self._sim.reachable
+
+    @property
+    def graph(self) -> GroundTruthGraph:
+        """The lattice laid over the true reachable space (built once per map)."""
+        sim = self._sim
+        if sim._gt_graph is None:
+            sim._gt_graph = GroundTruthGraph(sim.reachable, sim.map.start, sim.config)
+        return sim._gt_graph
+
+    def fork(self) -> "Explorer":
+        """A copy of the episode as it stands, to step ahead in (the true map shared, read-only)."""
+        sim = self._sim
+        return copy.deepcopy(sim, memo={id(sim.map): sim.map})
+
+
 class Explorer:
     """One exploration episode on one map. Call ``reset`` to start (again)."""
 
@@ -430,14 +466,13 @@ class Explorer:
         return GraphObs(node_features=feats, neighbors=neighbors, neighbor_mask=mask, current=self.current)
 
     @property
-    def ground_truth_graph(self) -> GroundTruthGraph:
-        if self._gt_graph is None:
-            self._gt_graph = GroundTruthGraph(self.reachable, self.map.start, self.config)
-        return self._gt_graph
+    def ground_truth(self) -> GroundTruth:
+        """What only the simulator knows (:class:`GroundTruth`): for privileged planners only."""
+        return GroundTruth(self)
 
     def critic_observation(self, obs: GraphObs) -> GraphObs:
         """The ground-truth graph observation matching informative observation ``obs``."""
-        return self.ground_truth_graph.observation(self.graph, int(obs["current"]), obs["neighbors"],
+        return self.ground_truth.graph.observation(self.graph, int(obs["current"]), obs["neighbors"],
                                                    obs["neighbor_mask"])
 
     def known_free(self) -> np.ndarray:
