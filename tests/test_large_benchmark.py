@@ -333,7 +333,11 @@ def test_metric_maps_default_to_the_large_profile_and_the_robot_engine(tmp_path,
     [e] = json.loads(j.read_text())["episodes"]
     curve = np.asarray(e["coverage"])
     assert curve[0, 1] == 0 and curve[-1, 1] == pytest.approx(e["explored"], abs=1e-5)
-    assert curve[-1, 0] == pytest.approx(e["distance_m"], abs=0.01) and (np.diff(curve[:, 0]) >= 0).all()
+    assert (np.diff(curve[:, 0]) >= 0).all()
+    # Distance and time at the coverage criterion, as in every loop; the curve goes on to where
+    # the engine itself said done (the robot's own stop).
+    assert curve[-1, 0] == pytest.approx(e["robot_done_m"], abs=0.01) and e["robot_done_m"] >= e["distance_m"]
+    assert curve[curve[:, 1] >= 0.99][0, 0] >= e["distance_m"] - 0.01 and e["success"]
     assert e["loop"] == "engine" and e["end_reason"] == "done" and e["explored_disc"] >= 0.99
     assert e["decisions"] > 0 and 0 <= e["fallback_decisions"] <= 0.05 * e["decisions"]
     assert e["waypoint_changes"] is None and e["reroutes"] is None  # not measured by the engine: not 0

@@ -204,11 +204,19 @@ def test_config_rejects_bad_values(tmp_path):
     tiny_config(tmp_path, dagger_iterations=1, teacher="utility:potential_scale=1.0").validate()
     with pytest.raises(ValueError, match="--profile must be one of small, large"):
         tiny_config(tmp_path, profile="huge").validate()
-    # The rollout teacher steps copies of the discrete simulator: refused where the profile
-    # drives continuously, before any episode, and accepted at the small profile.
-    with pytest.raises(ValueError, match="only in discrete motion.*another planner"):
+    # The rollout teacher steps copies of the discrete simulator on the true map: refused
+    # through the robot engine (the large profile's default motion), which has no ground truth,
+    # and in continuous motion, before any episode; accepted at the small profile.
+    with pytest.raises(ValueError, match="reads the ground truth.*--motion continuous"):
         tiny_config(tmp_path, dagger_iterations=1, teacher="rollout", profile="large").validate()
+    with pytest.raises(ValueError, match="only in discrete motion.*another planner"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="rollout", profile="large", motion="continuous").validate()
+    with pytest.raises(ValueError, match="reads the ground truth"):
+        tiny_config(tmp_path, dagger_iterations=1, teacher="oracle", profile="large").validate()
     tiny_config(tmp_path, dagger_iterations=1, teacher="rollout").validate()
+    tiny_config(tmp_path, dagger_iterations=1, teacher="rollout", profile="large", motion="discrete").validate()
+    with pytest.raises(ValueError, match="--motion must be one of discrete, continuous, engine"):
+        tiny_config(tmp_path, motion="teleport").validate()
     (tmp_path / "c.json").write_text(json.dumps({"bogus_key": 1}))
     with pytest.raises(ValueError, match="unknown keys"):
         TrainConfig.load(tmp_path / "c.json")
@@ -396,25 +404,27 @@ def test_save_atomic_writes_readable_files_and_leaves_no_temporaries(tmp_path):
 
 def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
     """With a rarefying profile, DAgger labels the policy's own observation (the sparse graph)
-    and drives to sparse waypoints in continuous motion, as the drl planner does."""
+    and drives to sparse waypoints through the robot engine (the large profile's default
+    motion, what ships), as the drl planner does."""
     from deepexplore.config import LARGE
-    from deepexplore.planners import NearestFrontierPlanner
+    from deepexplore.online.closedloop import run_episode
     from deepexplore.policy.network import NetConfig
     from deepexplore.rl.mappool import MapPool
     from deepexplore.rl.rollout import RolloutWorker
-    from deepexplore.sim.episode import make_explorer, play_episode
     pool = MapPool("office:1003:width_m=50,height_m=40", holdout=0)
+    torch.manual_seed(0)  # the untrained policy acts where the teacher gives no label
     worker = RolloutWorker(pool, LARGE, NetConfig(precision="fp32", **TINY_NET).to_dict(), "hierarchical",
                            seed=0, max_steps=1500)
     ep = worker.dagger_episode(beta=1.0)  # the teacher's labels drive
-    teacher = play_episode(make_explorer(pool.sample(np.random.default_rng(0)), LARGE), make_planner("hierarchical"),
-                           fallback=NearestFrontierPlanner())
+    teacher = run_episode(pool.sample(np.random.default_rng(0)), make_planner("hierarchical"), LARGE)
+    assert teacher.loop == "engine"
     assert ep["success"] and ep["samples"]
-    # Executed on the sparse graph, with the planner's commitment to each sparse waypoint, the
-    # teacher's labels drive within 60 % of the teacher itself (52 % longer on this floor: the
-    # teacher replans every tick, the committed planner only on arrival; the teacher gains more
-    # from the anchors through doors off the lattice, 192 -> 159 m, than the committed labels).
-    assert ep["distance"] <= 1.6 * teacher.distance_m
+    # Executed on the sparse graph, with the planner's commitment to each sparse waypoint and the
+    # engine driving to it before it asks again, the teacher's labels drive 2.2 times the
+    # teacher's own path on this floor (1.3 times in the simulator's continuous loop, which
+    # drops a waypoint whose utility is gone on the way): hierarchical's choice is not what the
+    # sparse graph can express (docs/training.md).
+    assert ep["distance"] <= 2.5 * teacher.distance_m
     for obs, label in ep["samples"]:
         cur = int(obs["current"])
         assert obs["neighbor_mask"][cur, label] and obs["neighbors"][cur, label] != cur
@@ -489,8 +499,9 @@ def test_blend_policies_interpolates_weights_and_keeps_lineage(tmp_path):
 
 
 def test_eval_spec_plays_the_benchmark_and_snapshots_keep_every_checkpoint(tmp_path):
-    """``eval_spec`` evaluates on another map set, in the profile's motion, against the same
-    nearest baseline ``deepexplore benchmark`` reports; ``snapshots`` keeps each checkpoint's policy."""
+    """``eval_spec`` evaluates on another map set, in the profile's default motion (the robot
+    engine on the large profile), against the same nearest baseline ``deepexplore benchmark``
+    reports; ``snapshots`` keeps each checkpoint's policy."""
     from deepexplore.bench.runner import run_benchmark
     from deepexplore.config import LARGE
     spec = "office:1003:width_m=50,height_m=40"
@@ -498,8 +509,8 @@ def test_eval_spec_plays_the_benchmark_and_snapshots_keep_every_checkpoint(tmp_p
                             dagger_iterations=2, teacher="nearest", dagger_max_steps=40, eval_spec=spec,
                             snapshots=True, checkpoint_minutes=0.0))
     base = json.loads((run / "eval_baseline.json").read_text())
-    bench = run_benchmark(["nearest"], [spec], config=LARGE, progress=False)[0]
-    assert base["specs"] == [spec] and base["motion"] == "continuous"
+    bench = run_benchmark(["nearest"], [spec], config=LARGE, motion="engine", progress=False)[0]
+    assert base["specs"] == [spec] and base["motion"] == "engine"
     assert base["nearest"] == [pytest.approx(bench["distance_m"], abs=0.01)]  # metres, as the table
     assert (run / "eval.csv").read_text().strip().endswith(f"{base['nearest'][0]:.1f}")
     snaps = sorted(p.name for p in (run / "snapshots").iterdir())

@@ -28,16 +28,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepexplore.config import SimConfig
+from deepexplore.config import ENGINE_MOTION, SimConfig, check_motion, default_motion
 from deepexplore.graph.informative import InformativeGraph
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.online.engine import EngineConfig, ExplorationEngine
 from deepexplore.online.simrobot import SimRobot
+from deepexplore.planners import make_planner
 from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE
 from deepexplore.sensing.frontiers import FrontierMap
-from deepexplore.sim.episode import CoverageCurve, EpisodeResult
-from deepexplore.sim.explorer import fit_to_profile, on_fine_cells, robot_reachable
+from deepexplore.sim.episode import CoverageCurve, EpisodeResult, make_explorer, play_episode
+from deepexplore.sim.explorer import Explorer, fit_to_profile, on_fine_cells, robot_reachable
 
 
 def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
@@ -103,6 +104,8 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     reason, fallbacks = "max_decisions", 0
     coverage = CoverageCurve()
     coverage.add_point(0.0, robot.explored)
+    reachable = int(robot.reachable.sum())
+    covered_at: tuple[float, float] | None = None  # (metres, seconds) when the criterion first held
     for _ in range(cap):
         robot.scan()
         # The stamp is simulated time, which the engine's progress timeout reads: a robot that
@@ -118,34 +121,68 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
         distance += driven
         drive_s += driven / speed
-        coverage.add_point(distance / res, robot.explored)
+        explored = robot.explored
+        coverage.add_point(distance / res, explored)
+        if covered_at is None and config.covered(round(explored * reachable), reachable):
+            covered_at = (distance, drive_s + idle_s + sum(planning))
         # The planner runs on a timer, as the ROS node does (one cycle per replan_period_s):
         # a plan reached sooner waits for the next cycle. The engine's progress and arrival rules
         # count seconds; without the wait a robot shuttling between two nearby nodes would make
-        # hundreds of decisions before they fired.
+        # hundreds of decisions before they fired. (Replanning before the waypoint is reached, as
+        # the node's timer would while the robot drives, loops without an oscillation guard.)
         idle_s += max(0.0, period - driven / speed)
     if on_step is not None and engine.state is not None:
         on_step(EngineView.of(engine, trajectory))
     think_s = float(sum(planning))
     explored = robot.explored
     known = robot.belief == FREE
-    # The coverage criterion of every loop (SimConfig.covered), on the robot's own cells.
-    reachable = int(robot.reachable.sum())
     known_reachable = int((known & robot.reachable).sum())
     explored_disc = float((known & fine_reachable).sum() / max(1, fine_reachable.sum()))
     guard = getattr(engine.planner, "guard_fired", None)
     # The engine decides on every update; the last one (done or stuck) is counted too, as the
     # simulator's loops count the decision that found nothing left.
+    makespan_s = drive_s + idle_s + think_s
+    # One definition of done for every loop (SimConfig.covered): the distance and time are those
+    # at which the coverage criterion first held; the robot drives on until the engine itself says
+    # done (it cannot know the criterion), which robot_done_m / robot_done_s report.
+    at_m, at_s = covered_at if covered_at is not None else (distance, makespan_s)
     return EpisodeResult(
-        map=gridmap.name, planner=spec, motion="continuous", distance_m=distance, distance_cells=distance / res,
+        map=gridmap.name, planner=spec, motion="continuous", distance_m=at_m, distance_cells=at_m / res,
         explored=explored, explored_m2=known_reachable * robot.resolution ** 2,
-        success=reason == "done" and config.covered(known_reachable, reachable),
-        end_reason=reason, decisions=len(planning), planning_s=planning, trajectory=trajectory,
-        coverage=coverage.finish_at(distance / res, explored), makespan_s=drive_s + idle_s + think_s,
-        drive_s=drive_s, think_s=think_s,
+        success=covered_at is not None, end_reason=reason, decisions=len(planning), planning_s=planning,
+        trajectory=trajectory, coverage=coverage.finish_at(distance / res, explored), makespan_s=at_s,
+        robot_done_m=distance, robot_done_s=makespan_s, drive_s=drive_s, think_s=think_s,
         planner_guard_fired=None if guard is None else int(guard), rescues=int(engine.stats["rescue"]),
         fallback_decisions=fallbacks, gap_anchors=int(engine.stats["gap anchors"]), explored_disc=explored_disc,
         loop="engine")
+
+def run_episode(gridmap: GridMap, planner: Planner, config: SimConfig, motion: str | None = None, *,
+                max_steps: int | None = None, sim: Explorer | None = None,
+                on_step: Callable | None = None) -> EpisodeResult:
+    """One episode of ``planner`` on ``gridmap`` in ``motion``: the entry point that the benchmark,
+    ``explore``, DAgger's rollouts and training's evaluation share, so that they play the same
+    episodes.
+
+    ``motion`` defaults to the profile's default (:func:`deepexplore.config.default_motion`: the
+    robot engine on metric maps, what a robot runs; the pixel profile's own motion on Dungeon
+    maps). ``"engine"``: :func:`run_engine_episode`, at most ``4 * max_steps`` decisions where
+    ``max_steps`` is given; it refuses a planner that reads the ground truth, which a robot has
+    not. ``"discrete"`` / ``"continuous"``: the simulator's loop
+    (:func:`deepexplore.sim.episode.play_episode`) on ``sim`` (built here unless given, e.g. to
+    draw it), with the nearest-frontier planner behind the continuous loop's oscillation guard.
+    ``on_step`` sees an :class:`EngineView` (engine) or the simulator after each decision.
+    """
+    motion = default_motion(config) if motion is None else motion
+    if motion == ENGINE_MOTION:
+        if getattr(planner, "privileged", False):
+            raise ValueError(f"planner {getattr(planner, 'name', planner)!r} reads the ground truth, which the "
+                             "robot engine has not: use a belief-only planner, or --motion continuous "
+                             "(the simulator)")
+        cap = None if max_steps is None else 4 * int(max_steps)
+        return run_engine_episode(gridmap, planner, config, max_decisions=cap, on_step=on_step)
+    sim = make_explorer(gridmap, config, check_motion(motion)) if sim is None else sim
+    return play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=max_steps, on_step=on_step)
+
 
 def _drive(robot: SimRobot, path: list[tuple[float, float]], waypoint: tuple[float, float],
            trajectory: list[tuple[float, float]], tolerance: float) -> float:

@@ -6,6 +6,7 @@ import inspect
 from functools import partial
 from typing import Callable
 
+from deepexplore.config import ENGINE_MOTION
 from deepexplore.planners.base import Planner
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.dsvp import DSVPlanner
@@ -47,6 +48,10 @@ DISCRETE_ONLY_PLANNERS = planners_with("discrete_only")
 def check_planner_motion(spec: str, motion: str) -> None:
     """Refuse a planner the motion cannot run, naming the fix (before any episode)."""
     name = parse_planner_spec(spec)[0]
+    if motion == ENGINE_MOTION and name in planners_with("privileged"):
+        raise ValueError(f"planner {spec!r} reads the ground truth, which the robot engine (motion engine, what a "
+                         "robot runs) has not: use a belief-only planner, or the simulator (--motion continuous, "
+                         "or discrete)")
     if motion != "discrete" and name in DISCRETE_ONLY_PLANNERS:
         raise ValueError(f"planner {spec!r} runs only in discrete motion (its rollouts step a copy of the "
                          f"discrete simulator), not in {motion} motion: use --motion discrete, a profile "

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from deepexplore.config import PROFILES
+from deepexplore.config import ENGINE_MOTION, MOTIONS, PROFILES, default_motion
 from deepexplore.maps import MapError, list_map_specs
 from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
 from deepexplore.rl.imitation import BC_LOSSES
@@ -52,6 +52,9 @@ class TrainConfig:
     maps: str = option("generated", "training maps: 'generated' (procedural seeds) or a directory of map files")
     holdout: int = option(200, "last maps of a --maps directory kept out of training (validation and test)")
     profile: str = option("small", "simulator profile of the episodes: small (pixels) or large (metric floors)")
+    motion: str | None = option(None, "motion of DAgger's rollouts and of the evaluation: engine (what a robot "
+                                "runs), continuous or discrete (the simulator); unset: the profile's default, "
+                                "the engine on large and discrete on small")
     workers: int = option(2, "Ray rollout actors; 0 plays every episode in this process")
     address: str | None = option(None, "an existing Ray cluster ('auto' or host:port); unset starts a local one")
     learner_threads: int = option(1, "torch threads of the learner (its updates) in this process")
@@ -167,7 +170,12 @@ class TrainConfig:
                 raise ValueError(f"--bc-loss log_mse regresses on a teacher's probabilities over the slots, and "
                                  f"--teacher {self.teacher!r} gives labels only: use a policy teacher ('drl:...', "
                                  "\"rollout:base='drl:...'\") or --bc-loss cross_entropy")
-            check_planner_motion(self.teacher, PROFILES[self.profile].motion)
+            check_planner_motion(self.teacher, self.episode_motion)
+
+    @property
+    def episode_motion(self) -> str:
+        """The motion DAgger's rollouts and the evaluation play (``motion``, else the profile's default)."""
+        return self.motion or default_motion(PROFILES[self.profile])
 
     def validate(self) -> None:
         check_device(self.device)
@@ -179,6 +187,9 @@ class TrainConfig:
             raise ValueError(f"--bc-loss must be one of {', '.join(BC_LOSSES)}, got {self.bc_loss!r}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
+        if self.motion is not None and self.motion not in (*MOTIONS, ENGINE_MOTION):
+            raise ValueError(f"--motion must be one of {', '.join((*MOTIONS, ENGINE_MOTION))} or unset (the "
+                             f"profile's default), got {self.motion!r}")
         self._validate_teacher()
         if not 0.0 <= self.rehearsal_fraction < 1.0:
             raise ValueError(f"--rehearsal-fraction must be in [0, 1), got {self.rehearsal_fraction}")

@@ -16,15 +16,14 @@ from scipy.sparse.csgraph import dijkstra
 from deepexplore.config import SimConfig
 from deepexplore.graph.observation import GraphObs, compact_record
 from deepexplore.graph.rarefaction import SparseGraph
+from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
 from deepexplore.planners.drl import Decision, DRLPlanner
-from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.policy.batch import belief_critic_observation
 from deepexplore.policy.network import NetConfig, PolicyNet
 from deepexplore.rl.mappool import MapPool
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.env import ExplorationEnv
-from deepexplore.sim.episode import make_explorer, play_episode
 from deepexplore.sim.explorer import Explorer
 
 
@@ -146,7 +145,8 @@ class DaggerChooser:
 
 class RolloutWorker:
     def __init__(self, pool: MapPool, sim_config: SimConfig, net_config: dict, teacher: str | None,
-                 seed: int, max_steps: int, env_kwargs: dict | None = None, threads: int = 1):
+                 seed: int, max_steps: int, env_kwargs: dict | None = None, threads: int = 1,
+                 motion: str | None = None):
         torch.set_num_threads(threads)
         configure_allocator()  # a Ray actor is its own process
         self.pool = pool
@@ -158,6 +158,7 @@ class RolloutWorker:
         self.rng = np.random.default_rng(seed)
         self.max_steps = max_steps
         self.env_kwargs = env_kwargs or {}
+        self.motion = motion  # of DAgger's episodes; None: the profile's default (run_episode)
         self.version = -1
 
     def set_weights(self, state_dict: dict, version: int) -> None:
@@ -181,10 +182,10 @@ class RolloutWorker:
         acted on with probability ``beta`` at each decision (:class:`DaggerChooser`); every
         labelled state is a sample."""
         t0 = time.perf_counter()
-        sim = make_explorer(self.pool.sample(self.rng, self.specs), self.config)
+        gridmap = self.pool.sample(self.rng, self.specs)
         chooser = DaggerChooser(self._teacher(), beta, self.rng, tolerance=self.config.node_spacing or 0.0)
         planner = DRLPlanner.from_policy(self.policy, chooser=chooser)
-        result = play_episode(sim, planner, fallback=NearestFrontierPlanner(), max_steps=self.max_steps)
+        result = run_episode(gridmap, planner, self.config, self.motion, max_steps=self.max_steps)
         return {"samples": chooser.samples, "distance": result.distance_m, "steps": result.decisions,
                 "explored": result.explored, "success": result.success,
                 "agreement": chooser.agree / max(1, len(chooser.samples)), "seconds": time.perf_counter() - t0,

@@ -62,6 +62,7 @@ from tqdm import tqdm
 from deepexplore.config import PROFILES
 from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
 from deepexplore.maps import list_map_specs, load_map
+from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.policy.batch import to_device
@@ -87,7 +88,7 @@ from deepexplore.rl.mappool import MapPool
 from deepexplore.rl.rollout import RolloutWorker
 from deepexplore.rl.sac import SAC, SACConfig
 from deepexplore.runtime import configure_allocator
-from deepexplore.sim.episode import EpisodeResult, make_explorer, play_episode
+from deepexplore.sim.episode import EpisodeResult
 from deepexplore.specs import SpecError, parse_bool
 
 log = logging.getLogger("deepexplore.train")
@@ -101,7 +102,7 @@ def _make_worker(index: int, cfg: TrainConfig, net_config: dict, teacher: str | 
     return RolloutWorker(MapPool(cfg.maps, cfg.holdout), PROFILES[cfg.profile], net_config, teacher,
                          # A resumed run (a later generation) must not replay the maps it already saw.
                          seed=int(np.random.SeedSequence([cfg.seed, index, generation]).generate_state(1)[0]),
-                         max_steps=max_steps, env_kwargs=env_kwargs)
+                         max_steps=max_steps, env_kwargs=env_kwargs, motion=cfg.episode_motion)
 
 
 def git_revision() -> str:
@@ -113,18 +114,19 @@ def git_revision() -> str:
         return "unknown"
 
 
-def _episode(spec: str, profile: str, planner) -> EpisodeResult:
-    """One episode of ``planner`` on ``spec`` in the profile's motion, as the benchmark plays it."""
-    return play_episode(make_explorer(load_map(spec), PROFILES[profile]), planner, fallback=make_planner("nearest"))
+def _episode(spec: str, profile: str, planner, motion: str | None = None) -> EpisodeResult:
+    """One episode of ``planner`` on ``spec`` as the benchmark plays it (``motion`` default: the
+    profile's, the robot engine on the large profile)."""
+    return run_episode(load_map(spec), planner, PROFILES[profile], motion)
 
 
-def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
-    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get); distances in
-    metres (pixels on the small maps)."""
+def evaluate(actor, specs: list[str], profile: str, motion: str | None = None) -> dict[str, float]:
+    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get) in ``motion``
+    (default: the profile's); distances in metres (pixels on the small maps)."""
     planner = DRLPlanner.from_policy(actor)
     was_training = actor.training
     actor.eval()
-    res = [_episode(s, profile, planner) for s in specs]
+    res = [_episode(s, profile, planner, motion) for s in specs]
     actor.train(was_training)
     return {"distance": float(np.mean([r.distance_m for r in res])),
             "success": float(np.mean([r.success for r in res])),
@@ -133,8 +135,9 @@ def evaluate(actor, specs: list[str], profile: str) -> dict[str, float]:
             "per_map": [r.distance_m for r in res]}
 
 
-def baseline_distances(specs: list[str], profile: str, planner: str = "nearest") -> list[float]:
-    return [_episode(s, profile, make_planner(planner)).distance_m for s in specs]
+def baseline_distances(specs: list[str], profile: str, planner: str = "nearest",
+                       motion: str | None = None) -> list[float]:
+    return [_episode(s, profile, make_planner(planner), motion).distance_m for s in specs]
 
 
 @dataclasses.dataclass
@@ -377,7 +380,7 @@ class TrainingRun:
         pool = MapPool(cfg.maps, cfg.holdout)
         eval_specs = (list_map_specs(cfg.eval_spec) if cfg.eval_spec
                       else pool.heldout_specs("validation", cfg.eval_maps))
-        eval_motion = PROFILES[cfg.profile].motion
+        eval_motion = cfg.episode_motion
         base_file = self.run_dir / "eval_baseline.json"
         baseline = json.loads(base_file.read_text()) if base_file.exists() else {}
         # Recomputed when the evaluation changed: another map set, or a file from before the
@@ -387,7 +390,7 @@ class TrainingRun:
                 log.info("evaluation changed (%d maps, %s motion): new nearest baseline", len(eval_specs),
                          eval_motion)
             baseline = {"specs": eval_specs, "motion": eval_motion,
-                        "nearest": baseline_distances(eval_specs, cfg.profile)}
+                        "nearest": baseline_distances(eval_specs, cfg.profile, motion=eval_motion)}
             base_file.write_text(json.dumps(baseline))
         return eval_specs, float(np.mean(baseline["nearest"]))
 
@@ -565,7 +568,7 @@ class TrainingRun:
             return
         self.last_eval = time.time()
         with self.stop.droppable():
-            res = evaluate(self._cpu_actor(), self.eval_specs, cfg.profile)  # the module's function
+            res = evaluate(self._cpu_actor(), self.eval_specs, cfg.profile, cfg.episode_motion)  # the module's function
         counters.evals += 1
         step = counters.bc_updates + counters.sac_updates
         rel = res["distance"] / self.nearest_mean - 1

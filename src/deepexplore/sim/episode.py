@@ -135,6 +135,11 @@ class EpisodeResult:
     explored_disc: float | None = None
     # Which loop played it: "simulator" (this module) or "engine" (online.closedloop).
     loop: str = "simulator"
+    # Engine loop: ``distance_m`` and ``makespan_s`` are at the coverage criterion, as in every
+    # loop; the robot drives on until the engine itself says done (a robot cannot know the
+    # criterion), and these are the metres and seconds to that stop. None in the simulator.
+    robot_done_m: float | None = None
+    robot_done_s: float | None = None
 
     @property
     def continuous(self) -> bool:
@@ -193,6 +198,9 @@ class EpisodeResult:
                "gap_anchors": self.gap_anchors, "loop": self.loop}
         if self.explored_disc is not None:
             out["explored_disc"] = round(self.explored_disc, 5)
+        if self.robot_done_m is not None:
+            out["robot_done_m"] = round(self.robot_done_m, 2)
+            out["robot_done_s"] = round(self.robot_done_s, 2)
         return out
 
 
