@@ -383,7 +383,7 @@ def _report_errors(records: list[dict]) -> int:
     return sum(len(v) for v in by_map.values())
 
 
-def _benchmark_report(args, records, planners, specs, outputs, log, t0, workers) -> int:
+def _benchmark_report(args, records, planners, specs, outputs, log, t0, where: str) -> int:
     from deepexplore.bench import format_coverage_table, format_table, summarize
 
     baseline = "nearest" if "nearest" in planners else None
@@ -393,7 +393,7 @@ def _benchmark_report(args, records, planners, specs, outputs, log, t0, workers)
         print(format_coverage_table(records))
     motion = args.motion
     print(f"{len(specs)} maps x {len(planners)} planners ({args.profile} profile, {motion} motion) in "
-          f"{time.time() - t0:.1f} s with {workers} worker(s)")
+          f"{time.time() - t0:.1f} s with {where}")
     errors = _report_errors(records)
     failed = _write_benchmark_outputs(args, records, rows, specs, outputs)
     path, asked = log
@@ -429,15 +429,20 @@ def cmd_benchmark(args) -> int:
     from concurrent.futures.process import BrokenProcessPool
 
     from deepexplore.bench import interrupts_raise, run_benchmark
+    from deepexplore.bench.cluster import ClusterError
     from deepexplore.maps import MapError
 
+    if args.address is not None and args.workers is not None:
+        print(f"error: --workers {args.workers} sets local worker processes; with --address the cluster's CPUs "
+              "set how many episodes run at once: leave --workers out", file=sys.stderr)
+        return 2
     try:
         planners, specs, outputs, log = _benchmark_inputs(args)
     except (ValueError, MapError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    workers = min(args.workers, len(specs) * len(planners))  # never more workers than episodes
-    if workers > _available_cpus():
+    workers = min(args.workers or 1, len(specs) * len(planners))  # never more workers than episodes
+    if args.address is None and workers > _available_cpus():
         print(f"warning: --workers {workers} is more than the {_available_cpus()} CPUs here; the workers share "
               "cores, so each runs slower and its planning times read high", file=sys.stderr)
     t0 = time.time()
@@ -446,9 +451,10 @@ def cmd_benchmark(args) -> int:
             records = run_benchmark(planners, specs, workers=workers, config=PROFILES[args.profile],
                                     planner_kwargs=_planner_kwargs(args, planners), max_steps=args.max_steps,
                                     motion=args.motion, trajectories=1 if args.trajectories else 0,
-                                    records=log[0])
-            return _benchmark_report(args, records, planners, specs, outputs, log, t0, workers)
-        except (ValueError, FileNotFoundError, MapError) as e:
+                                    records=log[0], address=args.address)
+            where = f"Ray tasks on the cluster at {args.address}" if args.address else f"{workers} worker(s)"
+            return _benchmark_report(args, records, planners, specs, outputs, log, t0, where)
+        except (ValueError, FileNotFoundError, MapError, ClusterError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt as e:
@@ -534,9 +540,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--n", type=_whole(1), default=100, help="number of maps (first N after --offset)")
     b.add_argument("--offset", type=_whole(0), default=0,
                    help="skip this many maps of the set first (held-out slices)")
-    b.add_argument("--workers", type=_worker_flag, default=1,
-                   help="parallel worker processes: at most one per episode, and a warning beyond the CPUs "
-                        f"(at most {MAX_WORKERS_PER_CPU} per CPU)")
+    b.add_argument("--workers", type=_worker_flag, default=None,
+                   help="parallel worker processes (default 1): at most one per episode, and a warning beyond the "
+                        f"CPUs (at most {MAX_WORKERS_PER_CPU} per CPU); not with --address")
+    b.add_argument("--address", default=None, metavar="HOST:PORT|auto",
+                   help="play the episodes as Ray tasks on the Ray cluster whose head is at HOST:PORT (auto: the "
+                        "cluster this machine belongs to), one CPU each, as many at once as the cluster has CPUs; "
+                        "same records, log, resume and outputs as the local pool. Map files are read here and "
+                        "shipped to the workers; a worker that dies is retried once. See docs/cluster.md")
     b.add_argument("--profile", default=None, choices=sorted(PROFILES),
                    help=PROFILE_HELP + "; chosen from the first map")
     b.add_argument("--motion", default=None, choices=["discrete", "continuous", "engine"],

@@ -95,6 +95,7 @@ def interrupts_raise() -> Iterator[None]:
     def handler(signum, frame):
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, signal.SIG_IGN)
+        _received[:] = [signum]
         raise Interrupted(signum)
 
     if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
@@ -103,11 +104,21 @@ def interrupts_raise() -> Iterator[None]:
     # A signal the parent set to be ignored (e.g. SIGINT for a background job) stays ignored.
     before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)
               if signal.getsignal(s) is not signal.SIG_IGN}
+    _received.clear()
     try:
         yield
     finally:
         for s, h in before.items():
             signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
+
+
+_received: list[int] = []  # the signal interrupts_raise's handler last turned into Interrupted
+
+
+def received_signal() -> int | None:
+    """The signal that interrupted the benchmark, if one did: what Ray's blocking calls lose when
+    they turn :class:`Interrupted` into a plain KeyboardInterrupt (see ``bench.cluster``)."""
+    return _received[0] if _received else None
 
 
 def _init_worker() -> None:
@@ -139,11 +150,12 @@ def _init_pool_worker(main_pid: int) -> None:
 PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
 
 
-def _run_job(job: Job) -> dict:
+def _run_job(job: Job, gridmap: GridMap | None = None) -> dict:
     """Play one episode; a map or planner that fails gives an error record instead of an exception,
-    so one bad map does not discard the other episodes."""
+    so one bad map does not discard the other episodes. ``gridmap``: the map of ``job.map_spec``
+    when the caller has it already (shipped to a Ray worker by ``bench.cluster``), else loaded here."""
     try:
-        gridmap = load_map(job.map_spec)
+        gridmap = load_map(job.map_spec) if gridmap is None else gridmap
         kwargs = dict(job.planner_kwargs)
         planner = make_planner(job.planner, **kwargs.get(job.planner, {}))
         if job.motion == ENGINE:
@@ -209,12 +221,18 @@ def _check_run(planners: list[str], map_specs: list[str], planner_kwargs: dict[s
         make_planner(name, **planner_kwargs.get(name, {}))
 
 
-def _episodes(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """Each job's record as it finishes: in order in this process, or as completed in workers.
+def _episodes(jobs: list[Job], workers: int, address: str | None = None) -> Iterator[dict]:
+    """Each job's record as it finishes: in order in this process, as completed in workers, or
+    as completed in Ray tasks on the cluster at ``address`` (:mod:`deepexplore.bench.cluster`).
 
     On any exit other than running to the end (an interrupt, the caller stopping early, a
-    worker dying) the workers are terminated at once: nothing waits for their episodes.
+    worker dying) the workers are terminated at once (on a cluster: its tasks cancelled):
+    nothing waits for their episodes.
     """
+    if address is not None:
+        from deepexplore.bench.cluster import ray_episodes
+        yield from ray_episodes(jobs, address)
+        return
     if workers <= 1:
         _init_worker()
         for job in jobs:
@@ -274,6 +292,7 @@ def run_benchmark(
     motion: str | None = None,
     trajectories: int = 0,
     records: str | os.PathLike | None = None,
+    address: str | None = None,
 ) -> list[dict]:
     """Run every planner on every map; one record per (map, planner), in map order.
 
@@ -286,6 +305,9 @@ def run_benchmark(
     pairs it already holds are not run again. An episode that cannot run (a bad map) gives an
     error record (``success`` False, ``end_reason`` ``"error: ..."``), which is not logged,
     so a rerun tries it again. Everything is checked before the first episode.
+    ``address``: a Ray cluster (``HOST:PORT`` of its head, or ``auto``) that plays the episodes
+    as Ray tasks instead of ``workers`` local processes (see :mod:`deepexplore.bench.cluster`:
+    map files shipped from here, a lost worker retried once); the records are the same.
     """
     motion = config.motion if motion is None else motion if motion == ENGINE else check_motion(motion)
     planner_kwargs = planner_kwargs or {}
@@ -297,6 +319,9 @@ def run_benchmark(
                              f"truth, which a robot does not have: leave it out")
     for name in planners:
         check_planner_motion(name, motion)
+    if address is not None:  # a cluster that is not there is said now, not after the log is opened
+        from deepexplore.bench.cluster import check_address
+        check_address(address)
     if map_specs:  # and on a map the profile cannot run (e.g. a Dungeon PNG with --profile large)
         check_profile_fits(load_map(map_specs[0]), config)
     jobs = [Job(spec, name, config, tuple(planner_kwargs.items()), max_steps, motion, i < trajectories)
@@ -311,7 +336,7 @@ def run_benchmark(
         print(f"resuming: {len(jobs) - len(pending)} of {len(jobs)} episodes already in {records}", file=sys.stderr)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc="benchmark", unit="episode",
                disable=not progress, dynamic_ncols=True)
-    episodes = _episodes(pending, worker_count(workers, len(pending)))
+    episodes = _episodes(pending, worker_count(workers, len(pending)), address)
     try:
         for rec in episodes:
             if log is not None and not is_error(rec):

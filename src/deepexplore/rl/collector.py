@@ -35,8 +35,11 @@ class RayCollector:
     def __init__(self, make_worker: Callable[[int], RolloutWorker], num_workers: int, address: str | None):
         import ray  # here: in-process training (--workers 0) never loads ray
         self.ray = ray
-        if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+        if address is not None:  # the benchmark's way in: same errors (no cluster there: the fix said)
+            from deepexplore.bench.cluster import connect
+            connect(address)
+        elif not ray.is_initialized():  # a Ray instance of this machine's own, started here
+            ray.init(address=None, include_dashboard=False, log_to_driver=False,
                      ignore_reinit_error=True, configure_logging=False)
         self._make = make_worker
         self._remote_cls = ray.remote(num_cpus=1)(_RayWorker)
