@@ -419,12 +419,10 @@ def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
     teacher = run_episode(pool.sample(np.random.default_rng(0)), make_planner("hierarchical"), LARGE)
     assert teacher.loop == "engine"
     assert ep["success"] and ep["samples"]
-    # Executed on the sparse graph, with the planner's commitment to each sparse waypoint and the
-    # engine driving to it before it asks again, the teacher's labels drive 2.2 times the
-    # teacher's own path on this floor (1.3 times in the simulator's continuous loop, which
-    # drops a waypoint whose utility is gone on the way): hierarchical's choice is not what the
-    # sparse graph can express (docs/training.md).
-    assert ep["distance"] <= 2.5 * teacher.distance_m
+    # Executed on the sparse graph, with the planner's commitment to each sparse waypoint, the
+    # teacher's labels drive 1.47 times the teacher's own path on this floor through the engine
+    # (hierarchical's choice is not what the sparse graph can express, docs/training.md).
+    assert ep["distance"] <= 1.6 * teacher.distance_m
     for obs, label in ep["samples"]:
         cur = int(obs["current"])
         assert obs["neighbor_mask"][cur, label] and obs["neighbors"][cur, label] != cur

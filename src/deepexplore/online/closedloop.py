@@ -1,23 +1,25 @@
-"""Benchmark episodes through the robot engine: what a robot runs, on a simulated robot.
+"""Episodes through the robot engine, what a robot runs, on a simulated robot; and
+:func:`run_episode`, the one entry point for an episode in any motion.
 
 :func:`run_engine_episode` plays one exploration as a robot running
 :class:`~deepexplore.online.ExplorationEngine` would: a :class:`SimRobot` at the map's own
 resolution scans with the profile's lidar and publishes its belief as an OccupancyGrid; the
 engine plans from that grid and the pose alone (no ground truth); the robot drives the plan's
-path up to the waypoint, scanning at every point of it, and the loop goes on until the engine
-says ``done`` or ``stuck``. ``deepexplore benchmark --motion engine`` (the default on metric maps) runs its episodes so,
-for the planners a robot can run (nearest, utility, hierarchical, drl).
+path to its next node (a rescue's or the grid fallback's path to its end), scanning at every
+point of it, and asks again there, until the engine says ``done`` or ``stuck``.
+``deepexplore benchmark`` runs its episodes so on metric maps (``--motion engine`` elsewhere),
+for the planners a robot can run (every planner but the privileged oracle and rollout).
 
 Metres and seconds: distance is the length of the driven polylines, the makespan that
 distance at the profile's ``robot_speed`` plus the engine's planning time plus, for each
 plan the robot reached in less than ``replan_period_s``, the wait for the next planning cycle
 (the engine's clock, which its progress timeout and goal blacklist read, is this simulated
-time). It differs from the simulator's own continuous episode (``sim.episode``) in what a
-robot stack differs in: the robot goes to each waypoint before it asks again, and the engine
-decides done on the belief (no frontier left that the robot can reach), not on the ground
-truth (99 % of the reachable area, which no robot knows). ``explored`` is of the planning
-grid's reachable area (:func:`planning_reachable`), ``explored_disc`` of what a disc of
-``robot_radius`` can reach on the map's own cells.
+time). Done, as in every loop, is the coverage criterion (:meth:`SimConfig.covered`, 99 % of
+the reachable area on the large profile): ``distance_m`` and ``makespan_s`` are where it first
+held. The robot cannot know it and drives on until the engine says done on its belief (no
+frontier left that it can reach): ``robot_done_m`` and ``robot_done_s``. ``explored`` is of
+the planning grid's reachable area (:func:`planning_reachable`), ``explored_disc`` of what a
+disc of ``robot_radius`` can reach on the map's own cells.
 """
 
 from __future__ import annotations
@@ -118,7 +120,12 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         fallbacks += plan.source != "planner"
         if on_step is not None:
             on_step(EngineView.of(engine, trajectory))
-        driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2)
+        # The engine is asked again at the next node of the planner's path, as the simulator asks
+        # on arrival at each node: at the profile's speed an edge takes about one planning period
+        # (2 m at 2 m/s against 0.8 s), which is how often the robot's node asks. A rescue or the
+        # grid fallback is driven to its end: its path leads through cells the graph is missing.
+        driven = _drive(robot, plan.path, plan.waypoint, trajectory, engine.frame.resolution / 2,
+                        first_only=plan.source == "planner")
         distance += driven
         drive_s += driven / speed
         explored = robot.explored
@@ -185,12 +192,14 @@ def run_episode(gridmap: GridMap, planner: Planner, config: SimConfig, motion: s
 
 
 def _drive(robot: SimRobot, path: list[tuple[float, float]], waypoint: tuple[float, float],
-           trajectory: list[tuple[float, float]], tolerance: float) -> float:
-    """Drive along ``path`` to ``waypoint`` (straight to it when the path does not hold it),
-    scanning at each point; the metres driven."""
+           trajectory: list[tuple[float, float]], tolerance: float, first_only: bool = False) -> float:
+    """Drive along ``path`` to ``waypoint`` (straight to it when the path does not hold it), or
+    only to its first point (``first_only``), scanning at each point; the metres driven."""
     points = list(path[1:]) if path else []
     hit = [i for i, p in enumerate(points) if math.dist(p, waypoint) < 1e-6]
     points = points[: hit[0] + 1] if hit else [waypoint]
+    if first_only:
+        points = points[:1]
     start = robot.distance_m
     for p in points:
         if math.dist(p, robot.pose) < 1e-9:
