@@ -108,6 +108,7 @@ def interrupts_raise() -> Iterator[None]:
     try:
         yield
     finally:
+        _received.clear()  # read inside the block only: a later run must not inherit this one's signal
         for s, h in before.items():
             signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
 
