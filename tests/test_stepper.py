@@ -116,3 +116,18 @@ def test_coverage_criterion_is_the_configs():
     assert SMALL.covered(1000, 1250) and not SMALL.covered(999, 1250)
     assert LARGE.covered(99, 100) and not LARGE.covered(98, 100)
     assert not LARGE.covered(0, 0) or LARGE.done_explored_ratio <= 0
+
+
+def test_one_entry_point_plays_every_motion_and_refuses_the_ground_truth_on_the_robot():
+    from deepexplore.online.closedloop import run_episode
+    room = two_rooms()  # 0.4 m cells: a metric map
+    engine = run_episode(room, make_planner("nearest"), LARGE)
+    assert engine.loop == "engine" and engine.success and engine.end_reason == "done"
+    assert engine.robot_done_m >= engine.distance_m > 0
+    simulated = run_episode(room, make_planner("nearest"), LARGE, "continuous")
+    assert simulated.loop == "simulator" and simulated.motion == "continuous" and simulated.robot_done_m is None
+    assert run_episode(generate_dungeon(3), make_planner("nearest"), SMALL).motion == "discrete"
+    with pytest.raises(ValueError, match="reads the ground truth.*--motion continuous"):
+        run_episode(room, make_planner("oracle"), LARGE, "engine")
+    with pytest.raises(ValueError, match="motion must be one of"):
+        run_episode(room, make_planner("nearest"), LARGE, "teleport")
