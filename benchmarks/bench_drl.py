@@ -47,6 +47,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from common import BINS, cpu_line  # noqa: E402
 from deepexplore.graph.observation import to_tensors  # noqa: E402
 from deepexplore.maps import generate_dungeon  # noqa: E402
 from deepexplore.planners import NearestFrontierPlanner  # noqa: E402
@@ -54,8 +55,6 @@ from deepexplore.planners.drl import DRLPlanner  # noqa: E402
 from deepexplore.policy import native  # noqa: E402
 from deepexplore.policy.network import PolicyNet  # noqa: E402
 from deepexplore.sim import Explorer  # noqa: E402
-
-BINS = [(0, 50, "<=50"), (51, 130, "51-130"), (131, 200, "131-200"), (201, 260, "201-260"), (261, 10**9, ">260")]
 
 
 def _models(args) -> dict[str, DRLPlanner]:
@@ -112,7 +111,6 @@ def main() -> None:
     names = list(models)
     fwd = {name: _fwd_nets(m, not args.no_int8) for name, m in models.items() if not name.endswith(" [torch]")}
     nearest = NearestFrontierPlanner()
-    from bench_inference import cpu_line  # (it imports this module's BINS)
     print(f"CPU: {cpu_line()}")
     print("planners' precision: " + ", ".join(f"{n} {m.precision}" for n, m in models.items()))
     mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "default")

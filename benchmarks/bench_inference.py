@@ -26,13 +26,12 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench_drl import BINS  # noqa: E402
+from common import BINS, cpu_line  # noqa: E402
 from deepexplore.graph.observation import GraphObs  # noqa: E402
 from deepexplore.maps import generate_dungeon  # noqa: E402
 from deepexplore.planners.drl import DRLPlanner  # noqa: E402
@@ -62,20 +61,6 @@ def record_states(maps: int, max_steps: int = 256) -> list[GraphObs]:
 
 def in_bin(states: list[GraphObs], lo: int = TIMED_BIN[0], hi: int = TIMED_BIN[1]) -> list[GraphObs]:
     return [s for s in states if lo <= s.num_nodes <= hi]
-
-
-def cpu_line() -> str:
-    """The CPU as the benchmarks print it: model, cores, the ISA torch dispatches to, VNNI / AMX."""
-    model = platform.processor() or "cpu"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    has = lambda probe: bool(getattr(torch.cpu, probe, lambda: False)())  # noqa: E731
-    return (f"{model}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()}), "
-            f"VNNI {has('_is_vnni_supported')}, AMX {has('_is_amx_tile_supported')}, "
-            f"load {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 def interleaved(fns: dict[str, callable], states: list, reps: int) -> dict[str, np.ndarray]:

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from PIL import Image, ImageDraw
 
 from deepexplore.sensing.belief import FREE, OCCUPIED
-from deepexplore.sim.explorer import Explorer
+
+if TYPE_CHECKING:  # types only: the fields a frame draws
+    from deepexplore.graph.informative import InformativeGraph
+    from deepexplore.sensing.frontiers import FrontierMap
 
 _UNKNOWN_RGB = (128, 128, 128)
 _FREE_RGB = (255, 255, 255)
@@ -20,7 +25,23 @@ def _viridis(values: np.ndarray) -> np.ndarray:
     return (colormaps["viridis"](values)[:, :3] * 255).astype(np.uint8)
 
 
-def render_frame(sim: Explorer, scale: int = 1, draw_edges: bool = True) -> np.ndarray:
+class FrameView(Protocol):
+    """What :func:`render_frame` reads: the simulator (``sim.explorer.Explorer``) and an engine
+    episode (``online.closedloop.EngineView``) both have these fields, in cells of the belief."""
+
+    @property
+    def belief(self) -> np.ndarray: ...
+    @property
+    def frontiers(self) -> FrontierMap: ...
+    @property
+    def graph(self) -> InformativeGraph: ...
+    @property
+    def trajectory(self) -> Sequence[tuple[float, float]]: ...
+    @property
+    def position(self) -> tuple[float, float]: ...
+
+
+def render_frame(sim: FrameView, scale: int = 1, draw_edges: bool = True) -> np.ndarray:
     """An RGB image of the robot's belief, frontiers, informative graph and trajectory.
 
     Nodes are coloured by utility (dark purple = none, yellow = most), visited nodes are

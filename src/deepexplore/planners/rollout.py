@@ -35,6 +35,7 @@ import torch
 
 from deepexplore.planners.base import first_step_towards
 from deepexplore.planners.drl import Decision, DRLPlanner
+from deepexplore.planners.registry import make_planner, parse_planner_spec
 from deepexplore.sim.explorer import Explorer
 from deepexplore.sim.stepper import Stepper
 
@@ -108,8 +109,6 @@ class RolloutPlanner:
 
     def __init__(self, candidates: int = 4, base: str = "utility:potential_scale=1.0",
                  max_rollout_steps: int | None = None, temperature: float = 10.0):
-        from deepexplore.planners import make_planner, parse_planner_spec  # the registry imports this module
-
         if candidates < 1:
             raise ValueError(f"rollout candidates must be >= 1, got {candidates}")
         if parse_planner_spec(base)[0] == "rollout":

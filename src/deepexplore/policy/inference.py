@@ -18,7 +18,7 @@ used and when it is stale (``_GraphTrunk.inference_trunk``); this module only pa
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -27,9 +27,7 @@ from torch import Tensor, nn
 from deepexplore.policy import int8 as int8_ops
 from deepexplore.policy import native
 from deepexplore.policy.attention import NeighbourIndex, NeighbourList, _sparse_attention
-
-if TYPE_CHECKING:  # the networks import this module; only their types are needed here
-    from deepexplore.policy.network import Encoder, EncoderLayer, GlobalDecoder
+from deepexplore.policy.layers import Encoder, EncoderLayer, GlobalDecoder
 
 
 class _PackedLayer(NamedTuple):
