@@ -107,7 +107,7 @@ def default_policy_path() -> Path:
 
 #: Other models shipped inside the package, by the name ``--checkpoint`` / ``drl:checkpoint=``
 #: takes for them. ``compact``: 3 layers, d = 64 (215 k parameters, a third of the default's
-#: forward time), distilled from the default model (docs/results.md, "Compact model").
+#: forward time), distilled from the default model (its card: docs/models.md).
 SHIPPED_MODELS = {"compact": "drl_compact.pt"}
 
 
