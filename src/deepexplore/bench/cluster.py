@@ -31,11 +31,14 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deepexplore.maps import GridMap, load_map
 from deepexplore.maps.spec import GENERATORS
 from deepexplore.specs import spec_name
+
+if TYPE_CHECKING:  # runner imports this module lazily, inside a run; no cycle at import time
+    from deepexplore.bench.runner import Job
 
 #: Queued episodes per cluster CPU: enough that no CPU idles while the driver hears of a
 #: finished task and submits the next, few enough that the driver's shipped maps stay bounded.
@@ -78,9 +81,9 @@ def connect(address: str) -> bool:
         where = "on this machine" if address == "auto" else f"at {address}"
         why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ClusterError(
-            f"no Ray cluster answers {where} ({why}); "
-            "start one with `ray start --head` (and `ray start --address HEAD:PORT` on each other node), then "
-            "give --address HEAD:PORT, or auto on a node of the cluster; see docs/cluster.md") from None
+            f"could not join a Ray cluster {where} ({why}); where none runs, start one with `ray start --head` "
+            "(and `ray start --address HEAD:PORT` on each other node), then give --address HEAD:PORT, or auto on "
+            "a node of the cluster; every node needs this Ray version and deepexplore (docs/cluster.md)") from None
     finally:
         for s, h in handlers.items():
             if h is not None:  # None: a handler set outside Python, which cannot be put back from here
@@ -120,7 +123,7 @@ def is_generated(spec: str) -> bool:
 _worker_ready = False
 
 
-def _episode_task(run_job: Callable[..., dict], job: Any, gridmap: GridMap | None) -> dict:
+def _episode_task(run_job: Callable[..., dict], job: Job, gridmap: GridMap | None) -> dict:
     """One episode in a Ray worker: the local pool's worker set-up once per process, then ``run_job``."""
     global _worker_ready
     if not _worker_ready:
@@ -134,7 +137,7 @@ class _MapShipper:
     """Map files read by the driver and put in the object store, once per map, freed when its
     last episode is done (the object store then drops it)."""
 
-    def __init__(self, jobs: list) -> None:
+    def __init__(self, jobs: list[Job]) -> None:
         self.left: dict[str, int] = {}
         for job in jobs:
             self.left[job.map_spec] = self.left.get(job.map_spec, 0) + 1
@@ -156,7 +159,7 @@ class _MapShipper:
             self.refs.pop(spec, None)
 
 
-def ray_episodes(jobs: list, address: str, run_job: Callable[..., dict] | None = None) -> Iterator[dict]:
+def ray_episodes(jobs: list[Job], address: str, run_job: Callable[..., dict] | None = None) -> Iterator[dict]:
     """Each job's record as it finishes, played as Ray tasks on the cluster at ``address``.
 
     ``run_job(job, gridmap_or_None) -> record`` plays one episode (default: the local pool's
@@ -174,7 +177,7 @@ def ray_episodes(jobs: list, address: str, run_job: Callable[..., dict] | None =
     task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=False)(_episode_task)
     queue = deque(jobs)
     maps = _MapShipper(jobs)
-    running: dict[Any, Any] = {}  # ObjectRef -> job
+    running: dict[Any, Job] = {}  # ObjectRef -> its job
     finished = False
     limit, sized = IN_FLIGHT_PER_CPU * cluster_cpus(), time.monotonic()
     try:
@@ -217,7 +220,7 @@ def ray_episodes(jobs: list, address: str, run_job: Callable[..., dict] | None =
                 ray.cancel(ref, force=True)  # force: end the worker processes running them now
 
 
-def _record(ray, ref, job, error_record: Callable[[str, str, BaseException], dict]) -> dict:
+def _record(ray: Any, ref: Any, job: Job, error_record: Callable[[str, str, BaseException], dict]) -> dict:
     """A finished task's record, or the error record of an episode that could not be played."""
     try:
         return ray.get(ref)
