@@ -397,3 +397,165 @@ def test_bad_parameters_stop_the_node_with_the_fix(ros, loop):
     log = loop.logs["explore"].read_text()
     assert "error: ~planner 'oracle' reads the ground-truth map" in log and "set ~planner to one of" in log
     assert "~planer_frequency is not a parameter of this node" in log  # a typo is named, not ignored
+
+
+# ---------------------------------------------------------------------------- a scripted robot
+# The tests below drive the planner node alone: this process publishes the map, the TF and the
+# odometry (or stops them), so that a state the loop with the bridge reaches only by chance
+# (a pose jump, a stale transform, an abort) happens at once and every time.
+
+RES = 0.05
+BASE = "fake_base"  # the scripted robot's frame, apart from the bridge's base_link
+
+
+def two_rooms(reveal_m: float = 0.0):
+    """A 12 m x 6 m map (0.05 m, ROS row order) of two rooms parted by a full wall at x = 6 m:
+    room A (x < 6) all known free, room B known free from 6 to 8 m (+ ``reveal_m``), unknown
+    beyond. From A no frontier is reachable (done); from B the frontier at 8 m is."""
+    import numpy as np
+
+    w, h = int(12 / RES), int(6 / RES)
+    data = np.full((h, w), -1, dtype=np.int8)
+    known = int((8.0 + reveal_m) / RES)
+    data[:, :known] = 0
+    data[0, :known] = data[-1, :known] = 100
+    data[:, 0] = 100
+    data[:, int(6 / RES) - 1:int(6 / RES) + 1] = 100
+    return data
+
+
+class FakeRobot:
+    """Publishes ``/map`` (latched), TF ``map -> fake_base`` and ``/fake_odom`` at 20 Hz from this
+    process; ``pose``, ``tf_on`` and ``odom_on`` change what goes out."""
+
+    def __init__(self, ros: Ros, data, origin=(0.0, 0.0), map_topic: str = "/map") -> None:
+        self.rospy = rospy = ros.rospy
+        nav = import_ros_module("nav_msgs.msg")
+        geometry = import_ros_module("geometry_msgs.msg")
+        tf2_ros = import_ros_module("tf2_ros")
+        self.nav, self.geometry = nav, geometry
+        self.pub_map = rospy.Publisher(map_topic, nav.OccupancyGrid, queue_size=1, latch=True)
+        self.pub_odom = rospy.Publisher("/fake_odom", nav.Odometry, queue_size=5)
+        self.tf = tf2_ros.TransformBroadcaster()
+        self.pose = (3.0, 3.0)
+        self.tf_on = self.odom_on = True
+        self.publish_map(data, origin)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def publish_map(self, data, origin=(0.0, 0.0), yaw: float = 0.0) -> None:
+        import math
+
+        msg = self.nav.OccupancyGrid()
+        msg.header.stamp, msg.header.frame_id = self.rospy.Time.now(), "map"
+        msg.info.resolution = RES
+        msg.info.height, msg.info.width = data.shape
+        msg.info.origin.position.x, msg.info.origin.position.y = origin
+        msg.info.origin.orientation.z, msg.info.origin.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+        msg.data = data.ravel().tolist()
+        self.pub_map.publish(msg)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.05):
+            now = self.rospy.Time.now()
+            x, y = self.pose
+            if self.tf_on:
+                t = self.geometry.TransformStamped()
+                t.header.stamp, t.header.frame_id, t.child_frame_id = now, "map", BASE
+                t.transform.translation.x, t.transform.translation.y = x, y
+                t.transform.rotation.w = 1.0
+                self.tf.sendTransform(t)
+            if self.odom_on:
+                o = self.nav.Odometry()
+                o.header.stamp, o.header.frame_id, o.child_frame_id = now, "map", BASE
+                o.pose.pose.position.x, o.pose.pose.position.y = x, y
+                o.pose.pose.orientation.w = 1.0
+                self.pub_odom.publish(o)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        for pub in (self.pub_map, self.pub_odom):
+            pub.unregister()
+
+
+@pytest.fixture
+def fake(ros):
+    robots: list[FakeRobot] = []
+
+    def make(data, **kw) -> FakeRobot:
+        robots.append(FakeRobot(ros, data, **kw))
+        return robots[-1]
+
+    try:
+        yield make
+    finally:
+        for r in robots:
+            r.close()
+
+
+def test_done_is_final_until_the_map_really_changes(ros, loop, fake):
+    """Done in room A; the pose then jumps into room B (the map unchanged), where the engine
+    would explore again (the flap of issue 34: SLAM moving the pose into an inflated obstacle):
+    the node stays done, says why, and publishes no waypoint. A map that reveals 2 m x 6 m of
+    room B reopens the exploration, and the transition names the new area."""
+    geometry = import_ros_module("geometry_msgs.msg")
+    waypoints = loop.watch("/way_point", geometry.PointStamped)
+    robot = fake(two_rooms())
+    loop.planner_node(robot_base_frame=BASE)
+    loop.wait("done in room A", lambda: loop.planner_state() == "done", 60, ("explore",))
+    first = loop.planner.json()
+    assert first["transition"]["to"] == "done" and "no reachable frontier" in first["transition"]["why"], first
+    robot.pose = (7.0, 3.0)  # room B: its frontier at 8 m is reachable from here
+    cycles = first["cycles"]
+    loop.wait("8 cycles in room B", lambda: loop.planner.json()["cycles"] >= cycles + 8, 20, ("explore",))
+    kept = loop.planner.json()
+    assert kept["state"] == "done" and kept["waypoint"] is None, kept
+    assert "done is kept: the engine says exploring" in kept["reason"] and "m^2 of the map is new" in kept["reason"]
+    assert not waypoints.msgs and kept["transitions"] == first["transitions"], kept
+    robot.publish_map(two_rooms(reveal_m=2.0))
+    loop.wait("exploring again", lambda: loop.planner_state() == "exploring", 20, ("explore",))
+    reopened = loop.planner.json()
+    tr = reopened["transition"]
+    assert tr["from"] == "done" and tr["to"] == "exploring" and "the map gained 12.0" in tr["why"], tr
+    loop.wait("a waypoint", lambda: bool(waypoints.msgs), 10, ("explore",))
+    states = [s["state"] for s in loop.planner.all_json()]
+    first_done = states.index("done")
+    assert set(states[first_done:states.index("exploring", first_done)]) == {"done"}, states
+    assert "state done -> exploring: the map gained" in loop.logs["explore"].read_text()
+
+
+def test_a_stale_pose_gives_waiting_and_no_waypoint(ros, loop, fake):
+    """Two planner nodes on one scripted robot, one on TF and one on odometry; both explore.
+    The TF and the odometry stop: past ~transform_tolerance both say waiting, with the age, and
+    publish no waypoint; both come back when the pose does."""
+    geometry = import_ros_module("geometry_msgs.msg")
+    std = import_ros_module("std_msgs.msg")
+    robot = fake(two_rooms())
+    robot.pose = (7.0, 3.0)
+    wp_tf = loop.watch("/way_point", geometry.PointStamped)
+    wp_odom = loop.watch("/wp_odom", geometry.PointStamped)
+    odom_status = loop.watch("/explore_odom/status", std.String)
+    loop.planner_node(robot_base_frame=BASE, transform_tolerance=0.5)
+    loop.node("planner_node", "explore_odom", planner_frequency=4.0, pose_source="odom", odom_topic="/fake_odom",
+              waypoint_topic="/wp_odom", transform_tolerance=0.5)
+
+    def states() -> tuple[str, str]:
+        s = odom_status.json()
+        return loop.planner_state(), "" if s is None else s["state"]
+
+    both = ("explore", "explore_odom")
+    loop.wait("both exploring", lambda: states() == ("exploring", "exploring") and wp_tf.msgs and wp_odom.msgs,
+              90, both)
+    robot.tf_on = robot.odom_on = False
+    loop.wait("both waiting", lambda: states() == ("waiting", "waiting"), 10, both)
+    sent = len(wp_tf.msgs), len(wp_odom.msgs)
+    tf_reason, odom_reason = loop.planner.json()["reason"], odom_status.json()["reason"]
+    assert "the latest transform map -> fake_base is" in tf_reason and "~transform_tolerance 0.5 s" in tf_reason
+    assert "the odometry on /fake_odom is" in odom_reason and "s old" in odom_reason, odom_reason
+    time.sleep(1.5)
+    assert (len(wp_tf.msgs), len(wp_odom.msgs)) == sent and states() == ("waiting", "waiting")
+    robot.tf_on = robot.odom_on = True
+    loop.wait("both exploring again", lambda: states() == ("exploring", "exploring"), 10, both)
+    loop.wait("new waypoints", lambda: len(wp_tf.msgs) > sent[0] and len(wp_odom.msgs) > sent[1], 10, both)

@@ -9,7 +9,9 @@ origin's y), as :class:`~deepexplore.sensing.occupancy.OccupancyGrid` keeps them
 - :class:`MapState`: the latest ``/map`` with ``map_msgs/OccupancyGridUpdate`` patches applied
   (:func:`apply_patch`), the way explore_lite's costmap client applies them;
 - :func:`grid_fields` / :func:`changed_box`: what the simulator bridge puts in its messages;
-- :func:`plan_status`: the JSON of a :class:`~deepexplore.online.engine.Plan` for ``~status``.
+- :func:`plan_status`: the JSON of a :class:`~deepexplore.online.engine.Plan` for ``~status``;
+- :func:`map_change_m2`: how much a map has really changed since an earlier one (the node's
+  done is final until it has).
 """
 
 from __future__ import annotations
@@ -151,6 +153,40 @@ def _seconds(stamp: Any) -> float:
         if hasattr(stamp, s):
             return float(getattr(stamp, s)) + 1e-9 * float(getattr(stamp, ns, 0))
     return float(stamp)
+
+
+def _classes(grid: OccupancyGrid) -> np.ndarray:
+    """0 unknown, 1 free, 2 occupied for every cell of ``grid`` under its own thresholds."""
+    free_v, occ_v = grid.thresholds
+    d = grid.data
+    out = np.zeros(d.shape, dtype=np.int8)
+    out[(d >= 0) & (d <= free_v)] = 1
+    out[d >= occ_v] = 2
+    return out
+
+
+def map_change_m2(old: OccupancyGrid, new: OccupancyGrid) -> float:
+    """The area (m^2) of ``new`` that is new knowledge since ``old``: cells unknown (or outside)
+    in ``old`` and known in ``new``, and cells occupied in ``old`` and free in ``new`` (a door that
+    opened). A free cell turning occupied does not count (it cannot add a frontier), nor does a
+    cell going back to unknown. A grid of another resolution, or one not aligned to the old
+    grid's cells, counts as a whole new map (``inf``)."""
+    res = old.resolution
+    if abs(new.resolution - res) > 1e-9 * max(1.0, res):
+        return math.inf
+    dx, dy = (new.origin[0] - old.origin[0]) / res, (new.origin[1] - old.origin[1]) / res
+    ox, oy = round(dx), round(dy)
+    if abs(dx - ox) > 1e-3 or abs(dy - oy) > 1e-3:
+        return math.inf
+    before = np.zeros(new.data.shape, dtype=np.int8)  # old classes on new's cells; outside: unknown
+    # new cell (r, c) lies on old cell (r + oy, c + ox)
+    r0, c0 = max(0, -oy), max(0, -ox)
+    r1, c1 = min(new.height, old.height - oy), min(new.width, old.width - ox)
+    if r0 < r1 and c0 < c1:
+        before[r0:r1, c0:c1] = _classes(old)[r0 + oy:r1 + oy, c0 + ox:c1 + ox]
+    now = _classes(new)
+    gained = ((before == 0) & (now != 0)) | ((before == 2) & (now == 1))
+    return float(np.count_nonzero(gained)) * res * res
 
 
 def grid_fields(grid: OccupancyGrid) -> dict[str, Any]:

@@ -12,20 +12,23 @@ cycle; :class:`PlannerNode` only moves messages in and out of it.
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import threading
 import traceback
+from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from deepexplore.online.engine import ExplorationEngine, Plan
 from deepexplore.ros import import_ros_module
-from deepexplore.ros.convert import MapState, plan_status, pose2d, quaternion_of_yaw, yaw_of_quaternion
+from deepexplore.ros.convert import MapState, map_change_m2, plan_status, pose2d, quaternion_of_yaw, yaw_of_quaternion
 from deepexplore.ros.node import run_node
 from deepexplore.ros.params import PlannerParams
+from deepexplore.sensing.occupancy import OccupancyGrid
 
 
 @dataclass
@@ -33,10 +36,11 @@ class Actions:
     """What one cycle asks the node to do.
 
     ``state``: the engine's status (exploring, done, stuck) or the node's own (paused,
-    waiting: no map or no pose yet). ``waypoint``: publish it on ``~waypoint_topic``.
-    ``goal``: (x, y, yaw) to send to move_base (only when it changed or the last one ended).
-    ``cancel``: cancel the move_base goal. ``status``: the ``~status`` JSON; ``reason``: the
-    plan's reason, or why there is no plan.
+    waiting: no map or no pose yet, or a stale one; error: the engine raised). ``waypoint``:
+    publish it on ``~waypoint_topic``. ``goal``: (x, y, yaw) to send to move_base (only when it
+    changed or the last one ended). ``cancel``: cancel the move_base goal. ``status``: the
+    ``~status`` JSON (``doc``, as a dict); ``reason``: the plan's reason, or why there is no plan.
+    ``transition``: set when the state changed in this cycle (``from``, ``to``, ``why``, ``t``).
     """
 
     state: str
@@ -46,10 +50,30 @@ class Actions:
     waypoint: tuple[float, float] | None = None
     goal: tuple[float, float, float] | None = None
     cancel: bool = False
+    doc: dict = field(default_factory=dict)
+    transition: dict | None = None
+
+
+@dataclass
+class _Done:
+    """The exploration ended: the map it ended on and why."""
+
+    grid: OccupancyGrid
+    reason: str
+    stamp: float
 
 
 class PlannerCore:
-    """The node without ROS: feed it maps (:attr:`map`), call :meth:`step` with the pose."""
+    """The node without ROS: feed it maps (:attr:`map`), call :meth:`step` with the pose.
+
+    **Done is final** unless the map really changes: once the engine says done, the state stays
+    done (no waypoint, move_base cancelled) while the map has gained less than
+    ``~reopen_area`` m^2 of new knowledge since (:func:`~deepexplore.ros.convert.map_change_m2`).
+    The engine can otherwise leave done without any new knowledge: a pose that SLAM moves into
+    an inflated obstacle is snapped to another free cell, from which a frontier the disc robot
+    could not reach before is reachable, or an old blacklist entry expires. Every state change
+    is recorded with why (``transition`` in the status, a log line in the node).
+    """
 
     def __init__(self, params: PlannerParams, engine: ExplorationEngine | None = None) -> None:
         self.params = params
@@ -60,7 +84,10 @@ class PlannerCore:
         self._goal_sent: tuple[float, float, float] | None = None
         self._goal_active = False
         self._lock = threading.Lock()
+        self._done: _Done | None = None
         self.state = "waiting"
+        self.state_since = 0.0
+        self.transitions: deque[dict] = deque(maxlen=20)
         self.errors = 0
         self.cycles = 0
 
@@ -99,17 +126,35 @@ class PlannerCore:
                 self._goal_active = False
                 self._goal_sent = None
             wp = (float(pose[0]), float(pose[1])) if stop and pose is not None else None
-            return self._actions("paused", None, waypoint=wp, cancel=cancel,
+            return self._actions("paused", None, stamp, waypoint=wp, cancel=cancel,
                                  reason="call ~resume to continue")
         if grid is None:
-            return self._actions("waiting", None, reason=f"no map on {self.params.costmap_topic} yet")
+            return self._actions("waiting", None, stamp, reason=f"no map on {self.params.costmap_topic} yet")
         if pose is None:
-            return self._actions("waiting", None, reason=why_no_pose or "no robot pose yet")
+            why = why_no_pose or "no robot pose yet"
+            if self._done is not None:  # nothing to drive to anyway: a lost pose does not undo done
+                return self._keep_done(stamp, f"no pose ({why})")
+            return self._actions("waiting", None, stamp, reason=why)
         try:
             plan = self.engine.update(grid, pose, stamp)
         except Exception:  # noqa: BLE001 - a robot's node logs and goes on; the status counts it
             self.errors += 1
-            return self._actions("error", None, reason=traceback.format_exc(limit=8))
+            return self._actions("error", None, stamp, reason=traceback.format_exc(limit=8))
+        why = ""
+        if self._done is not None:
+            if plan.status == "done":
+                self._done = _Done(grid, self._done.reason, self._done.stamp)  # the engine agrees: this map is done
+            else:
+                change = map_change_m2(self._done.grid, grid)
+                if change < self.params.reopen_area:
+                    return self._keep_done(stamp, f"the engine says {plan.status} ({plan.reason}), but only "
+                                                  f"{change:.2f} m^2 of the map is new since done "
+                                                  f"(~reopen_area {self.params.reopen_area:g} m^2)")
+                why = (f"the map gained {change:.2f} m^2 since done (>= ~reopen_area "
+                       f"{self.params.reopen_area:g} m^2): {plan.reason}")
+                self._done = None
+        elif plan.status == "done":
+            self._done = _Done(grid, plan.reason, stamp)
         goal, cancel = None, False
         if plan.waypoint is not None:
             if self.params.use_move_base:
@@ -118,7 +163,14 @@ class PlannerCore:
             cancel = True  # done or stuck: explore_lite stops move_base too
             self._goal_active = False
             self._goal_sent = None
-        return self._actions(plan.status, plan, waypoint=plan.waypoint, goal=goal, cancel=cancel)
+        return self._actions(plan.status, plan, stamp, why=why, waypoint=plan.waypoint, goal=goal, cancel=cancel)
+
+    def _keep_done(self, stamp: float, note: str) -> Actions:
+        cancel = self.params.use_move_base and self._goal_active
+        if cancel:
+            self._goal_active = False
+            self._goal_sent = None
+        return self._actions("done", None, stamp, reason=f"{self._done.reason}; done is kept: {note}", cancel=cancel)
 
     def _goal_to_send(self, plan: Plan, pose: Sequence[float]) -> tuple[float, float, float] | None:
         gx, gy = plan.goal if plan.goal is not None else plan.waypoint
@@ -131,20 +183,30 @@ class PlannerCore:
         self._goal_active = True
         return self._goal_sent
 
-    def _actions(self, state: str, plan: Plan | None, reason: str = "", **kw) -> Actions:
-        self.state = state
+    def _actions(self, state: str, plan: Plan | None, stamp: float, reason: str = "", why: str = "",
+                 **kw) -> Actions:
+        transition = None
+        if state != self.state:
+            transition = {"from": self.state, "to": state, "why": why or (plan.reason if plan is not None else reason),
+                          "t": stamp}
+            self.transitions.append(transition)
+            self.state, self.state_since = state, stamp
         info = self.map.info
         grid = self.map.grid()
-        extra = {"state": state, "paused": self.paused, "planner": self.params.planner, "cycles": self.cycles,
-                 "errors": self.errors, "stats": dict(self.engine.stats),
+        extra = {"state": state, "state_since": self.state_since,
+                 "transition": self.transitions[-1] if self.transitions else None,
+                 "transitions": len(self.transitions), "paused": self.paused, "planner": self.params.planner,
+                 "cycles": self.cycles, "errors": self.errors, "stats": dict(self.engine.stats),
                  "map": {"frame_id": info.frame_id, "maps": info.maps, "updates": info.updates,
                          "updates_dropped": info.updates_dropped,
                          "width": grid.width if grid is not None else 0,
                          "height": grid.height if grid is not None else 0,
                          "resolution": grid.resolution if grid is not None else 0.0}}
         if plan is None:
-            extra["status"], extra["reason"] = state, reason
-        return Actions(state, plan_status(plan, **extra), plan.reason if plan is not None else reason, plan, **kw)
+            extra.update(status=state, reason=reason, waypoint=kw.get("waypoint"), goal=None)
+        doc = json.loads(plan_status(plan, **extra))
+        return Actions(state, json.dumps(doc), plan.reason if plan is not None else reason, plan,
+                       doc=doc, transition=transition, **kw)
 
 
 def marker_geometry(engine: ExplorationEngine, plan: Plan | None) -> dict[str, np.ndarray]:
@@ -188,6 +250,7 @@ class PlannerNode:
             rospy.Subscriber(params.updates_topic, numpy_msg(map_msgs.OccupancyGridUpdate), self._on_update,
                              queue_size=50)
         self._odom: tuple[float, float, float] | None = None
+        self._odom_at = 0.0
         self._odom_frame = ""
         self._tf = None
         if params.pose_source == "odom":
@@ -213,7 +276,6 @@ class PlannerNode:
             mb = import_ros_module("move_base_msgs.msg")
             self.msgs["MoveBaseGoal"], self.msgs["PoseStamped"] = mb.MoveBaseGoal, geometry_msgs.PoseStamped
             self.move_base = actionlib.SimpleActionClient(params.move_base_action, mb.MoveBaseAction)
-        self._last_state = ""
 
     def _setup_pause(self, std_msgs) -> None:
         rospy = self.rospy
@@ -261,27 +323,50 @@ class PlannerNode:
             self.rospy.logerr("ignoring a map update on %s: %s", self.params.updates_topic, exc)
 
     def _on_odom(self, msg) -> None:
+        stamp = msg.header.stamp.to_sec()
+        # An unstamped message (stamp 0) is as old as its arrival.
+        self._odom_at = stamp if stamp > 0 else self.rospy.get_time()
         self._odom = pose2d(msg.pose.pose)
         self._odom_frame = msg.header.frame_id.lstrip("/")
 
     def map_frame(self) -> str:
         return self.core.map.info.frame_id.lstrip("/") or self.params.global_frame
 
+    def _stale(self, age: float, what: str, fix: str) -> str:
+        """Why a pose of this ``age`` (seconds) is not used, or "" if it is fresh enough."""
+        tol = self.params.transform_tolerance
+        if tol <= 0 or age <= tol:
+            return ""
+        return f"{what} is {age:.2f} s old (more than ~transform_tolerance {tol:g} s): {fix}"
+
     def pose(self) -> tuple[tuple[float, float, float] | None, str]:
+        """The robot's (x, y, yaw) in the map frame, or (None, why): none yet, another frame, or
+        older than ``~transform_tolerance`` (a stopped odometry or TF must stop the waypoints
+        rather than let the node plan from where the robot was, as explore_lite's pose check)."""
         frame = self.map_frame()
+        rospy = self.rospy
         if self._tf is None:
             if self._odom is None:
                 return None, f"no odometry on {self.params.odom_topic} yet"
             if self._odom_frame and self._odom_frame != frame:
                 return None, (f"odometry on {self.params.odom_topic} is in frame {self._odom_frame!r}, the map in "
                               f"{frame!r}: publish it in the map frame, or set ~pose_source tf")
-            return self._odom, ""
-        rospy = self.rospy
+            stale = self._stale(rospy.get_time() - self._odom_at, f"the odometry on {self.params.odom_topic}",
+                                "is the odometry (or the state estimation) still running?")
+            return (None, stale) if stale else (self._odom, "")
         try:
             t = self._tf.lookup_transform(frame, self.params.robot_base_frame, rospy.Time(0),
                                           rospy.Duration(self.params.transform_tolerance))
         except Exception as exc:  # noqa: BLE001 - tf2's lookup, connectivity and extrapolation errors
             return None, f"no transform {frame} -> {self.params.robot_base_frame}: {exc}"
+        stamp = t.header.stamp.to_sec()
+        # stamp 0: a chain of static transforms only, which has no age
+        if stamp > 0:
+            stale = self._stale(rospy.get_time() - stamp, f"the latest transform {frame} -> "
+                                f"{self.params.robot_base_frame}", "is the robot's TF (odometry, SLAM) still "
+                                "being published?")
+            if stale:
+                return None, stale
         tr, q = t.transform.translation, t.transform.rotation
         return (tr.x, tr.y, yaw_of_quaternion(q.x, q.y, q.z, q.w)), ""
 
@@ -310,9 +395,9 @@ class PlannerNode:
         if act.state == "error":
             rospy.logerr_throttle(10.0, "the engine raised (%d so far); the node goes on: %s", self.core.errors,
                                   act.reason)
-        elif act.state != self._last_state:
-            rospy.loginfo("%s: %s", act.state, act.reason)
-        self._last_state = act.state
+        if act.transition is not None:
+            tr = act.transition
+            rospy.loginfo("state %s -> %s: %s", tr["from"], tr["to"], tr["why"])
         return act
 
     def _send_goal(self, goal: tuple[float, float, float], frame: str, now) -> None:
