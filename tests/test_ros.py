@@ -559,3 +559,36 @@ def test_a_stale_pose_gives_waiting_and_no_waypoint(ros, loop, fake):
     robot.tf_on = robot.odom_on = True
     loop.wait("both exploring again", lambda: states() == ("exploring", "exploring"), 10, both)
     loop.wait("new waypoints", lambda: len(wp_tf.msgs) > sent[0] and len(wp_odom.msgs) > sent[1], 10, both)
+
+
+def test_an_aborted_move_base_goal_is_blacklisted(ros, loop, fake):
+    """A move_base action server (here, in this process) that aborts every goal: each aborted
+    goal is blacklisted (explore_lite's rule) and never sent again (no later goal within
+    ~goal_tolerance of it); once the whole frontier is given up on, the node is done."""
+    import math
+
+    actionlib = import_ros_module("actionlib")
+    mb = import_ros_module("move_base_msgs.msg")
+    goals: list[tuple[float, float]] = []
+    server = actionlib.SimpleActionServer("/abort_mb", mb.MoveBaseAction, auto_start=False)
+
+    def on_goal() -> None:
+        g = server.accept_new_goal().target_pose.pose.position
+        goals.append((g.x, g.y))
+        server.set_aborted(mb.MoveBaseResult(), "no path to the goal (test server)")
+
+    server.register_goal_callback(on_goal)
+    server.start()
+    robot = fake(two_rooms())
+    robot.pose = (7.0, 3.0)  # room B, its frontier at x = 8 m, 6 m long
+    loop.planner_node(robot_base_frame=BASE, use_move_base=True, move_base_action="abort_mb", publish_waypoint=False)
+    loop.wait("3 aborted goals", lambda: len(goals) >= 3, 90, ("explore",))
+    loop.wait("done: every frontier goal given up", lambda: loop.planner_state() == "done", 60, ("explore",))
+    status = loop.planner.json()
+    assert status["stats"]["blacklisted"] >= len(goals) and status["move_base"]["aborted"] == len(goals), status
+    assert status["move_base"]["last"]["text"] == "no path to the goal (test server)", status
+    assert "blacklisted" in status["reason"], status
+    for i, g in enumerate(goals):
+        for later in goals[i + 1:]:
+            assert math.dist(g, later) > 0.4, goals  # never sent again (~goal_tolerance)
+    assert "move_base aborted the goal" in loop.logs["explore"].read_text()

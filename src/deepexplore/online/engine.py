@@ -740,6 +740,20 @@ class ExplorationEngine:
             reason += "; back at the start"
         return Plan("done", reason)
 
+    def blacklist(self, goal: Sequence[float]) -> None:
+        """Never choose ``goal`` ((x, y) metres in the map frame) again, nor a node or frontier
+        cell within ``blacklist_radius`` of it: a goal the robot's controller gave up on (a
+        move_base abort; explore_lite blacklists it too). Takes effect from the next
+        :meth:`update`; call it between updates, not from another thread during one."""
+        x, y = float(goal[0]), float(goal[1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"a blacklisted goal must be a finite (x, y) in metres, got {tuple(goal)!r}")
+        self.blacklist_m.append((x, y))
+        self.stats["blacklisted"] += 1
+        if self.state is not None:
+            self._mark_blacklisted()
+            self._planner_stale = True  # its committed goal may be the one given up on
+
     # ------------------------------------------------------------------ visualisation
     def frontiers_m(self) -> np.ndarray:
         """(M, 2) map-frame centres in metres of the current frontier blocks (all of them)."""

@@ -54,6 +54,12 @@ class Actions:
     transition: dict | None = None
 
 
+#: actionlib_msgs/GoalStatus codes -> the names ``~status`` uses for a finished move_base goal.
+GOAL_OUTCOMES = {2: "preempted", 3: "succeeded", 4: "aborted", 5: "rejected", 8: "recalled", 9: "lost"}
+#: The outcomes that mean move_base could not reach the goal: blacklisted, never sent again.
+FAILED_OUTCOMES = ("aborted", "rejected")
+
+
 @dataclass
 class _Done:
     """The exploration ended: the map it ended on and why."""
@@ -85,6 +91,9 @@ class PlannerCore:
         self._goal_active = False
         self._lock = threading.Lock()
         self._done: _Done | None = None
+        self._failed: list[tuple[float, float]] = []  # goals move_base gave up on, for the engine's blacklist
+        self.goal_counts: dict[str, int] = {"sent": 0}
+        self.last_goal: dict | None = None
         self.state = "waiting"
         self.state_since = 0.0
         self.transitions: deque[dict] = deque(maxlen=20)
@@ -106,10 +115,20 @@ class PlannerCore:
             self._stop_pending = False
             self._goal_sent = None  # send the goal again
 
-    def goal_finished(self) -> None:
-        """move_base reached a terminal state for the goal last sent (succeeded, aborted...)."""
+    def goal_finished(self, outcome: str = "succeeded", goal: Sequence[float] | None = None,
+                      text: str = "") -> None:
+        """move_base reached a terminal state for ``goal`` (default: the goal last sent).
+        ``outcome`` is the state's name (:data:`GOAL_OUTCOMES`); an ``aborted`` or ``rejected``
+        goal is blacklisted in the engine at the next cycle (explore_lite does the same), so it
+        is not sent again. Safe from actionlib's threads."""
         with self._lock:
             self._goal_active = False
+            self.goal_counts[outcome] = self.goal_counts.get(outcome, 0) + 1
+            where = goal if goal is not None else self._goal_sent
+            self.last_goal = {"goal": None if where is None else [float(where[0]), float(where[1])],
+                              "outcome": outcome, "text": text}
+            if outcome in FAILED_OUTCOMES and where is not None:
+                self._failed.append((float(where[0]), float(where[1])))
 
     # ------------------------------------------------------------------ one cycle
     def step(self, pose: Sequence[float] | None, stamp: float, why_no_pose: str = "") -> Actions:
@@ -135,6 +154,10 @@ class PlannerCore:
             if self._done is not None:  # nothing to drive to anyway: a lost pose does not undo done
                 return self._keep_done(stamp, f"no pose ({why})")
             return self._actions("waiting", None, stamp, reason=why)
+        with self._lock:
+            failed, self._failed = self._failed, []
+        for goal in failed:  # here, on the engine's thread: blacklist() must not run during an update
+            self.engine.blacklist(goal)
         try:
             plan = self.engine.update(grid, pose, stamp)
         except Exception:  # noqa: BLE001 - a robot's node logs and goes on; the status counts it
@@ -175,12 +198,18 @@ class PlannerCore:
     def _goal_to_send(self, plan: Plan, pose: Sequence[float]) -> tuple[float, float, float] | None:
         gx, gy = plan.goal if plan.goal is not None else plan.waypoint
         yaw = math.atan2(gy - float(pose[1]), gx - float(pose[0]))
+        tol = self.params.goal_tolerance
         last = self._goal_sent
-        if last is not None and self._goal_active and \
-                math.hypot(gx - last[0], gy - last[1]) <= self.params.goal_tolerance:
+        if last is not None and self._goal_active and math.hypot(gx - last[0], gy - last[1]) <= tol:
             return None
-        self._goal_sent = (float(gx), float(gy), yaw)
-        self._goal_active = True
+        with self._lock:
+            # An abort that arrived during this cycle's engine call is blacklisted only at the
+            # next cycle: until then the goal given up on must not go out again.
+            if any(math.hypot(gx - fx, gy - fy) <= tol for fx, fy in self._failed):
+                return None
+            self._goal_sent = (float(gx), float(gy), yaw)
+            self._goal_active = True
+            self.goal_counts["sent"] += 1
         return self._goal_sent
 
     def _actions(self, state: str, plan: Plan | None, stamp: float, reason: str = "", why: str = "",
@@ -197,6 +226,7 @@ class PlannerCore:
                  "transition": self.transitions[-1] if self.transitions else None,
                  "transitions": len(self.transitions), "paused": self.paused, "planner": self.params.planner,
                  "cycles": self.cycles, "errors": self.errors, "stats": dict(self.engine.stats),
+                 "move_base": {**self.goal_counts, "last": self.last_goal} if self.params.use_move_base else None,
                  "map": {"frame_id": info.frame_id, "maps": info.maps, "updates": info.updates,
                          "updates_dropped": info.updates_dropped,
                          "width": grid.width if grid is not None else 0,
@@ -404,14 +434,22 @@ class PlannerNode:
         if not self.move_base.wait_for_server(self.rospy.Duration(0.05)):
             self.rospy.logwarn_throttle(10.0, "no move_base action server on %s: the goal waits",
                                         self.params.move_base_action)
-            self.core.goal_finished()  # send it again next cycle
+            self.core.goal_finished("no_server")  # not a failure of the goal: send it again next cycle
             return
         g = self.msgs["MoveBaseGoal"]()
         g.target_pose.header.frame_id, g.target_pose.header.stamp = frame, now
         p = g.target_pose.pose
         p.position.x, p.position.y = goal[0], goal[1]
         p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quaternion_of_yaw(goal[2])
-        self.move_base.send_goal(g, done_cb=lambda _state, _result: self.core.goal_finished())
+        def done(state: int, _result) -> None:
+            outcome = GOAL_OUTCOMES.get(int(state), f"state {int(state)}")
+            text = self.move_base.get_goal_status_text() if outcome in FAILED_OUTCOMES else ""
+            if outcome in FAILED_OUTCOMES:
+                self.rospy.logwarn("move_base %s the goal (%.2f, %.2f)%s: blacklisted", outcome, goal[0], goal[1],
+                                   f" ({text})" if text else "")
+            self.core.goal_finished(outcome, goal[:2], text)
+
+        self.move_base.send_goal(g, done_cb=done)
 
     def _publish_markers(self, plan: Plan, frame: str, now) -> None:
         geo = marker_geometry(self.core.engine, plan)
