@@ -192,7 +192,7 @@ def same_but_wall_clock(a: list[dict], b: list[dict]) -> None:
 
 
 @pytest.mark.ray
-def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path):
+def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path, monkeypatch):
     """Generated maps built on the workers and a map file only the driver can read (a path relative
     to the driver's directory), shipped: the records equal the local run's but for wall-clock times."""
     from deepexplore.maps import load_map
@@ -202,15 +202,16 @@ def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path):
     save_ros_map(load_map("generated:7"), tmp_path / "maps" / "seven.yaml")
     for seed in (0, 1):
         save_ros_map(load_map(f"generated:{seed}"), tmp_path / "maps" / f"g{seed}.yaml")
+    monkeypatch.chdir(tmp_path)  # the local pool runs here, in-process; the driver on the cluster in a process
     runs = {}
-    for name, extra in (("local", ["--workers", "2"]), ("ray", ["--address", cluster.address])):
-        for maps in ("generated:0-2", "maps"):
-            out = f"{name}-{maps.replace(':', '')}.json"
-            r = cli(["benchmark", "--maps", maps, "--n", "3", "--planners", "nearest,utility", *SMALL,
-                     "--json", out, *extra], cwd=tmp_path)
-            assert r.returncode == 0, r.stderr
-            runs[name, maps] = episodes(tmp_path / out)
-    assert "with Ray tasks on the cluster at" in r.stdout
+    for maps in ("generated:0-2", "maps"):
+        args = ["benchmark", "--maps", maps, "--n", "3", "--planners", "nearest,utility", *SMALL, "--json"]
+        assert main(args + [f"local-{maps.replace(':', '')}.json", "--workers", "2"]) == 0
+        r = cli(args + [f"ray-{maps.replace(':', '')}.json", "--address", cluster.address], cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert "with Ray tasks on the cluster at" in r.stdout
+        runs["local", maps], runs["ray", maps] = (episodes(tmp_path / f"{name}-{maps.replace(':', '')}.json")
+                                                  for name in ("local", "ray"))
     for maps in ("generated:0-2", "maps"):
         same_but_wall_clock(runs["local", maps], runs["ray", maps])
         assert all(rec["end_reason"] == "done" for rec in runs["ray", maps])
@@ -251,7 +252,9 @@ def test_both_nodes_play_and_a_worker_dying_twice_costs_one_episode(cluster):
 
 @pytest.mark.ray
 def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retried(cluster, tmp_path):
-    args = ["benchmark", "--maps", "generated:0-23", "--n", "24", "--planners", "nearest,utility", *SMALL,
+    # nbvp: episodes of ~0.5 s, so that the run is still going when the signal comes and a worker is
+    # caught playing one.
+    args = ["benchmark", "--maps", "generated:0-11", "--n", "12", "--planners", "nearest,nbvp:seed=1", *SMALL,
             "--json", "out.json", "--address", cluster.address]
     log = tmp_path / "out.json.partial.jsonl"
     proc = subprocess.Popen(CLI + args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -262,7 +265,7 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
     saved = log.read_text().count("\n") - 1
-    assert 2 <= saved < 48 and f"interrupted (SIGTERM): {saved} of 48 episodes saved" in err
+    assert 2 <= saved < 24 and f"interrupted (SIGTERM): {saved} of 24 episodes saved" in err
     deadline = time.monotonic() + 20  # cancelled with force: no worker goes on playing
     while _running_episodes(str(cluster.root)) and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -281,9 +284,9 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     out, err = proc.communicate(timeout=180)
     assert killed is not None, "no worker was caught playing an episode"
     assert proc.returncode == 0, err
-    assert f"resuming: {saved} of 48 episodes already in" in err
+    assert f"resuming: {saved} of 24 episodes already in" in err
     records = episodes(tmp_path / "out.json")
-    assert len(records) == 48 and all(r["end_reason"] == "done" for r in records)
+    assert len(records) == 24 and all(r["end_reason"] == "done" for r in records)
 
 
 @pytest.mark.ray
