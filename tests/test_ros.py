@@ -592,3 +592,70 @@ def test_an_aborted_move_base_goal_is_blacklisted(ros, loop, fake):
         for later in goals[i + 1:]:
             assert math.dist(g, later) > 0.4, goals  # never sent again (~goal_tolerance)
     assert "move_base aborted the goal" in loop.logs["explore"].read_text()
+
+
+SLEEPY = """
+import sys, time
+import deepexplore.online.engine as engine
+make = engine.make_planner
+
+def sleepy(spec):  # the configured planner, sleeping SLEEP s in every decision
+    planner = make(spec)
+    decide = planner.plan
+    planner.plan = lambda state: (time.sleep(SLEEP), decide(state))[1]
+    return planner
+
+engine.make_planner = sleepy
+from deepexplore.ros.planner_node import main
+sys.exit(main())
+"""
+
+
+def test_a_slow_planner_keeps_the_status_at_its_rate_and_warns(ros, loop, fake):
+    """A planner that sleeps 3 s in every decision, the node at 4 Hz with a 1 s budget: ~status
+    goes on at about its rate while the cycle runs, says the planner is deciding and for how
+    long, the log warns past the budget, and the waypoint still comes when the cycle ends."""
+    geometry = import_ros_module("geometry_msgs.msg")
+    waypoints = loop.watch("/way_point", geometry.PointStamped)
+    robot = fake(two_rooms())
+    robot.pose = (7.0, 3.0)
+    loop.start("explore", [sys.executable, "-c", SLEEPY.replace("SLEEP", "3.0"), "__name:=explore",
+                           "_planner_frequency:=4.0", "_planning_budget:=1.0", f"_robot_base_frame:={BASE}"])
+
+    def deciding() -> bool:
+        s = loop.planner.json()
+        return bool(s and s.get("planning", {}).get("busy") and "planner is deciding" in s["planning"]["activity"])
+
+    loop.wait("a status while the planner decides", deciding, 90, ("explore",))
+    n0, t0 = len(loop.planner.msgs), time.monotonic()
+    time.sleep(2.0)
+    busy = [s for s in loop.planner.all_json()[n0:] if s.get("planning", {}).get("busy")]
+    rate = len(loop.planner.msgs[n0:]) / (time.monotonic() - t0)
+    assert rate >= 2.0 and len(busy) >= 4, (rate, busy[-1:])  # 4 Hz, less what the 2 shared cores cost
+    over = [s for s in busy if s["planning"]["over_budget"]]
+    assert over and over[-1]["planning"]["busy_s"] > 1.0 and over[-1]["planning"]["budget_s"] == 1.0, busy[-1]
+    loop.wait("a waypoint after the slow decision", lambda: bool(waypoints.msgs), 30, ("explore",))
+    loop.wait("the budget warning", lambda: "~planning_budget 1 s" in loop.logs["explore"].read_text(), 10)
+    log = loop.logs["explore"].read_text()
+    assert "has run" in log and "now: the nearest planner is deciding" in log, log[-2000:]
+
+
+def test_a_rejected_map_shows_in_the_status(ros, loop, fake):
+    """A rotated map first: waiting, and the status says the map was rejected and why. A good
+    map: exploring. A rotated one again: the node plans on the good one, and the status says so."""
+    robot = fake(two_rooms())
+    robot.pose = (7.0, 3.0)
+    robot.publish_map(two_rooms(), yaw=0.3)
+    loop.planner_node(robot_base_frame=BASE)
+    loop.wait("a status", lambda: loop.planner.json() is not None, 90, ("explore",))
+    s = loop.planner.json()
+    assert s["state"] == "waiting" and s["map"]["rejected"] == 1 and s["map"]["maps"] == 0, s
+    assert "the last one was rejected (map: the grid's origin has yaw 0.3 rad" in s["reason"], s["reason"]
+    robot.publish_map(two_rooms())
+    loop.wait("exploring on the good map", lambda: loop.planner_state() == "exploring", 30, ("explore",))
+    robot.publish_map(two_rooms(), yaw=0.3)
+    loop.wait("the second rejection", lambda: loop.planner.json()["map"]["rejected"] == 2, 10, ("explore",))
+    s = loop.planner.json()
+    assert s["state"] == "exploring" and s["map"]["rejected_last"], s
+    assert "the newest map on /map was rejected (map: the grid's origin has yaw" in s["reason"], s["reason"]
+    assert "planning on the one before" in s["reason"]

@@ -89,6 +89,9 @@ class MapInfo:
     updates: int = 0
     updates_dropped: int = 0
     cells_dropped: int = 0
+    rejected: int = 0           # maps and updates refused (a GridError: bad size, resolution, rotated origin)
+    last_rejection: str = ""    # why the last one was refused
+    rejected_last: bool = False  # the newest map message was refused: the grid in use is an older one
 
 
 class MapState:
@@ -108,9 +111,15 @@ class MapState:
         self._lock = threading.Lock()
 
     def set_map(self, msg: Any) -> OccupancyGrid:
-        """Take a full ``nav_msgs/OccupancyGrid``; a bad one raises GridError and changes nothing."""
-        grid = grid_from_msg(msg, self.free_thresh, self.occupied_thresh)
+        """Take a full ``nav_msgs/OccupancyGrid``; a bad one raises GridError, is counted in
+        ``info.rejected`` (with ``info.last_rejection``) and changes nothing else."""
+        try:
+            grid = grid_from_msg(msg, self.free_thresh, self.occupied_thresh)
+        except ValueError as exc:
+            self._reject(f"map: {exc}")
+            raise
         with self._lock:
+            self.info.rejected_last = False
             self._grid = grid
             self.info.frame_id = str(getattr(msg.header, "frame_id", ""))
             self.info.stamp = _seconds(getattr(msg.header, "stamp", None))
@@ -127,7 +136,11 @@ class MapState:
             if grid is None:
                 self.info.updates_dropped += 1
                 return False
-            data, dropped = apply_patch(grid.data, msg.x, msg.y, msg.width, msg.height, msg.data)
+            try:
+                data, dropped = apply_patch(grid.data, msg.x, msg.y, msg.width, msg.height, msg.data)
+            except ValueError as exc:
+                self._reject_locked(f"map update: {exc}")
+                raise
             self._grid = OccupancyGrid(data, grid.resolution, grid.origin, grid.free_thresh, grid.occupied_thresh)
             self.info.updates += 1
             self.info.cells_dropped += dropped
@@ -135,6 +148,15 @@ class MapState:
             self.info.stamp = max(self.info.stamp, stamp)
             self.version += 1
             return True
+
+    def _reject(self, why: str) -> None:
+        with self._lock:
+            self._reject_locked(why)
+
+    def _reject_locked(self, why: str) -> None:
+        self.info.rejected += 1
+        self.info.last_rejection = why
+        self.info.rejected_last = True
 
     def grid(self) -> OccupancyGrid | None:
         """The current map (None before the first ``/map``)."""

@@ -128,6 +128,7 @@ class PlannerParams(_Params):
     free_thresh: float = 0.196          # map values <= 100 * this are free (map_server)
     occupied_thresh: float = 0.65       # map values >= 100 * this are occupied (map_server)
     reopen_area: float = 1.0            # m^2 of new map knowledge after done that lets the engine reopen it
+    planning_budget: float = 2.0        # s; a planning cycle that runs longer is warned about (and shown in ~status)
 
     def __post_init__(self) -> None:
         try:
@@ -147,6 +148,7 @@ class PlannerParams(_Params):
         _non_negative("transform_tolerance", self.transform_tolerance, "seconds")
         _non_negative("goal_tolerance", self.goal_tolerance, "metres")
         _non_negative("reopen_area", self.reopen_area, "square metres")
+        _positive("planning_budget", self.planning_budget, "seconds")
         for key in ("robot_radius", "min_frontier_size", "snap_radius", "blacklist_radius"):
             _non_negative(key, getattr(self, key), "metres")
         _non_negative("planning_cell", self.planning_cell, "metres (0: chosen from the map)")

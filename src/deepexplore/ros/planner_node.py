@@ -16,6 +16,7 @@ import json
 import math
 import sys
 import threading
+import time
 import traceback
 from collections import deque
 from collections.abc import Sequence
@@ -99,6 +100,15 @@ class PlannerCore:
         self.transitions: deque[dict] = deque(maxlen=20)
         self.errors = 0
         self.cycles = 0
+        self.activity = "idle"  # what this cycle is doing, for a ~status published while it runs
+        planner = self.engine.planner
+        decide, name = planner.plan, getattr(planner, "name", params.planner)
+
+        def plan(state):
+            self.activity = f"the {name} planner is deciding (the grid, frontiers and graph are up to date)"
+            return decide(state)
+
+        planner.plan = plan  # the engine calls its planner's plan(): this says when the decision starts
 
     # ------------------------------------------------------------------ commands (any thread)
     def pause(self) -> None:
@@ -148,7 +158,11 @@ class PlannerCore:
             return self._actions("paused", None, stamp, waypoint=wp, cancel=cancel,
                                  reason="call ~resume to continue")
         if grid is None:
-            return self._actions("waiting", None, stamp, reason=f"no map on {self.params.costmap_topic} yet")
+            info = self.map.info
+            topic = self.params.costmap_topic
+            why = (f"no usable map on {topic} yet: the last one was rejected ({info.last_rejection})"
+                   if info.rejected else f"no map on {topic} yet")
+            return self._actions("waiting", None, stamp, reason=why)
         if pose is None:
             why = why_no_pose or "no robot pose yet"
             if self._done is not None:  # nothing to drive to anyway: a lost pose does not undo done
@@ -158,11 +172,14 @@ class PlannerCore:
             failed, self._failed = self._failed, []
         for goal in failed:  # here, on the engine's thread: blacklist() must not run during an update
             self.engine.blacklist(goal)
+        self.activity = "the engine is updating the planning grid, frontiers and graph"
         try:
             plan = self.engine.update(grid, pose, stamp)
         except Exception:  # noqa: BLE001 - a robot's node logs and goes on; the status counts it
             self.errors += 1
             return self._actions("error", None, stamp, reason=traceback.format_exc(limit=8))
+        finally:
+            self.activity = "idle"
         why = ""
         if self._done is not None:
             if plan.status == "done":
@@ -220,6 +237,13 @@ class PlannerCore:
                           "t": stamp}
             self.transitions.append(transition)
             self.state, self.state_since = state, stamp
+        doc = self.document(state, plan, reason, kw.get("waypoint"))
+        return Actions(state, json.dumps(doc), plan.reason if plan is not None else reason, plan,
+                       doc=doc, transition=transition, **kw)
+
+    def document(self, state: str, plan: Plan | None = None, reason: str = "",
+                 waypoint: tuple[float, float] | None = None) -> dict:
+        """The ``~status`` document for ``state`` (and ``plan``, if any), without changing anything."""
         info = self.map.info
         grid = self.map.grid()
         extra = {"state": state, "state_since": self.state_since,
@@ -231,12 +255,16 @@ class PlannerCore:
                          "updates_dropped": info.updates_dropped,
                          "width": grid.width if grid is not None else 0,
                          "height": grid.height if grid is not None else 0,
-                         "resolution": grid.resolution if grid is not None else 0.0}}
+                         "resolution": grid.resolution if grid is not None else 0.0,
+                         "rejected": info.rejected, "last_rejection": info.last_rejection,
+                         "rejected_last": info.rejected_last}}
         if plan is None:
-            extra.update(status=state, reason=reason, waypoint=kw.get("waypoint"), goal=None)
+            extra.update(status=state, reason=reason, waypoint=waypoint, goal=None)
         doc = json.loads(plan_status(plan, **extra))
-        return Actions(state, json.dumps(doc), plan.reason if plan is not None else reason, plan,
-                       doc=doc, transition=transition, **kw)
+        if info.rejected_last and grid is not None:
+            doc["reason"] = (f"{doc.get('reason', '')}; the newest map on {self.params.costmap_topic} was rejected "
+                             f"({info.last_rejection}): planning on the one before")
+        return doc
 
 
 def marker_geometry(engine: ExplorationEngine, plan: Plan | None) -> dict[str, np.ndarray]:
@@ -306,6 +334,14 @@ class PlannerNode:
             mb = import_ros_module("move_base_msgs.msg")
             self.msgs["MoveBaseGoal"], self.msgs["PoseStamped"] = mb.MoveBaseGoal, geometry_msgs.PoseStamped
             self.move_base = actionlib.SimpleActionClient(params.move_base_action, mb.MoveBaseAction)
+        self.frequency = params.planner_frequency
+        self._status_lock = threading.Lock()
+        self._last_doc: dict = {}
+        self._job: tuple = (None, "", 0.0)
+        self._job_ready = threading.Event()
+        self._idle = threading.Event()
+        self._idle.set()
+        self._busy_since: float | None = None
 
     def _setup_pause(self, std_msgs) -> None:
         rospy = self.rospy
@@ -341,7 +377,7 @@ class PlannerNode:
     def _on_map(self, msg) -> None:
         try:
             self.core.map.set_map(msg)
-        except ValueError as exc:
+        except ValueError as exc:  # counted by MapState: ~status shows it (map.rejected, the reason)
             self.rospy.logerr("ignoring the map on %s: %s", self.params.costmap_topic, exc)
 
     def _on_update(self, msg) -> None:
@@ -401,10 +437,15 @@ class PlannerNode:
         return (tr.x, tr.y, yaw_of_quaternion(q.x, q.y, q.z, q.w)), ""
 
     # ------------------------------------------------------------------ the loop
-    def cycle(self) -> Actions:
+    def cycle(self, pose: tuple[float, float, float] | None = None, why: str = "",
+              stamp: float | None = None, looked_up: bool = False) -> Actions:
+        """One planning cycle: the pose (looked up here unless ``looked_up``), the engine, then
+        every output. The spin loop runs it on the planning thread."""
         rospy = self.rospy
-        pose, why = self.pose()
-        act = self.core.step(pose, rospy.get_time(), why)
+        if not looked_up:
+            pose, why = self.pose()
+        t0 = time.monotonic()
+        act = self.core.step(pose, rospy.get_time() if stamp is None else stamp, why)
         frame = self.map_frame()
         now = rospy.Time.now()
         if act.waypoint is not None and self.params.publish_waypoint:
@@ -417,6 +458,12 @@ class PlannerNode:
                 self.move_base.cancel_all_goals()
             if act.goal is not None:
                 self._send_goal(act.goal, frame, now)
+        took = time.monotonic() - t0
+        act.doc["planning"] = {"busy": False, "activity": "idle", "last_cycle_s": round(took, 4),
+                               "budget_s": self.params.planning_budget}
+        act.status = json.dumps(act.doc)
+        with self._status_lock:
+            self._last_doc = act.doc
         self.pub_status.publish(self.msgs["String"](data=act.status))
         if act.plan is not None:
             self.pub_time.publish(self.msgs["Float64"](data=act.plan.total_s))
@@ -475,11 +522,65 @@ class PlannerNode:
         self.pub_markers[0].publish(frontiers)
         self.pub_markers[1].publish(graph)
 
-    def spin(self) -> None:
+    def _plan_loop(self) -> None:
+        """The planning thread: one cycle per job the spin loop hands over."""
         rospy = self.rospy
-        rate = rospy.Rate(self.params.planner_frequency)
         while not rospy.is_shutdown():
-            self.cycle()
+            if not self._job_ready.wait(0.5):
+                continue
+            self._job_ready.clear()
+            pose, why, stamp = self._job
+            self._busy_since = time.monotonic()
+            try:
+                self.cycle(pose, why, stamp, looked_up=True)
+            except Exception:  # noqa: BLE001 - a failed publish must not end the planning thread
+                rospy.logerr("planning cycle failed: %s", traceback.format_exc(limit=8))
+            finally:
+                took = time.monotonic() - self._busy_since
+                self._busy_since = None
+                self._idle.set()
+            if took > self.params.planning_budget:
+                rospy.logwarn("planning cycle %d took %.1f s (~planning_budget %g s)", self.core.cycles, took,
+                              self.params.planning_budget)
+
+    def busy_status(self, busy_s: float) -> str:
+        """The last ``~status`` with what the running cycle does and for how long (``planning``)."""
+        with self._status_lock:
+            doc = dict(self._last_doc)
+        if not doc:
+            doc = self.core.document(self.core.state, reason="the first planning cycle is running")
+        budget = self.params.planning_budget
+        doc["planning"] = {"busy": True, "activity": self.core.activity, "busy_s": round(busy_s, 3),
+                           "cycle": self.core.cycles, "budget_s": budget, "over_budget": busy_s > budget}
+        return json.dumps(doc)
+
+    def spin(self) -> None:
+        """The node's loop at ``~planner_frequency``: hand a cycle (with the pose looked up here)
+        to the planning thread when it is free; while it is busy, publish ``~status`` with what
+        it is doing and warn once it runs past ``~planning_budget``. So a slow engine call (a
+        large map, the first call of a learned planner) never silences the status."""
+        rospy = self.rospy
+        worker = threading.Thread(target=self._plan_loop, name="planning", daemon=True)
+        worker.start()
+        frequency = self.frequency
+        rate = rospy.Rate(frequency)
+        while not rospy.is_shutdown():
+            since = self._busy_since
+            if self._idle.is_set():
+                pose, why = self.pose()
+                self._job = (pose, why, rospy.get_time())
+                self._idle.clear()
+                self._job_ready.set()
+            elif since is not None:
+                busy = time.monotonic() - since
+                self.pub_status.publish(self.msgs["String"](data=self.busy_status(busy)))
+                if busy > self.params.planning_budget:
+                    rospy.logwarn_throttle(5.0, "planning cycle %d has run %.1f s (~planning_budget %g s), the "
+                                           "robot gets no new waypoint until it ends; now: %s", self.core.cycles,
+                                           busy, self.params.planning_budget, self.core.activity)
+            if self.frequency != frequency:
+                frequency = self.frequency
+                rate = rospy.Rate(frequency)
             try:
                 rate.sleep()
             except rospy.ROSInterruptException:
