@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 
+import deepexplore
 from deepexplore.bench.cluster import ClusterError, connect
 from deepexplore.cli import main
 
@@ -193,8 +194,9 @@ def same_but_wall_clock(a: list[dict], b: list[dict]) -> None:
 
 @pytest.mark.ray
 def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path, monkeypatch):
-    """Generated maps built on the workers and a map file only the driver can read (a path relative
-    to the driver's directory), shipped: the records equal the local run's but for wall-clock times."""
+    """Generated maps built on the workers; map files and a policy file only the driver can read
+    (paths relative to the driver's directory), shipped: the records equal the local run's but for
+    wall-clock times."""
     from deepexplore.maps import load_map
     from deepexplore.maps.loaders import save_ros_map
 
@@ -202,10 +204,13 @@ def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path, monke
     save_ros_map(load_map("generated:7"), tmp_path / "maps" / "seven.yaml")
     for seed in (0, 1):
         save_ros_map(load_map(f"generated:{seed}"), tmp_path / "maps" / f"g{seed}.yaml")
+    # A policy file only the driver can read, too (relative, like the maps): shipped as well.
+    shutil.copy(Path(deepexplore.__file__).parent / "checkpoints" / "drl_compact.pt", tmp_path / "policy.pt")
     monkeypatch.chdir(tmp_path)  # the local pool runs here, in-process; the driver on the cluster in a process
     runs = {}
-    for maps in ("generated:0-2", "maps"):
-        args = ["benchmark", "--maps", maps, "--n", "3", "--planners", "nearest,utility", *SMALL, "--json"]
+    for maps, planners in (("generated:0-2", ["nearest,utility"]),
+                           ("maps", ["nearest,utility,drl", "--checkpoint", "policy.pt"])):
+        args = ["benchmark", "--maps", maps, "--n", "3", "--planners", *planners, *SMALL, "--json"]
         assert main(args + [f"local-{maps.replace(':', '')}.json", "--workers", "2"]) == 0
         r = cli(args + [f"ray-{maps.replace(':', '')}.json", "--address", cluster.address], cwd=tmp_path)
         assert r.returncode == 0, r.stderr
@@ -217,7 +222,8 @@ def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path, monke
         assert all(rec["end_reason"] == "done" for rec in runs["ray", maps])
     # The shipped maps are the files: g0.yaml plays like generated:0 (same cells, same start).
     local = {r["planner"]: r["distance"] for r in runs["local", "generated:0-2"] if r["map"] == "generated:0"}
-    assert {r["planner"]: r["distance"] for r in runs["ray", "maps"] if r["map"] == "maps/g0.yaml"} == local
+    assert {r["planner"]: r["distance"] for r in runs["ray", "maps"]
+            if r["map"] == "maps/g0.yaml" and r["planner"] != "drl"} == local
 
 
 @pytest.mark.ray

@@ -12,6 +12,9 @@ what a cluster needs:
   spec; a map file (PNG, ROS YAML + image) is read by the driver, which may be the only
   machine that has it, and its ``GridMap`` is shipped through Ray's object store, put once
   and shared by that map's episodes;
+* policy files: a ``--checkpoint`` (``planner_kwargs``' ``checkpoint``) that is a file here
+  is shipped the same way and written once per worker node (a settings-embedded path,
+  ``drl:checkpoint=PATH``, must be readable on every node);
 * a worker that dies (killed, out of memory, its node lost) is retried once by Ray
   (``max_retries=1``); a second loss gives an error record for that episode alone;
 * leaving early (an interrupt, the caller stopping) ends every queued and running task (the
@@ -25,12 +28,17 @@ commands fail the same way, with the fix in the message, when no cluster answers
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import os
 import signal
 import socket
+import tempfile
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deepexplore.maps import GridMap, load_map
@@ -121,16 +129,49 @@ def is_generated(spec: str) -> bool:
 
 
 _worker_ready = False
+_local_copies: dict[str, str] = {}  # in a worker: the driver's path of a shipped file -> this node's copy
 
 
-def _episode_task(run_job: Callable[..., dict], job: Job, gridmap: GridMap | None) -> dict:
-    """One episode in a Ray worker: the local pool's worker set-up once per process, then ``run_job``."""
+def _episode_task(run_job: Callable[..., dict], job: Job, gridmap: GridMap | None, files: dict[str, Any]) -> dict:
+    """One episode in a Ray worker: the local pool's worker set-up once per process, the shipped
+    files of ``job`` written on this node (``files``: the driver's path -> object-store reference),
+    then ``run_job``."""
     global _worker_ready
     if not _worker_ready:
         from deepexplore.bench.runner import _init_worker
         _init_worker()
         _worker_ready = True
+    if files:
+        job = dataclasses.replace(job, planner_kwargs=tuple(
+            (name, {**kw, "checkpoint": _local_copy(kw["checkpoint"], files[kw["checkpoint"]])}
+             if kw.get("checkpoint") in files else kw) for name, kw in job.planner_kwargs))
     return run_job(job, gridmap)
+
+
+def _local_copy(path: str, ref: Any) -> str:
+    """This node's copy of the driver's file ``path``, written once (named by its content, so
+    the workers of a node share one copy and a changed file is never mistaken for the old one)."""
+    if path not in _local_copies:
+        import ray
+        data = ray.get(ref)
+        folder = Path(tempfile.gettempdir()) / "deepexplore-shipped"
+        folder.mkdir(exist_ok=True)
+        target = folder / f"{hashlib.sha256(data).hexdigest()[:24]}{Path(path).suffix}"
+        if not target.is_file():  # written aside then renamed: a worker beside this one may read it now
+            tmp = target.with_name(f"{target.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
+        _local_copies[path] = str(target)
+    return _local_copies[path]
+
+
+def _shipped_files(jobs: list[Job]) -> dict[str, Any]:
+    """The policy files the jobs name that exist here, each put in the object store once."""
+    import ray
+
+    paths = {kw["checkpoint"] for job in jobs for _, kw in job.planner_kwargs
+             if isinstance(kw.get("checkpoint"), (str, os.PathLike)) and Path(kw["checkpoint"]).is_file()}
+    return {path: ray.put(Path(path).read_bytes()) for path in paths}
 
 
 class _MapShipper:
@@ -177,6 +218,7 @@ def ray_episodes(jobs: list[Job], address: str, run_job: Callable[..., dict] | N
     task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=False)(_episode_task)
     queue = deque(jobs)
     maps = _MapShipper(jobs)
+    files = _shipped_files(jobs)
     running: dict[Any, Job] = {}  # ObjectRef -> its job
     finished = False
     limit, sized = IN_FLIGHT_PER_CPU * cluster_cpus(), time.monotonic()
@@ -192,7 +234,8 @@ def ray_episodes(jobs: list[Job], address: str, run_job: Callable[..., dict] | N
                     maps.done(job.map_spec)
                     yield error_record(job.map_spec, job.planner, e)
                     continue
-                running[task.remote(run_job, job, gridmap)] = job
+                needs = {kw.get("checkpoint") for _, kw in job.planner_kwargs} & set(files)
+                running[task.remote(run_job, job, gridmap, {p: files[p] for p in needs})] = job
             if not running:
                 continue
             # A timeout, so that a resize (nodes joining) is seen while long episodes run.
