@@ -537,3 +537,96 @@ def test_train_help_explains_every_option():
     for a in actions.values():
         text = (a.help or "").split("(default:")[0].strip()
         assert len(text) > 10, f"{a.option_strings[0]} has no help text: {a.help!r}"
+
+
+# ------------------------------------------------------------ issue 35: divergence, flags, resume
+TINY_ARGV = ["--workers", "0", "--eval-maps", "1", "--episode-steps", "12", "--learning-starts", "20",
+             "--batch-size", "4", "--buffer-size", "200", "--updates-per-episode", "1", "--precision", "fp32",
+             "--dagger-episodes", "1", "--dagger-updates", "2", "--dagger-max-steps", "15", "--bc-batch", "4",
+             "--max-hours", "0.2", "--net", json.dumps(TINY_NET)]
+
+
+def _finite(state: dict) -> bool:
+    return all(bool(torch.isfinite(v).all()) for v in state.values() if v.is_floating_point())
+
+
+def test_a_diverged_run_stops_at_its_last_finite_state_and_ships_no_nan(tmp_path, capsys):
+    """--bc-lr 1e30 --bc-grad-clip 1e30 turns every weight NaN within a few updates: the run
+    stops at the first non-finite loss, keeps the last finite state, writes no best.pt and
+    does not report success (it used to say "success 100 %" and ship NaN with rc 0)."""
+    run_dir = tmp_path / "run"
+    code = cli_main(["train", "--run-dir", str(run_dir), *TINY_ARGV, "--dagger-iterations", "3",
+                     "--teacher", "nearest", "--dagger-updates", "4", "--bc-lr", "1e30", "--bc-grad-clip", "1e30"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "training diverged at behaviour-cloning update" in err and "--bc-lr" in err
+    assert not (run_dir / "best.pt").exists()
+    policy = load_checkpoint(run_dir / "policy.pt")
+    assert _finite(policy["policy"])
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+    assert _finite(ckpt["actor"])
+    assert ckpt["counters"]["dagger_iterations"] < 3
+    assert ckpt["counters"]["evals"] == 0  # nothing NaN was evaluated
+    make_planner("drl", checkpoint=run_dir / "policy.pt")  # the kept state is a usable policy
+
+
+def test_a_sac_update_that_breaks_a_weight_goes_back_to_the_state_before_it(tmp_path, monkeypatch):
+    from deepexplore.rl.sac import SAC
+    from deepexplore.rl.train import TrainingDiverged
+    real, calls = SAC.update, []
+
+    def update(self, batch, update_actor=True):
+        stats = real(self, batch, update_actor=update_actor)
+        calls.append(1)
+        if len(calls) == 3:
+            with torch.no_grad():
+                next(self.actor.parameters()).fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(SAC, "update", update)
+    with pytest.raises(TrainingDiverged, match="SAC update 3 .*non-finite weights.*SAC update 2"):
+        train(tiny_config(tmp_path, sac_episodes=4, updates_per_episode=2))
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ckpt["counters"]["sac_updates"] == 2 and ckpt["learner"]["updates"] == 2
+    assert _finite(ckpt["actor"]) and _finite(load_checkpoint(tmp_path / "run" / "policy.pt")["policy"])
+
+
+@pytest.mark.parametrize("flag, value", [
+    ("--max-hours", "-1"), ("--max-hours", "nan"), ("--checkpoint-minutes", "nan"), ("--eval-maps", "0"),
+    ("--eval-maps", "-2"), ("--holdout", "-5"), ("--dagger-beta0", "nan"), ("--bc-batch", "0"),
+    ("--dagger-updates", "-3"), ("--net", '{"foo": 1}'), ("--net", "[1, 2]"), ("--net", "notjson"),
+    ("--learner-threads", "0"), ("--dagger-episodes", "0"), ("--seed", "-1"), ("--bc-grad-clip", "nan"),
+    ("--net", '{"n_layers": 1000000}'), ("--net", '{"embed_dim": 100000000}'), ("--bc-lr", "inf"),
+])
+def test_bad_train_flags_are_refused_with_the_flag_named(tmp_path, capsys, flag, value):
+    argv = ["train", "--run-dir", str(tmp_path / "run"), *TINY_ARGV, "--dagger-iterations", "1",
+            "--teacher", "nearest", flag, value]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and flag in err, err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_resume_and_init_policy_refuse_net_flags_they_would_ignore(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert cli_main(["train", "--run-dir", str(run_dir), *TINY_ARGV]) == 0
+    capsys.readouterr()
+    other = json.dumps({**TINY_NET, "n_layers": 2})
+    assert cli_main(["train", "--run-dir", str(run_dir), "--resume", "--net", other]) == 2
+    err = capsys.readouterr().err
+    assert "--net" in err and "--resume keeps" in err, err
+    assert cli_main(["train", "--run-dir", str(run_dir), "--resume", "--net", json.dumps(TINY_NET)]) == 0
+    capsys.readouterr()
+    assert cli_main(["train", "--run-dir", str(tmp_path / "b"), *TINY_ARGV[:-2], "--init-policy",
+                     str(run_dir / "policy.pt"), "--net", other]) == 2
+    err = capsys.readouterr().err
+    assert '--net {"n_layers": 2} conflicts with --init-policy' in err, err
+
+
+def test_resume_with_an_unknown_key_in_the_saved_config_names_it(tmp_path):
+    run = train(tiny_config(tmp_path))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    ckpt["config"]["warp_factor"] = 9
+    save_atomic(ckpt, run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="warp_factor"):
+        train(tiny_config(tmp_path), resume=True)

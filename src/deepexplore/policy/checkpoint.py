@@ -137,6 +137,48 @@ _NET_FIELDS = tuple(f.name for f in dataclasses.fields(NetConfig))
 _NET_TYPES = {f.name: type(f.default) for f in dataclasses.fields(NetConfig)}
 
 
+# Bounds on a network's sizes, checked from the numbers before anything is allocated: a damaged
+# or hostile net_config (n_layers 10**6) would otherwise take all the memory there is. Far above
+# the shipped models (6 layers, d = 128, 0.8 M parameters) and what a CPU run trains.
+MAX_NET_SIZES = {"input_dim": 1024, "embed_dim": 4096, "n_heads": 256, "n_layers": 64, "ff_dim": 16384}
+MAX_NET_PARAMETERS = 200_000_000  # 0.8 GB of fp32 weights
+
+
+def net_parameters(sizes: dict) -> int:
+    """About how many weights a network of these sizes has (encoder layers, embedding, decoder)."""
+    f = {**NetConfig().to_dict(), **sizes}
+    d, ff, layers, inp = int(f["embed_dim"]), int(f["ff_dim"]), int(f["n_layers"]), int(f["input_dim"])
+    per_layer = 4 * d * d + 2 * d * ff + 9 * d + ff
+    return layers * per_layer + inp * d + 8 * d * d + 2 * d * ff
+
+
+def net_config_problems(raw: dict) -> list[str]:
+    """What is wrong with ``raw`` as NetConfig keyword arguments (unknown keys, values of the
+    wrong type, sizes below 1 or above ``MAX_NET_SIZES`` / ``MAX_NET_PARAMETERS``), each naming
+    the limit; empty when it describes a network that may be built."""
+    unknown = sorted(str(k) for k in set(raw) - set(_NET_FIELDS))
+    if unknown:
+        return [f"unknown keys {unknown}; known: {', '.join(_NET_FIELDS)}"]
+    wrong = [f"{k}={v!r} (not a {_NET_TYPES[k].__name__})" for k, v in raw.items() if not _fits(v, _NET_TYPES[k])]
+    if wrong:
+        return wrong
+    problems = []
+    for k, limit in MAX_NET_SIZES.items():
+        if k in raw and not 1 <= raw[k] <= limit:
+            problems.append(f"{k}={raw[k]} is outside [1, {limit}] (MAX_NET_SIZES)")
+    if "tanh_clip" in raw and not (np.isfinite(raw["tanh_clip"]) and raw["tanh_clip"] > 0):
+        problems.append(f"tanh_clip={raw['tanh_clip']} must be a finite number > 0")
+    if problems:
+        return problems
+    sizes = {**NetConfig().to_dict(), **raw}
+    if sizes["embed_dim"] % sizes["n_heads"]:
+        problems.append(f"embed_dim={sizes['embed_dim']} is not a multiple of n_heads={sizes['n_heads']}")
+    n = net_parameters(sizes)
+    if n > MAX_NET_PARAMETERS:
+        problems.append(f"{n:,} parameters exceed the limit of {MAX_NET_PARAMETERS:,} (MAX_NET_PARAMETERS)")
+    return problems
+
+
 def _fits(value: Any, kind: type) -> bool:
     if isinstance(value, bool):
         return kind is bool
@@ -166,6 +208,10 @@ def checked_net_config(ckpt: dict, path: str | os.PathLike) -> dict:
     if wrong:
         raise CheckpointError(f"checkpoint {path}: net_config {', '.join(wrong)} does not describe a network; "
                               "the file is damaged")
+    problems = net_config_problems(raw)  # sizes, before any weight is allocated
+    if problems:
+        raise CheckpointError(f"checkpoint {path}: net_config asks for a network that is refused ("
+                              f"{'; '.join(problems)}); the file is damaged or not a deepexplore model")
     return dict(raw)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import torch
 from deepexplore.config import ENGINE_MOTION, MOTIONS, PROFILES, default_motion
 from deepexplore.maps import MapError, list_map_specs
 from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
+from deepexplore.policy.checkpoint import net_config_problems
 from deepexplore.rl.imitation import BC_LOSSES
 from deepexplore.rl.sac import SACConfig
 
@@ -42,6 +44,55 @@ def option(default, text: str, *, factory=None):
     if factory is not None:
         return field(default_factory=factory, metadata={"help": text})
     return field(default=default, metadata={"help": text})
+
+
+# The range of every numeric field: (low, high, low_open); None = unbounded on that side. A
+# field not named here only has to be a finite number of its type. Checked by
+# ``TrainConfig.validate`` before any work, each message naming the flag.
+BOUNDS: dict[str, tuple[float | None, float | None, bool]] = {
+    "seed": (0, None, False), "holdout": (0, None, False), "workers": (0, None, False),
+    "learner_threads": (1, None, False), "max_hours": (0, None, True), "checkpoint_minutes": (0, None, False),
+    "eval_minutes": (0, None, False), "eval_maps": (1, None, False), "dagger_iterations": (0, None, False),
+    "dagger_episodes": (1, None, False), "dagger_updates": (1, None, False), "dagger_beta0": (0, 1, False),
+    "dagger_beta_decay": (0, 1, False), "dagger_dataset": (1, None, False), "rehearsal_samples": (1, None, False),
+    "bc_lr": (0, None, True), "bc_batch": (1, None, False), "dagger_max_steps": (1, None, False),
+    "sac_episodes": (0, None, False), "batch_size": (1, None, False), "buffer_size": (1, None, False),
+    "learning_starts": (0, None, False), "actor_lr": (0, None, True), "critic_lr": (0, None, True),
+    "alpha_lr": (0, None, True), "gamma": (0, 1, False), "n_step": (1, None, False), "episode_steps": (1, None, False),
+    "updates_per_episode": (0, None, False), "target_update_every": (1, None, False),
+    "critic_warmup_updates": (0, None, False), "grad_clip": (0, None, True), "bc_grad_clip": (0, None, True),
+}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _range_text(low, high, low_open: bool) -> str:
+    if high is None:
+        return f"{'>' if low_open else '>='} {low}"
+    return f"in {'(' if low_open else '['}{low}, {high}]"
+
+
+def check_net_overrides(net) -> None:
+    """``--net``: a JSON object of NetConfig fields with values of their types and sane sizes."""
+    if not isinstance(net, dict):
+        raise ValueError(f"--net must be a JSON object of network sizes, e.g. '{{\"n_layers\": 4}}', got "
+                         f"{type(net).__name__} {net!r:.80}")
+    problems = net_config_problems(net)
+    if problems:
+        raise ValueError(f"--net {json.dumps(net)[:200]}: {'; '.join(problems)}")
+
+
+def parse_net_flag(text: str) -> dict:
+    """The ``--net`` flag's JSON, checked (a ValueError naming the flag)."""
+    try:
+        net = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--net {text!r:.80} is not JSON ({e}); give NetConfig overrides as a JSON object, "
+                         "e.g. --net '{\"n_layers\": 4}'") from None
+    check_net_overrides(net)
+    return net
 
 
 @dataclass
@@ -177,7 +228,35 @@ class TrainConfig:
         """The motion DAgger's rollouts and the evaluation play (``motion``, else the profile's default)."""
         return self.motion or default_motion(PROFILES[self.profile])
 
+    def _validate_numbers(self) -> None:
+        """Every numeric field: of its type, finite, and in its range (``BOUNDS``)."""
+        for f in fields(self):
+            kind = str(f.type)
+            if kind not in ("int", "float", "float | None", "bool"):
+                continue
+            value = getattr(self, f.name)
+            if value is None and kind == "float | None":
+                continue
+            if kind == "bool":
+                if not isinstance(value, bool):
+                    raise ValueError(f"{_flag(f.name)} must be true or false, got {value!r}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                    kind == "int" and not isinstance(value, int)):
+                raise ValueError(f"{_flag(f.name)} must be {'a whole number' if kind == 'int' else 'a number'}, "
+                                 f"got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{_flag(f.name)} must be a finite number, got {value}")
+            if f.name not in BOUNDS:
+                continue
+            low, high, low_open = BOUNDS[f.name]
+            if (low is not None and (value < low or (low_open and value == low))) or (
+                    high is not None and value > high):
+                raise ValueError(f"{_flag(f.name)} must be {_range_text(low, high, low_open)}, got {value}")
+
     def validate(self) -> None:
+        self._validate_numbers()
+        check_net_overrides(self.net)
         check_device(self.device)
         if self.profile not in PROFILES:
             raise ValueError(f"--profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
@@ -185,8 +264,6 @@ class TrainConfig:
             raise ValueError(f"--critic must be 'ground_truth' or 'belief', got {self.critic!r}")
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"--bc-loss must be one of {', '.join(BC_LOSSES)}, got {self.bc_loss!r}")
-        if self.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {self.workers}")
         if self.motion is not None and self.motion not in (*MOTIONS, ENGINE_MOTION):
             raise ValueError(f"--motion must be one of {', '.join((*MOTIONS, ENGINE_MOTION))} or unset (the "
                              f"profile's default), got {self.motion!r}")
@@ -207,7 +284,5 @@ class TrainConfig:
         if self.anchor_kl > 0 and self.sac_episodes > 0 and not self.init_policy and self.dagger_iterations == 0:
             raise ValueError("--anchor-kl ties the actor to its warm start; give one (--init-policy or "
                              "--dagger-iterations), or leave --anchor-kl at 0")
-        if self.n_step < 1:
-            raise ValueError(f"--n-step must be >= 1, got {self.n_step}")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch size {self.batch_size} exceeds the buffer size {self.buffer_size}")

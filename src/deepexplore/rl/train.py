@@ -42,6 +42,7 @@ Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import functools
 import json
@@ -82,7 +83,7 @@ from deepexplore.policy.checkpoint import (
 from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
-from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.config import TrainConfig, parse_net_flag
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
 from deepexplore.rl.rollout import RolloutWorker
@@ -162,6 +163,22 @@ class StopTraining(KeyboardInterrupt):
     plain KeyboardInterrupt): catch KeyboardInterrupt and look at ``StopSignals.signal``."""
 
 
+class TrainingDiverged(Exception):
+    """:func:`train` stopped at the first non-finite loss, gradient norm or weight, after saving
+    the last finite state; ``message`` says what was saved and what to change."""
+
+    exit_code = 1
+
+
+def _non_finite(stats: dict[str, float]) -> list[str]:
+    """The diagnostics of one update that are NaN or infinite (losses, gradient norms)."""
+    return [f"{k}={v}" for k, v in stats.items() if isinstance(v, float) and not np.isfinite(v)]
+
+
+def _non_finite_weights(module: torch.nn.Module) -> list[str]:
+    return [name for name, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
+
+
 class TrainingInterrupted(Exception):
     """:func:`train` stopped by a signal after saving; ``message`` says what was saved."""
 
@@ -232,10 +249,33 @@ RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "device", "dagger_itera
                       "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
 
 
-def _resumed_config(cfg: TrainConfig, saved: dict, overrides: set[str] | None) -> TrainConfig:
+def _resumed_config(cfg: TrainConfig, saved: dict, overrides: set[str] | None, path: Path) -> TrainConfig:
     """The run's saved config, with the ``RESUME_OVERRIDABLE`` fields named in ``overrides``
-    (default: all of them) taken from ``cfg``."""
-    resumed = TrainConfig(**saved)
+    (default: all of them) taken from ``cfg``. A flag in ``overrides`` that resume cannot
+    honour (any other field) is refused when its value differs from the saved one, instead of
+    being ignored; a saved config with keys TrainConfig lacks is a CheckpointError."""
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"checkpoint {path}: its config is a {type(saved).__name__}, not a dict; the file "
+                              "is damaged: resume from a copy of the run")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(str(k) for k in set(saved) - known)
+    if unknown:
+        raise CheckpointError(f"checkpoint {path}: its config has keys this deepexplore does not know: "
+                              f"{', '.join(unknown)} (written by another version, or damaged); resume it with "
+                              "the version that wrote it, or start a new run with --init-policy RUN/policy.pt")
+    try:
+        resumed = TrainConfig(**saved)
+    except TypeError as e:
+        raise CheckpointError(f"checkpoint {path}: its config cannot be read ({e}); the file is damaged") from e
+    fixed = sorted(n for n in (overrides or ()) if n not in RESUME_OVERRIDABLE and n in known
+                   and getattr(cfg, n) != getattr(resumed, n))
+    if fixed:
+        flags = ", ".join(f"--{n.replace('_', '-')} (saved: {getattr(resumed, n)!r}, given: {getattr(cfg, n)!r})"
+                          for n in fixed)
+        raise ValueError(f"--resume keeps the run's saved settings, and these flags would change them: {flags}. "
+                         f"Only {', '.join('--' + n.replace('_', '-') for n in RESUME_OVERRIDABLE)} may change on "
+                         "resume; drop the others, or start a new run (--init-policy RUN/policy.pt to keep the "
+                         "weights)")
     names = RESUME_OVERRIDABLE if overrides is None else [n for n in RESUME_OVERRIDABLE if n in overrides]
     for name in names:
         setattr(resumed, name, getattr(cfg, name))
@@ -262,7 +302,7 @@ class TrainingRun:
         self.stop = stop or StopSignals()  # never fires unless train() installed it
         ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
         if ckpt is not None:
-            cfg = _resumed_config(cfg, ckpt["config"], overrides)
+            cfg = _resumed_config(cfg, ckpt.get("config"), overrides, self.ckpt_path)
             for tmp in remove_stale_temporaries(run) + remove_stale_temporaries(run / "snapshots"):
                 log.info("removed %s, left by a save that was killed", tmp)
         elif self.ckpt_path.exists():
@@ -305,6 +345,8 @@ class TrainingRun:
         self.deadline = self.started + cfg.max_hours * 3600
         self.last_ckpt = self.last_eval = time.time()
         self.version = 0  # of the weights last broadcast to the workers
+        # The last state whose update gave a finite loss (see _guarded): what a diverged run keeps.
+        self._verified: dict | None = None
 
     # ------------------------------------------------------------ opening
     def _net_config(self, ckpt: dict | None) -> tuple[NetConfig, dict | None]:
@@ -322,6 +364,13 @@ class TrainingRun:
         # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
         saved = _net_config_of(init, cfg.init_policy)
         init_dim = saved.input_dim
+        clash = {k: v for k, v in cfg.net.items() if k not in ("input_dim", "precision")
+                 and getattr(saved, k) != v}
+        if clash:
+            raise ValueError(f"--net {json.dumps(clash)} conflicts with --init-policy {cfg.init_policy}: the "
+                             f"network's shape comes from that checkpoint ({saved.to_dict()}), and only "
+                             "--net '{\"input_dim\": N}' (widening its input) applies; drop the other --net "
+                             "keys, or train that shape from scratch without --init-policy")
         input_dim = int(cfg.net.get("input_dim", init_dim))
         net_config = saved.with_(precision=cfg.precision, input_dim=input_dim)
         if input_dim != init_dim:
@@ -428,6 +477,59 @@ class TrainingRun:
         for k, v in stats.items():
             self.writer.add_scalar(k, float(np.mean(v)), step)
 
+    # ------------------------------------------------------------ divergence
+    def _state(self, kind: str) -> dict:
+        """A copy of what one update of ``kind`` changes: the weights, their optimisers, the counter."""
+        if kind == "bc":
+            return {"kind": kind, "actor": copy.deepcopy(self.actor.state_dict()),
+                    "opt": copy.deepcopy(self.bc_opt.state_dict()), "updates": self.counters.bc_updates}
+        return {"kind": kind, "learner": copy.deepcopy(self.learner.state_dict()),
+                "updates": self.counters.sac_updates}
+
+    def _load_state(self, state: dict) -> None:
+        if state["kind"] == "bc":
+            self.actor.load_state_dict(state["actor"])
+            self.bc_opt.load_state_dict(state["opt"])
+            self.counters.bc_updates = state["updates"]
+        else:
+            self.learner.load_state_dict(state["learner"])
+            self.counters.sac_updates = state["updates"]
+
+    def _guarded(self, kind: str, update) -> dict[str, float]:
+        """``update()`` (one BC or SAC update), stopped at the first non-finite loss, gradient norm or
+        weight: the run goes back to the last state whose own update gave finite numbers (the
+        state before this update if the numbers were finite and only the step broke a weight) and
+        :class:`TrainingDiverged` is raised, so that no NaN network is evaluated, saved or shipped."""
+        before = self._state(kind)
+        stats = update()
+        bad = _non_finite(stats)
+        nets = [self.actor] if kind == "bc" else [self.learner.actor, self.learner.critic1, self.learner.critic2]
+        weights = [name for net in nets for name in _non_finite_weights(net)]
+        if bad or weights:
+            # Non-finite numbers mean the weights they came from are already broken: go back one
+            # more update, to the last state whose loss was finite (never to another phase's).
+            verified = self._verified if self._verified and self._verified["kind"] == kind else None
+            keep = verified if bad and verified is not None else before
+            self._load_state(keep)
+            more = ", ..." if len(weights) > 3 else ""
+            what = (f"non-finite {', '.join(bad)}" if bad else
+                    f"non-finite weights after the step ({', '.join(weights[:3])}{more})")
+            lrs = "--bc-lr or --bc-grad-clip" if kind == "bc" else "--actor-lr, --critic-lr or --grad-clip"
+            label = "behaviour-cloning" if kind == "bc" else "SAC"
+            raise TrainingDiverged(
+                f"training diverged at {label} update {before['updates'] + 1} ({what}); stopped at the last "
+                f"finite state ({label} update {keep['updates']}), saved in "
+                f"{self.ckpt_path} and {self.run_dir / 'policy.pt'}. Lower {lrs} and start a new run from it "
+                f"with --init-policy {self.run_dir / 'policy.pt'}")
+        self._verified = before
+        return stats
+
+    def _finite_weights(self) -> dict[str, torch.Tensor]:
+        """The actor's CPU weights, refused if any is NaN or infinite (never written to a file)."""
+        weights = self._actor_weights()
+        check_finite(weights, self.run_dir / "policy.pt")
+        return weights
+
     # ------------------------------------------------------------ phase 1: DAgger warm start
     def dagger(self) -> None:
         """Imitation iterations until ``dagger_iterations`` or the deadline; then evaluate and save."""
@@ -475,7 +577,9 @@ class TrainingRun:
                 # stays undone, so a resume collects it again and makes all its updates.
                 return
             parts = dataset.sample(cfg.bc_batch, self.rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
-            for k, v in bc_update(self.actor, self.bc_opt, parts, cfg.bc_grad_clip, cfg.bc_loss).items():
+            update = self._guarded("bc", functools.partial(bc_update, self.actor, self.bc_opt, parts,
+                                                           cfg.bc_grad_clip, cfg.bc_loss))
+            for k, v in update.items():
                 stats.setdefault(k, []).append(v)
             counters.bc_updates += 1
         self.version += 1
@@ -554,7 +658,9 @@ class TrainingRun:
                 break  # sac_updates counts the updates made, so the saved state is consistent
             freeze_actor = counters.sac_updates < cfg.critic_warmup_updates
             batch = self.buffer.sample(cfg.batch_size, self.rng)
-            for k, v in self.learner.update(batch, update_actor=not freeze_actor).items():
+            update = self._guarded("sac", functools.partial(self.learner.update, batch,
+                                                            update_actor=not freeze_actor))
+            for k, v in update.items():
                 stats.setdefault(k, []).append(v)
             counters.sac_updates += 1
         return stats
@@ -586,7 +692,7 @@ class TrainingRun:
             meta = {"eval_distance": res["distance"], "eval_vs_nearest": rel, "training_seconds": self.elapsed(),
                     "counters": dataclasses.asdict(counters), "command": self.command, "data": cfg.maps,
                     "git_revision": git_revision()}
-            save_atomic(policy_checkpoint(self.net_config.to_dict(), self._actor_weights(), meta),
+            save_atomic(policy_checkpoint(self.net_config.to_dict(), self._finite_weights(), meta),
                         self.run_dir / "best.pt")
 
     # ------------------------------------------------------------ checkpoints
@@ -601,11 +707,12 @@ class TrainingRun:
         snapshot. ``final`` marks the end-of-run save in :func:`train`; it writes the same files."""
         cfg, counters = self.cfg, self.counters
         now = self.elapsed()
+        weights = self._finite_weights()  # a NaN network is never saved as the run's state or policy
         meta = {"command": self.command, "data": cfg.maps, "init_policy": self.lineage, "profile": cfg.profile,
                 "critic": cfg.critic, "teacher": cfg.teacher if cfg.dagger_iterations else None,
                 "training_seconds": now, "git_revision": git_revision(), "counters": dataclasses.asdict(counters)}
         state = run_checkpoint(
-            config=dataclasses.asdict(cfg), net_config=self.net_config.to_dict(), actor=self._actor_weights(),
+            config=dataclasses.asdict(cfg), net_config=self.net_config.to_dict(), actor=weights,
             learner=to_device(self.learner.state_dict(), "cpu") if self.learner is not None else {},
             bc_optimizer=to_device(self.bc_opt.state_dict(), "cpu"),
             counters={**dataclasses.asdict(counters), "train_seconds": now},
@@ -613,7 +720,7 @@ class TrainingRun:
         save_atomic(state, self.ckpt_path)
         if self.buffer is not None and len(self.buffer):
             save_atomic({"format": "deepexplore-buffer-v1", "buffer": self.buffer.state_dict()}, self.buffer_path)
-        policy = policy_checkpoint(self.net_config.to_dict(), self._actor_weights(), meta)
+        policy = policy_checkpoint(self.net_config.to_dict(), weights, meta)
         save_atomic(policy, self.run_dir / "policy.pt")
         if cfg.snapshots:
             updates = counters.bc_updates + counters.sac_updates
@@ -673,6 +780,11 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
             if not stop.signal:
                 raise
             # left a droppable section; the state is that of the last finished step
+        except TrainingDiverged:
+            run.save()  # the last finite state (_guarded went back to it); no evaluation of NaN
+            run.close()
+            _shutdown_ray()
+            raise
         # Further signals only set the flag now: the save below must not be cut short.
         run.save(final=not stop.signal)
         run.close()
@@ -712,7 +824,7 @@ def config_from_args(args) -> tuple[TrainConfig, set[str]]:
     for f in dataclasses.fields(TrainConfig):
         value = getattr(args, f.name, None)
         if value is not None:
-            setattr(cfg, f.name, json.loads(value) if f.name == "net" else value)
+            setattr(cfg, f.name, parse_net_flag(value) if f.name == "net" else value)
             given.add(f.name)
     return cfg, given
 
@@ -722,8 +834,8 @@ def main(args) -> int:
     try:
         cfg, given = config_from_args(args)  # a missing --config or bad --net JSON is an error, not a traceback
         train(cfg, resume=args.resume, command=command, overrides=given)
-    except TrainingInterrupted as e:
-        print(str(e), file=sys.stderr)
+    except (TrainingInterrupted, TrainingDiverged) as e:
+        print(f"{'error: ' if isinstance(e, TrainingDiverged) else ''}{e}", file=sys.stderr)
         return e.exit_code
     except (ValueError, OSError) as e:  # CheckpointError, MapError, SpecError are ValueErrors
         print(f"error: {e}", file=sys.stderr)
