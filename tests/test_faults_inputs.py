@@ -421,3 +421,21 @@ def test_sigterm_stops_train_within_seconds_and_resume_works(tmp_path):
 def test_spec_error_still_names_the_drl_seed():
     with pytest.raises(SpecError, match="'seed=abc' is not a whole number"):
         make_planner("drl:seed=abc")
+
+
+# ------------------------------------------------------------ issue 35: occupancy values
+def test_occupancy_values_above_100_are_occupied_in_any_integer_type():
+    """docs/robot.md: values above 100 count as occupied. An int16 200 used to wrap to -56
+    (unknown) and from_flat([200]) raised OverflowError."""
+    from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
+    from deepexplore.sensing.occupancy import GridError, OccupancyGrid, ros_to_belief
+    data = np.array([[200, 101, 1000, 356], [-5, -1, 0, 50]], np.int16)
+    grid = OccupancyGrid(data, 0.05)
+    assert grid.data.tolist() == [[100, 100, 100, 100], [-1, -1, 0, 50]]
+    assert ros_to_belief(grid)[::-1].tolist() == [[OCCUPIED] * 4, [UNKNOWN, UNKNOWN, FREE, UNKNOWN]]
+    flat = OccupancyGrid.from_flat([200, 0, -1, 127], 2, 2, 0.05)
+    assert flat.data.tolist() == [[100, 0], [-1, 100]]
+    assert OccupancyGrid.from_flat(np.array([300, 0], np.int64), 2, 1, 0.05).data.tolist() == [[100, 0]]
+    assert OccupancyGrid.from_flat(bytes([255, 0, 100, 101]), 2, 2, 0.05).data.tolist() == [[-1, 0], [100, 101]]
+    with pytest.raises(GridError, match="must be integers"):
+        OccupancyGrid.from_flat([0.5, 0], 2, 1, 0.05)

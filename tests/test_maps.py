@@ -342,3 +342,59 @@ def test_registered_generator_hook():
         assert list_map_specs("tiny:1-2") == ["tiny:1", "tiny:2"]
     finally:
         del GENERATORS["tiny"]
+
+
+# ------------------------------------------------------------ issue 35: maps read wrong
+def _room_with_a_grey_half(path: Path, grey: int = 200) -> Path:
+    """A 4 m x 3 m room at 0.05 m: wall border, the left half free (254), the right half light
+    grey (p = 0.216: just above the default free_thresh 0.196, well below occupied_thresh)."""
+    a = np.full((60, 80), 254, np.uint8)
+    a[:, 40:] = grey
+    a[:2, :] = a[-2:, :] = 0
+    a[:, :2] = a[:, -2:] = 0
+    return write_pgm(path, a)
+
+
+@pytest.mark.parametrize("mode", ["scale", "trinary"])
+def test_scale_mode_grid_reads_the_yaml_thresholds_as_trinary_does(tmp_path, mode):
+    """In scale mode map_server gives the grey half 1..99 (between the YAML's thresholds); the
+    engine's grid used to read those with its own defaults (5 <= 19: free), so `plan` said done
+    where the same map in trinary mode (and load_ros_map) says the grey half is unknown."""
+    from deepexplore.online import EngineConfig, ExplorationEngine, load_occupancy_grid, ros_to_belief
+    from deepexplore.sensing.belief import UNKNOWN
+    _room_with_a_grey_half(tmp_path / "m.pgm")
+    y = write_yaml(tmp_path / "m.yaml", f"image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nmode: {mode}\n")
+    grid = load_occupancy_grid(y)
+    belief = ros_to_belief(grid)
+    assert (belief == UNKNOWN).sum() == load_ros_map(y).meta["unknown_cells"] == 56 * 38
+    plan = ExplorationEngine(EngineConfig(planner="nearest", robot_radius=0.2)).update(grid, (1.0, 1.5))
+    assert plan.status == "exploring", plan.summary()
+
+
+def test_cli_plan_on_a_scale_map_explores(tmp_path, capsys):
+    from deepexplore.cli import main as cli_main
+    _room_with_a_grey_half(tmp_path / "m.pgm")
+    y = write_yaml(tmp_path / "m.yaml", "image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nmode: scale\n")
+    assert cli_main(["plan", "--map", str(y), "--pose", "1.0,1.5", "--json"]) == 0
+    assert '"status": "exploring"' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("maxval, plain", [(1000, False), (65535, False), (100, False), (1000, True), (255, False)])
+def test_pgm_of_any_maxval_is_scaled(tmp_path, maxval, plain):
+    """A PGM's maxval (1000, 16-bit, 100) is full scale: walls (0) stay walls and free (maxval)
+    stays free, in load_ros_map and in the engine's grid alike."""
+    from deepexplore.online import load_occupancy_grid
+    a = np.full((40, 60), maxval, np.int64)
+    a[:3, :] = 0
+    a[20, 10:30] = maxval // 2  # p = 0.5: unknown
+    if plain:
+        body = "\n".join(" ".join(map(str, row)) for row in a).encode()
+        (tmp_path / "m.pgm").write_bytes(b"P2\n60 40\n%d\n" % maxval + body + b"\n")
+    else:
+        body = a.astype(">u2" if maxval > 255 else np.uint8).tobytes()
+        (tmp_path / "m.pgm").write_bytes(b"P5\n60 40\n%d\n" % maxval + body)
+    y = write_yaml(tmp_path / "m.yaml", "image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    gm = load_ros_map(y)
+    assert gm.free.sum() == 37 * 60 - 20 and gm.meta["occupied_cells"] == 3 * 60 and gm.meta["unknown_cells"] == 20
+    values = load_occupancy_grid(y).data[::-1]
+    assert (values[:3] == 100).all() and (values[20, 10:30] == -1).all() and (values[3:20] == 0).all()

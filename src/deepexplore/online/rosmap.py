@@ -9,6 +9,12 @@ p = (255 - v) / 255 is 100 above ``occupied_thresh``, 0 below ``free_thresh``, a
 mode); in raw mode v itself is the value (so 255 reads as -1). Rows are flipped to ROS order
 (the image's bottom row is row 0). The YAML is checked by ``load_ros_map`` itself, so both
 readers accept and refuse the same files.
+
+The grid's own thresholds (:func:`grid_thresholds`) keep the YAML's meaning: in scale mode
+the values 1..99 lie *between* the YAML's free and occupied thresholds, so the grid reads only
+0 as free and only 100 as occupied (what ``load_ros_map`` and trinary mode call the same
+pixels); raw values are read with the YAML's thresholds. PGMs of any maxval (1000, 16-bit)
+come scaled to 0..255 from the image reader.
 """
 
 from __future__ import annotations
@@ -24,6 +30,11 @@ from deepexplore.sensing.occupancy import OccupancyGrid
 
 def ros_map_values(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tuple[float, float, float]]:
     """(int8 values in ROS row order, resolution, origin (x, y, yaw)) of a map_server map."""
+    return _read(yaml_path)[:3]
+
+
+def _read(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tuple[float, float, float], dict]:
+    """:func:`ros_map_values` and ``load_ros_map``'s meta (mode, thresholds)."""
     gm = load_ros_map(yaml_path)  # validates the YAML and the image, names the fix on errors
     meta = gm.meta
     im = _open_image(Path(meta["image"]))
@@ -48,11 +59,24 @@ def ros_map_values(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tup
             values[between] = np.clip(mid[between], 1, 99).astype(np.int8)
         values[p > occ_t] = 100
         values[p < free_t] = 0
-    return values[::-1].copy(), float(gm.resolution), (float(gm.origin[0]), float(gm.origin[1]), float(meta["yaw"]))
+    origin = (float(gm.origin[0]), float(gm.origin[1]), float(meta["yaw"]))
+    return values[::-1].copy(), float(gm.resolution), origin, meta
+
+
+def grid_thresholds(meta: dict) -> dict[str, float]:
+    """The OccupancyGrid thresholds that read a map's values as its YAML means them (``meta``:
+    ``load_ros_map``'s): scale mode's 1..99 are unknown (0 free, 100 occupied), raw values meet
+    the YAML's thresholds, and trinary values (-1 / 0 / 100) are the same under any."""
+    if meta["mode"] == "scale":
+        return {"free_thresh": 0.0, "occupied_thresh": 1.0}
+    if meta["mode"] == "raw":
+        free_t = min(float(meta["free_thresh"]), 0.99)
+        return {"free_thresh": free_t, "occupied_thresh": max(float(meta["occupied_thresh"]), free_t + 0.01)}
+    return {}
 
 
 def load_occupancy_grid(yaml_path: str | os.PathLike) -> OccupancyGrid:
-    """The :class:`OccupancyGrid` that map_server would publish for this YAML (thresholds of
-    the grid: the YAML's, which on trinary values -1 / 0 / 100 decide nothing)."""
-    values, resolution, origin = ros_map_values(yaml_path)
-    return OccupancyGrid(values, resolution, origin)
+    """The :class:`OccupancyGrid` that map_server would publish for this YAML, with the
+    thresholds (:func:`grid_thresholds`) that read it as the YAML says."""
+    values, resolution, origin, meta = _read(yaml_path)
+    return OccupancyGrid(values, resolution, origin, **grid_thresholds(meta))

@@ -12,7 +12,11 @@ back. :func:`ros_to_belief` and :meth:`OccupancyGrid.from_belief` convert at ful
 **Values.** -1 is unknown; 0..100 is an occupancy probability in percent, read as ROS
 map_server reads probabilities: ``p <= free_thresh`` is free, ``p >= occupied_thresh`` is
 occupied, anything between is unknown. Values above 100 count as occupied (a wall never
-opens), other negative values as unknown.
+opens), other negative values as unknown. Values are read as numbers whatever the array's
+integer type: an int16 or int64 200 is occupied (stored as 100), -5 unknown (stored as -1);
+only an int8 array is taken as it is. A uint8 buffer holding a message's raw bytes is the
+int8 data seen unsigned: view it as int8 first (``data.view(np.int8)``), or its 255 (unknown)
+would read as occupied.
 
 **Resampling rule** (:func:`resample`): a planning cell is
 
@@ -81,7 +85,8 @@ class OccupancyGrid:
         if data.dtype != np.int8:
             if not np.issubdtype(data.dtype, np.integer):
                 raise GridError(f"occupancy data must be integers (-1 unknown, 0..100), got dtype {data.dtype}")
-            data = data.astype(np.int8)
+            # Not astype(int8), which wraps: 200 would become -56 (unknown) and 356 100.
+            data = np.where(data > ROS_OCCUPIED, ROS_OCCUPIED, np.where(data < 0, ROS_UNKNOWN, data)).astype(np.int8)
         object.__setattr__(self, "data", np.ascontiguousarray(data))
         res = _finite(self.resolution, "resolution")
         if res <= 0:
@@ -101,8 +106,21 @@ class OccupancyGrid:
     @classmethod
     def from_flat(cls, data: Sequence[int] | np.ndarray, width: int, height: int, resolution: float,
                   origin: Sequence[float] = (0.0, 0.0, 0.0), **thresholds: float) -> OccupancyGrid:
-        """A grid from a message's flat row-major ``data`` of ``width * height`` values."""
-        flat = np.asarray(data, dtype=np.int8).ravel()
+        """A grid from a message's flat row-major ``data`` of ``width * height`` values: a sequence
+        or array of integers (read as numbers, see the module's **Values**), or the message's raw
+        bytes (``bytes`` / ``bytearray``, taken as int8)."""
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            flat = np.frombuffer(data, dtype=np.int8)
+        else:
+            try:
+                flat = np.asarray(data).ravel()
+            except (TypeError, ValueError) as e:
+                raise GridError(f"occupancy data must be a flat sequence of integers, got {type(data).__name__} "
+                                f"({e})") from None
+            if flat.size and flat.dtype.kind == "f" and np.isfinite(flat).all() and (flat == np.round(flat)).all():
+                flat = flat.astype(np.int64)  # whole numbers written as floats
+            elif flat.size and not np.issubdtype(flat.dtype, np.integer):
+                raise GridError(f"occupancy data must be integers (-1 unknown, 0..100), got dtype {flat.dtype}")
         if flat.size != int(width) * int(height):
             raise GridError(f"occupancy data has {flat.size} values, but width x height is {width} x {height}")
         return cls(flat.reshape(int(height), int(width)), resolution, tuple(origin), **thresholds)
