@@ -31,7 +31,8 @@ import pytest
 
 from deepexplore.ros import APT_PACKAGES, RosUnavailable, import_ros_module, import_rospy
 
-pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:rospy.*")]
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:rospy.*"),
+              pytest.mark.filterwarnings("ignore::DeprecationWarning:dynamic_reconfigure.*")]
 
 REPO = Path(__file__).resolve().parents[1]
 SANDBOX = REPO.parent / "shared" / "maps" / "ros" / "tb3_sandbox.yaml"
@@ -659,3 +660,58 @@ def test_a_rejected_map_shows_in_the_status(ros, loop, fake):
     assert s["state"] == "exploring" and s["map"]["rejected_last"], s
     assert "the newest map on /map was rejected (map: the grid's origin has yaw" in s["reason"], s["reason"]
     assert "planning on the one before" in s["reason"]
+
+
+def _odd_cell_map(root: Path) -> Path:
+    """A map_server map at 0.04491 m (a hospital plan's cell, which 0.05 m does not divide): a
+    9 m x 5 m floor, walls around, an inner wall at x = 4 m with a 1.2 m door."""
+    import numpy as np
+
+    res = 0.04491
+    h, w = int(5.0 / res), int(9.0 / res)
+    img = np.full((h, w), 254, dtype=np.uint8)  # free (image rows: top first)
+    img[:2, :] = img[-2:, :] = img[:, :2] = img[:, -2:] = 0
+    wall = int(4.0 / res)
+    img[:, wall:wall + 2] = 0
+    door = slice(h // 2 - int(0.6 / res), h // 2 + int(0.6 / res))
+    img[door, wall:wall + 2] = 254
+    pgm = root / "odd_cell.pgm"
+    pgm.write_bytes(f"P5\n{w} {h}\n255\n".encode() + img.tobytes())
+    yaml = root / "odd_cell.yaml"
+    yaml.write_text(f"image: {pgm.name}\nresolution: {res}\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n"
+                    "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    return yaml
+
+
+def test_launch_arguments_an_odd_map_cell_and_runtime_parameters(ros, loop):
+    """``sim.launch`` with the arguments users reach for, on a map whose 0.04491 m cell 0.05 m
+    does not divide (the bridge publishes at the map's own cell instead of stopping); the
+    exploration finishes; then dynamic_reconfigure slows the running planner from 4 Hz to 1 Hz."""
+    yaml = _odd_cell_map(ros.root)
+    loop.start("roslaunch", ["roslaunch", "--wait", "deepexplore_ros", "sim.launch", f"map:={yaml}", "start:=1.0,1.0",
+                             "speed:=6.0", "sensor_range:=10.0", "planner_frequency:=4.0", "robot_radius:=0.25",
+                             "profile:=large", "transform_tolerance:=0.6", "goal_tolerance:=0.5", "output:=log"])
+    loop.procs["sim_bridge"] = loop.procs["explore"] = loop.procs["roslaunch"]
+    status = loop.explore_to_done(timeout=150.0)
+    bridge = loop.bridge.json()
+    assert bridge["cell_size_m"] == pytest.approx(0.04491) and status["map"]["resolution"] == pytest.approx(0.04491)
+    get = ros.rospy.get_param
+    assert (get("/explore/robot_radius"), get("/sim_bridge/robot_radius"), get("/explore/transform_tolerance"),
+            get("/explore/goal_tolerance"), get("/explore/profile")) == (0.25, 0.25, 0.6, 0.5, "large")
+
+    def cycles_per_s(seconds: float) -> float:
+        c0, t0 = loop.planner.json()["cycles"], time.monotonic()
+        time.sleep(seconds)
+        return (loop.planner.json()["cycles"] - c0) / (time.monotonic() - t0)
+
+    fast = cycles_per_s(2.0)
+    client = import_ros_module("dynamic_reconfigure.client").Client("/explore", timeout=20)
+    client.update_configuration({"planner_frequency": 1.0})
+    time.sleep(1.5)  # the cycle running at the change ends at the old rate
+    slow = cycles_per_s(4.0)
+    client.close()
+    assert fast >= 2.5 and slow <= 1.3, (fast, slow)
+    assert get("/explore/planner_frequency") == 1.0
+    assert loop.planner_state() == "done"
+    text = loop.logs["roslaunch"].read_text() + "".join(p.read_text() for p in (ros.root / "log").rglob("explore*.log"))
+    assert "parameters changed at runtime: {'planner_frequency': 1.0}" in text

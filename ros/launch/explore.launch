@@ -1,7 +1,9 @@
 <?xml version="1.0"?>
 <!-- deepexplore's planner node (deepexplore.ros.planner_node): the SLAM map on /map and the
      pose from TF (or /state_estimation) in; /way_point, move_base goals, ~status, ~planning_time,
-     ~frontiers and ~graph out. Every parameter is in docs/robot.md ("Parameters of the node").
+     ~frontiers and ~graph out. Every parameter is in docs/robot.md ("Parameters of the node");
+     those of deepexplore.ros.reconfigure.RUNTIME also change at runtime:
+       rosrun dynamic_reconfigure dynparam set /explore planner_frequency 2.0
 
      Beside gmapping / slam_toolbox / cartographer + move_base:
        roslaunch deepexplore_ros explore.launch use_move_base:=true
@@ -29,6 +31,15 @@
   <arg name="use_move_base" default="false"/>
   <arg name="move_base_action" default="move_base"/>
   <arg name="start_paused" default="false"/>
+  <arg name="transform_tolerance" default="0.3"/>    <!-- s: the wait for the pose, and its oldest age -->
+  <arg name="goal_tolerance" default="0.4"/>         <!-- m: a goal this close to the last one is not re-sent -->
+  <arg name="free_thresh" default="0.196"/>          <!-- map values <= 100 * this are free (map_server's) -->
+  <arg name="occupied_thresh" default="0.65"/>       <!-- map values >= 100 * this are occupied -->
+  <arg name="map_updates_topic" default=""/>         <!-- map_msgs/OccupancyGridUpdate; "" = <map_topic>_updates -->
+  <arg name="snap_radius" default="1.0"/>            <!-- m -->
+  <arg name="blacklist_radius" default="1.0"/>       <!-- m -->
+  <arg name="reopen_area" default="1.0"/>            <!-- m^2 of new map that reopens a done exploration -->
+  <arg name="planning_budget" default="2.0"/>        <!-- s: a longer cycle is warned about -->
   <arg name="output" default="screen"/>
 
   <node pkg="deepexplore_ros" type="planner_node" name="$(arg node_name)" output="$(arg output)" required="false">
@@ -51,5 +62,14 @@
     <param name="use_move_base" value="$(arg use_move_base)"/>
     <param name="move_base_action" value="$(arg move_base_action)"/>
     <param name="start_paused" value="$(arg start_paused)"/>
+    <param name="transform_tolerance" value="$(arg transform_tolerance)"/>
+    <param name="goal_tolerance" value="$(arg goal_tolerance)"/>
+    <param name="free_thresh" value="$(arg free_thresh)"/>
+    <param name="occupied_thresh" value="$(arg occupied_thresh)"/>
+    <param name="costmap_updates_topic" value="$(arg map_updates_topic)"/>
+    <param name="snap_radius" value="$(arg snap_radius)"/>
+    <param name="blacklist_radius" value="$(arg blacklist_radius)"/>
+    <param name="reopen_area" value="$(arg reopen_area)"/>
+    <param name="planning_budget" value="$(arg planning_budget)"/>
   </node>
 </launch>

@@ -5,6 +5,9 @@
 <launch>
   <arg name="map" default="office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1"/>
   <arg name="start" default=""/>                     <!-- "X,Y" metres; "" = the map's start -->
+  <arg name="resolution" default="0.0"/>             <!-- m per published cell; 0 = the map's cell / N nearest 0.05 -->
+  <arg name="profile" default="large"/>              <!-- the bridge's speed / range defaults and the planning grid -->
+  <arg name="robot_radius" default="0.2"/>           <!-- m: the planner's disc, and the bridge's explored share -->
   <arg name="speed" default="2.0"/>                  <!-- m/s -->
   <arg name="sensor_range" default="0.0"/>           <!-- m; 0 = the profile's (20 m) -->
   <arg name="grow" default="true"/>                  <!-- publish only the known part: the map grows -->
@@ -16,11 +19,16 @@
   <arg name="pose_source" default="tf"/>
   <arg name="use_move_base" default="false"/>        <!-- the bridge serves move_base then -->
   <arg name="visualize" default="true"/>
+  <arg name="transform_tolerance" default="0.3"/>
+  <arg name="goal_tolerance" default="0.4"/>
   <arg name="output" default="screen"/>
 
   <node pkg="deepexplore_ros" type="sim_bridge" name="sim_bridge" output="$(arg output)">
     <param name="map" value="$(arg map)"/>
     <param name="start" value="$(arg start)"/>
+    <param name="resolution" value="$(arg resolution)"/>
+    <param name="profile" value="$(arg profile)"/>
+    <param name="robot_radius" value="$(arg robot_radius)"/>
     <param name="speed" value="$(arg speed)"/>
     <param name="sensor_range" value="$(arg sensor_range)"/>
     <param name="grow" value="$(arg grow)"/>
@@ -31,6 +39,10 @@
 
   <include file="$(dirname)/explore.launch">
     <arg name="planner" value="$(arg planner)"/>
+    <arg name="profile" value="$(arg profile)"/>
+    <arg name="robot_radius" value="$(arg robot_radius)"/>
+    <arg name="transform_tolerance" value="$(arg transform_tolerance)"/>
+    <arg name="goal_tolerance" value="$(arg goal_tolerance)"/>
     <arg name="planner_frequency" value="$(arg planner_frequency)"/>
     <arg name="progress_timeout" value="$(arg progress_timeout)"/>
     <arg name="pose_source" value="$(arg pose_source)"/>

@@ -27,7 +27,7 @@ import sys
 #: What a ROS 1 install must provide for the nodes (Debian bookworm package names).
 APT_PACKAGES = ("ros-base", "python3-rospy", "python3-nav-msgs", "python3-geometry-msgs", "python3-tf2-ros",
                 "python3-move-base-msgs", "python3-actionlib", "python3-visualization-msgs", "python3-map-msgs",
-                "python3-std-srvs")
+                "python3-std-srvs", "python3-dynamic-reconfigure", "rosbash")
 
 
 class RosUnavailable(ImportError):

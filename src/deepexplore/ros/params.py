@@ -186,7 +186,7 @@ class BridgeParams(_Params):
 
     map: str = "office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1"  # a map spec or a ROS YAML
     start: str = ""                     # "X,Y" metres in the map frame; "" = the map's start
-    resolution: float = 0.05            # m per published cell; the map's cell must be a whole multiple
+    resolution: float = 0.0             # m per published cell, dividing the map's; 0 = the map's cell / N nearest 0.05
     pad: str = "0,0"                    # "ROWS,COLS" wall cells (published) added above / left of the map
     profile: str = "large"              # speed and sensor range defaults
     speed: float = 0.0                  # m/s; 0 = the profile's robot_speed (large: 2 m/s)
@@ -214,7 +214,8 @@ class BridgeParams(_Params):
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise ParamError(f"~profile {self.profile!r} is unknown; set it to one of {', '.join(sorted(PROFILES))}")
-        for key, unit in (("resolution", "metres"), ("rate", "Hz"), ("map_rate", "Hz"), ("chunk", "metres"),
+        _non_negative("resolution", self.resolution, "metres (0: the map's cell / N nearest to 0.05 m)")
+        for key, unit in (("rate", "Hz"), ("map_rate", "Hz"), ("chunk", "metres"),
                           ("scan_spacing", "metres"), ("full_map_period", "seconds")):
             _positive(key, getattr(self, key), unit)
         for key in ("speed", "sensor_range"):

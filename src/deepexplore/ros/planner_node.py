@@ -20,15 +20,15 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from deepexplore.online.engine import ExplorationEngine, Plan
-from deepexplore.ros import import_ros_module
+from deepexplore.ros import import_ros_module, reconfigure
 from deepexplore.ros.convert import MapState, map_change_m2, plan_status, pose2d, quaternion_of_yaw, yaw_of_quaternion
 from deepexplore.ros.node import run_node
-from deepexplore.ros.params import PlannerParams
+from deepexplore.ros.params import ParamError, PlannerParams
 from deepexplore.sensing.occupancy import OccupancyGrid
 
 
@@ -335,6 +335,7 @@ class PlannerNode:
             self.msgs["MoveBaseGoal"], self.msgs["PoseStamped"] = mb.MoveBaseGoal, geometry_msgs.PoseStamped
             self.move_base = actionlib.SimpleActionClient(params.move_base_action, mb.MoveBaseAction)
         self.frequency = params.planner_frequency
+        self._setup_reconfigure()
         self._status_lock = threading.Lock()
         self._last_doc: dict = {}
         self._job: tuple = (None, "", 0.0)
@@ -342,6 +343,43 @@ class PlannerNode:
         self._idle = threading.Event()
         self._idle.set()
         self._busy_since: float | None = None
+
+    def _setup_reconfigure(self) -> None:
+        """dynamic_reconfigure for the parameters of :data:`reconfigure.RUNTIME` (a config type
+        built in Python: no catkin build)."""
+        try:
+            server = import_ros_module("dynamic_reconfigure.server")
+        except ImportError:
+            self.rospy.logwarn("dynamic_reconfigure is not installed (apt-get install python3-dynamic-reconfigure): "
+                               "the parameters cannot change while the node runs")
+            self.reconfigure = None
+            return
+        self.reconfigure = server.Server(reconfigure.config_type(self.params), self._on_reconfigure)
+
+    def _on_reconfigure(self, config, _level):
+        try:
+            new = reconfigure.apply(self.params, config)
+        except ParamError as exc:
+            self.rospy.logerr("dynamic_reconfigure: %s; the node keeps %s", exc,
+                              {n: getattr(self.params, n) for n in reconfigure.RUNTIME})
+            for name in reconfigure.RUNTIME:
+                config[name] = getattr(self.params, name)
+            return config
+        changed = {n: getattr(new, n) for n in reconfigure.RUNTIME if getattr(new, n) != getattr(self.params, n)}
+        if changed:
+            self.set_params(new)
+            self.rospy.loginfo("parameters changed at runtime: %s", changed)
+        return config
+
+    def set_params(self, params: PlannerParams) -> None:
+        """Use ``params`` from the next cycle on (those of :data:`reconfigure.RUNTIME` may differ
+        from the running ones; the rest are read once at start-up)."""
+        self.params = self.core.params = params
+        self.frequency = params.planner_frequency
+        engine = self.core.engine
+        engine.config = replace(engine.config, progress_timeout=params.progress_timeout or None,
+                                min_frontier_size=params.min_frontier_size, blacklist_radius=params.blacklist_radius,
+                                snap_radius=params.snap_radius, return_to_start=params.return_to_init)
 
     def _setup_pause(self, std_msgs) -> None:
         rospy = self.rospy

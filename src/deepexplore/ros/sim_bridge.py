@@ -4,8 +4,8 @@
 ``deepexplore-ros-sim``) loads a map (``office:SEED:...``, ``generated:...``, a ROS YAML; see
 ``deepexplore.maps.load_map``), puts a :class:`~deepexplore.ros.simdrive.DrivingRobot` on it and
 
-- publishes its belief as ``nav_msgs/OccupancyGrid`` on ``/map`` (latched, ``~resolution``
-  0.05 m; whole, or with ``~grow`` cropped to the known part so that it grows, with
+- publishes its belief as ``nav_msgs/OccupancyGrid`` on ``/map`` (latched, ``~resolution``:
+  0.05 m or the map's cell / N nearest to it; whole, or with ``~grow`` cropped to the known part so that it grows, with
   ``~flip_fraction`` SLAM noise), and with ``~publish_updates`` the changed box in between
   as ``map_msgs/OccupancyGridUpdate`` on ``/map_updates``;
 - publishes TF ``map -> odom`` (static, identity) and ``odom -> base_link``, and
@@ -35,7 +35,7 @@ from deepexplore.ros import import_ros_module
 from deepexplore.ros.convert import changed_box, quaternion_of_yaw
 from deepexplore.ros.node import run_node
 from deepexplore.ros.params import BridgeParams
-from deepexplore.ros.simdrive import DrivingRobot, bridge_robot
+from deepexplore.ros.simdrive import DEFAULT_PUBLISHED_CELL, DrivingRobot, bridge_robot
 
 
 class SimBridge:
@@ -200,6 +200,9 @@ class SimBridge:
         next_map = 0.0
         rospy.loginfo("sim bridge: %s at %g m, robot at (%.2f, %.2f), %g m/s", p.map, self.robot.resolution,
                       *self.robot.pose, self.robot.speed_mps)
+        if p.resolution <= 0 and abs(self.robot.resolution - DEFAULT_PUBLISHED_CELL) > 1e-9:
+            rospy.loginfo("publishing the map at %g m: the whole fraction of the map's cell nearest to %g m, which "
+                          "does not divide it (~resolution 0)", self.robot.resolution, DEFAULT_PUBLISHED_CELL)
         while not rospy.is_shutdown():
             wall = time.monotonic()
             dt, last = min(wall - last, 0.25), wall  # a stall (CPU contention) is not a teleport

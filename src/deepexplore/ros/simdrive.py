@@ -201,22 +201,37 @@ class DrivingRobot(SimRobot):
         return OccupancyGrid.from_belief(sub, r, (self.origin[0] + c0 * r, self.origin[1] + (h - r1) * r))
 
 
+#: The cell the bridge publishes at by default (``~resolution`` 0): the common SLAM resolution.
+DEFAULT_PUBLISHED_CELL = 0.05
+
+
+def upsampling(map_cell: float, resolution: float) -> int:
+    """How many published cells the bridge lays along one cell of the map: ``resolution`` must
+    divide ``map_cell`` (a ParamError names the fix); ``resolution`` 0 picks the whole fraction
+    of the map's cell nearest to 0.05 m (0.05 m on 0.05, 0.1 or 0.4 m maps; the map's own cell
+    on a 0.04491 m plan, which 0.05 m does not divide)."""
+    if resolution <= 0:
+        return max(1, round(map_cell / DEFAULT_PUBLISHED_CELL))
+    k = map_cell / resolution
+    if abs(k - round(k)) > 1e-6 or round(k) < 1:
+        raise ParamError(f"~resolution {resolution:g} m must divide the map's cell of {map_cell:g} m "
+                         f"a whole number of times; set ~resolution to {map_cell:g} or "
+                         f"{map_cell:g} / N, or to 0 (the whole fraction of the map's cell nearest to "
+                         f"{DEFAULT_PUBLISHED_CELL:g} m)")
+    return int(round(k))
+
+
 def bridge_robot(params: BridgeParams) -> DrivingRobot:
     """The bridge's robot for its parameters; a ParamError names the parameter to fix."""
     try:
         gm = load_map(params.map)
     except (ValueError, OSError) as exc:
         raise ParamError(f"~map {params.map!r}: {exc}") from None
-    k = gm.resolution / params.resolution
-    if abs(k - round(k)) > 1e-6 or round(k) < 1:
-        raise ParamError(f"~resolution {params.resolution:g} m must divide the map's cell of {gm.resolution:g} m "
-                         f"a whole number of times; set ~resolution to {gm.resolution:g} or "
-                         f"{gm.resolution:g} / N")
-    k = int(round(k))
+    k = upsampling(gm.resolution, params.resolution)
     pad = params.pad_cells()
     cells = (gm.height * k + pad[0]) * (gm.width * k + pad[1])
     if cells > MAX_CELLS:
-        raise ParamError(f"~map {params.map!r} at ~resolution {params.resolution:g} m is {cells} cells "
+        raise ParamError(f"~map {params.map!r} at ~resolution {gm.resolution / k:g} m is {cells} cells "
                          f"(at most {MAX_CELLS}); use a smaller map or a coarser ~resolution")
     start = params.start_xy()
     if start is not None:
