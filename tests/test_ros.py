@@ -715,3 +715,77 @@ def test_launch_arguments_an_odd_map_cell_and_runtime_parameters(ros, loop):
     assert loop.planner_state() == "done"
     text = loop.logs["roslaunch"].read_text() + "".join(p.read_text() for p in (ros.root / "log").rglob("explore*.log"))
     assert "parameters changed at runtime: {'planner_frequency': 1.0}" in text
+
+
+KEEP_OUT = (3.8, 4.7, 0.0, 4.7)  # x0, x1, y0, y1 (m): the keep-out zone with its inscribed rim
+
+
+def keep_out_costmap():
+    """A move_base-style global costmap (0.05 m, ROS row order) of a 10 m x 6 m room: known up
+    to x = 8 m (costs 0, and 1-98 around obstacles: inflation), unknown beyond. A keep-out zone
+    (lethal 100 from x 4 to 4.5 m, y 0 to 4.5 m; inscribed 99 for 0.2 m around it; cost 60 for
+    0.3 m more) stands between the robot at (2, 1.5) and the frontier, which is reachable only
+    around the zone's top."""
+    import numpy as np
+
+    w, h = int(10 / RES), int(6 / RES)
+    xs = (np.arange(w) + 0.5) * RES
+    ys = (np.arange(h) + 0.5) * RES
+    X, Y = np.meshgrid(xs, ys)
+    dx = np.maximum(np.maximum(4.0 - X, X - 4.5), 0)
+    dy = np.maximum(Y - 4.5, 0)
+    d = np.hypot(dx, dy)  # distance to the lethal block
+    cost = np.zeros((h, w), dtype=np.int8)
+    cost[d < 0.5] = 60
+    cost[d < 0.2] = 99
+    cost[d == 0] = 100
+    cost[:2, :] = cost[-2:, :] = cost[:, :2] = 100
+    cost[2:4, :] = np.maximum(cost[2:4, :], 40)  # the walls' inflation
+    cost[-4:-2, :] = np.maximum(cost[-4:-2, :], 40)
+    cost[:, int(8 / RES):] = -1
+    return cost
+
+
+def test_a_costmap_keep_out_zone_is_never_planned_through(ros, loop, fake):
+    """``~map_type costmap`` on a costmap topic: the costs 1-98 are free space (no false frontier
+    along the inflation: every frontier cell is on the real frontier at x = 8 m), and the
+    inscribed and lethal cells of a keep-out zone block. The scripted robot jumps to each
+    waypoint; it gets past the zone, around its top, and no waypoint and no point of any
+    planned path lies in the zone."""
+    import numpy as np
+
+    geometry = import_ros_module("geometry_msgs.msg")
+    vis = import_ros_module("visualization_msgs.msg")
+    waypoints = loop.watch("/way_point", geometry.PointStamped)
+    graph = loop.watch("/explore/graph", vis.MarkerArray)
+    frontiers = loop.watch("/explore/frontiers", vis.MarkerArray)
+    robot = fake(keep_out_costmap(), map_topic="/costmap")
+    robot.pose = (2.0, 1.5)
+    loop.planner_node(robot_base_frame=BASE, costmap_topic="/costmap", map_type="costmap", visualize=True)
+
+    def follow() -> bool:
+        w = waypoints.last
+        if w is not None:
+            robot.pose = (w.point.x, w.point.y)
+        return robot.pose[0] > 5.0
+
+    loop.wait("the robot past the keep-out zone", follow, 90, ("explore",))
+    status = loop.planner.json()
+    assert status["state"] == "exploring" and status["errors"] == 0, status
+    cells = np.array([(p.x, p.y) for a in frontiers.msgs for m in a.markers for p in m.points])
+    assert len(cells) and cells[:, 0].min() > 7.8, cells[cells[:, 0] <= 7.8][:5]  # no false frontier
+
+    def inside(x: float, y: float) -> bool:
+        x0, x1, y0, y1 = KEEP_OUT
+        return x0 < x < x1 and y0 <= y < y1
+
+    paths = [m.points for a in graph.msgs for m in a.markers if m.ns == "path" and len(m.points) > 1]
+    assert paths
+    for pts in paths:
+        for a, b in zip(pts, pts[1:], strict=False):
+            for t in np.linspace(0.0, 1.0, 40):
+                x, y = a.x + t * (b.x - a.x), a.y + t * (b.y - a.y)
+                assert not inside(x, y), f"the path passes ({x:.2f}, {y:.2f}) in the keep-out zone"
+    visited = [(w.point.x, w.point.y) for w in waypoints.msgs]
+    assert not [p for p in visited if inside(*p)], visited
+    assert any(y > KEEP_OUT[3] for _, y in visited), visited  # around the zone's top

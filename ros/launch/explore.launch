@@ -40,6 +40,8 @@
   <arg name="blacklist_radius" default="1.0"/>       <!-- m -->
   <arg name="reopen_area" default="1.0"/>            <!-- m^2 of new map that reopens a done exploration -->
   <arg name="planning_budget" default="2.0"/>        <!-- s: a longer cycle is warned about -->
+  <arg name="map_type" default="occupancy"/>         <!-- occupancy (SLAM map) | costmap (costmap_2d values) -->
+  <arg name="costmap_lethal" default="99"/>          <!-- with map_type costmap: the lowest blocking cost -->
   <arg name="output" default="screen"/>
 
   <node pkg="deepexplore_ros" type="planner_node" name="$(arg node_name)" output="$(arg output)" required="false">
@@ -71,5 +73,7 @@
     <param name="blacklist_radius" value="$(arg blacklist_radius)"/>
     <param name="reopen_area" value="$(arg reopen_area)"/>
     <param name="planning_budget" value="$(arg planning_budget)"/>
+    <param name="map_type" value="$(arg map_type)"/>
+    <param name="costmap_lethal" value="$(arg costmap_lethal)"/>
   </node>
 </launch>

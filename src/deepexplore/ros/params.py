@@ -127,6 +127,8 @@ class PlannerParams(_Params):
     blacklist_radius: float = 1.0       # m; engine
     free_thresh: float = 0.196          # map values <= 100 * this are free (map_server)
     occupied_thresh: float = 0.65       # map values >= 100 * this are occupied (map_server)
+    map_type: str = "occupancy"         # occupancy (a SLAM map) | costmap (costmap_2d values: >= costmap_lethal blocks)
+    costmap_lethal: int = 99            # with map_type costmap: the lowest blocking cost (99 inscribed, 100 lethal)
     reopen_area: float = 1.0            # m^2 of new map knowledge after done that lets the engine reopen it
     planning_budget: float = 2.0        # s; a planning cycle that runs longer is warned about (and shown in ~status)
 
@@ -157,6 +159,12 @@ class PlannerParams(_Params):
         if not 0.0 <= self.free_thresh < self.occupied_thresh <= 1.0:
             raise ParamError(f"need 0 <= ~free_thresh ({self.free_thresh:g}) < ~occupied_thresh "
                              f"({self.occupied_thresh:g}) <= 1")
+        if self.map_type not in ("occupancy", "costmap"):
+            raise ParamError(f"~map_type must be occupancy (a SLAM map: ~free_thresh / ~occupied_thresh) or costmap "
+                             f"(costmap_2d's 0-100: >= ~costmap_lethal blocks), got {self.map_type!r}")
+        if not 1 <= self.costmap_lethal <= 100:
+            raise ParamError(f"~costmap_lethal must be a cost in 1..100 (99: inscribed and lethal block, 100: lethal "
+                             f"only), got {self.costmap_lethal}")
         if self.pose_source not in ("tf", "odom"):
             raise ParamError(f"~pose_source must be tf (look up global_frame -> robot_base_frame) or odom "
                              f"(read ~odom_topic), got {self.pose_source!r}")
@@ -170,10 +178,28 @@ class PlannerParams(_Params):
     def updates_topic(self) -> str:
         return self.costmap_updates_topic or self.costmap_topic + "_updates"
 
+    @property
+    def map_thresholds(self) -> tuple[float, float]:
+        """(free_thresh, occupied_thresh) the map is read with. A costmap's values are costs, not
+        probabilities: below ``costmap_lethal`` free (1-98 are costs of free space, which the
+        SLAM thresholds would read as unknown: false frontiers all along the inflation), from it
+        on blocked."""
+        if self.map_type == "costmap":
+            return (self.costmap_lethal - 1) / 100.0, self.costmap_lethal / 100.0
+        return self.free_thresh, self.occupied_thresh
+
     def engine_config(self) -> EngineConfig:
-        """The :class:`EngineConfig` these parameters describe."""
-        return EngineConfig(planner=self.planner, profile=self.profile, robot_radius=self.robot_radius,
-                            planning_cell=self.planning_cell or None, min_frontier_size=self.min_frontier_size,
+        """The :class:`EngineConfig` these parameters describe. On a costmap the engine inflates
+        nothing (robot radius 0): the costmap's inscribed cells already keep the robot's centre
+        off every obstacle, and growing them by the radius again would close what move_base
+        drives through; the planning cell stays what the radius chooses (half of it, unless
+        ``planning_cell`` is set)."""
+        radius, cell = self.robot_radius, self.planning_cell or None
+        if self.map_type == "costmap":
+            cell = cell or (self.robot_radius / 2.0 if self.robot_radius > 0 else None)
+            radius = 0.0
+        return EngineConfig(planner=self.planner, profile=self.profile, robot_radius=radius,
+                            planning_cell=cell, min_frontier_size=self.min_frontier_size,
                             free_fraction=self.free_fraction,
                             snap_radius=self.snap_radius,
                             progress_timeout=self.progress_timeout if self.progress_timeout > 0 else None,

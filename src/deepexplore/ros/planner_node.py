@@ -85,7 +85,7 @@ class PlannerCore:
     def __init__(self, params: PlannerParams, engine: ExplorationEngine | None = None) -> None:
         self.params = params
         self.engine = engine if engine is not None else ExplorationEngine(params.engine_config())
-        self.map = MapState(params.free_thresh, params.occupied_thresh)
+        self.map = MapState(*params.map_thresholds)
         self.paused = bool(params.start_paused)
         self._stop_pending = False
         self._goal_sent: tuple[float, float, float] | None = None
