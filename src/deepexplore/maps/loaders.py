@@ -24,6 +24,11 @@ from deepexplore.maps.gridmap import GridMap, MapError
 MIN_SIDE = 16
 MAX_SIDE = 20_000
 MAX_CELLS = 100_000_000
+# The coarsest cell a map_server map may have, in metres: the large profile's node spacing
+# (2 m). Coarser cells put several graph nodes in one cell (a map at "resolution: 50", 50 mm
+# written as metres, asked for 625 lattice nodes a cell and several GB) and leave the 20 m
+# lidar a cell or two; checked from the YAML, before the image is read.
+MAX_RESOLUTION = 2.0
 
 # Dungeon PNGs: free = grey > 150, grey as skimage.io.imread(as_gray=True) * 255 truncated to
 # int, which is what the paper's code computes.
@@ -347,6 +352,23 @@ def _yaml_float(data: dict, key: str, path: Path) -> float:
     return f
 
 
+def _yaml_resolution(cfg: dict, path: Path) -> float:
+    """The YAML's resolution: metres per cell, > 0 and at most ``MAX_RESOLUTION``."""
+    resolution = _yaml_float(cfg, "resolution", path)
+    if resolution <= 0:
+        raise MapError(
+            f"map YAML {str(path)!r}: resolution = {resolution} must be > 0 (metres per cell)"
+        )
+    if resolution > MAX_RESOLUTION:
+        mm = f"; {resolution:g} mm would be {resolution / 1000:g}" if resolution >= 10 else ""
+        raise MapError(
+            f"map YAML {str(path)!r}: resolution = {resolution:g} metres per cell is coarser than MAX_RESOLUTION "
+            f"= {MAX_RESOLUTION:g} m (the large profile's node spacing){mm}: map_server resolutions are metres "
+            "per cell (0.05 is 5 cm); fix the resolution key"
+        )
+    return resolution
+
+
 def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:
     """Load a ROS map_server map (YAML + PGM/PNG) as ground truth.
 
@@ -370,11 +392,7 @@ def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = N
     data = _read_yaml(path)
     cfg = {**ROS_DEFAULTS, **{k: v for k, v in data.items() if v is not None}}
 
-    resolution = _yaml_float(cfg, "resolution", path)
-    if resolution <= 0:
-        raise MapError(
-            f"map YAML {str(path)!r}: resolution = {resolution} must be > 0 (metres per cell)"
-        )
+    resolution = _yaml_resolution(cfg, path)
     origin_raw = cfg["origin"]
     if not isinstance(origin_raw, (list, tuple)) or len(origin_raw) not in (2, 3):
         raise MapError(f"map YAML {str(path)!r}: origin = {origin_raw!r} must be [x, y, yaw]")

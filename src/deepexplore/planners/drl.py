@@ -44,6 +44,9 @@ _R2 = 1.0 / np.array([1.32471795724474602596, 1.32471795724474602596 ** 2])
 # memory grows with it (100,000 copies needed more than 6 GB); beyond a few dozen copies
 # the average no longer changes.
 MAX_SHIFTS = 64
+# torch threads of the forward pass: 100,000 made torch fail inside the checkpoint load (read
+# as a corrupted file) or crash; far above any CPU's cores.
+MAX_THREADS = 1024
 
 
 def shift_offsets(xy: np.ndarray, count: int) -> np.ndarray:
@@ -181,6 +184,9 @@ class DRLPlanner:
             if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
                 raise ValueError(f"threads must be a whole number >= 1 (or None: leave torch's setting), "
                                  f"got {threads!r}")
+            if threads > MAX_THREADS:
+                raise ValueError(f"threads must be at most MAX_THREADS = {MAX_THREADS} (torch threads of the "
+                                 f"forward pass; this machine has {os.cpu_count()} CPUs), got {threads!r}")
             torch.set_num_threads(int(threads))
         self.policy, self.meta = load_policy(checkpoint)
         self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, None)
@@ -226,6 +232,10 @@ class DRLPlanner:
             raise ValueError(f"shifts must be a whole number >= 1 and at most {MAX_SHIFTS} (1: no shift "
                              f"ensemble), got {shifts!r}")
         self.shifts = int(shifts)
+        for key, value in (("rarefaction", rarefaction), ("keep_covered", keep_covered), ("greedy", greedy)):
+            if not (isinstance(value, (bool, np.bool_)) or (key == "rarefaction" and value is None)):
+                unset = " (or None: the profile decides)" if key == "rarefaction" else ""
+                raise ValueError(f"{key} must be true or false{unset}, got {value!r}")
         self.precision = resolve_precision(precision, inference=True)
         self.policy.inference_int8 = self.precision == "int8"
         self.greedy = greedy

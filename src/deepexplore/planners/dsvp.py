@@ -108,6 +108,11 @@ def _first_seeing(belief, verts, pts, reach):
     return -1, -1
 
 
+#: Upper bound of ``loop_count`` (sampling attempts per decision, the original's 1500): 10**9
+#: never finishes a decision.
+MAX_LOOP_COUNT = 100_000
+
+
 class DSVPlanner:
     """DSVP in 2-D: a local dynamic RRT, and relocation over the global graph when it finds no gain."""
 
@@ -126,6 +131,9 @@ class DSVPlanner:
                            ("loop_count", loop_count)):
             check_positive(key, value, integer=True)
         check_positive("min_gain", min_gain, integer=True, allow_zero=True)
+        if loop_count > MAX_LOOP_COUNT:
+            raise ValueError(f"loop_count must be at most MAX_LOOP_COUNT = {MAX_LOOP_COUNT:,} (sampling attempts "
+                             f"per decision; the default is 1500), got {loop_count!r}")
         if min_extension > extension:
             raise ValueError(f"min_extension ({min_extension}) must be <= extension ({extension})")
         if vertex_size > cutoff_iterations:

@@ -64,6 +64,10 @@ from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.rrt import VALUE_BRANCH, Tree, check_positive, grow, node_for_point
 from deepexplore.sim.explorer import Explorer
 
+#: Upper bound of ``max_samples``: a tree of 10**9 vertices never finishes a decision (the
+#: default 4000 is the original's bound; 25x that already takes seconds a decision).
+MAX_SAMPLES = 100_000
+
 
 class NBVPlanner:
     """NBVP in 2-D: the first edge of the best RRT branch, replanned every decision.
@@ -88,6 +92,9 @@ class NBVPlanner:
         check_positive("cutoff_iterations", cutoff_iterations, integer=True)
         check_positive("zero_gain", zero_gain, allow_zero=True)
         check_positive("max_samples", max_samples, integer=True)
+        if max_samples > MAX_SAMPLES:
+            raise ValueError(f"max_samples must be at most MAX_SAMPLES = {MAX_SAMPLES:,} (tree vertices per decision; "
+                             f"the default is 4000), got {max_samples!r}")
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
             raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
         if initial_iterations > cutoff_iterations:

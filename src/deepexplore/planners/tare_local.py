@@ -73,6 +73,9 @@ from deepexplore.sim.explorer import Explorer
 
 #: Decisions the loop guard looks back over for a repeated move (see the module docstring).
 LOOP_WINDOW = 12
+#: Upper bound of ``iterations`` (randomised greedy covers per decision, TARE's default 10):
+#: 10**9 never finishes a decision.
+MAX_ITERATIONS = 1_000
 
 
 class TareLocalPlanner(HierarchicalPlanner):
@@ -86,6 +89,9 @@ class TareLocalPlanner(HierarchicalPlanner):
         check_positive("horizon", horizon)
         check_positive("sample_range", sample_range, integer=True)
         check_positive("iterations", iterations, integer=True)
+        if iterations > MAX_ITERATIONS:
+            raise ValueError(f"iterations must be at most MAX_ITERATIONS = {MAX_ITERATIONS:,} (randomised viewpoint "
+                             f"covers per decision; the default is 10), got {iterations!r}")
         check_positive("max_viewpoints", max_viewpoints, integer=True)
         check_positive("cluster_cell", cluster_cell)
         check_positive("exact_max", exact_max, integer=True)

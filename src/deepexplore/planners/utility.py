@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from deepexplore.planners.base import first_step_towards
@@ -20,9 +22,17 @@ class UtilityFrontierPlanner:
     name = "utility"
 
     def __init__(self, potential_scale: float = 3.0, gain_scale: float = 1.0, patience: int = 5):
-        self.potential_scale = potential_scale
-        self.gain_scale = gain_scale
-        self.patience = patience
+        for key, value in (("potential_scale", potential_scale), ("gain_scale", gain_scale)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (
+                    math.isfinite(value) and value >= 0):
+                raise ValueError(f"{key} must be a finite number >= 0 (explore_lite's default: potential_scale 3, "
+                                 f"gain_scale 1), got {value!r}")
+        if isinstance(patience, bool) or not isinstance(patience, (int, np.integer)) or patience < 1:
+            raise ValueError(f"patience must be a whole number >= 1 (decisions without progress before a goal "
+                             f"is blacklisted), got {patience!r}")
+        self.potential_scale = float(potential_scale)
+        self.gain_scale = float(gain_scale)
+        self.patience = int(patience)
 
     def reset(self, sim: Explorer) -> None:
         self.blacklist: set[int] = set()

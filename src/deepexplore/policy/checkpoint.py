@@ -87,8 +87,18 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str | None = None)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated / foreign files
+        weights_only = str(e).startswith("Weights only load failed")
+        reason = _unsafe_reason(str(e)) if weights_only else ""
+        if weights_only and "global" in reason.lower():  # a class or function: what a pickle runs code with
+            raise CheckpointError(
+                f"checkpoint {path} was refused: it is a pickle holding more than weights and plain data "
+                f"({reason}), and loading it could run code; deepexplore reads checkpoints "
+                "with torch.load(weights_only=True) only. Use a checkpoint written by deepexplore (runs/NAME/"
+                "policy.pt, the shipped models), or, only if you trust where the file came from, load it "
+                "yourself and save its weights as a policy checkpoint") from e
         # Some carry no message at all (an empty file gives an EOFError without one).
-        first = next(iter(str(e).splitlines()), "") or ("empty file" if path.stat().st_size == 0 else "no message")
+        first = reason or next(iter(str(e).splitlines()), "") or (
+            "empty file" if path.stat().st_size == 0 else "no message")
         raise CheckpointError(
             f"checkpoint {path} could not be read ({type(e).__name__}: {first[:200]}); "
             "the file is corrupted or not a deepexplore checkpoint: re-download it or resume from an "
@@ -98,6 +108,18 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str | None = None)
     if expected_format is not None and obj["format"] != expected_format:
         raise CheckpointError(f"checkpoint {path} has format {obj['format']!r}, expected {expected_format!r}")
     return obj
+
+
+def _unsafe_reason(message: str) -> str:
+    """What torch's weights-only unpickler refused, whole (its message wraps it in advice)."""
+    skip = ("Weights only load failed", "Please file an issue", "Check the documentation of torch.load",
+            "WeightsUnpickler error:")
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    reason = [ln for ln in lines if not ln.startswith(skip)]
+    if not reason:  # the refusal on the same line as "WeightsUnpickler error:"
+        reason = [ln.split("WeightsUnpickler error:", 1)[1].strip() for ln in lines if "WeightsUnpickler error:" in ln]
+    text = " ".join(r for r in reason if r) or "an object torch's weights-only reader does not allow"
+    return text[:1000]
 
 
 def default_policy_path() -> Path:
@@ -112,10 +134,14 @@ SHIPPED_MODELS = {"compact": "drl_compact.pt"}
 
 
 def resolve_policy_path(checkpoint: str | os.PathLike | None) -> Path:
-    """The file of ``checkpoint``: a path, a name of :data:`SHIPPED_MODELS`, or None (the default)."""
+    """The file of ``checkpoint``: a path, a name of :data:`SHIPPED_MODELS`, or None (the default).
+
+    A shipped name written as a bare string always means the shipped model, even where a file or
+    folder of that name lies in the working directory (which would otherwise decide, silently,
+    what runs); write a path form (``./compact``, or a ``Path``) for such a local file."""
     if checkpoint is None:
         return default_policy_path()
-    if isinstance(checkpoint, str) and checkpoint in SHIPPED_MODELS and not Path(checkpoint).exists():
+    if isinstance(checkpoint, str) and checkpoint in SHIPPED_MODELS:
         return default_policy_path().with_name(SHIPPED_MODELS[checkpoint])
     return Path(checkpoint)
 
