@@ -789,3 +789,81 @@ def test_a_costmap_keep_out_zone_is_never_planned_through(ros, loop, fake):
     visited = [(w.point.x, w.point.y) for w in waypoints.msgs]
     assert not [p for p in visited if inside(*p)], visited
     assert any(y > KEEP_OUT[3] for _, y in visited), visited  # around the zone's top
+
+
+# ---------------------------------------------------------------------------- RViz and bags
+
+
+def _subscribers(ros: Ros) -> dict[str, list[str]]:
+    master = xmlrpc.client.ServerProxy(ros.env["ROS_MASTER_URI"])
+    _code, _msg, (_pubs, subs, _srvs) = master.getSystemState("/deepexplore_test")
+    return {topic: nodes for topic, nodes in subs}
+
+
+@pytest.mark.skipif(shutil.which("rviz") is None or shutil.which("Xvfb") is None,
+                    reason="RViz or Xvfb is not installed (bash scripts/ros_deps.sh --rviz)")
+def test_sim_launch_opens_rviz_on_the_shipped_config(ros, loop):
+    """``sim.launch rviz:=true`` under Xvfb (software GL): RViz starts on ros/rviz/explore.rviz
+    and its displays subscribe to the map, the markers, the waypoint and the odometry."""
+    xvfb = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "1400x900x24", "-nolisten", "tcp"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        display = xvfb.stdout.readline().decode().strip()
+        assert display.isdigit(), f"Xvfb gave no display number: {display!r}"
+        env = dict(loop.ros.env, DISPLAY=f":{display}", LIBGL_ALWAYS_SOFTWARE="1")
+        log = ros.root / "rviz-roslaunch.log"
+        with open(log, "wb") as f:
+            loop.procs["roslaunch"] = subprocess.Popen(
+                ["roslaunch", "--wait", "deepexplore_ros", "sim.launch", "rviz:=true", "output:=log"], env=env,
+                stdout=f, stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO)
+        loop.logs["roslaunch"] = log
+        loop.procs["sim_bridge"] = loop.procs["explore"] = loop.procs["roslaunch"]
+        wanted = {"/map", "/explore/frontiers", "/explore/graph", "/way_point", "/state_estimation"}
+        loop.wait("RViz's subscriptions", lambda: all("/rviz" in _subscribers(ros).get(t, []) for t in wanted), 90,
+                  ("roslaunch",))
+        loop.wait("a plan to show", lambda: loop.planner_state() == "exploring", 60, ("roslaunch",))
+    finally:
+        _stop([xvfb])
+
+
+def test_bag_launch_plans_on_a_recorded_run(ros, loop):
+    """Record a short run of the bridge and the planner with rosbag, then play it through
+    ``bag.launch``: the bag's clock drives the new planner node (use_sim_time), which plans on
+    the recorded map stream and TF and publishes its waypoints on its own topic, stamped in the
+    bag's time."""
+    rosbag = pytest.importorskip("rosbag")
+    geometry = import_ros_module("geometry_msgs.msg")
+    bag = ros.root / "run.bag"
+    loop.bridge_node()
+    loop.planner_node()
+    loop.start("record", ["rosbag", "record", "-O", str(bag), "/map", "/map_updates", "/tf", "/tf_static",
+                          "/state_estimation", "/way_point"])
+    loop.wait("15 m driven", lambda: loop.driven() >= 15.0, 90, ("sim_bridge", "explore", "record"))
+    time.sleep(1.0)
+    _stop([loop.procs.pop(k) for k in ("record", "explore", "sim_bridge")])
+    with rosbag.Bag(str(bag)) as b:
+        t0, t1 = b.get_start_time(), b.get_end_time()
+        assert b.get_message_count("/map") >= 3 and b.get_message_count("/way_point") >= 3
+    waypoints = loop.watch("/explore/way_point", geometry.PointStamped)
+    played = loop.watch("/way_point", geometry.PointStamped)  # the bag's own: not played
+    with loop.planner.lock:
+        loop.planner.msgs.clear()  # the recording planner's last (latched) status
+
+    def replayed_exploring() -> bool:
+        s = loop.planner.json()
+        return bool(s and s["state"] == "exploring" and t0 - 1.0 <= s["state_since"] <= t1 + 1.0)
+
+    try:
+        loop.start("roslaunch", ["roslaunch", "--wait", "deepexplore_ros", "bag.launch", f"bag:={bag}",
+                                 "planner_frequency:=4.0", "output:=log"])
+        loop.procs["explore"] = loop.procs["roslaunch"]
+        loop.wait("the replayed planner exploring, in the bag's time", replayed_exploring, 90, ("roslaunch",))
+        loop.wait("its waypoints", lambda: len(waypoints.msgs) >= 3, 30, ("roslaunch",))
+        stamps = [w.header.stamp.to_sec() for w in waypoints.msgs]
+        assert all(t0 - 1.0 <= t <= t1 + 1.0 for t in stamps), (t0, t1, stamps)  # the bag's clock
+        status = loop.planner.json()
+        assert status["map"]["maps"] >= 1 and status["errors"] == 0 and not played.msgs, status
+    finally:
+        _stop([loop.procs.pop("roslaunch")])
+        if ros.rospy.has_param("/use_sim_time"):
+            ros.rospy.delete_param("/use_sim_time")  # else every later node waits for a /clock

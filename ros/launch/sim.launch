@@ -1,7 +1,8 @@
 <?xml version="1.0"?>
 <!-- A closed loop without a robot: the simulator bridge (a simulated robot and its SLAM map)
      and the planner node.  roslaunch deepexplore_ros sim.launch [map:=office:3] [speed:=4]
-     Watch: rostopic echo /sim_bridge/status (explored share), /explore/status (the plan). -->
+     Watch: rostopic echo /sim_bridge/status (explored share), /explore/status (the plan), or add
+     rviz:=true. Record it for bag.launch: rosbag record -O run.bag /map /map_updates /tf /tf_static /state_estimation -->
 <launch>
   <arg name="map" default="office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1"/>
   <arg name="start" default=""/>                     <!-- "X,Y" metres; "" = the map's start -->
@@ -22,6 +23,7 @@
   <arg name="transform_tolerance" default="0.3"/>
   <arg name="goal_tolerance" default="0.4"/>
   <arg name="output" default="screen"/>
+  <arg name="rviz" default="false"/>                 <!-- open RViz on ros/rviz/explore.rviz (apt-get install rviz) -->
 
   <node pkg="deepexplore_ros" type="sim_bridge" name="sim_bridge" output="$(arg output)">
     <param name="map" value="$(arg map)"/>
@@ -51,4 +53,6 @@
     <arg name="visualize" value="$(arg visualize)"/>
     <arg name="output" value="$(arg output)"/>
   </include>
+
+  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find deepexplore_ros)/rviz/explore.rviz"/>
 </launch>
