@@ -570,9 +570,28 @@ def test_a_diverged_run_stops_at_its_last_finite_state_and_ships_no_nan(tmp_path
     make_planner("drl", checkpoint=run_dir / "policy.pt")  # the kept state is a usable policy
 
 
+def _same_tensors(a, b, where=""):
+    """Two nested dicts / lists of tensors and numbers are equal, bit for bit."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for k in a:
+            _same_tensors(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same_tensors(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
 def test_a_sac_update_that_breaks_a_weight_goes_back_to_the_state_before_it(tmp_path, monkeypatch):
+    """The kept state is exactly a clean run's after the same updates: networks, targets,
+    temperature and every optimiser's moments."""
     from deepexplore.rl.sac import SAC
     from deepexplore.rl.train import TrainingDiverged
+    clean = load_checkpoint(train(tiny_config(tmp_path / "clean", sac_episodes=2)) / "checkpoint.pt")
     real, calls = SAC.update, []
 
     def update(self, batch, update_actor=True):
@@ -585,10 +604,36 @@ def test_a_sac_update_that_breaks_a_weight_goes_back_to_the_state_before_it(tmp_
 
     monkeypatch.setattr(SAC, "update", update)
     with pytest.raises(TrainingDiverged, match="SAC update 3 .*non-finite weights.*SAC update 2"):
-        train(tiny_config(tmp_path, sac_episodes=4, updates_per_episode=2))
+        train(tiny_config(tmp_path, sac_episodes=4))
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
-    assert ckpt["counters"]["sac_updates"] == 2 and ckpt["learner"]["updates"] == 2
-    assert _finite(ckpt["actor"]) and _finite(load_checkpoint(tmp_path / "run" / "policy.pt")["policy"])
+    assert ckpt["counters"]["sac_updates"] == clean["counters"]["sac_updates"] == 2
+    _same_tensors(ckpt["learner"], clean["learner"], "learner")
+    _same_tensors(ckpt["actor"], clean["actor"], "actor")
+    assert _finite(load_checkpoint(tmp_path / "run" / "policy.pt")["policy"])
+
+
+def test_a_non_finite_bc_loss_goes_back_to_the_last_update_whose_loss_was_finite(tmp_path, monkeypatch):
+    """A NaN loss at update 3 means the weights it was computed on (after update 2) are broken:
+    the run keeps the state after update 1, exactly as a clean run of one update left it."""
+    import deepexplore.rl.train as train_module
+    from deepexplore.rl.train import TrainingDiverged
+    clean = load_checkpoint(train(tiny_config(tmp_path / "clean", dagger_iterations=1, teacher="nearest",
+                                              dagger_updates=1)) / "checkpoint.pt")
+    real, calls = train_module.bc_update, []
+
+    def bc_update(policy, *args, **kw):
+        stats = real(policy, *args, **kw)
+        calls.append(1)
+        return {**stats, "bc/loss": float("nan")} if len(calls) == 3 else stats
+
+    monkeypatch.setattr(train_module, "bc_update", bc_update)
+    with pytest.raises(TrainingDiverged, match="behaviour-cloning update 3 .*bc/loss=nan.*behaviour-cloning update 1"):
+        train(tiny_config(tmp_path, dagger_iterations=1, teacher="nearest", dagger_updates=4))
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ckpt["counters"]["bc_updates"] == 1 and ckpt["counters"]["dagger_iterations"] == 0
+    _same_tensors(ckpt["actor"], clean["actor"], "actor")
+    _same_tensors(ckpt["bc_optimizer"]["state"], clean["bc_optimizer"]["state"], "bc_optimizer")
+    assert not (tmp_path / "run" / "best.pt").exists()
 
 
 @pytest.mark.parametrize("flag, value", [

@@ -42,7 +42,6 @@ Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import functools
 import json
@@ -173,6 +172,17 @@ class TrainingDiverged(Exception):
 def _non_finite(stats: dict[str, float]) -> list[str]:
     """The diagnostics of one update that are NaN or infinite (losses, gradient norms)."""
     return [f"{k}={v}" for k, v in stats.items() if isinstance(v, float) and not np.isfinite(v)]
+
+
+def _copy_into(buffers: list[torch.Tensor] | None, tensors: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``tensors`` copied into ``buffers`` where those fit them one for one, else fresh clones."""
+    if buffers is None or len(buffers) != len(tensors) or any(
+            (b.shape, b.dtype, b.device) != (t.shape, t.dtype, t.device)
+            for b, t in zip(buffers, tensors, strict=True)):
+        return [t.detach().clone() for t in tensors]
+    for b, t in zip(buffers, tensors, strict=True):
+        b.copy_(t)
+    return buffers
 
 
 def _non_finite_weights(module: torch.nn.Module) -> list[str]:
@@ -347,6 +357,7 @@ class TrainingRun:
         self.version = 0  # of the weights last broadcast to the workers
         # The last state whose update gave a finite loss (see _guarded): what a diverged run keeps.
         self._verified: dict | None = None
+        self._spare: dict | None = None
 
     # ------------------------------------------------------------ opening
     def _net_config(self, ckpt: dict | None) -> tuple[NetConfig, dict | None]:
@@ -478,22 +489,53 @@ class TrainingRun:
             self.writer.add_scalar(k, float(np.mean(v)), step)
 
     # ------------------------------------------------------------ divergence
-    def _state(self, kind: str) -> dict:
-        """A copy of what one update of ``kind`` changes: the weights, their optimisers, the counter."""
+    def _updated(self, kind: str) -> tuple[list[torch.nn.Module], list[torch.optim.Optimizer], list[torch.Tensor]]:
+        """What one update of ``kind`` changes: networks, optimisers and other tensors."""
         if kind == "bc":
-            return {"kind": kind, "actor": copy.deepcopy(self.actor.state_dict()),
-                    "opt": copy.deepcopy(self.bc_opt.state_dict()), "updates": self.counters.bc_updates}
-        return {"kind": kind, "learner": copy.deepcopy(self.learner.state_dict()),
-                "updates": self.counters.sac_updates}
+            return [self.actor], [self.bc_opt], []
+        sac = self.learner
+        return ([sac.actor, sac.critic1, sac.critic2, sac.target1, sac.target2],
+                [sac.actor_opt, sac.critic1_opt, sac.critic2_opt, sac.alpha_opt], [sac.log_alpha])
+
+    def _live(self, kind: str) -> tuple[list[torch.Tensor], list[list[torch.Tensor]]]:
+        """The tensors of :meth:`_updated`: the networks' (and log_alpha), and each optimiser's state."""
+        nets, opts, extra = self._updated(kind)
+        fixed = [t for net in nets for t in net.state_dict(keep_vars=True).values()] + extra
+        states = [[v for group in opt.param_groups for p in group["params"] for v in opt.state.get(p, {}).values()
+                   if isinstance(v, torch.Tensor)] for opt in opts]
+        return fixed, states
+
+    def _state(self, kind: str) -> dict:
+        """A copy of what one update of ``kind`` changes (weights, optimiser states, counters),
+        written into the spare copy's tensors where their shapes still fit (no allocation: a SAC
+        learner is five networks and four optimisers)."""
+        fixed, states = self._live(kind)
+        spare = self._spare if self._spare is not None and self._spare["kind"] == kind else None
+        with torch.no_grad():
+            copy_fixed = _copy_into(spare["fixed"] if spare else None, fixed)
+            copy_states = [_copy_into(spare["states"][i] if spare else None, live) for i, live in enumerate(states)]
+        return {"kind": kind, "fixed": copy_fixed, "states": copy_states,
+                "updates": self.counters.bc_updates if kind == "bc" else self.counters.sac_updates,
+                "learner_updates": self.learner.updates if kind == "sac" else None}
 
     def _load_state(self, state: dict) -> None:
-        if state["kind"] == "bc":
-            self.actor.load_state_dict(state["actor"])
-            self.bc_opt.load_state_dict(state["opt"])
+        kind = state["kind"]
+        fixed, states = self._live(kind)
+        _, opts, _ = self._updated(kind)
+        with torch.no_grad():
+            for dst, src in zip(fixed, state["fixed"], strict=True):
+                dst.copy_(src)
+            for opt, live, saved in zip(opts, states, state["states"], strict=True):
+                if not saved:  # copied before this optimiser's first step: it starts afresh
+                    opt.state.clear()
+                    continue
+                for dst, src in zip(live, saved, strict=True):
+                    dst.copy_(src)
+        if kind == "bc":
             self.counters.bc_updates = state["updates"]
         else:
-            self.learner.load_state_dict(state["learner"])
             self.counters.sac_updates = state["updates"]
+            self.learner.updates = state["learner_updates"]
 
     def _guarded(self, kind: str, update) -> dict[str, float]:
         """``update()`` (one BC or SAC update), stopped at the first non-finite loss, gradient norm or
@@ -521,7 +563,7 @@ class TrainingRun:
                 f"finite state ({label} update {keep['updates']}), saved in "
                 f"{self.ckpt_path} and {self.run_dir / 'policy.pt'}. Lower {lrs} and start a new run from it "
                 f"with --init-policy {self.run_dir / 'policy.pt'}")
-        self._verified = before
+        self._spare, self._verified = self._verified, before  # the older copy's tensors are reused next
         return stats
 
     def _finite_weights(self) -> dict[str, torch.Tensor]:
