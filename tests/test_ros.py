@@ -47,7 +47,8 @@ DONE_SHARE = 0.99
 def _rospy():
     try:
         rospy = import_rospy()
-        for name in ("nav_msgs.msg", "map_msgs.msg", "std_srvs.srv", "std_msgs.msg", "visualization_msgs.msg"):
+        for name in ("nav_msgs.msg", "map_msgs.msg", "std_srvs.srv", "std_msgs.msg", "visualization_msgs.msg",
+                     "dynamic_reconfigure.client"):
             import_ros_module(name)
     except RosUnavailable as exc:
         if os.environ.get("DEEPEXPLORE_ROS_OPTIONAL") == "1":

@@ -602,6 +602,7 @@ class PlannerNode:
         worker.start()
         frequency = self.frequency
         rate = rospy.Rate(frequency)
+        warned: tuple = ((), 0.0)  # (cycle, activity) last warned about, when
         while not rospy.is_shutdown():
             since = self._busy_since
             if self._idle.is_set():
@@ -612,10 +613,12 @@ class PlannerNode:
             elif since is not None:
                 busy = time.monotonic() - since
                 self.pub_status.publish(self.msgs["String"](data=self.busy_status(busy)))
-                if busy > self.params.planning_budget:
-                    rospy.logwarn_throttle(5.0, "planning cycle %d has run %.1f s (~planning_budget %g s), the "
-                                           "robot gets no new waypoint until it ends; now: %s", self.core.cycles,
-                                           busy, self.params.planning_budget, self.core.activity)
+                key = (self.core.cycles, self.core.activity)
+                if busy > self.params.planning_budget and (key != warned[0] or time.monotonic() - warned[1] >= 5.0):
+                    # every 5 s, and at once when the cycle moves on (grid and graph -> decision)
+                    warned = (key, time.monotonic())
+                    rospy.logwarn("planning cycle %d has run %.1f s (~planning_budget %g s), the robot gets no new "
+                                  "waypoint until it ends; now: %s", key[0], busy, self.params.planning_budget, key[1])
             if self.frequency != frequency:
                 frequency = self.frequency
                 rate = rospy.Rate(frequency)
