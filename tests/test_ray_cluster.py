@@ -207,23 +207,19 @@ def test_benchmark_on_the_cluster_equals_the_local_pool(cluster, tmp_path, monke
     # A policy file only the driver can read, too (relative, like the maps): shipped as well.
     shutil.copy(Path(deepexplore.__file__).parent / "checkpoints" / "drl_compact.pt", tmp_path / "policy.pt")
     monkeypatch.chdir(tmp_path)  # the local pool runs here, in-process; the driver on the cluster in a process
-    runs = {}
-    for maps, planners in (("generated:0-2", ["nearest,utility"]),
-                           ("maps", ["nearest,utility,drl", "--checkpoint", "policy.pt"])):
-        args = ["benchmark", "--maps", maps, "--n", "3", "--planners", *planners, *SMALL, "--json"]
-        assert main(args + [f"local-{maps.replace(':', '')}.json", "--workers", "2"]) == 0
-        r = cli(args + [f"ray-{maps.replace(':', '')}.json", "--address", cluster.address], cwd=tmp_path)
-        assert r.returncode == 0, r.stderr
-        assert "with Ray tasks on the cluster at" in r.stdout
-        runs["local", maps], runs["ray", maps] = (episodes(tmp_path / f"{name}-{maps.replace(':', '')}.json")
-                                                  for name in ("local", "ray"))
-    for maps in ("generated:0-2", "maps"):
-        same_but_wall_clock(runs["local", maps], runs["ray", maps])
-        assert all(rec["end_reason"] == "done" for rec in runs["ray", maps])
-    # The shipped maps are the files: g0.yaml plays like generated:0 (same cells, same start).
-    local = {r["planner"]: r["distance"] for r in runs["local", "generated:0-2"] if r["map"] == "generated:0"}
-    assert {r["planner"]: r["distance"] for r in runs["ray", "maps"]
-            if r["map"] == "maps/g0.yaml" and r["planner"] != "drl"} == local
+    args = ["benchmark", "--maps", "maps", "--n", "3", "--planners", "nearest,utility,drl", "--checkpoint",
+            "policy.pt", *SMALL, "--json"]
+    assert main(args + ["local.json", "--workers", "2"]) == 0
+    r = cli(args + ["ray.json", "--address", cluster.address], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "with Ray tasks on the cluster at" in r.stdout
+    local, ray_run = episodes(tmp_path / "local.json"), episodes(tmp_path / "ray.json")
+    same_but_wall_clock(local, ray_run)
+    assert len(ray_run) == 9 and all(rec["end_reason"] == "done" for rec in ray_run)
+    # The shipped maps are the files: g0.yaml plays as generated:0 does (same cells, same start).
+    assert main(["benchmark", "--maps", "generated:0-0", "--planners", "nearest", *SMALL, "--json", "g.json"]) == 0
+    assert [r["distance"] for r in ray_run if r["map"] == "maps/g0.yaml" and r["planner"] == "nearest"] == \
+        [r["distance"] for r in episodes(tmp_path / "g.json")]
 
 
 @pytest.mark.ray
@@ -243,8 +239,12 @@ def test_both_nodes_play_and_a_worker_dying_twice_costs_one_episode(cluster):
         (starts / f"{job.map_spec.replace(':', '_')}-{os.getpid()}").touch()
         if job.map_spec == "generated:1":
             os._exit(1)
-        time.sleep(1.0)  # long enough that both nodes get work
-        return {"map": job.map_spec, "planner": job.planner, "node": ray.get_runtime_context().get_node_id()}
+        node = ray.get_runtime_context().get_node_id()
+        (starts / f"node-{node}").touch()
+        deadline = time.monotonic() + 60  # hold the CPU until the other node plays one too
+        while len(list(starts.glob("node-*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return {"map": job.map_spec, "planner": job.planner, "node": node}
 
     jobs = [Job(f"generated:{i}", "nearest", SMALL_CONFIG, (), None) for i in range(4)]
     records = {r["map"]: r for r in ray_episodes(jobs, cluster.address, run_job=play)}
@@ -257,7 +257,9 @@ def test_both_nodes_play_and_a_worker_dying_twice_costs_one_episode(cluster):
 
 
 @pytest.mark.ray
-def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retried(cluster, tmp_path):
+def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retried(cluster, tmp_path, monkeypatch):
+    """Generated maps (built on the workers) across the cluster, interrupted, resumed with a worker
+    killed: the records equal the local pool's but for wall-clock times."""
     # nbvp: episodes of ~0.5 s, so that the run is still going when the signal comes and a worker is
     # caught playing one.
     args = ["benchmark", "--maps", "generated:0-11", "--n", "12", "--planners", "nearest,nbvp:seed=1", *SMALL,
@@ -293,6 +295,9 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     assert f"resuming: {saved} of 24 episodes already in" in err
     records = episodes(tmp_path / "out.json")
     assert len(records) == 24 and all(r["end_reason"] == "done" for r in records)
+    monkeypatch.chdir(tmp_path)
+    assert main(args[:-3] + ["local.json", "--workers", "2"]) == 0
+    same_but_wall_clock(episodes(tmp_path / "local.json"), records)
 
 
 @pytest.mark.ray

@@ -28,6 +28,7 @@ commands fail the same way, with the fix in the message, when no cluster answers
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import os
@@ -145,7 +146,9 @@ def _episode_task(run_job: Callable[..., dict], job: Job, gridmap: GridMap | Non
         job = dataclasses.replace(job, planner_kwargs=tuple(
             (name, {**kw, "checkpoint": _local_copy(kw["checkpoint"], files[kw["checkpoint"]])}
              if kw.get("checkpoint") in files else kw) for name, kw in job.planner_kwargs))
-    return run_job(job, gridmap)
+    # Arrays out of the object store are read-only views of shared memory; the episode gets its
+    # own writable copy, as a map loaded from its file would be.
+    return run_job(job, None if gridmap is None else copy.deepcopy(gridmap))
 
 
 def _local_copy(path: str, ref: Any) -> str:
@@ -184,7 +187,7 @@ class _MapShipper:
             self.left[job.map_spec] = self.left.get(job.map_spec, 0) + 1
         self.refs: dict[str, Any] = {}
 
-    def get(self, spec: str):
+    def get(self, spec: str) -> Any:
         """The object-store reference of ``spec``'s map, or None where workers build it from the spec.
         Raises what :func:`load_map` raises for a bad file (the caller makes its error record)."""
         if is_generated(spec):
