@@ -675,3 +675,14 @@ def test_resume_with_an_unknown_key_in_the_saved_config_names_it(tmp_path):
     save_atomic(ckpt, run / "checkpoint.pt")
     with pytest.raises(CheckpointError, match="warp_factor"):
         train(tiny_config(tmp_path), resume=True)
+
+
+def test_resume_of_a_run_saved_with_nan_weights_is_refused(tmp_path):
+    """A run that an older version saved diverged would train on NaN (and save it again)."""
+    run = train(tiny_config(tmp_path))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    name = next(iter(ckpt["actor"]))
+    ckpt["actor"][name] = torch.full_like(ckpt["actor"][name], float("nan"))
+    save_atomic(ckpt, run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match=f"checkpoint.pt: weight {name!r} has .* NaN or infinite"):
+        train(tiny_config(tmp_path, sac_episodes=1), resume=True)

@@ -417,6 +417,7 @@ class TrainingRun:
     def _restore(self, ckpt: dict) -> None:
         """Weights, optimisers, buffer, counters and RNG states as ``save`` left them."""
         load_weights(self.actor, ckpt.get("actor"), self.ckpt_path, "actor")
+        check_finite(ckpt["actor"], self.ckpt_path)  # a run saved diverged (by an older version) trains no further
         try:
             self.bc_opt.load_state_dict(ckpt["bc_optimizer"])
             if ckpt.get("learner"):
