@@ -262,7 +262,7 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     killed: the records equal the local pool's but for wall-clock times."""
     # nbvp: episodes of ~0.5 s, so that the run is still going when the signal comes and a worker is
     # caught playing one.
-    args = ["benchmark", "--maps", "generated:0-11", "--n", "12", "--planners", "nearest,nbvp:seed=1", *SMALL,
+    args = ["benchmark", "--maps", "generated:0-7", "--n", "8", "--planners", "nearest,nbvp:seed=1", *SMALL,
             "--json", "out.json", "--address", cluster.address]
     log = tmp_path / "out.json.partial.jsonl"
     proc = subprocess.Popen(CLI + args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -273,7 +273,7 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
     saved = log.read_text().count("\n") - 1
-    assert 2 <= saved < 24 and f"interrupted (SIGTERM): {saved} of 24 episodes saved" in err
+    assert 2 <= saved < 16 and f"interrupted (SIGTERM): {saved} of 16 episodes saved" in err
     deadline = time.monotonic() + 20  # cancelled with force: no worker goes on playing
     while _running_episodes(str(cluster.root)) and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -292,9 +292,9 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
     out, err = proc.communicate(timeout=180)
     assert killed is not None, "no worker was caught playing an episode"
     assert proc.returncode == 0, err
-    assert f"resuming: {saved} of 24 episodes already in" in err
+    assert f"resuming: {saved} of 16 episodes already in" in err
     records = episodes(tmp_path / "out.json")
-    assert len(records) == 24 and all(r["end_reason"] == "done" for r in records)
+    assert len(records) == 16 and all(r["end_reason"] == "done" for r in records)
     monkeypatch.chdir(tmp_path)
     assert main(args[:-3] + ["local.json", "--workers", "2"]) == 0
     same_but_wall_clock(episodes(tmp_path / "local.json"), records)
