@@ -439,3 +439,10 @@ def test_occupancy_values_above_100_are_occupied_in_any_integer_type():
     assert OccupancyGrid.from_flat(bytes([255, 0, 100, 101]), 2, 2, 0.05).data.tolist() == [[-1, 0], [100, 101]]
     with pytest.raises(GridError, match="must be integers"):
         OccupancyGrid.from_flat([0.5, 0], 2, 1, 0.05)
+
+
+def test_an_occupancy_grid_coarser_than_the_limit_is_refused_before_planning():
+    from deepexplore.sensing.occupancy import GridError, OccupancyGrid
+    with pytest.raises(GridError, match="MAX_RESOLUTION = 2 m"):
+        OccupancyGrid(np.zeros((10, 10), np.int8), 1000.0)
+    assert OccupancyGrid(np.zeros((10, 10), np.int8), 2.0).resolution == 2.0

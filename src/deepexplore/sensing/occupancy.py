@@ -39,6 +39,7 @@ import numba as nb
 import numpy as np
 from scipy import ndimage
 
+from deepexplore.maps.loaders import MAX_RESOLUTION
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
 
 ROS_UNKNOWN = -1
@@ -91,6 +92,10 @@ class OccupancyGrid:
         res = _finite(self.resolution, "resolution")
         if res <= 0:
             raise GridError(f"resolution must be > 0 metres per cell, got {self.resolution!r}")
+        if res > MAX_RESOLUTION:
+            raise GridError(f"resolution {res:g} metres per cell is coarser than MAX_RESOLUTION = {MAX_RESOLUTION:g} m "
+                            "(the large profile's node spacing: several graph nodes would share a cell); a grid's "
+                            "resolution is in metres (0.05 is 5 cm)")
         object.__setattr__(self, "resolution", res)
         origin = tuple(_finite(v, "origin") for v in self.origin)
         if len(origin) not in (2, 3):
