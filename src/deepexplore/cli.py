@@ -584,7 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
         from deepexplore.rl.train import add_train_arguments
     except ImportError:
         add_train_arguments = None
-    t = sub.add_parser("train", help="train the attention policy: a DAgger warm start (imitation), then optionally SAC (see docs/training.md)")
+    t = sub.add_parser("train", help="train the attention policy: a DAgger warm start (imitation), then "
+                                     "optionally SAC (see docs/training.md)")
     if add_train_arguments is not None:
         add_train_arguments(t)
     t.set_defaults(func=cmd_train)
