@@ -95,8 +95,6 @@ def test_drl_flags_from_a_spec_are_typed():
         make_planner("drl:rarefaction=maybe")
 
 
-@pytest.mark.xfail(strict=True, reason="planners/registry.py: a setting its variant fixes (drl-dense's "
-                                        "rarefaction=False) is still taken from the spec")
 def test_drl_dense_refuses_to_be_rarefied():
     with pytest.raises(ValueError, match="rarefaction"):
         make_planner("drl-dense:rarefaction=True")

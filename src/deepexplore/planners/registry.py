@@ -150,6 +150,10 @@ def make_planner(name: str, **kwargs) -> Planner:
     except KeyError:
         raise ValueError(f"unknown planner {spec.name!r}; choose one of {', '.join(sorted(PLANNERS))}") from None
     params = _constructor_params(factory)
+    fixed = sorted(set(spec.settings) & set(_ENTRIES[spec.name][1]))
+    if fixed:  # a variant is its fixed settings: drl-dense:rarefaction=True would be drl
+        raise ValueError(f"planner {spec.name!r} fixes {', '.join(fixed)}; choose the planner that has the "
+                         f"setting you want (e.g. drl for a rarefied graph) instead of setting it here")
     unknown = sorted((set(spec.settings) | set(kwargs)) - set(params))
     if unknown:
         raise ValueError(f"planner {spec.name!r} has no setting {', '.join(unknown)}; "
