@@ -169,11 +169,15 @@ def _local_copy(path: str, ref: Any) -> str:
 
 
 def _shipped_files(jobs: list[Job]) -> dict[str, Any]:
-    """The policy files the jobs name that exist here, each put in the object store once."""
+    """The policy files the jobs name that exist here, each put in the object store once (a
+    shipped model's name is not a file, even where a file of that name is here: every node has it)."""
     import ray
 
+    from deepexplore.policy.checkpoint import SHIPPED_MODELS
+
     paths = {kw["checkpoint"] for job in jobs for _, kw in job.planner_kwargs
-             if isinstance(kw.get("checkpoint"), (str, os.PathLike)) and Path(kw["checkpoint"]).is_file()}
+             if isinstance(kw.get("checkpoint"), (str, os.PathLike)) and kw["checkpoint"] not in SHIPPED_MODELS
+             and Path(kw["checkpoint"]).is_file()}
     return {path: ray.put(Path(path).read_bytes()) for path in paths}
 
 
