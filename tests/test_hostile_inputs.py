@@ -213,3 +213,11 @@ def test_size_bounds_keep_the_shipped_models():
         ckpt = load_checkpoint(resolve_policy_path(None).with_name(name))
         load_policy(resolve_policy_path(None).with_name(name))
         assert json.dumps(ckpt["net_config"])
+
+
+@pytest.mark.parametrize("bad", ["no", "false", 1, None])
+def test_engine_return_to_start_must_be_a_boolean(bad):
+    from deepexplore.online.engine import EngineConfig
+    with pytest.raises(ValueError, match="return_to_start must be true or false"):
+        EngineConfig(return_to_start=bad)
+    assert EngineConfig(return_to_start=True).return_to_start is True

@@ -153,6 +153,8 @@ class EngineConfig:
         if name in PRIVILEGED_PLANNERS:
             raise ValueError(f"planner {name!r} reads the ground-truth map, which a robot does not have; "
                              f"choose nearest, utility, hierarchical or drl")
+        if not isinstance(self.return_to_start, (bool, np.bool_)):  # 'no' is a truthy string
+            raise ValueError(f"return_to_start must be true or false, got {self.return_to_start!r}")
         for key in ("robot_radius", "min_frontier_size", "snap_radius", "blacklist_radius"):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
