@@ -221,3 +221,19 @@ def test_engine_return_to_start_must_be_a_boolean(bad):
     with pytest.raises(ValueError, match="return_to_start must be true or false"):
         EngineConfig(return_to_start=bad)
     assert EngineConfig(return_to_start=True).return_to_start is True
+
+
+def test_a_sealed_start_is_refused_through_the_engine_as_in_the_simulator():
+    """A start inside a closed 2 m box on a 20 m floor: every loop refuses it, none says
+    "100 % success, 0 m"."""
+    from deepexplore.config import LARGE
+    from deepexplore.maps.gridmap import GridMap, MapError
+    from deepexplore.online.closedloop import run_episode
+    free = np.zeros((400, 400), dtype=bool)
+    free[5:395, 5:395] = True
+    free[180:222, 180:222] = False  # a 2.1 m box with 0.05 m cells...
+    free[182:220, 182:220] = True  # ...hollow, with the start inside
+    gridmap = GridMap(free, (200, 200), resolution=0.05, name="sealed")
+    for motion in ("engine", "continuous"):
+        with pytest.raises(MapError, match="sealed off"):
+            run_episode(gridmap, make_planner("nearest"), LARGE, motion)

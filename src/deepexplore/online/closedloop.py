@@ -40,7 +40,7 @@ from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sim.episode import CoverageCurve, EpisodeResult, make_explorer, play_episode
-from deepexplore.sim.explorer import Explorer, fit_to_profile, on_fine_cells, robot_reachable
+from deepexplore.sim.explorer import Explorer, check_sealed_start, fit_to_profile, on_fine_cells, robot_reachable
 
 
 def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
@@ -108,6 +108,11 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     coverage.add_point(0.0, robot.explored)
     reachable = int(robot.reachable.sum())
     covered_at: tuple[float, float] | None = None  # (metres, seconds) when the criterion first held
+    robot.scan()
+    if config.covered(round(robot.explored * reachable), reachable):
+        # Covered by the first scan: a map small enough to be seen whole, or a start sealed off
+        # from the map (refused, as the simulator refuses it, rather than "100 % success, 0 m").
+        check_sealed_start(gridmap, reachable)
     for _ in range(cap):
         robot.scan()
         # The stamp is simulated time, which the engine's progress timeout reads: a robot that

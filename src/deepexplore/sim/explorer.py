@@ -227,22 +227,28 @@ def check_start_not_sealed(sim: "Explorer") -> None:
     A map that is simply small enough to be seen whole from its start stays a valid, done
     episode.
     """
-    if not sim.done:
-        return
-    labels, n = ndimage.label(sim.map.free, structure=_EIGHT)
+    if sim.done:
+        check_sealed_start(sim.map, sim.num_reachable)
+
+
+def check_sealed_start(gridmap: GridMap, num_reachable: int) -> None:
+    """Raise :class:`MapError` when a larger free area of ``gridmap`` lies out of reach of its
+    start than the ``num_reachable`` cells the robot can reach; for a first scan that already
+    met the done criterion (:func:`check_start_not_sealed`; the engine's loop asks the same)."""
+    labels, n = ndimage.label(gridmap.free, structure=_EIGHT)
     if n < 2:
         return
-    x, y = sim.map.start
+    x, y = gridmap.start
     own = labels[y, x]
     sizes = np.bincount(labels.ravel())
     sizes[0] = sizes[own] = 0
     biggest = int(np.argmax(sizes))
-    if sizes[biggest] <= sim.num_reachable:
+    if sizes[biggest] <= num_reachable:
         return
     ys, xs = np.nonzero(labels == biggest)
     i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))  # the nearest cell of that area
     raise MapError(
-        f"map {sim.map.name!r}: the start {sim.map.start} is sealed off: only {sim.num_reachable} free cells "
+        f"map {gridmap.name!r}: the start {gridmap.start} is sealed off: only {num_reachable} free cells "
         f"are reachable from it and the first scan already covers them, while a free area of "
         f"{int(sizes[biggest])} cells is out of reach (a start marker drawn inside a wall, or a closed "
         f"pocket), so nothing of the map could be explored; pass a start in the main free area, e.g. "
