@@ -77,10 +77,13 @@ def test_bad_settings_are_refused() -> None:
         make_planner("rollout:base=nearest")
 
 
-def test_continuous_motion_is_refused_before_any_episode() -> None:
+def test_continuous_motion_and_the_engine_are_refused_before_any_episode() -> None:
     from deepexplore.bench.runner import run_benchmark
     from deepexplore.config import LARGE
     with pytest.raises(ValueError, match="rollout.*only in discrete motion.*--motion discrete"):
+        run_benchmark(["nearest", "rollout"], ["office:100"], config=LARGE, motion="continuous", progress=False)
+    # The large profile's default motion is the robot engine, which has no ground truth.
+    with pytest.raises(ValueError, match="rollout read.*the ground truth"):
         run_benchmark(["nearest", "rollout"], ["office:100"], config=LARGE, progress=False)
 
 

@@ -173,11 +173,10 @@ def _explore_setup(args):
 
 
 def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
-    """(result, frames, final frame or None) of ``explore``'s episode."""
+    """(result, frames, final frame or None) of ``explore``'s episode, played by the one entry
+    point of an episode (``online.closedloop.run_episode``), as the benchmark plays it."""
     from deepexplore.config import ENGINE_MOTION
-    from deepexplore.online.closedloop import run_engine_episode
-    from deepexplore.planners import make_planner
-    from deepexplore.sim.episode import play_episode
+    from deepexplore.online.closedloop import run_episode
     from deepexplore.viz import render_frame
 
     frames: list[np.ndarray] = []
@@ -189,13 +188,12 @@ def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
             if args.gif:
                 frames.append(render_frame(view, scale))
 
-        cap = None if args.max_steps is None else 4 * args.max_steps
-        result = run_engine_episode(gridmap, planner, config, max_decisions=cap, on_step=keep)
+        result = run_episode(gridmap, planner, config, motion, max_steps=args.max_steps, on_step=keep)
         return result, frames, render_frame(last[0], scale) if last and args.png else None
     on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
     if args.gif:
         frames.append(render_frame(sim, scale))
-    result = play_episode(sim, planner, fallback=make_planner("nearest"), max_steps=args.max_steps, on_step=on_step)
+    result = run_episode(gridmap, planner, config, motion, max_steps=args.max_steps, sim=sim, on_step=on_step)
     return result, frames, render_frame(sim, scale) if args.png else None
 
 

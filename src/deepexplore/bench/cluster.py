@@ -1,7 +1,7 @@
 """Benchmark episodes as Ray tasks on a cluster (``deepexplore benchmark --address``).
 
 The local pool's counterpart in :func:`deepexplore.bench.runner.run_benchmark`: the same
-jobs, the same episode function (``runner._run_job``) and the same records, as they finish;
+jobs, the same episode function (``bench.jobs.run_job``) and the same records, as they finish;
 the record log, resume, progress bar and outputs stay the runner's. What this module adds is
 what a cluster needs:
 
@@ -46,8 +46,8 @@ from deepexplore.maps import GridMap, load_map
 from deepexplore.maps.spec import GENERATORS
 from deepexplore.specs import spec_name
 
-if TYPE_CHECKING:  # runner imports this module lazily, inside a run; no cycle at import time
-    from deepexplore.bench.runner import Job
+if TYPE_CHECKING:
+    from deepexplore.bench.jobs import Job
 
 #: Queued episodes per cluster CPU: enough that no CPU idles while the driver hears of a
 #: finished task and submits the next, few enough that the driver's shipped maps stay bounded.
@@ -139,7 +139,7 @@ def _episode_task(run_job: Callable[..., dict], job: Job, gridmap: GridMap | Non
     then ``run_job``."""
     global _worker_ready
     if not _worker_ready:
-        from deepexplore.bench.runner import _init_worker
+        from deepexplore.bench.jobs import init_worker as _init_worker
         _init_worker()
         _worker_ready = True
     if files:
@@ -211,10 +211,11 @@ def ray_episodes(jobs: list[Job], address: str, run_job: Callable[..., dict] | N
     """Each job's record as it finishes, played as Ray tasks on the cluster at ``address``.
 
     ``run_job(job, gridmap_or_None) -> record`` plays one episode (default: the local pool's
-    ``runner._run_job``; tests hand in their own). Closing the generator early cancels every
+    ``bench.jobs.run_job``; tests hand in their own). Closing the generator early cancels every
     task still queued or running.
     """
-    from deepexplore.bench.runner import Interrupted, _run_job, error_record, received_signal
+    from deepexplore.bench.jobs import Interrupted, error_record, received_signal
+    from deepexplore.bench.jobs import run_job as _run_job
 
     if not jobs:  # everything resumed from the record log: no need of the cluster
         return
