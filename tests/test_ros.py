@@ -288,6 +288,10 @@ def test_closed_loop_explores_an_office_through_topics(ros, loop):
     loop.planner_node(visualize=True)
     status = loop.explore_to_done()
     wall = time.monotonic() - t0
+    time.sleep(2.0)  # done stays done: no status of the whole run leaves it once reached
+    states = [s["state"] for s in loop.planner.all_json()]
+    assert set(states[states.index("done"):]) == {"done"}, states
+    assert all(s["transition"]["why"] for s in loop.planner.all_json() if s.get("transition")), states
     bridge = loop.bridge.json()
     assert bridge["explored"] >= DONE_SHARE and bridge["refusals"] == 0, bridge
     assert bridge["waypoints"] >= 10 and bridge["distance_m"] > 20, bridge
