@@ -172,6 +172,13 @@ def _explore_setup(args):
     return gridmap, planner, config, motion, sim, _picture_scale(args.scale, planned.width, planned.height)
 
 
+def _coverage_words(config) -> str:
+    """The coverage criterion in words (SimConfig.covered)."""
+    if config.done_explored_ratio is not None:
+        return f"{100 * config.done_explored_ratio:g} % of the reachable area known"
+    return f"at most {config.done_unknown_cells} reachable cells unknown"
+
+
 def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
     """(result, frames, final frame or None) of ``explore``'s episode, played by the one entry
     point of an episode (``online.closedloop.run_episode``), as the benchmark plays it."""
@@ -225,8 +232,11 @@ def cmd_explore(args) -> int:
     elif result.continuous:
         print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
     if result.continuous:
-        print(f"path length   {result.distance_m:.1f} m")
+        print(f"path length   {result.distance_m:.1f} m (at {_coverage_words(config)})")
         print(f"makespan      {result.makespan_s:.1f} s (planning {result.think_s:.1f} s)")
+        if result.robot_done_m is not None:
+            print(f"robot's stop  {result.robot_done_m:.1f} m, {result.robot_done_s:.1f} s (the engine said "
+                  f"{result.end_reason} on its belief)")
         guard = (result.guard_fired or 0) + (result.planner_guard_fired or 0)
         print(f"decisions     {result.decisions} ({result.fallback_decisions} not the planner's; "
               f"guards fired {guard} times)")
