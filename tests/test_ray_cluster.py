@@ -303,8 +303,15 @@ def test_sigterm_cancels_the_tasks_keeps_the_records_and_a_killed_worker_is_retr
 @pytest.mark.ray
 def test_dagger_round_on_the_cluster_and_its_resume(cluster, tmp_path):
     """Training's data collection with the same flag: Ray actors on both nodes label DAgger
-    episodes; a second invocation resumes the run and collects the next iteration's shard."""
+    episodes on a map directory only the driver has (relative to its folder: shipped through the
+    object store); a second invocation resumes the run and collects the next iteration's shard."""
+    from deepexplore.maps import load_map
+    from deepexplore.maps.loaders import save_ros_map
+    (tmp_path / "maps").mkdir()
+    for seed in range(3):
+        save_ros_map(load_map(f"generated:{seed}"), tmp_path / "maps" / f"g{seed}.yaml")
     common = ["train", "--run-dir", "run", "--address", cluster.address, "--workers", "2", "--eval-maps", "1",
+              "--maps", "maps", "--holdout", "1",
               "--dagger-episodes", "2", "--dagger-updates", "2", "--dagger-max-steps", "15", "--bc-batch", "4",
               "--teacher", "nearest", "--sac-episodes", "0", "--net", TINY_NET, "--precision", "fp32"]
     r = cli(common + ["--dagger-iterations", "1"], cwd=tmp_path)
@@ -313,7 +320,7 @@ def test_dagger_round_on_the_cluster_and_its_resume(cluster, tmp_path):
              "--dagger-iterations", "2"], cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     shards = sorted(p.name for p in (tmp_path / "run" / "dagger_data").iterdir())
-    assert shards == ["iter-00000.pt", "iter-00001.pt"]
+    assert shards == ["iter-00000.pt", "iter-00001.pt"]  # written only where labels came in
 
 
 @pytest.mark.ray

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,11 +28,53 @@ class MapPool:
 
     source: str = "generated"
     holdout: int = 200
+    # A map directory that only the driver of a Ray cluster has (``ship``): an object-store
+    # reference to its files, and their digest, which names this node's copy of them.
+    shipped: Any = field(default=None, compare=False, repr=False)
+    shipped_digest: str | None = None
+
+    def ship(self) -> "MapPool":
+        """This pool with its map directory's files put in a Ray cluster's object store (call it on
+        the driver, once connected), so that actors on nodes without the directory draw from a copy
+        of it (:meth:`specs`); a generated pool as it is."""
+        if self.source.startswith("generated"):
+            return self
+        import ray
+
+        root = Path(self.source)
+        files = {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+        digest = hashlib.sha256()
+        for name, data in files.items():
+            digest.update(name.encode())
+            digest.update(hashlib.sha256(data).digest())
+        return replace(self, shipped=ray.put(files), shipped_digest=digest.hexdigest()[:16])
+
+    def _local_source(self) -> str:
+        """The directory to list: the source itself, or this node's copy of the shipped files,
+        written once per node (into a temporary folder, then renamed, so that actors sharing a
+        node never read a half-written copy)."""
+        if self.shipped is None:
+            return self.source
+        folder = Path(tempfile.gettempdir()) / f"deepexplore-maps-{self.shipped_digest}"
+        if not folder.is_dir():
+            import ray
+
+            partial = Path(tempfile.mkdtemp(prefix=folder.name + ".", dir=folder.parent))
+            for name, data in ray.get(self.shipped).items():
+                path = partial / name
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(data)
+            try:
+                os.rename(partial, folder)
+            except OSError:  # another actor of this node renamed its copy first: the same files
+                if not folder.is_dir():
+                    raise
+        return str(folder)
 
     def specs(self) -> list[str] | None:
         if self.source.startswith("generated"):
             return None
-        specs = list_map_specs(self.source)
+        specs = list_map_specs(self._local_source())
         if len(specs) <= self.holdout:
             raise MapError(f"map directory {self.source!r} has {len(specs)} maps, not more than the "
                            f"{self.holdout} held out; lower --holdout or use more maps")

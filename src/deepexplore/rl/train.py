@@ -96,10 +96,11 @@ log = logging.getLogger("deepexplore.train")
 
 # ---------------------------------------------------------------------------------- helpers
 def _make_worker(index: int, cfg: TrainConfig, net_config: dict, teacher: str | None, max_steps: int,
-                 generation: int = 0) -> RolloutWorker:
+                 generation: int = 0, pool: MapPool | None = None) -> RolloutWorker:
     env_kwargs = {"reward_distance_scale": cfg.reward_distance_scale,
                   "reward_frontier_scale": cfg.reward_frontier_scale, "reward_finish": cfg.reward_finish}
-    return RolloutWorker(MapPool(cfg.maps, cfg.holdout), PROFILES[cfg.profile], net_config, teacher,
+    pool = MapPool(cfg.maps, cfg.holdout) if pool is None else pool
+    return RolloutWorker(pool, PROFILES[cfg.profile], net_config, teacher,
                          # A resumed run (a later generation) must not replay the maps it already saw.
                          seed=int(np.random.SeedSequence([cfg.seed, index, generation]).generate_state(1)[0]),
                          max_steps=max_steps, env_kwargs=env_kwargs, motion=cfg.episode_motion)
@@ -309,6 +310,7 @@ class TrainingRun:
         self.run_dir = run = Path(cfg.run_dir)
         self.ckpt_path, self.buffer_path = run / "checkpoint.pt", run / "buffer.pt"
         self.resume, self.command = resume, command
+        self._shipped_pool: MapPool | None = None  # the map directory in a cluster's object store
         self.stop = stop or StopSignals()  # never fires unless train() installed it
         ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
         if ckpt is not None:
@@ -466,6 +468,14 @@ class TrainingRun:
                                  max_steps=max_steps, generation=generation)
         if cfg.workers == 0:
             return LocalCollector(make)
+        if cfg.address is not None and not cfg.maps.startswith("generated"):
+            # A map directory on this machine only: its files go to the actors through the object
+            # store (as the benchmark ships map files), once per run.
+            if self._shipped_pool is None:
+                from deepexplore.bench.cluster import connect  # here: in-process training never loads ray
+                connect(cfg.address)
+                self._shipped_pool = MapPool(cfg.maps, cfg.holdout).ship()
+            make = functools.partial(make, pool=self._shipped_pool)
         collector = RayCollector(make, cfg.workers, cfg.address)
         self.stop.reclaim()
         return collector
