@@ -62,7 +62,8 @@ def test_explore_large_profile_drives_continuously(tmp_path, capsys):
     assert rc == 0 and "motion        continuous (2 m/s, replanning every 0.8 s)" in out
     fields = {line[:14].strip(): line[14:] for line in out.splitlines()}
     metres, seconds = float(fields["path length"].split()[0]), float(fields["makespan"].split()[0])
-    assert fields["path length"].endswith(" m") and "m²" in fields["explored"] and "(done)" in fields["explored"]
+    assert fields["path length"].endswith(" m (at 99 % of the reachable area known)")
+    assert "m²" in fields["explored"] and "(done)" in fields["explored"]
     assert seconds >= metres / 2.0  # at 2 m/s, plus waiting for plans
     replans = int(fields["decisions"].split()[0])
     with Image.open(gif) as im:

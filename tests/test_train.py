@@ -271,10 +271,12 @@ def test_drl_loop_guard_rescues_a_looping_policy():
 
     bare = Unguarded.from_policy(_GreedyUtilityPolicy())
     stuck = run_discrete_episode(sim, bare)
-    # At each loop it hands back None instead of repeating the loop; the episode loop then
-    # takes one step towards the nearest frontier (its rescue), which this policy undoes.
+    # At each loop it hands back None instead of repeating the loop; the episode core's decision
+    # path then lays the rescue's anchors and asks it again (sim.stepper.decide), it fires its
+    # guard once more, and the robot takes one step towards the anchored frontier, which this
+    # policy undoes.
     assert not stuck.success and stuck.end_reason == "max_steps"
-    assert stuck.rescues == bare.guard_fired > 1
+    assert stuck.rescues == stuck.fallback_decisions > 1 and bare.guard_fired == 2 * stuck.rescues
 
 
 def test_drl_loop_guard_on_the_sparse_graph_in_the_discrete_sim():
