@@ -114,7 +114,7 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
         # from the map (refused, as the simulator refuses it, rather than "100 % success, 0 m").
         check_sealed_start(gridmap, reachable)
     for _ in range(cap):
-        robot.scan()
+        # (No scan here: the one above and _drive's, at every point the robot reaches, are all.)
         # The stamp is simulated time, which the engine's progress timeout reads: a robot that
         # stands still (it is at its waypoint) waits one planning period for the next plan.
         plan = engine.update(robot.grid(), robot.pose, stamp=drive_s + idle_s + sum(planning))
