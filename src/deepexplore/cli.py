@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -293,15 +294,18 @@ def _benchmark_outputs(args) -> dict[str, Path]:
 def _records_path(outputs: dict[str, Path]) -> tuple[Path | None, bool]:
     """The record log and whether it was asked for: ``--records``, else beside the first output
     (kept only until every output is written), else none (nothing to resume into)."""
-    from deepexplore.bench.records import partial_path
+    from deepexplore.bench.records import check_regular, partial_path
     from deepexplore.outputs import check_output_path
 
     if "--records" in outputs:
+        check_regular(outputs["--records"])  # a FIFO would block the run; a device is no log
         return outputs["--records"], True
     first = next((outputs[f] for f in BENCH_OUTPUTS if f in outputs), None)
     if first is None:
         return None, False
-    return check_output_path(partial_path(first), "--records"), False
+    path = check_output_path(partial_path(first), "--records")
+    check_regular(path)
+    return path, False
 
 
 def _benchmark_inputs(args):
@@ -438,6 +442,7 @@ def cmd_benchmark(args) -> int:
 
     from deepexplore.bench import interrupts_raise, run_benchmark
     from deepexplore.bench.cluster import ClusterError
+    from deepexplore.bench.records import hold
     from deepexplore.maps import MapError
 
     if args.address is not None and args.workers is not None:
@@ -454,7 +459,14 @@ def cmd_benchmark(args) -> int:
         print(f"warning: --workers {workers} is more than the {_available_cpus()} CPUs here; the workers share "
               "cores, so each runs slower and its planning times read high", file=sys.stderr)
     t0 = time.time()
-    with interrupts_raise():  # SIGINT / SIGTERM: workers stopped, one line said, exit 130 / 143
+    held = contextlib.ExitStack()
+    if log[0] is not None:
+        try:  # one writer per log, from before it is read until the outputs are written from it
+            held.enter_context(hold(log[0]))
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    with held, interrupts_raise():  # SIGINT / SIGTERM: workers stopped, one line said, exit 130 / 143
         try:
             records = run_benchmark(planners, specs, workers=workers, config=PROFILES[args.profile],
                                     planner_kwargs=_planner_kwargs(args, planners), max_steps=args.max_steps,

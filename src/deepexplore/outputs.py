@@ -10,6 +10,7 @@ leaves a half-written file where a good one was (or is expected).
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -25,7 +26,8 @@ def check_output_path(path: str | os.PathLike, flag: str, suffixes: Iterable[str
 
     Checked: not empty, not a directory, its parent exists and is a directory, a file can be
     created there (tried for real: permission bits do not tell, e.g. ``/proc`` or a read-only
-    mount as root), an existing file is writable, and, if ``suffixes`` is given (lowercase,
+    mount as root), an existing file is writable and not a FIFO or socket (a device such as
+    ``/dev/null`` is written in place), and, if ``suffixes`` is given (lowercase,
     without the dot), the file type is one of them. ``flag`` (e.g. ``"--json"``) leads the
     message, so it says which argument to fix. Returns ``path`` as a ``Path``.
     """
@@ -52,8 +54,12 @@ def check_output_path(path: str | os.PathLike, flag: str, suffixes: Iterable[str
         if not os.access(p, os.W_OK):
             raise OutputPathError(f"{where}: the file exists and is not writable; choose another path or make it "
                                   "writable")
+        mode = p.stat().st_mode
+        if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):  # opening it would wait for a reader
+            raise OutputPathError(f"{where}: is a {'FIFO (named pipe)' if stat.S_ISFIFO(mode) else 'socket'}, "
+                                  "which would block the run until something reads it; give a regular file")
         if not p.is_file():
-            return p  # a device or FIFO (/dev/null): written in place, nothing is created beside it
+            return p  # a device (/dev/null): written in place, nothing is created beside it
     _probe(parent, where)
     return p
 

@@ -5,18 +5,118 @@ or a failing writer, so each record is appended (and flushed) the moment it arri
 rerun with the same log skips the (map, planner) pairs it already holds. The first line is a
 header with the run's settings: records are only reused by a run with the same settings.
 A process killed mid-line leaves a torn last line; it is dropped when the log is reopened.
+
+One log has one writer: a run holds an exclusive lock on it (``flock``, see :func:`hold`) from
+before it reads the log until its command is done with it, so a second benchmark on the same
+output path is refused at once instead of deleting or truncating the first one's episodes. Only
+a regular file is a log: a FIFO or a device is refused before it is opened (a FIFO would block
+the run, and a signal's report after it), and so is an existing file that is not a record log.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
+import stat
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
 FORMAT = "deepexplore-benchmark-records"
 VERSION = 1
 PARTIAL_SUFFIX = ".partial.jsonl"
+#: How a log's header line starts (``json.dumps`` of the header): an unterminated first line
+#: that starts so is a header torn by a kill and may be cut off; any other is somebody's file.
+_HEADER_START = json.dumps({"format": FORMAT})[:-1].encode()
+
+
+class RecordLogBusy(ValueError):
+    """The record log is held by another run (another benchmark writing the same outputs)."""
+
+
+def check_regular(path: str | os.PathLike, what: str = "--records") -> None:
+    """Refuse a ``path`` that exists and is not a regular file (a FIFO, a socket, a device),
+    from its ``stat``, without opening it: a log is read, cut and appended to."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(mode):
+        kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
+                else "a directory" if stat.S_ISDIR(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                else "not a regular file")
+        raise ValueError(f"{what} {os.fspath(path)}: is {kind}, not a regular file; a record log must be a plain "
+                         "file: choose another path")
+
+
+# Locks this process holds, by the log's real path: [fd, holders]. flock belongs to an open file,
+# so a second open() of the same log in this process would be refused by this process's own lock.
+_HELD: dict[str, list[int]] = {}
+
+
+@contextmanager
+def hold(path: str | os.PathLike) -> Iterator[None]:
+    """Hold the exclusive lock on the record log ``path`` (created if missing) for the body.
+
+    A second holder in another process is refused at once with :class:`RecordLogBusy`, which
+    names the path and the fix; the same process may nest holds (the command, then its log).
+    A log this hold created and left empty is removed again.
+    """
+    key = os.path.realpath(path)
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    fd, created = _lock(Path(path))
+    _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        try:
+            if created and os.fstat(fd).st_size == 0 and os.fstat(fd).st_nlink:
+                os.unlink(path)  # nothing was logged: leave no empty file behind
+        except OSError:
+            pass
+        os.close(fd)  # releases the lock
+
+
+def _lock(path: Path) -> tuple[int, bool]:
+    """Open ``path`` (no truncation; O_NONBLOCK, so a FIFO swapped in after the check cannot
+    block) and take its lock; (fd, whether this call created the file)."""
+    check_regular(path)
+    for _ in range(10):
+        created = not path.exists()
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NONBLOCK | os.O_CLOEXEC, 0o666)
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise ValueError(f"--records {path}: is not a regular file; a record log must be a plain file")
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise
+                raise RecordLogBusy(
+                    f"{path} is in use: another benchmark is writing this record log (the same --records, or "
+                    "the same first output file, whose log is OUT.partial.jsonl); wait for it to finish, or give "
+                    "this run other output paths or its own --records FILE") from None
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:  # not a file the previous holder removed while this one waited for it
+                return fd, created
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    raise RecordLogBusy(f"{path} keeps being replaced by another process; give this run its own --records FILE")
 
 
 def partial_path(output: str | os.PathLike) -> Path:
@@ -47,14 +147,26 @@ class RecordLog:
         self.path = Path(path)
         self.settings = normalized(settings)
         self._file: IO[str] | None = None
+        self._hold: Any = None
         self.count = 0
 
     def open(self) -> dict[tuple[str, str], dict]:
-        """Open the log for appending; return the records already in it, keyed by (map, planner)."""
+        """Lock the log (:func:`hold`, until ``close``) and open it for appending; return the
+        records already in it, keyed by (map, planner). Raises ValueError (:class:`RecordLogBusy`
+        when another run holds it) before anything in the file is changed."""
+        self._hold = hold(self.path)
+        self._hold.__enter__()
+        try:
+            return self._open()
+        except BaseException:
+            self._release()
+            raise
+
+    def _open(self) -> dict[tuple[str, str], dict]:
         done: dict[tuple[str, str], dict] = {}
         good_end = 0
-        if self.path.is_file():
-            data = self.path.read_bytes()
+        data = self.path.read_bytes()
+        if data:
             good_end = self._read(data, done)
             if good_end < len(data):  # a torn last line (killed mid-write): cut it off before appending
                 with open(self.path, "r+b") as f:
@@ -69,12 +181,13 @@ class RecordLog:
         """Parse ``data`` into ``done``; return the byte offset after the last complete line."""
         end = data.rfind(b"\n") + 1  # what follows the last newline is torn (or empty)
         lines = data[:end].split(b"\n")[:-1]
-        if not lines:
-            return 0
+        if not lines:  # one unterminated line: a header torn by a kill, or somebody else's file
+            if data.startswith(_HEADER_START) or _HEADER_START.startswith(data):
+                return 0
+            raise ValueError(self._not_a_log())
         header = _parse(lines[0])
         if not isinstance(header, dict) or header.get("format") != FORMAT:
-            raise ValueError(f"{self.path} exists but is not a benchmark record log; move or delete it, or choose "
-                             "another --records path")
+            raise ValueError(self._not_a_log())
         stored = header.get("settings") or {}
         if stored != self.settings:
             changed = sorted(k for k in set(self.settings) | set(stored) if stored.get(k) != self.settings.get(k))
@@ -82,6 +195,10 @@ class RecordLog:
                              "rerun with the same settings to resume it, or delete it to start afresh")
         done.update(_records(lines[1:]))
         return end
+
+    def _not_a_log(self) -> str:
+        return (f"{self.path} exists but is not a benchmark record log (it was left as it is); move or delete "
+                "it, or choose another --records path")
 
     def append(self, record: dict) -> None:
         """Write one finished episode's record."""
@@ -99,6 +216,12 @@ class RecordLog:
         if self._file is not None:
             self._file.close()
             self._file = None
+        self._release()
+
+    def _release(self) -> None:
+        held, self._hold = self._hold, None
+        if held is not None:
+            held.__exit__(None, None, None)
 
 
 def _parse(raw: bytes) -> Any:
@@ -121,6 +244,8 @@ def _records(lines: list[bytes]) -> dict[tuple[str, str], dict]:
 def saved_pairs(path: str | os.PathLike) -> set[tuple[str, str]]:
     """The (map, planner) pairs a log holds complete records of (none if it cannot be read)."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # reading a FIFO would block
+            return set()
         data = Path(path).read_bytes()
     except OSError:
         return set()

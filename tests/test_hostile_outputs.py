@@ -1,0 +1,185 @@
+"""Issue 35 (round 2 of hostile inputs), outputs and sizes: one writer per record log (a second
+benchmark on the same output path is refused at once, the first one's episodes kept), a file that
+is not a record log never truncated, FIFOs refused before they are opened, and the episode count
+and an explore GIF's frames bounded."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+import deepexplore.bench.runner as runner
+from deepexplore.bench import partial_path, run_benchmark
+from deepexplore.bench.records import RecordLog, RecordLogBusy, saved_pairs
+from deepexplore.cli import main
+
+FAST = ["--maps", "generated", "--n", "2", "--planners", "nearest", "--max-steps", "5"]
+
+
+def no_episodes(monkeypatch):
+    def boom(*args, **kwargs):
+        raise AssertionError("an episode ran before the inputs were checked")
+    monkeypatch.setattr(runner, "_run_job", boom)
+
+
+class Holder:
+    """Another process holding the record log at ``path`` open, as a running benchmark does:
+    its log is opened (locked) and has ``episodes`` records, and it waits until stopped."""
+
+    def __init__(self, path: Path, episodes: int = 1) -> None:
+        code = textwrap.dedent(f"""
+            import sys
+            from deepexplore.bench import run_benchmark
+            from deepexplore.bench.records import RecordLog
+            from deepexplore.bench.runner import run_settings
+            from deepexplore.config import SMALL
+            # One real episode, logged with the CLI's settings, then the log is held open.
+            recs = run_benchmark(["nearest"], ["generated:0"], max_steps=5, progress=False)
+            log = RecordLog({str(path)!r}, run_settings(SMALL, "discrete", 5, {{}}))
+            log.open()
+            for r in recs[:{episodes}]:
+                log.append(r)
+            print("held", flush=True)
+            sys.stdin.readline()
+            log.close()
+        """)
+        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
+        assert self.proc.stdout.readline().strip() == "held"
+
+    def release(self) -> None:
+        self.proc.communicate("\n", timeout=60)
+        assert self.proc.returncode == 0
+
+
+# ------------------------------------------------------------ two writers
+def test_a_second_benchmark_on_the_same_output_is_refused_and_loses_nothing(tmp_path, capsys, monkeypatch):
+    """Two benchmarks with the same --json: the second deleted the first's .partial.jsonl (34
+    finished episodes lost). Now it is refused before any episode, naming the log and the fix."""
+    out = tmp_path / "r.json"
+    log = partial_path(out)
+    first = Holder(log)
+    try:
+        before = log.read_bytes()
+        monkeypatch.setattr(runner, "_run_job", lambda job: pytest.fail("the second run played an episode"))
+        t0 = time.monotonic()
+        assert main(["benchmark", *FAST, "--json", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert time.monotonic() - t0 < 10  # refused at once, not after waiting for the lock
+        assert f"error: {log} is in use: another benchmark is writing this record log" in err
+        assert "--records FILE" in err and err.count("\n") == 1
+        assert log.read_bytes() == before and saved_pairs(log) == {("generated:0", "nearest")}
+        assert not out.exists()
+        # The same through the API, on the explicit log.
+        with pytest.raises(RecordLogBusy, match="is in use"):
+            run_benchmark(["nearest"], ["generated:0"], max_steps=5, progress=False, records=log)
+    finally:
+        first.release()
+    monkeypatch.undo()
+    # Once the first run is done, the command resumes from its episode and finishes.
+    assert main(["benchmark", *FAST, "--json", str(out)]) == 0
+    assert "resuming: 1 of 2 episodes" in capsys.readouterr().err
+    assert out.is_file() and not log.exists()
+
+
+def test_a_run_refused_by_a_held_explicit_log_leaves_it_alone(tmp_path, capsys):
+    log = tmp_path / "keep.jsonl"
+    first = Holder(log)
+    try:
+        before = log.read_bytes()
+        assert main(["benchmark", *FAST, "--records", str(log)]) == 2
+        assert f"{log} is in use" in capsys.readouterr().err
+        assert log.read_bytes() == before
+    finally:
+        first.release()
+
+
+def test_one_process_may_nest_its_own_hold(tmp_path):
+    """The CLI holds the log for the whole command and the run opens it inside: not refused."""
+    from deepexplore.bench.records import hold
+    log = tmp_path / "l.jsonl"
+    with hold(log):
+        run_benchmark(["nearest"], ["generated:0"], max_steps=5, progress=False, records=log)
+        assert saved_pairs(log) == {("generated:0", "nearest")}
+    with hold(tmp_path / "unused.jsonl"):
+        pass
+    assert not (tmp_path / "unused.jsonl").exists()  # a hold that logged nothing leaves no file
+
+
+# ------------------------------------------------------------ a file that is not a log
+@pytest.mark.parametrize("content", [b"my notes, one line and no newline", b"a\nb\n", b"\x00\x01binary",
+                                     b'{"format": "something-else"}\n', b"[1, 2, 3]"])
+def test_records_on_a_file_that_is_not_a_log_is_refused_and_left_as_it_was(tmp_path, capsys, monkeypatch, content):
+    path = tmp_path / "notes.txt"
+    path.write_bytes(content)
+    no_episodes(monkeypatch)
+    assert main(["benchmark", *FAST, "--records", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} exists but is not a benchmark record log (it was left as it is)" in err
+    assert path.read_bytes() == content
+    with pytest.raises(ValueError, match="is not a benchmark record log"):
+        RecordLog(path, {}).open()
+    assert path.read_bytes() == content
+
+
+def test_a_torn_header_is_still_cut_off(tmp_path):
+    """A log killed while its header was written (no newline yet) is the one unterminated first
+    line that may be dropped."""
+    path = tmp_path / "l.jsonl"
+    path.write_bytes(b'{"format": "deepexplore-benchmark-rec')
+    assert RecordLog(path, {"a": 1}).open() == {}
+    assert path.read_text().startswith('{"format": "deepexplore-benchmark-records", "version": 1')
+
+
+# ------------------------------------------------------------ FIFOs
+def _fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
+def _run_cli(args: list[str], timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deepexplore.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_records_on_a_fifo_is_refused_before_it_is_opened(tmp_path):
+    """--records on a FIFO blocked (and after SIGTERM blocked again, signals ignored: 731 s)."""
+    fifo = _fifo(tmp_path / "log.fifo")
+    out = _run_cli(["benchmark", *FAST, "--records", str(fifo)])
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert f"error: --records {fifo}: is a FIFO (named pipe)" in out.stderr and out.stderr.count("\n") == 1
+    with pytest.raises(ValueError, match="is a FIFO"):
+        RecordLog(fifo, {}).open()
+    assert saved_pairs(fifo) == set()  # read without blocking
+
+
+@pytest.mark.parametrize("flag", ["--json", "--csv"])
+def test_an_output_on_a_fifo_is_refused_before_any_episode(tmp_path, flag):
+    fifo = _fifo(tmp_path / ("out" + (".json" if flag == "--json" else ".csv")))
+    out = _run_cli(["benchmark", *FAST, flag, str(fifo)])
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert f"error: {flag} {fifo}: is a FIFO (named pipe), which would block the run" in out.stderr
+
+
+def test_the_default_log_beside_an_output_on_a_fifo_is_refused(tmp_path):
+    out = tmp_path / "r.json"
+    _fifo(partial_path(out))
+    res = _run_cli(["benchmark", *FAST, "--json", str(out)])
+    assert res.returncode == 2 and "is a FIFO" in res.stderr, res.stderr[-2000:]
+
+
+def test_explore_pictures_on_a_fifo_are_refused(tmp_path):
+    fifo = _fifo(tmp_path / "run.gif")
+    res = _run_cli(["explore", "--planner", "nearest", "--max-steps", "3", "--gif", str(fifo)])
+    assert res.returncode == 2 and "--gif" in res.stderr and "FIFO" in res.stderr, res.stderr[-2000:]
+
+
+def test_dev_null_is_still_an_output():
+    from deepexplore.outputs import check_output_path
+    assert check_output_path("/dev/null", "--csv") == Path("/dev/null")
