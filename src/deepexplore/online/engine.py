@@ -49,11 +49,13 @@ from scipy.spatial import cKDTree
 from deepexplore.config import PROFILES, SimConfig
 from deepexplore.graph.anchors import anchor_path, connect_reachable
 from deepexplore.graph.informative import InformativeGraph
+from deepexplore.maps.loaders import MAX_RESOLUTION
 from deepexplore.planners import make_planner, parse_planner_spec, planners_with
 from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE, UNKNOWN
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.occupancy import (
+    GridError,
     OccupancyGrid,
     PlanningFrame,
     frame_covering,
@@ -88,6 +90,25 @@ ARRIVED_S = 10.0
 #: for ever. Three keeps such records alive and lets a goal left for good be forgotten.
 TRACK_DECISIONS = 3
 _EIGHT = np.ones((3, 3), dtype=bool)
+#: The largest robot radius (metres) the engine takes: a wider disc is a unit slip (millimetres
+#: given as metres), and its inflation kernel alone would not fit in memory.
+MAX_ROBOT_RADIUS = 10.0
+#: The finest planning cell (metres) the engine takes when it is given (``planning_cell``).
+MIN_PLANNING_CELL = 0.01
+#: The most cells a planning grid may have (a 700 m x 700 m floor at 0.1 m cells); checked from
+#: the grid's extent before the planning belief is allocated.
+MAX_PLANNING_CELLS = 50_000_000
+#: The widest inflation, in the grid's own cells (robot_radius / resolution): its kernel and the
+#: per-cell disc test grow with it (500 cells: a 10 m robot on a 2 cm grid).
+MAX_INFLATION_CELLS = 500
+#: The threshold the resampler gets at least: it accepts free shares 1e-9 below the threshold
+#: (rounding), so a smaller free_fraction would make cells with no known-free area free.
+_FREE_SHARE_FLOOR = 2e-9
+
+
+def _number(value) -> bool:
+    """A real number, not a bool (True is an int) nor a string."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -100,9 +121,10 @@ class EngineConfig:
     - ``profile``: the :data:`deepexplore.config.PROFILES` entry whose grid the engine plans on
       (``large``: 0.4 m cells, 20 m sensor, 2 m node lattice). The ``small`` profile counts in
       cells of any size and plans at the first grid's own resolution.
-    - ``robot_radius``: the robot as a disc; free cells a robot centred there would overlap
-      an obstacle from are blocked (:func:`~deepexplore.sensing.occupancy.inflation_kernel`: up to
-      half a planning cell needs no inflation).
+    - ``robot_radius``: the robot as a disc (at most ``MAX_ROBOT_RADIUS``, 10 m); free cells a
+      robot centred there would overlap an obstacle from are blocked
+      (:func:`~deepexplore.sensing.occupancy.inflation_kernel`: up to half a planning cell needs
+      no inflation).
     - ``min_frontier_size``: frontier clusters (8-connected frontier cells, one cell counting
       as a planning cell's side) shorter than this do not keep the exploration going
       (explore_lite's ``min_frontier_size``). The default 0 counts every frontier cell: the
@@ -110,7 +132,8 @@ class EngineConfig:
       glimpsed through a door or a lidar shadow behind a pillar often leaves (explore_lite's
       0.5 m, meant for 0.05 m costmaps, stopped the TurtleBot3 sandbox at 92 %).
     - ``free_fraction``: a planning cell is free only if at least this fraction of its area
-      is known free in the robot's grid (and none of it occupied).
+      is known free in the robot's grid (and none of it occupied); however small, a cell with
+      no known-free area is never free.
     - ``snap_radius``: how far the engine looks for a free cell to plan from when the robot's
       own cell is not free.
     - ``progress_timeout``: a goal whose path length from the robot did not shrink (by
@@ -128,7 +151,10 @@ class EngineConfig:
     - ``planning_cell``: the planning grid's cell in metres; None (the default) chooses it
       from the first grid's resolution and ``robot_radius``
       (:func:`deepexplore.config.planning_cell`: 0.1 m for a 0.2 m robot on a 0.05 m map,
-      where 0.4 m cells would close doors). The profile's lengths stay in metres
+      where 0.4 m cells would close doors); given, from ``MIN_PLANNING_CELL`` (0.01 m) to
+      ``MAX_RESOLUTION`` (2 m). A planning grid of more than ``MAX_PLANNING_CELLS`` cells, or
+      an inflation wider than ``MAX_INFLATION_CELLS`` grid cells, is refused by ``update``
+      with a GridError before it is allocated. The profile's lengths stay in metres
       (:meth:`~deepexplore.config.SimConfig.at_cell`).
 
     The engine does not loop: call ``update`` at your planning rate (explore_lite's
@@ -147,7 +173,9 @@ class EngineConfig:
     planning_cell: float | None = None
 
     def __post_init__(self) -> None:
-        if self.profile not in PROFILES:
+        if not isinstance(self.planner, str):
+            raise ValueError(f"planner must be a planner spec (a string such as 'nearest'), got {self.planner!r}")
+        if not isinstance(self.profile, str) or self.profile not in PROFILES:
             raise ValueError(f"unknown profile {self.profile!r}; choose one of {', '.join(sorted(PROFILES))}")
         name, _ = parse_planner_spec(self.planner)
         if name in PRIVILEGED_PLANNERS:
@@ -157,16 +185,21 @@ class EngineConfig:
             raise ValueError(f"return_to_start must be true or false, got {self.return_to_start!r}")
         for key in ("robot_radius", "min_frontier_size", "snap_radius", "blacklist_radius"):
             value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if not (_number(value) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{key} must be a finite number >= 0 (metres), got {value!r}")
-        if not 0.0 < self.free_fraction <= 1.0:
-            raise ValueError(f"free_fraction must be in (0, 1], got {self.free_fraction!r}")
+        if self.robot_radius > MAX_ROBOT_RADIUS:
+            raise ValueError(f"robot_radius must be at most MAX_ROBOT_RADIUS = {MAX_ROBOT_RADIUS:g} m, got "
+                             f"{self.robot_radius!r} (millimetres given as metres? 200 mm is 0.2)")
+        f = self.free_fraction
+        if not (_number(f) and 0.0 < f <= 1.0):
+            raise ValueError(f"free_fraction must be a number in (0, 1], got {f!r}")
         c = self.planning_cell
-        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
-            raise ValueError(f"planning_cell must be a finite length > 0 metres (or None: chosen from the map), "
-                             f"got {c!r}")
+        if c is not None and not (_number(c) and math.isfinite(c) and MIN_PLANNING_CELL <= c <= MAX_RESOLUTION):
+            raise ValueError(f"planning_cell must be a finite length > 0 metres, from MIN_PLANNING_CELL = "
+                             f"{MIN_PLANNING_CELL:g} m to MAX_RESOLUTION = {MAX_RESOLUTION:g} m (or None: chosen "
+                             f"from the map), got {c!r}")
         t = self.progress_timeout
-        if t is not None and not (isinstance(t, (int, float)) and t > 0):
+        if t is not None and not (_number(t) and t > 0):
             raise ValueError(f"progress_timeout must be > 0 seconds (or None: never blacklist), got {t!r}")
 
     @property
@@ -316,6 +349,18 @@ def parse_pose(text: str) -> tuple[float, ...]:
     return values
 
 
+def _stamp_seconds(stamp) -> float | None:
+    """``stamp`` as seconds, or None when it is no finite number (the engine then says stuck:
+    bad inputs give a plan, not an exception, and a NaN time would stop the progress timeout)."""
+    if isinstance(stamp, bool):
+        return None
+    try:
+        value = float(stamp)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return value if math.isfinite(value) else None
+
+
 def _path_length(xy: tuple[float, float], path: list[tuple[float, float]]) -> float:
     """Metres from ``xy`` along the polyline ``path``."""
     pts = np.asarray([xy, *path], dtype=np.float64)
@@ -368,18 +413,26 @@ class ExplorationEngine:
     def update(self, grid: OccupancyGrid, pose: Sequence[float], stamp: float | None = None) -> Plan:
         """Plan from the robot's latest ``grid`` and ``pose`` ((x, y[, yaw]) in metres in the
         grid's frame; yaw is not used). ``stamp`` is the time in seconds (the message's
-        stamp; default: the monotonic clock), read by the progress timeout."""
+        stamp; default: the monotonic clock), read by the progress timeout. Bad poses and
+        stamps do not raise: a pose that is not finite or lies off the map by more than
+        ``snap_radius``, and a stamp that is not a finite number (NaN would keep the progress
+        timeout from ever firing), give a ``stuck`` plan whose ``reason`` says why."""
         if not isinstance(grid, OccupancyGrid):
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
         t0 = time.perf_counter()
         self.stats["updates"] += 1
         xy = _pose_xy(pose)
-        now = time.monotonic() if stamp is None else float(stamp)
+        now = time.monotonic() if stamp is None else _stamp_seconds(stamp)
         frame = self._frame_for(grid)
-        belief = planning_belief(grid, frame, self.config.free_fraction, self.config.robot_radius)
+        # At least _FREE_SHARE_FLOOR: "at least this share known free" never holds for none.
+        belief = planning_belief(grid, frame, max(float(self.config.free_fraction), _FREE_SHARE_FLOOR),
+                                 self.config.robot_radius)
         t1 = time.perf_counter()
         if xy is None:
             return self._finish(Plan("stuck", f"the pose {tuple(pose)!r} is not finite"), t0, t1, t1)
+        if now is None:  # a NaN time would never let the progress timeout fire
+            return self._finish(Plan("stuck", f"the stamp {stamp!r} is not a finite time in seconds (the message's "
+                                              "stamp, or None for the monotonic clock)"), t0, t1, t1)
         if self._start_m is None:
             self._start_m = xy
         cell, note = self._snap(belief, frame, xy)
@@ -411,17 +464,39 @@ class ExplorationEngine:
             self._resolution = float(cfg.resolution) if cfg.metric else grid.resolution
             spacing = cfg.node_spacing
             self._align = int(spacing) if spacing is not None and float(spacing).is_integer() else 1
+        self._check_size(grid)
         return frame_covering(grid, self._resolution, self._anchor, self._align)
+
+    def _check_size(self, grid: OccupancyGrid) -> None:
+        """Refuse (GridError) a planning grid or an inflation too large to hold, from the sizes,
+        before anything of that size is allocated; the message names the limit."""
+        R, r = self._resolution, grid.resolution
+        cells = (grid.width * r / R + self._align + 2) * (grid.height * r / R + self._align + 2)
+        if cells > MAX_PLANNING_CELLS:
+            raise GridError(f"the {grid.width * r:g} m x {grid.height * r:g} m grid on {R:g} m planning cells would "
+                            f"be {cells:,.0f} cells, more than MAX_PLANNING_CELLS = {MAX_PLANNING_CELLS:,}; plan on "
+                            "coarser cells (planning_cell) or send a smaller map")
+        inflation = self.config.robot_radius / min(r, R)
+        if inflation > MAX_INFLATION_CELLS:
+            raise GridError(f"robot_radius {self.config.robot_radius:g} m is {inflation:,.0f} cells of this "
+                            f"{min(r, R):g} m grid, more than MAX_INFLATION_CELLS = {MAX_INFLATION_CELLS}")
 
     def _snap(self, belief: np.ndarray, frame: PlanningFrame,
               xy: tuple[float, float]) -> tuple[tuple[int, int] | None, str]:
         """(free cell to plan from, note); (None, why) when there is none within snap_radius."""
+        R = frame.resolution
+        h, w = frame.shape
+        reach = self.config.snap_radius + R
+        x0, y0 = frame.corner
+        if not (x0 - reach <= xy[0] <= x0 + w * R + reach and y0 - reach <= xy[1] <= y0 + h * R + reach):
+            # Farther off the map than any snap (and, at 1e308 m, no cell index at all).
+            return None, (f"the robot at ({xy[0]:.6g}, {xy[1]:.6g}) is outside the map (x {x0:.2f} to "
+                          f"{x0 + w * R:.2f}, y {y0:.2f} to {y0 + h * R:.2f} m) by more than snap_radius "
+                          f"{self.config.snap_radius:g} m")
         col, row = frame.cell_of(*xy)
         if frame.contains(col, row) and belief[row, col] == FREE:
             return (col, row), ""
-        R = frame.resolution
         n = int(math.ceil(self.config.snap_radius / R)) + 1
-        h, w = frame.shape
         r0, r1, c0, c1 = max(0, row - n), min(h, row + n + 1), max(0, col - n), min(w, col + n + 1)
         rows, cols = np.nonzero(belief[r0:r1, c0:c1] == FREE) if r0 < r1 and c0 < c1 else ((), ())
         where = ("outside the map" if not frame.contains(col, row)

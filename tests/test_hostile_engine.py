@@ -1,0 +1,151 @@
+"""Issue 35 (round 2 of hostile inputs), the robot engine: bad poses and stamps give a ``stuck``
+plan (never an exception, never a progress timeout that cannot fire), a free_fraction near 0
+still needs known-free area, and sizes (robot radius, planning cell, planning grid) refused
+from the numbers before anything is allocated."""
+
+from __future__ import annotations
+
+import math
+import os
+import resource
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from deepexplore.online.engine import (
+    MAX_PLANNING_CELLS,
+    EngineConfig,
+    ExplorationEngine,
+)
+from deepexplore.sensing.belief import FREE
+from deepexplore.sensing.occupancy import GridError, OccupancyGrid
+
+MEMORY_CAP = 4 * 2**30  # as tests/test_hostile_inputs.py: a bound that fails dies here, not the machine
+
+
+def run_capped(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=cap, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def room_grid(size: int = 200, known: int = 40, resolution: float = 0.05) -> OccupancyGrid:
+    """A ``size`` x ``size`` unknown grid with a ``known`` x ``known`` free patch in the middle."""
+    data = np.full((size, size), -1, dtype=np.int8)
+    a = (size - known) // 2
+    data[a:a + known, a:a + known] = 0
+    return OccupancyGrid(data, resolution)
+
+
+CENTRE = (5.0, 5.0)  # metres: the middle of room_grid()
+
+
+# ------------------------------------------------------------ poses and stamps
+@pytest.mark.parametrize("pose", [(1e308, -1e308), (-1e308, 1e308), (1e20, 0.0), (5.0, 1e300), (-5e3, 5.0)])
+def test_a_pose_far_off_the_map_is_stuck_not_an_overflow(pose):
+    """(1e308, -1e308) raised OverflowError; the docs say poses never raise."""
+    plan = ExplorationEngine().update(room_grid(), pose)
+    assert plan.status == "stuck" and "outside the map" in plan.reason
+
+
+@pytest.mark.parametrize("stamp", [math.nan, math.inf, -math.inf, "soon", True, [1.0]])
+def test_a_stamp_that_is_no_finite_time_is_stuck(stamp):
+    plan = ExplorationEngine().update(room_grid(), CENTRE, stamp=stamp)
+    assert plan.status == "stuck" and "is not a finite time in seconds" in plan.reason
+
+
+def test_a_nan_stamp_cannot_keep_the_progress_timeout_from_firing():
+    """stamp=nan made ``now - since`` NaN, so a goal never timed out. A robot that does not move:
+    its goal is blacklisted once finite stamps pass progress_timeout, NaN updates between or not."""
+    engine = ExplorationEngine(EngineConfig(progress_timeout=5.0))
+    grid = room_grid()
+    first = engine.update(grid, CENTRE, stamp=0.0)
+    assert first.status == "exploring"
+    assert engine.update(grid, CENTRE, stamp=math.nan).status == "stuck"
+    engine.update(grid, CENTRE, stamp=3.0)
+    assert engine.update(grid, CENTRE, stamp=math.nan).status == "stuck"
+    engine.update(grid, CENTRE, stamp=10.0)
+    assert engine.stats["blacklisted"] >= 1
+    assert engine.blacklist_m and math.dist(engine.blacklist_m[0], first.goal) < 1e-6
+
+
+# ------------------------------------------------------------ free_fraction
+def test_a_tiny_free_fraction_still_needs_known_free_area():
+    """free_fraction=1e-9 made every unknown cell free: 'done' after 1 m^2 of a 100 m^2 floor."""
+    grid = room_grid()
+    for fraction in (1e-9, 1e-300, 0.5, 1.0):
+        engine = ExplorationEngine(EngineConfig(free_fraction=fraction))
+        plan = engine.update(grid, CENTRE)
+        assert plan.status == "exploring", (fraction, plan.reason)
+        free_m2 = (engine.state.belief == FREE).sum() * engine.frame.resolution ** 2
+        assert free_m2 <= (40 * 0.05 + 2 * engine.frame.resolution) ** 2 + 1e-9, (fraction, free_m2)
+
+
+# ------------------------------------------------------------ settings: types and bounds
+@pytest.mark.parametrize("kwargs, fragment", [
+    ({"free_fraction": "0.5"}, "free_fraction must be a number in (0, 1]"),
+    ({"free_fraction": True}, "free_fraction must be a number in (0, 1]"),
+    ({"free_fraction": math.nan}, "free_fraction must be a number in (0, 1]"),
+    ({"free_fraction": 0.0}, "free_fraction must be a number in (0, 1]"),
+    ({"robot_radius": True}, "robot_radius must be a finite number >= 0"),
+    ({"robot_radius": 1e6}, "robot_radius must be at most MAX_ROBOT_RADIUS = 10 m"),
+    ({"snap_radius": "1"}, "snap_radius must be a finite number >= 0"),
+    ({"progress_timeout": True}, "progress_timeout must be > 0 seconds"),
+    ({"planning_cell": 1e-9}, "from MIN_PLANNING_CELL = 0.01 m"),
+    ({"planning_cell": 1e6}, "MAX_RESOLUTION = 2 m"),
+    ({"planning_cell": True}, "planning_cell must be a finite length"),
+    ({"planner": 3}, "planner must be a planner spec"),
+    ({"profile": None}, "unknown profile None"),
+])
+def test_engine_settings_of_the_wrong_type_or_size_are_refused(kwargs, fragment):
+    with pytest.raises(ValueError) as err:
+        EngineConfig(**kwargs)
+    assert fragment in str(err.value)
+
+
+def test_engine_settings_at_their_bounds_still_build():
+    EngineConfig(robot_radius=10.0, planning_cell=0.01, free_fraction=1e-9, progress_timeout=math.inf)
+    EngineConfig(robot_radius=np.float64(0.3), planning_cell=2.0, free_fraction=np.float32(1.0))
+
+
+def test_a_planning_grid_too_large_is_refused_before_it_is_allocated():
+    """A 200 m x 200 m grid on 0.01 m planning cells is 4e8 cells (several GB); refused from the
+    sizes, in a child under a memory cap."""
+    out = run_capped("""
+        import numpy as np
+        from deepexplore.online.engine import EngineConfig, ExplorationEngine
+        from deepexplore.sensing.occupancy import GridError, OccupancyGrid
+        grid = OccupancyGrid(np.zeros((4000, 4000), np.int8), 0.05)
+        try:
+            ExplorationEngine(EngineConfig(planning_cell=0.01)).update(grid, (100.0, 100.0))
+            print("PLANNED")
+        except GridError as e:
+            print("REFUSED", e)
+    """)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("REFUSED") and f"MAX_PLANNING_CELLS = {MAX_PLANNING_CELLS:,}" in out.stdout
+
+
+def test_an_inflation_too_wide_for_the_grid_is_refused():
+    grid = OccupancyGrid(np.zeros((100, 100), np.int8), 0.01)  # 1 cm cells: a 10 m robot is 1000 cells
+    with pytest.raises(GridError, match="MAX_INFLATION_CELLS = 500"):
+        ExplorationEngine(EngineConfig(robot_radius=10.0, planning_cell=2.0)).update(grid, (0.5, 0.5))
+
+
+def test_plan_with_a_robot_radius_in_millimetres_is_refused_with_rc_2(tmp_path):
+    """plan --robot-radius 1e6: a MemoryError traceback and rc 1 ("stuck"); now rc 2 and the bound."""
+    a = np.full((100, 100), 254, np.uint8)
+    (tmp_path / "m.pgm").write_bytes(b"P5\n100 100\n255\n" + a.tobytes())
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    out = run_capped(f"""
+        import sys
+        from deepexplore.cli import main
+        sys.exit(main(["plan", "--map", {str(tmp_path / "m.yaml")!r}, "--pose", "2.5,2.5",
+                       "--robot-radius", "1e6"]))
+    """)
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    assert "MAX_ROBOT_RADIUS" in out.stderr and "Traceback" not in out.stderr
