@@ -99,6 +99,10 @@ class Decision:
         """The node of the policy's graph that ``slot`` (default: the chosen one) leads to."""
         return int(self.obs.neighbors[int(self.obs.current), self.slot if slot is None else slot])
 
+    def record(self) -> dict:
+        """What a DAgger shard stores of this state (the observation's compact record)."""
+        return self.obs.compact()
+
 
 class Chooser(Protocol):
     """Training's hook: ``chooser(sim, decision) -> slot`` replaces the policy's choice at

@@ -30,6 +30,8 @@ _ENTRIES: dict[str, tuple[str, dict]] = {
     # rarefied graph where the profile says so (large), dense otherwise
     "drl": ("deepexplore.planners.drl:DRLPlanner", {}),
     "drl-dense": ("deepexplore.planners.drl:DRLPlanner", {"rarefaction": False}),  # the same model, never rarefied
+    # the CNN baseline (Table I's "CNN"): a CNN over belief images choosing among frontier nodes
+    "cnn": ("deepexplore.planners.cnn:CNNPlanner", {}),
     "hierarchical": ("deepexplore.planners.hierarchical:HierarchicalPlanner", {}),
     # privileged (simulates the true map), a teacher / yardstick
     "rollout": ("deepexplore.planners.rollout:RolloutPlanner", {}),

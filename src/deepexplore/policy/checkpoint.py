@@ -24,7 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from deepexplore.graph.belief_image import CANDIDATE_FEATURES, IMAGE_SIZE, MAX_CANDIDATES
 from deepexplore.policy.batch import random_observation
+from deepexplore.policy.cnn import CNNConfig, CNNPolicy, cnn_config_problems, is_cnn_config
 from deepexplore.policy.network import NetConfig, PolicyNet
 
 POLICY_FORMAT = "deepexplore-policy-v1"
@@ -129,8 +131,9 @@ def default_policy_path() -> Path:
 
 #: Other models shipped inside the package, by the name ``--checkpoint`` / ``drl:checkpoint=``
 #: takes for them. ``compact``: 3 layers, d = 64 (215 k parameters, a third of the default's
-#: forward time), distilled from the default model (its card: docs/models.md).
-SHIPPED_MODELS = {"compact": "drl_compact.pt"}
+#: forward time), distilled from the default model (its card: docs/models.md). ``cnn``: the
+#: CNN baseline's network, the default of the ``cnn`` planner.
+SHIPPED_MODELS = {"compact": "drl_compact.pt", "cnn": "cnn.pt"}
 
 
 def resolve_policy_path(checkpoint: str | os.PathLike | None) -> Path:
@@ -226,6 +229,12 @@ def checked_net_config(ckpt: dict, path: str | os.PathLike) -> dict:
     if not isinstance(raw, dict):
         raise CheckpointError(f"checkpoint {path}: net_config is a {type(raw).__name__} ({raw!r:.80}), not a dict "
                               f"of network sizes ({', '.join(_NET_FIELDS)}); the file is damaged")
+    if is_cnn_config(raw):  # the CNN baseline's network (policy/cnn.py)
+        problems = cnn_config_problems(raw)
+        if problems:
+            raise CheckpointError(f"checkpoint {path}: net_config of a CNN that is refused ({'; '.join(problems)}); "
+                                  "the file is damaged or not a deepexplore model")
+        return dict(raw)
     unknown = sorted(str(k) for k in set(raw) - set(_NET_FIELDS))
     if unknown:
         raise CheckpointError(f"checkpoint {path}: net_config has unknown keys {unknown}; known: "
@@ -279,29 +288,58 @@ def load_weights(net: torch.nn.Module, state: Any, path: str | os.PathLike, key:
         raise CheckpointError(f"checkpoint {path}: its {key!r} weights do not match the network ({e})") from e
 
 
-def _build_policy(net_cfg: dict, state: Any, path: Path, key: str) -> PolicyNet:
-    """``PolicyNet(net_cfg)`` with ``state`` loaded and checked (finite weights, finite scores)."""
+def _probe_cnn(net: CNNPolicy, path: Path) -> None:
+    """The CNN's forward pass on a blank observation with one candidate: finite scores or refused."""
+    images = torch.zeros(1, 4, IMAGE_SIZE, IMAGE_SIZE, dtype=torch.uint8)
+    mask = torch.zeros(1, MAX_CANDIDATES, dtype=torch.bool)
+    mask[0, 0] = True
+    obs = {"local": images, "global": images, "cand_local": torch.zeros(1, MAX_CANDIDATES, 2),
+           "cand_global": torch.zeros(1, MAX_CANDIDATES, 2),
+           "cand_features": torch.zeros(1, MAX_CANDIDATES, len(CANDIDATE_FEATURES)), "cand_mask": mask}
+    with torch.no_grad():
+        score = net(obs)[0, 0]
+    if not bool(torch.isfinite(score)):
+        raise CheckpointError(f"checkpoint {path}: the CNN's score on a test image is {float(score)}; the model "
+                              "is broken: use an earlier checkpoint")
+
+
+def build_network(net_cfg: dict) -> PolicyNet | CNNPolicy:
+    """The policy network a (checked) net_config describes: the attention network, or the CNN
+    where ``net_cfg["architecture"] == "cnn"``."""
+    return CNNPolicy(CNNConfig(**net_cfg)) if is_cnn_config(net_cfg) else PolicyNet(NetConfig(**net_cfg))
+
+
+def _build_policy(net_cfg: dict, state: Any, path: Path, key: str) -> PolicyNet | CNNPolicy:
+    """The network of ``net_cfg`` with ``state`` loaded and checked (finite weights, finite scores)."""
     try:
-        net = PolicyNet(NetConfig(**net_cfg))
+        net = build_network(net_cfg)
     except (TypeError, ValueError, RuntimeError) as e:  # sizes of the wrong type or out of range
         raise CheckpointError(f"checkpoint {path}: net_config {net_cfg} does not describe a network ({e})") from e
     load_weights(net, state, path, key)
     check_finite(state, path)
     net.eval()
-    _probe(net, path)
+    if isinstance(net, CNNPolicy):
+        _probe_cnn(net, path)
+    else:
+        _probe(net, path)
     return net
 
 
-def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet, dict]:
+def load_policy(checkpoint: str | os.PathLike | None = None, architecture: str = "attention"
+                ) -> tuple[PolicyNet | CNNPolicy, dict]:
     """A ``PolicyNet`` (eval mode) and its metadata from a policy or run checkpoint
-    (default: the shipped model; ``"compact"``: the compact one, :data:`SHIPPED_MODELS`).
+    (default: the shipped model; ``"compact"``: the compact one, :data:`SHIPPED_MODELS`);
+    with ``architecture="cnn"`` the CNN baseline's ``CNNPolicy`` (default: ``"cnn"``, the
+    shipped one). A checkpoint of the other architecture is refused, naming the planner it is for.
 
     The model is checked before it is handed out: its ``net_config`` (:func:`checked_net_config`),
     finite weights (:func:`check_finite`) and finite scores on a small probe graph; any failure
     is a :class:`CheckpointError` naming the file.
     """
+    if checkpoint is None and architecture == "cnn":
+        checkpoint = "cnn"
     path = resolve_policy_path(checkpoint)
-    if checkpoint is None and not path.is_file():
+    if checkpoint in (None, "cnn") and not path.is_file():
         raise FileNotFoundError(f"no shipped model at {path}; train one with `deepexplore train` and pass "
                                 "--checkpoint runs/NAME/policy.pt")
     ckpt = load_checkpoint(path)
@@ -310,7 +348,13 @@ def load_policy(checkpoint: str | os.PathLike | None = None) -> tuple[PolicyNet,
         raise CheckpointError(f"checkpoint {path} has unknown format {ckpt['format']!r}")
     if weights_key not in ckpt:
         raise CheckpointError(f"checkpoint {path} has no {weights_key!r} weights; the file is damaged")
-    net = _build_policy(checked_net_config(ckpt, path), ckpt[weights_key], path, weights_key)
+    net_cfg = checked_net_config(ckpt, path)
+    found = "cnn" if is_cnn_config(net_cfg) else "attention"
+    if found != architecture:
+        planner = "cnn" if found == "cnn" else "drl"
+        raise CheckpointError(f"checkpoint {path} holds the {found} network, not the {architecture} one: run it with "
+                              f"the {planner} planner ({planner}:checkpoint={path})")
+    net = _build_policy(net_cfg, ckpt[weights_key], path, weights_key)
     meta = ckpt.get("meta", {})
     return net, meta if isinstance(meta, dict) else {}
 

@@ -13,6 +13,7 @@ from deepexplore.config import ENGINE_MOTION, MOTIONS, PROFILES, default_motion
 from deepexplore.maps import MapError, list_map_specs
 from deepexplore.planners import check_planner_motion, make_planner, parse_planner_spec
 from deepexplore.policy.checkpoint import net_config_problems
+from deepexplore.policy.cnn import CNN_ARCHITECTURE, cnn_config_problems
 from deepexplore.rl.imitation import BC_LOSSES
 from deepexplore.rl.sac import SACConfig
 
@@ -74,12 +75,18 @@ def _range_text(low, high, low_open: bool) -> str:
     return f"in {'(' if low_open else '['}{low}, {high}]"
 
 
-def check_net_overrides(net) -> None:
-    """``--net``: a JSON object of NetConfig fields with values of their types and sane sizes."""
+#: The policy networks ``train`` builds: the paper's attention network (the ``drl`` planner)
+#: and the CNN baseline's (the ``cnn`` planner).
+ARCHITECTURES = ("attention", CNN_ARCHITECTURE)
+
+
+def check_net_overrides(net, architecture: str = "attention") -> None:
+    """``--net``: a JSON object of the architecture's config fields (NetConfig, or CNNConfig for
+    the CNN) with values of their types and sane sizes."""
     if not isinstance(net, dict):
         raise ValueError(f"--net must be a JSON object of network sizes, e.g. '{{\"n_layers\": 4}}', got "
                          f"{type(net).__name__} {net!r:.80}")
-    problems = net_config_problems(net)
+    problems = cnn_config_problems(net) if architecture == CNN_ARCHITECTURE else net_config_problems(net)
     if problems:
         raise ValueError(f"--net {json.dumps(net)[:200]}: {'; '.join(problems)}")
 
@@ -91,8 +98,9 @@ def parse_net_flag(text: str) -> dict:
     except json.JSONDecodeError as e:
         raise ValueError(f"--net {text!r:.80} is not JSON ({e}); give NetConfig overrides as a JSON object, "
                          "e.g. --net '{\"n_layers\": 4}'") from None
-    check_net_overrides(net)
-    return net
+    if not isinstance(net, dict):
+        check_net_overrides(net)  # its message
+    return net  # its fields are checked with the architecture (TrainConfig.validate)
 
 
 @dataclass
@@ -188,7 +196,11 @@ class TrainConfig:
     reward_distance_scale: float = option(1 / 64, "SAC reward per unit of distance driven (subtracted)")
     reward_frontier_scale: float = option(1 / 50, "SAC reward per newly observed frontier cell")
     reward_finish: float = option(20.0, "SAC reward for finishing the exploration")
-    net: dict = option(None, "NetConfig overrides as JSON, e.g. '{\"n_layers\": 4}'", factory=dict)
+    # The CNN baseline learns by imitation only: SAC's critics read graphs, not images.
+    architecture: str = option("attention", "policy network: attention (the paper's, planner drl) or cnn (the CNN "
+                                            "baseline, planner cnn; DAgger only)")
+    net: dict = option(None, "network size overrides as JSON: NetConfig fields (e.g. '{\"n_layers\": 4}'), "
+                             "CNNConfig fields with --architecture cnn (e.g. '{\"channels\": 16}')", factory=dict)
 
     def rehearsal_dirs(self) -> list[str]:
         return [d.strip() for d in (self.rehearsal_data or "").split(",") if d.strip()]
@@ -254,9 +266,26 @@ class TrainConfig:
                     high is not None and value > high):
                 raise ValueError(f"{_flag(f.name)} must be {_range_text(low, high, low_open)}, got {value}")
 
+    def _validate_architecture(self) -> None:
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"--architecture must be one of {', '.join(ARCHITECTURES)}, got {self.architecture!r}")
+        if self.architecture != CNN_ARCHITECTURE:
+            return
+        if self.sac_episodes > 0:
+            raise ValueError("--architecture cnn is trained by imitation only (SAC's critics read the graph, not "
+                             "belief images): drop --sac-episodes, or train the attention network")
+        if self.dagger_iterations > 0 and parse_planner_spec(self.teacher)[0] in ("drl", "cnn"):
+            raise ValueError(f"--teacher {self.teacher!r}: the CNN learns from a planner's choices (e.g. utility, "
+                             "hierarchical), not from a network's probabilities over another observation")
+        if self.bc_loss != "cross_entropy":
+            raise ValueError("--architecture cnn learns by --bc-loss cross_entropy (a planner teacher's labels)")
+
     def validate(self) -> None:
         self._validate_numbers()
-        check_net_overrides(self.net)
+        if not isinstance(self.architecture, str):
+            raise ValueError(f"--architecture must be one of {', '.join(ARCHITECTURES)}, got {self.architecture!r}")
+        check_net_overrides(self.net, self.architecture)
+        self._validate_architecture()
         check_device(self.device)
         if self.profile not in PROFILES:
             raise ValueError(f"--profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")

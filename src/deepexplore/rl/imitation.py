@@ -34,6 +34,7 @@ from deepexplore.graph.informative import COORD_BOX, shift_range
 from deepexplore.graph.observation import OBS_KEYS
 from deepexplore.policy.batch import collate, to_device
 from deepexplore.policy.checkpoint import load_checkpoint, save_atomic
+from deepexplore.policy.cnn import collate_images, is_image_record, pack_images, unpack_images
 from deepexplore.rl.buffer import pack_records, unpack_records
 
 SHARD_FORMAT = "deepexplore-dagger-shard-v1"
@@ -55,7 +56,9 @@ def read_shard(path: Path) -> list[tuple]:
     """The (observation, teacher slot) samples of one shard, (observation, slot, probabilities)
     where the teacher was a policy."""
     shard = load_checkpoint(path, SHARD_FORMAT)
-    columns = [unpack_records(shard["graphs"]), shard["labels"].tolist()]
+    # A CNN run's shards hold belief images (policy/cnn.py), an attention run's graphs.
+    unpack = unpack_images if shard["graphs"].get("kind") == "images" else unpack_records
+    columns = [unpack(shard["graphs"]), shard["labels"].tolist()]
     if "targets" in shard:
         columns.append(list(shard["targets"].numpy()))
     return list(zip(*columns, strict=True))
@@ -104,7 +107,9 @@ class ImitationDataset:
         if self.directory is None or iteration is None or not samples:
             return
         path = self.directory / f"iter-{iteration:05d}.pt"
-        shard = {"format": SHARD_FORMAT, "iteration": iteration, "graphs": pack_records([s[0] for s in samples]),
+        records = [s[0] for s in samples]
+        pack = pack_images if is_image_record(records[0]) else pack_records
+        shard = {"format": SHARD_FORMAT, "iteration": iteration, "graphs": pack(records),
                  "labels": torch.tensor([s[1] for s in samples], dtype=torch.int64)}
         targets = _stack_targets(samples)
         if targets is not None:
@@ -176,13 +181,16 @@ class ImitationDataset:
             if n == 0:
                 continue
             obs, labels, probs = source.draw(n, rng)
-            if shift:
+            if shift and not is_image_record(obs[0]):
                 obs = [shifted(o, rng) for o in obs]
-            batch, label_tensor = collate(obs, OBS_KEYS), torch.tensor(labels, dtype=torch.int64)
+            images = is_image_record(obs[0])  # the CNN's belief images, else graphs
+            batch = collate_images(obs) if images else collate(obs, OBS_KEYS)
+            label_tensor = torch.tensor(labels, dtype=torch.int64)
             if all(p is None for p in probs):
                 parts.append((batch, label_tensor))
                 continue
-            targets = torch.zeros(n, batch["neighbors"].shape[2], dtype=torch.float32)
+            width = batch["cand_mask"].shape[1] if images else batch["neighbors"].shape[2]
+            targets = torch.zeros(n, width, dtype=torch.float32)
             for i, p in enumerate(probs):
                 if p is None:
                     targets[i, labels[i]] = 1.0

@@ -18,9 +18,11 @@ from deepexplore.graph.observation import GraphObs, compact_record
 from deepexplore.graph.rarefaction import SparseGraph
 from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
+from deepexplore.planners.cnn import CandidateDecision, CNNPlanner
 from deepexplore.planners.drl import Decision, DRLPlanner
 from deepexplore.policy.batch import belief_critic_observation
-from deepexplore.policy.network import NetConfig, PolicyNet
+from deepexplore.policy.checkpoint import build_network
+from deepexplore.policy.cnn import CNNPolicy
 from deepexplore.rl.mappool import MapPool
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.env import ExplorationEnv
@@ -63,6 +65,13 @@ def sparse_teacher_slot(graph, sg: SparseGraph, goal: int, tolerance: float) -> 
     return int(slots[best])
 
 
+def planner_for(policy, chooser=None, greedy: bool = True, seed: int = 0):
+    """The planner that acts with ``policy``: ``cnn`` for the CNN, ``drl`` for the attention network."""
+    if isinstance(policy, CNNPolicy):
+        return CNNPlanner.from_policy(policy, greedy=greedy, seed=seed, chooser=chooser)
+    return DRLPlanner.from_policy(policy, greedy=greedy, seed=seed, chooser=chooser)
+
+
 def is_policy_teacher(teacher) -> bool:
     """Whether ``teacher`` (a built planner) is a trained policy, i.e. DAgger is distillation."""
     return isinstance(teacher, DRLPlanner)
@@ -76,8 +85,10 @@ class DaggerChooser:
     A planner teacher's label is the slot leading to its next node on the dense graph, or on a
     rarefied graph the sparse neighbour most on the way to its goal
     (:func:`sparse_teacher_slot`; the goal is the teacher's ``goal_node`` where it has one,
-    else its next step). Where no label exists (the teacher sees nothing left, or no sparse
-    neighbour is closer to its goal) the policy acts and nothing is recorded. A teacher that
+    else its next step); for the CNN planner (a :class:`CandidateDecision`) the slot of the
+    teacher's goal among the candidate frontier nodes. Where no label exists (the teacher sees
+    nothing left, no sparse neighbour is closer to its goal, or its goal is not among the CNN's
+    candidates) the policy acts and nothing is recorded. A teacher that
     keeps waypoints between decisions and can drop them (``release()``: a policy, or a rollout
     planner over one) is released first, so its label is a fresh decision at the student's
     state, not the rest of a plan made at a state the student has left. A teacher that grades
@@ -116,6 +127,10 @@ class DaggerChooser:
         step = self.teacher.plan(sim)
         if step is None:
             return None
+        if isinstance(decision, CandidateDecision):  # the CNN's candidates: the teacher's goal, if one
+            goal_of = getattr(self.teacher, "goal_node", None)
+            goal = goal_of(sim) if goal_of is not None else None
+            return decision.slot_of(step if goal is None else goal)
         if decision.sparse is None:
             label = slot_of(decision.obs, step)
             if label is None:  # cannot happen for planners honouring the interface
@@ -129,16 +144,16 @@ class DaggerChooser:
     def __call__(self, sim: Explorer, decision: Decision) -> int:
         if is_policy_teacher(self.teacher):
             label, probs = self.teach(decision)
-            self.samples.append((decision.obs.compact(), label, probs))
+            self.samples.append((decision.record(), label, probs))
         else:
             label = self.label(sim, decision)
             if label is None:
                 return decision.slot
             targets = getattr(self.teacher, "slot_targets", None)
             if targets is None:
-                self.samples.append((decision.obs.compact(), label))
+                self.samples.append((decision.record(), label))
             else:  # a teacher that grades the slots (a rollout planner): its soft target too
-                self.samples.append((decision.obs.compact(), label, targets(decision.obs, label)))
+                self.samples.append((decision.record(), label, targets(decision.obs, label)))
         self.agree += decision.greedy_slot == label
         return label if self.rng.random() < self.beta else decision.greedy_slot
 
@@ -152,7 +167,7 @@ class RolloutWorker:
         self.pool = pool
         self.specs = pool.specs()
         self.config = sim_config
-        self.policy = PolicyNet(NetConfig(**net_config)).eval()
+        self.policy = build_network(net_config).eval()
         self.teacher_name = teacher
         self._policy_teacher: DRLPlanner | None = None  # a distillation teacher, loaded once
         self.rng = np.random.default_rng(seed)
@@ -184,7 +199,7 @@ class RolloutWorker:
         t0 = time.perf_counter()
         gridmap = self.pool.sample(self.rng, self.specs)
         chooser = DaggerChooser(self._teacher(), beta, self.rng, tolerance=self.config.node_spacing or 0.0)
-        planner = DRLPlanner.from_policy(self.policy, chooser=chooser)
+        planner = planner_for(self.policy, chooser=chooser)
         result = run_episode(gridmap, planner, self.config, self.motion, max_steps=self.max_steps)
         return {"samples": chooser.samples, "distance": result.distance_m, "steps": result.decisions,
                 "explored": result.explored, "success": result.success,

@@ -64,12 +64,12 @@ from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
 from deepexplore.maps import list_map_specs, load_map
 from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
-from deepexplore.planners.drl import DRLPlanner
 from deepexplore.policy.batch import to_device
 from deepexplore.policy.checkpoint import (
     POLICY_FORMAT,
     RUN_FORMAT,
     CheckpointError,
+    build_network,
     check_finite,
     checked_net_config,
     load_checkpoint,
@@ -79,13 +79,14 @@ from deepexplore.policy.checkpoint import (
     run_checkpoint,
     save_atomic,
 )
+from deepexplore.policy.cnn import CNN_ARCHITECTURE, CNNConfig, CNNPolicy, is_cnn_config
 from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
 from deepexplore.rl.config import TrainConfig, parse_net_flag
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
-from deepexplore.rl.rollout import RolloutWorker
+from deepexplore.rl.rollout import RolloutWorker, planner_for
 from deepexplore.rl.sac import SAC, SACConfig
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import EpisodeResult
@@ -124,7 +125,7 @@ def _episode(spec: str, profile: str, planner, motion: str | None = None) -> Epi
 def evaluate(actor, specs: list[str], profile: str, motion: str | None = None) -> dict[str, float]:
     """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get) in ``motion``
     (default: the profile's); distances in metres (pixels on the small maps)."""
-    planner = DRLPlanner.from_policy(actor)
+    planner = planner_for(actor)
     was_training = actor.training
     actor.eval()
     res = [_episode(s, profile, planner, motion) for s in specs]
@@ -332,7 +333,7 @@ class TrainingRun:
 
         self.net_config, init = self._net_config(ckpt)
         self.device = torch.device(cfg.device)
-        self.actor = PolicyNet(self.net_config)
+        self.actor = build_network(self.net_config.to_dict())
         self.lineage = self._start_from(init)
         self.actor.to(self.device)  # before the optimisers are built on its parameters
         self.bc_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.bc_lr)
@@ -362,13 +363,15 @@ class TrainingRun:
         self._spare: dict | None = None
 
     # ------------------------------------------------------------ opening
-    def _net_config(self, ckpt: dict | None) -> tuple[NetConfig, dict | None]:
+    def _net_config(self, ckpt: dict | None) -> tuple[NetConfig | CNNConfig, dict | None]:
         """The actor's shape, and the --init-policy checkpoint it starts from (if any)."""
         cfg = self.cfg
         if ckpt is not None:
             # The shape the run was built with (from its --init-policy, possibly widened), not the
             # flags': a run started from a 5-feature model has no "net" settings of its own.
             return _net_config_of(ckpt, self.ckpt_path, precision=cfg.precision), None
+        if cfg.architecture == CNN_ARCHITECTURE:
+            return self._cnn_config()
         net_config = NetConfig(precision=cfg.precision, **cfg.net)  # checks --net even if replaced below
         if not cfg.init_policy:
             return net_config, None
@@ -390,6 +393,21 @@ class TrainingRun:
             init["policy"] = widen_input(init["policy"], input_dim)  # narrowing is refused there
             log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
         return net_config, init
+
+    def _cnn_config(self) -> tuple[CNNConfig, dict | None]:
+        """The CNN's shape: from --net, or from its --init-policy checkpoint (which must be a CNN)."""
+        cfg = self.cfg
+        if not cfg.init_policy:
+            return CNNConfig(**cfg.net), None
+        init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
+        saved = checked_net_config(init, cfg.init_policy)
+        if not is_cnn_config(saved):
+            raise ValueError(f"--init-policy {cfg.init_policy} holds the attention network, and --architecture cnn "
+                             "trains the CNN: start from a CNN checkpoint, or drop --architecture")
+        if cfg.net and any(saved.get(k) != v for k, v in cfg.net.items()):
+            raise ValueError(f"--net {json.dumps(cfg.net)} conflicts with --init-policy {cfg.init_policy} "
+                             f"({saved}): the network's shape comes from that checkpoint; drop --net")
+        return CNNConfig(**saved), init
 
     def _start_from(self, init: dict | None) -> dict | None:
         """Load ``init`` (an --init-policy checkpoint) into the actor; the run's lineage."""
@@ -487,11 +505,11 @@ class TrainingRun:
         """A CPU copy of the actor's weights: what the workers act with and the files hold."""
         return {k: v.detach().to("cpu", copy=True) for k, v in self.actor.state_dict().items()}
 
-    def _cpu_actor(self) -> PolicyNet:
+    def _cpu_actor(self) -> PolicyNet | CNNPolicy:
         """The actor itself on a CPU learner, else a CPU copy (episodes run on the CPU)."""
         if self.device.type == "cpu":
             return self.actor
-        actor = PolicyNet(self.net_config)
+        actor = build_network(self.net_config.to_dict())
         actor.load_state_dict(self._actor_weights())
         return actor
 
@@ -786,10 +804,12 @@ class TrainingRun:
                  {k: v for k, v in dataclasses.asdict(self.counters).items() if k != "train_seconds"})
 
 
-def _net_config_of(ckpt: dict, path, **changes) -> NetConfig:
+def _net_config_of(ckpt: dict, path, **changes) -> NetConfig | CNNConfig:
     """The checkpoint's network shape, or a CheckpointError naming what is wrong with it."""
     raw = checked_net_config(ckpt, path)
     try:
+        if is_cnn_config(raw):
+            return CNNConfig(**raw)
         return NetConfig(**{**raw, **changes})
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path}: net_config {raw} does not describe a network ({e})") from e
