@@ -6,6 +6,7 @@ and an explore GIF's frames bounded."""
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 import textwrap
@@ -20,6 +21,14 @@ from deepexplore.bench.records import RecordLog, RecordLogBusy, saved_pairs
 from deepexplore.cli import main
 
 FAST = ["--maps", "generated", "--n", "2", "--planners", "nearest", "--max-steps", "5"]
+MEMORY_CAP = 4 * 2**30  # as tests/test_hostile_inputs.py: a bound that fails dies here, not the machine
+
+
+def run_capped(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=cap, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def no_episodes(monkeypatch):
@@ -183,3 +192,62 @@ def test_explore_pictures_on_a_fifo_are_refused(tmp_path):
 def test_dev_null_is_still_an_output():
     from deepexplore.outputs import check_output_path
     assert check_output_path("/dev/null", "--csv") == Path("/dev/null")
+
+
+# ------------------------------------------------------------ size bounds
+def test_a_billion_maps_are_refused_before_any_spec_is_built(tmp_path):
+    """benchmark --n 1000000000 built every spec first (7.2 GB); refused from the count, in a
+    child under a memory cap (a missed bound dies there, not on the machine)."""
+    for args, fragment in ((["--n", "1000000000"], "1,000,000,000 episodes, more than MAX_EPISODES = 100,000"),
+                           (["--n", "60000", "--planners", "nearest,utility"], "120,000 episodes"),
+                           (["--n", "10", "--offset", "999999999"], "more than MAX_MAP_LIST = 1,000,000")):
+        out = run_capped(f"""
+            import sys
+            from deepexplore.cli import main
+            sys.exit(main(["benchmark", "--maps", "generated", "--planners", "nearest",
+                           "--json", {str(tmp_path / "r.json")!r}] + {args!r}))
+        """, timeout=60)
+        assert out.returncode == 2, (args, out.stderr[-2000:])
+        assert fragment in out.stderr and out.stderr.count("\n") == 1, (args, out.stderr)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="MAX_EPISODES"):
+        run_benchmark(["nearest", "utility"], [f"generated:{i}" for i in range(50_001)], progress=False)
+
+
+def test_gif_frames_stay_bounded_and_evenly_spaced():
+    import numpy as np
+
+    from deepexplore.viz import GifFrames
+    g = GifFrames(max_frames=10)
+    rendered, most = [], 0
+    for step in range(1000):
+        g.offer(lambda step=step: rendered.append(step) or np.full((2, 2, 3), step % 256, np.uint8))
+        most = max(most, len(g.frames))
+    frames = g.finish(lambda: np.zeros((2, 2, 3), np.uint8))
+    assert most < 10 and len(frames) <= 10
+    assert g.stride == 128 and g._kept == [0, 128, 256, 384, 512, 640, 768, 896, 999]
+    assert len(rendered) < 1000 / 4  # skipped steps are not even rendered
+    assert "one in 128 of 1,000 steps and the last" in g.describe()
+    big = GifFrames(max_frames=400, max_bytes=10 * 12)  # frames of 12 bytes: the byte bound keeps 10
+    for _ in range(100):
+        big.offer(lambda: np.zeros((2, 2, 3), np.uint8))
+        assert len(big.frames) < 10
+    short = GifFrames()
+    for _ in range(5):
+        short.offer(lambda: np.zeros((2, 2, 3), np.uint8))
+    assert len(short.finish(lambda: pytest.fail("the last step is kept already"))) == 5
+    assert short.describe() == "5 frames"
+
+
+def test_explore_gif_of_a_long_episode_keeps_a_bounded_number_of_frames(tmp_path, capsys, monkeypatch):
+    """explore --gif on a 3,132-step office episode held every frame (7.4 GB) and wrote no GIF."""
+    from PIL import Image
+
+    import deepexplore.viz
+    monkeypatch.setattr(deepexplore.viz, "MAX_GIF_FRAMES", 6)
+    gif = tmp_path / "run.gif"
+    main(["explore", "--planner", "nearest", "--map", "generated:0", "--max-steps", "30", "--gif", str(gif)])
+    out = capsys.readouterr().out
+    assert f"wrote {gif} (" in out and "MAX_GIF_FRAMES = 6" in out and "one in 8 of" in out
+    with Image.open(gif) as im:
+        assert 2 <= im.n_frames <= 6

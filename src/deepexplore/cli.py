@@ -10,8 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from deepexplore.config import PROFILES
 from deepexplore.runtime import configure_allocator
 from deepexplore.specs import split_specs
@@ -185,23 +183,27 @@ def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
     point of an episode (``online.closedloop.run_episode``), as the benchmark plays it."""
     from deepexplore.config import ENGINE_MOTION
     from deepexplore.online.closedloop import run_episode
-    from deepexplore.viz import render_frame
+    from deepexplore.viz import GifFrames, render_frame
 
-    frames: list[np.ndarray] = []
+    frames = GifFrames()  # bounded: a long episode keeps every k-th frame (MAX_GIF_FRAMES)
     if motion == ENGINE_MOTION:
         last: list = []
 
         def keep(view) -> None:
             last[:] = [view]
             if args.gif:
-                frames.append(render_frame(view, scale))
+                frames.offer(lambda: render_frame(view, scale))
 
         result = run_episode(gridmap, planner, config, motion, max_steps=args.max_steps, on_step=keep)
+        if args.gif and last:
+            frames.finish(lambda: render_frame(last[0], scale))
         return result, frames, render_frame(last[0], scale) if last and args.png else None
-    on_step = (lambda s: frames.append(render_frame(s, scale))) if args.gif else None
+    on_step = (lambda s: frames.offer(lambda: render_frame(s, scale))) if args.gif else None
     if args.gif:
-        frames.append(render_frame(sim, scale))
+        frames.offer(lambda: render_frame(sim, scale))
     result = run_episode(gridmap, planner, config, motion, max_steps=args.max_steps, sim=sim, on_step=on_step)
+    if args.gif:
+        frames.finish(lambda: render_frame(sim, scale))
     return result, frames, render_frame(sim, scale) if args.png else None
 
 
@@ -257,8 +259,8 @@ def cmd_explore(args) -> int:
         print(f"wrote {args.png}")
     if args.gif:
         with atomic_output(args.gif) as tmp:
-            save_gif(frames, tmp)
-        print(f"wrote {args.gif} ({len(frames)} frames)")
+            save_gif(frames.frames, tmp)
+        print(f"wrote {args.gif} ({frames.describe()})")
     return 0 if result.success else 1
 
 
@@ -310,12 +312,14 @@ def _records_path(outputs: dict[str, Path]) -> tuple[Path | None, bool]:
 
 def _benchmark_inputs(args):
     """Planners, map specs, outputs and record log, every one checked: nothing has run yet."""
+    from deepexplore.bench.runner import check_episode_count
     from deepexplore.maps import list_map_specs
 
     planners = split_specs(args.planners)
     if not planners:
         raise ValueError(f"--planners {args.planners!r} names no planner; give at least one, e.g. "
                          "--planners nearest,utility")
+    check_episode_count(args.n, len(planners), args.offset)  # before a billion map names are built
     specs = list_map_specs(args.maps, args.n + args.offset)[args.offset:]
     if not specs:
         raise ValueError(f"--maps {args.maps} has no maps after --offset {args.offset}; lower --offset")
@@ -557,7 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--maps", default="generated",
                    help="a directory of PNG/YAML maps (name order), 'generated' or 'generated:A-B'; "
                         "metric: 'office', 'forest' or 'office:A-B' (0.4 m cells; the large profile)")
-    b.add_argument("--n", type=_whole(1), default=100, help="number of maps (first N after --offset)")
+    b.add_argument("--n", type=_whole(1), default=100,
+                   help="number of maps (first N after --offset); at most 100,000 episodes (maps x planners, "
+                        "MAX_EPISODES) a run")
     b.add_argument("--offset", type=_whole(0), default=0,
                    help="skip this many maps of the set first (held-out slices)")
     b.add_argument("--workers", type=_worker_flag, default=None,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -88,6 +88,58 @@ def render_frame(sim: FrameView, scale: int = 1, draw_edges: bool = True) -> np.
 
 def save_png(frame: np.ndarray, path: str | Path) -> None:
     Image.fromarray(frame).save(path)
+
+
+#: The most frames an explore GIF keeps, and the most bytes its frames may take in memory
+#: (a 3,132-step office episode held 7.4 GB of frames and wrote no GIF).
+MAX_GIF_FRAMES = 400
+MAX_GIF_BYTES = 1 << 30
+
+
+class GifFrames:
+    """The frames of an animation of an episode of unknown length, in bounded memory.
+
+    Each step is offered (``offer``); every ``stride``-th is rendered and kept. When the frames
+    reach the limit (``MAX_GIF_FRAMES``, fewer where the frames are so large that they would
+    take more than ``MAX_GIF_BYTES``), every other one is dropped and the stride doubles, so the
+    kept frames stay evenly spaced over the whole episode; ``finish`` adds the last state.
+    """
+
+    def __init__(self, max_frames: int | None = None, max_bytes: int | None = None) -> None:
+        self.max_frames = max(2, int(MAX_GIF_FRAMES if max_frames is None else max_frames))
+        self.max_bytes = int(MAX_GIF_BYTES if max_bytes is None else max_bytes)
+        self.frames: list[np.ndarray] = []
+        self.stride = 1
+        self.steps = 0  # steps offered
+        self._kept: list[int] = []  # the step of each frame
+
+    def offer(self, render: Callable[[], np.ndarray]) -> None:
+        """One step of the episode: ``render()`` is called only for a step that is kept."""
+        i, self.steps = self.steps, self.steps + 1
+        if i % self.stride:
+            return
+        frame = render()
+        self.frames.append(frame)
+        self._kept.append(i)
+        limit = max(2, min(self.max_frames, self.max_bytes // max(1, frame.nbytes)))
+        if len(self.frames) >= limit:  # steps 0, 2k, 4k, ... stay: multiples of the doubled stride
+            self.frames, self._kept = self.frames[::2], self._kept[::2]
+            self.stride *= 2
+
+    def finish(self, render: Callable[[], np.ndarray]) -> list[np.ndarray]:
+        """The kept frames with the episode's last state at the end."""
+        if not self._kept or self._kept[-1] != self.steps - 1:
+            self.frames.append(render())
+            self._kept.append(self.steps - 1)
+        return self.frames
+
+    def describe(self) -> str:
+        """How the frames were chosen, for explore's output line."""
+        n = len(self.frames)
+        if self.stride == 1:
+            return f"{n} frames"
+        return (f"{n} frames: one in {self.stride} of {self.steps:,} steps and the last; a GIF keeps at most "
+                f"MAX_GIF_FRAMES = {self.max_frames} frames, in at most MAX_GIF_BYTES = {self.max_bytes >> 20} MB")
 
 
 def save_gif(frames: list[np.ndarray], path: str | Path, fps: int = 4) -> None:

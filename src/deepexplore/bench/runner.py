@@ -58,6 +58,23 @@ LIST_KEYS = ("planning_ms", "trajectory", "coverage")
 #: ``motion`` of episodes played through the robot engine (``benchmark --motion engine``).
 ENGINE = ENGINE_MOTION
 JSON_DROPPED = ("trajectory",)
+#: The most episodes (maps x planners) one benchmark runs: 100,000 is weeks of CPU time on the
+#: large profile; more is a typo (--n 1000000000 built every spec first, 7.2 GB). Split larger
+#: studies with --offset into runs of their own.
+MAX_EPISODES = 100_000
+#: The most map names a benchmark lists (--n plus --offset): the names are built before the slice.
+MAX_MAP_LIST = 1_000_000
+
+
+def check_episode_count(maps: int, planners: int, offset: int = 0) -> None:
+    """Refuse a benchmark of more than MAX_EPISODES episodes, or a map list longer than
+    MAX_MAP_LIST, from the counts, before anything is built; the message names the limit."""
+    if maps * max(1, planners) > MAX_EPISODES:
+        raise ValueError(f"--n {maps:,} maps x {planners} planner(s) is {maps * max(1, planners):,} episodes, more "
+                         f"than MAX_EPISODES = {MAX_EPISODES:,}; split the run into slices with --offset")
+    if maps + offset > MAX_MAP_LIST:
+        raise ValueError(f"--offset {offset:,} + --n {maps:,} lists {maps + offset:,} maps, more than MAX_MAP_LIST = "
+                         f"{MAX_MAP_LIST:,}; name a seed range instead, e.g. --maps generated:A-B")
 
 
 def _init_pool_worker(main_pid: int) -> None:
@@ -192,6 +209,7 @@ def run_benchmark(
     """
     motion = default_motion(config) if motion is None else motion if motion == ENGINE else check_motion(motion)
     planner_kwargs = planner_kwargs or {}
+    check_episode_count(len(map_specs), len(planners))
     _check_run(planners, map_specs, planner_kwargs, workers)
     if motion == ENGINE:
         refused = privileged(planners)
