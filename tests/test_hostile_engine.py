@@ -20,8 +20,8 @@ from deepexplore.online.engine import (
     EngineConfig,
     ExplorationEngine,
 )
-from deepexplore.sensing.belief import FREE
-from deepexplore.sensing.occupancy import GridError, OccupancyGrid
+from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
+from deepexplore.sensing.occupancy import GridError, OccupancyGrid, PlanningFrame, planning_belief, resample
 
 MEMORY_CAP = 4 * 2**30  # as tests/test_hostile_inputs.py: a bound that fails dies here, not the machine
 
@@ -84,6 +84,27 @@ def test_a_tiny_free_fraction_still_needs_known_free_area():
         free_m2 = (engine.state.belief == FREE).sum() * engine.frame.resolution ** 2
         assert free_m2 <= (40 * 0.05 + 2 * engine.frame.resolution) ** 2 + 1e-9, (fraction, free_m2)
 
+
+
+@pytest.mark.parametrize("fraction", [1e-300, 1e-12, 1e-9, 2e-9, 1e-6, 0.5, 1.0])
+def test_the_resampler_never_frees_a_cell_with_no_known_free_area(fraction):
+    """The kernel's own rule, not an engine-side floor: free needs a known-free share above zero
+    and at least free_fraction (less 1e-9 of rounding). 0.1 m fine cells on 0.4 m planning
+    cells: planning column 0 holds no known-free fine cell, column 1 one (1/16 of its area),
+    column 2 all 16, column 3 one occupied among free ones."""
+    data = np.full((4, 16), -1, dtype=np.int8)
+    data[0, 4] = 0
+    data[:, 8:16] = 0
+    data[2, 13] = 100
+    grid = OccupancyGrid(data, 0.1)
+    frame = PlanningFrame((0.0, 0.0), 0.4, (1, 4))
+    for belief in (resample(grid, frame, fraction), planning_belief(grid, frame, fraction, 0.0)):
+        assert belief[0, 0] == UNKNOWN, fraction
+        assert belief[0, 1] == (FREE if fraction <= 1 / 16 + 1e-12 else UNKNOWN), fraction
+        assert belief[0, 2] == FREE and belief[0, 3] == OCCUPIED, fraction
+    # An all-unknown grid stays unknown at any threshold; before, free_fraction <= 1e-9 freed it all.
+    unknown = OccupancyGrid(np.full((8, 8), -1, dtype=np.int8), 0.1)
+    assert (resample(unknown, PlanningFrame((0.0, 0.0), 0.4, (2, 2)), fraction) == UNKNOWN).all()
 
 # ------------------------------------------------------------ settings: types and bounds
 @pytest.mark.parametrize("kwargs, fragment", [

@@ -101,9 +101,6 @@ MAX_PLANNING_CELLS = 50_000_000
 #: The widest inflation, in the grid's own cells (robot_radius / resolution): its kernel and the
 #: per-cell disc test grow with it (500 cells: a 10 m robot on a 2 cm grid).
 MAX_INFLATION_CELLS = 500
-#: The threshold the resampler gets at least: it accepts free shares 1e-9 below the threshold
-#: (rounding), so a smaller free_fraction would make cells with no known-free area free.
-_FREE_SHARE_FLOOR = 2e-9
 
 
 def _number(value) -> bool:
@@ -424,9 +421,7 @@ class ExplorationEngine:
         xy = _pose_xy(pose)
         now = time.monotonic() if stamp is None else _stamp_seconds(stamp)
         frame = self._frame_for(grid)
-        # At least _FREE_SHARE_FLOOR: "at least this share known free" never holds for none.
-        belief = planning_belief(grid, frame, max(float(self.config.free_fraction), _FREE_SHARE_FLOOR),
-                                 self.config.robot_radius)
+        belief = planning_belief(grid, frame, float(self.config.free_fraction), self.config.robot_radius)
         t1 = time.perf_counter()
         if xy is None:
             return self._finish(Plan("stuck", f"the pose {tuple(pose)!r} is not finite"), t0, t1, t1)

@@ -24,7 +24,8 @@ would read as occupied.
   never opens, whatever the two resolutions and however the grids are offset;
 - *free* if no fine cell in it is occupied and at least ``free_fraction`` of its area is
   covered by known free fine cells (thin free streaks that a lidar leaves in unknown space
-  do not make a free cell);
+  do not make a free cell); the share must also be above zero, so however small
+  ``free_fraction`` is, a cell with no known-free area is never free;
 - *unknown* otherwise. Planning cells outside the fine grid count their area as unknown.
 """
 
@@ -315,7 +316,9 @@ def resample(grid: OccupancyGrid, frame: PlanningFrame, free_fraction: float = 0
     # ROS rows go up in y, planning rows down: bottom-up planning row j is image row hc - 1 - j.
     occ, free = _resample_pairs(data, _classes(*grid.thresholds), yptr, hc - 1 - yidx, ywt, *pairs, hc, wc)
     out = np.full((hc, wc), UNKNOWN, dtype=np.uint8)
-    out[free >= free_fraction - 1e-9] = FREE
+    # 1e-9 below the threshold is rounding; a share of zero (no known-free fine cell overlaps)
+    # is never free, or a free_fraction under 1e-9 would make every unknown cell free.
+    out[(free > 0.0) & (free >= free_fraction - 1e-9)] = FREE
     out[occ] = OCCUPIED
     return out
 
