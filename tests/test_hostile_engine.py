@@ -170,3 +170,43 @@ def test_plan_with_a_robot_radius_in_millimetres_is_refused_with_rc_2(tmp_path):
     """)
     assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
     assert "MAX_ROBOT_RADIUS" in out.stderr and "Traceback" not in out.stderr
+
+
+def _pgm_map(folder, name: str, side: int, resolution: float) -> str:
+    """A ``side`` x ``side`` all-free map_server map; the YAML's path."""
+    (folder / f"{name}.pgm").write_bytes(f"P5\n{side} {side}\n255\n".encode() + bytes([254]) * side * side)
+    (folder / f"{name}.yaml").write_text(f"image: {name}.pgm\nresolution: {resolution}\norigin: [0, 0, 0]\n")
+    return str(folder / f"{name}.yaml")
+
+
+def test_plan_refuses_a_planning_grid_or_an_inflation_over_its_bound_with_rc_2(tmp_path):
+    """engine.update ran outside cmd_plan's try: a 120 m map on 0.01 m planning cells (1.5e8
+    cells) or a 10 m robot on a 1 cm map gave a GridError traceback, rc 1. Now rc 2 and the limit,
+    in a child under a memory cap (the check is from the sizes: a small file trips it)."""
+    big = _pgm_map(tmp_path, "big", 60, 2.0)
+    fine = _pgm_map(tmp_path, "fine", 100, 0.01)
+    out = run_capped(f"""
+        from deepexplore.cli import main
+        print("RC", main(["plan", "--map", {big!r}, "--pose", "60,60", "--planning-cell", "0.01"]))
+        print("RC", main(["plan", "--map", {fine!r}, "--pose", "0.5,0.5", "--robot-radius", "10",
+                          "--planning-cell", "2"]))
+    """)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["RC", "2", "RC", "2"], (out.stdout, out.stderr[-2000:])
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert lines[0].startswith("error: ") and f"MAX_PLANNING_CELLS = {MAX_PLANNING_CELLS:,}" in lines[0]
+    assert lines[1].startswith("error: ") and "MAX_INFLATION_CELLS = 500" in lines[1]
+
+
+def test_plan_interrupted_says_one_line_and_exits_130(tmp_path, monkeypatch, capsys):
+    """plan + SIGINT: a KeyboardInterrupt traceback; now one line and rc 130."""
+    from deepexplore.cli import main
+
+    def interrupted(self, grid, pose, stamp=None):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(ExplorationEngine, "update", interrupted)
+    assert main(["plan", "--map", _pgm_map(tmp_path, "m", 40, 0.05), "--pose", "1,1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == ["interrupted: no plan"]
+

@@ -491,10 +491,21 @@ def cmd_benchmark(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    """``deepexplore plan``: one decision of the planning engine on a saved map_server map (no ROS)."""
+    """``deepexplore plan``: one decision of the planning engine on a saved map_server map (no ROS).
+    rc 0 a plan, 1 ``stuck``, 2 refused input (the engine's size bounds included: a GridError
+    from ``update`` is a refusal, not a traceback), 130 interrupted."""
+    try:
+        return _plan(args)
+    except KeyboardInterrupt:
+        print("interrupted: no plan", file=sys.stderr)
+        return 130
+
+
+def _plan(args) -> int:
     import json
 
     from deepexplore.online import EngineConfig, ExplorationEngine, load_occupancy_grid, parse_pose
+    from deepexplore.sensing.occupancy import GridError
 
     try:
         pose = parse_pose(args.pose)
@@ -504,7 +515,11 @@ def cmd_plan(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    plan = engine.update(grid, pose)
+    try:
+        plan = engine.update(grid, pose)
+    except GridError as e:  # the planning grid or the inflation over its bound, from the sizes
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(plan.to_dict()) if args.json else plan.summary())
     return 1 if plan.status == "stuck" else 0
 
