@@ -8,6 +8,10 @@
   process alone) and rerun: the result holds every episode exactly once, equal to a clean run's,
   and no process of a killed run is left.
 - SIGTERM to the benchmark and to training with Ray workers: no process is left 5 s later.
+- Issue 35: two benchmarks on one output path at once (started together, and the second while
+  the first is saving episodes): the second is refused, and no finished episode is lost; and a
+  size bound, ``explore --gif`` of a 2,000-step office episode under a memory cap (``ulimit -v``):
+  it finishes with at most ``MAX_GIF_FRAMES`` frames.
 
 Minutes on two shared cores, so behind the ``faults`` marker: the default ``pytest -q``
 deselects it (``addopts`` in pyproject.toml) and CI runs ``pytest -q -m faults
@@ -19,6 +23,8 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
+import resource
 import signal
 import subprocess
 import sys
@@ -36,6 +42,7 @@ from deepexplore.rl.collector import RayCollector
 from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.imitation import SHARD_FORMAT
 from deepexplore.rl.train import train
+from deepexplore.viz import MAX_GIF_FRAMES
 
 pytestmark = [pytest.mark.faults,
               pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")]
@@ -521,3 +528,101 @@ def test_no_process_is_left_5_s_after_sigterm(tmp_path, capsys):
     assert "interrupted (SIGTERM)" in (tmp_path / "bench.txt").read_text()
     assert counts["train"][2] == 128 + signal.SIGTERM, tail(tmp_path / "train.txt")
     assert "stopped by SIGTERM" in (tmp_path / "train.txt").read_text()
+
+
+# ------------------------------------------------------------------ 5. two writers, a size bound
+# 200 episodes (--n 100, the default), ~6 s of playing on one worker: long enough for a second run to start mid-way.
+WRITERS = ["benchmark", "--planners", "nearest,utility", "--maps", "generated:0-99", "--workers", "1"]
+WRITER_EPISODES = sorted((f"generated:{m}", p) for m in range(100) for p in ("nearest", "utility"))
+IN_USE = "is in use: another benchmark is writing this record log"
+
+
+def test_two_benchmarks_on_one_output_path_refuse_the_second_and_lose_no_episode(tmp_path, capsys):
+    """Issue 35: a second benchmark on the same --json deleted the first's .partial.jsonl (34
+    finished episodes lost). Started together, one run takes the log and the other is refused;
+    started while the first is saving episodes, the second is refused at once and every episode
+    the first had saved is still in its log; either way the first finishes with each episode once."""
+    out = tmp_path / "two.json"
+    log = partial_path(out)
+    command = cli_command(WRITERS + ["--json", str(out)])
+    t0 = time.monotonic()
+
+    def start(name: str) -> tuple[subprocess.Popen, Path]:
+        err = tmp_path / f"{name}.txt"
+        with open(err, "w") as stderr:
+            return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True), err
+
+    # 1. Both at once.
+    runs = [start("a"), start("b")]
+    try:
+        codes = [proc.wait(timeout=300) for proc, _ in runs]
+    finally:
+        for proc, _ in runs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    assert sorted(codes) == [0, 2], [(c, tail(e)) for c, (_, e) in zip(codes, runs, strict=True)]
+    refused = runs[codes.index(2)][1].read_text()
+    assert IN_USE in refused and "Traceback" not in refused, refused[-2000:]
+    first = json.loads(out.read_text())["episodes"]
+    assert sorted((r["map"], r["planner"]) for r in first) == WRITER_EPISODES  # each exactly once
+    assert not log.exists()
+    together_s = time.monotonic() - t0
+
+    # 2. The second while the first is saving episodes.
+    out.unlink()
+    one, one_err = start("first")
+    try:
+        deadline = time.monotonic() + 120
+        while not logged_keys(log):
+            assert one.poll() is None and time.monotonic() < deadline, tail(one_err)
+            time.sleep(0.02)
+        saved_before = set(logged_keys(log))
+        two, two_err = start("second")
+        assert two.wait(timeout=120) == 2, tail(two_err)
+        still_running = one.poll() is None
+        saved_after = set(logged_keys(log))
+        assert still_running, "the first run finished before the second was refused: make the run longer"
+        assert saved_before <= saved_after, f"episodes lost: {sorted(saved_before - saved_after)}"
+        assert IN_USE in two_err.read_text(), tail(two_err)
+        assert one.wait(timeout=300) == 0, tail(one_err)
+    finally:
+        if one.poll() is None:
+            os.killpg(one.pid, signal.SIGKILL)
+    episodes = json.loads(out.read_text())["episodes"]
+    assert sorted((r["map"], r["planner"]) for r in episodes) == WRITER_EPISODES
+    assert comparable(episodes) == comparable(first)
+    assert not log.exists()
+    with capsys.disabled():
+        print(f"\n[faults] two writers: started together, rc {codes}, {len(first)} episodes each once "
+              f"({together_s:.0f} s); second started with {len(saved_before)} saved: refused, "
+              f"{len(saved_after)} saved then, none lost, first finished with {len(episodes)}")
+
+
+GIF_MEMORY_CAP = 3 * 2**30  # the bounded run peaks near 2 GB of address space; every frame would need ~4 GB
+
+
+def test_explore_gif_of_a_long_office_episode_stays_bounded_under_a_memory_cap(tmp_path, capsys):
+    """Issue 35: ``explore --profile large --map office:3 --gif`` held every frame of its ~2,000
+    to 3,000 steps (7.4 GB) and wrote no GIF. Under ``ulimit -v`` 3 GB it finishes and the GIF has
+    at most MAX_GIF_FRAMES frames (~40 s on two shared cores)."""
+    from PIL import Image
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (GIF_MEMORY_CAP, GIF_MEMORY_CAP))
+    gif = tmp_path / "office3.gif"
+    t0 = time.monotonic()
+    res = subprocess.run(cli_command(["explore", "--profile", "large", "--map", "office:3", "--gif", str(gif)]),
+                         capture_output=True, text=True, timeout=300, preexec_fn=cap,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    wall = time.monotonic() - t0
+    assert res.returncode == 0, (res.stdout[-2000:], res.stderr[-3000:])
+    m = re.search(r"wrote \S+ \((\d+) frames: one in (\d+) of ([\d,]+) steps and the last", res.stdout)
+    assert m, res.stdout[-2000:]
+    frames, stride, steps = int(m[1]), int(m[2]), int(m[3].replace(",", ""))
+    assert steps > MAX_GIF_FRAMES and 2 <= frames <= MAX_GIF_FRAMES and stride > 1, m[0]
+    with Image.open(gif) as im:
+        assert 2 <= im.n_frames <= frames  # the writer may merge identical frames
+    with capsys.disabled():
+        print(f"\n[faults] explore --gif of office:3 under a {GIF_MEMORY_CAP >> 30} GB address-space cap: "
+              f"{steps} steps, {frames} frames kept (one in {stride}), {wall:.0f} s")
+
