@@ -5,6 +5,7 @@ and an explore GIF's frames bounded."""
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import subprocess
@@ -17,7 +18,7 @@ import pytest
 
 import deepexplore.bench.runner as runner
 from deepexplore.bench import partial_path, run_benchmark
-from deepexplore.bench.records import RecordLog, RecordLogBusy, saved_pairs
+from deepexplore.bench.records import RecordLog, RecordLogBusy, record_problem, saved_pairs
 from deepexplore.cli import main
 
 FAST = ["--maps", "generated", "--n", "2", "--planners", "nearest", "--max-steps", "5"]
@@ -251,3 +252,79 @@ def test_explore_gif_of_a_long_episode_keeps_a_bounded_number_of_frames(tmp_path
     assert f"wrote {gif} (" in out and "MAX_GIF_FRAMES = 6" in out and "one in 8 of" in out
     with Image.open(gif) as im:
         assert 2 <= im.n_frames <= 6
+
+
+# ------------------------------------------------------------ records a resume cannot use
+LOG_FAST = ["benchmark", "--maps", "generated", "--n", "2", "--planners", "nearest,utility", "--max-steps", "5"]
+
+
+def _tampered_log(tmp_path: Path, change) -> Path:
+    """A finished run's record log (4 episodes) with ``change(i, record)`` applied to its record lines."""
+    log = tmp_path / "l.jsonl"
+    assert main([*LOG_FAST, "--records", str(log)]) == 0
+    header, *lines = log.read_text().splitlines()
+    out = [change(i, json.loads(line)) for i, line in enumerate(lines)]
+    log.write_text("\n".join([header, *(json.dumps(r) for r in out)]) + "\n")
+    return log
+
+
+def _missing_or_mistyped(i: int, rec: dict):
+    if i == 0:
+        rec.pop("distance")
+    elif i == 1:
+        rec["steps"] = "x"
+    elif i == 2:
+        rec["success"] = "yes"
+    else:
+        return [1, 2]
+    return rec
+
+
+def test_log_lines_missing_keys_or_of_the_wrong_type_are_skipped_with_their_line_number(tmp_path, capsys):
+    """A resumed log line without 'distance' gave a KeyError, one with 'steps': "x" a TypeError,
+    after every episode had run. Now each is skipped with its line number and its episode runs again."""
+    log = _tampered_log(tmp_path, _missing_or_mistyped)
+    capsys.readouterr()
+    out = tmp_path / "r.json"
+    assert main([*LOG_FAST, "--records", str(log), "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    for line, why in ((2, "'distance' is missing"), (3, "'steps' is 'x', not a number"),
+                      (4, "'success' is missing or not true/false"), (5, "not a JSON object")):
+        assert f"warning: {log} line {line}: {why}; skipped, its episode runs again" in err, err[-2000:]
+    assert "Traceback" not in err
+    episodes = json.loads(out.read_text())["episodes"]
+    assert len(episodes) == 4 and all(record_problem(r) is None for r in episodes)
+    # The reruns' lines now hold those episodes (the keyless line still warns: it names no episode).
+    assert main([*LOG_FAST, "--records", str(log), "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "resuming: 4 of 4 episodes" in err and err.count("warning:") == 1 and "line 5" in err
+
+
+def test_an_error_record_in_a_log_runs_again(tmp_path, capsys):
+    """A log holding an error record said "only the failed episode runs again", and it never did."""
+    def error_first(i, rec):
+        return {"map": rec["map"], "planner": rec["planner"], "success": False, "end_reason": "error: boom"} \
+            if i == 0 else rec
+    log = _tampered_log(tmp_path, error_first)
+    capsys.readouterr()
+    out = tmp_path / "r.json"
+    assert main([*LOG_FAST, "--records", str(log), "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "resuming: 3 of 4 episodes" in err and "warning:" not in err, err[-2000:]
+    episodes = json.loads(out.read_text())["episodes"]
+    assert not any(r["end_reason"].startswith("error") for r in episodes)
+
+
+def test_every_kind_of_fresh_record_is_one_a_resume_accepts():
+    """The resume check must never refuse what a run writes: discrete, continuous and engine
+    records, with a trajectory and with a coverage curve."""
+    recs = run_benchmark(["nearest"], ["generated:0"], max_steps=3, progress=False, trajectories=1)
+    from deepexplore.config import LARGE
+    office = ["office:1:width_m=40,height_m=30,corridors_x=1,corridors_y=1"]
+    for motion in ("continuous", "engine"):
+        recs += run_benchmark(["nearest"], office, config=LARGE, motion=motion, max_steps=3, progress=False)
+    assert [r["end_reason"] for r in recs if r["end_reason"].startswith("error")] == []
+    assert "trajectory" in recs[0] and all("makespan_s" in r for r in recs[1:])
+    assert [record_problem(json.loads(json.dumps(r))) for r in recs] == [None, None, None]
+    assert record_problem({"map": "m", "planner": "p", "success": False, "end_reason": "error: x"}) == "an error record"
+

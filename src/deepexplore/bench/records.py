@@ -4,7 +4,9 @@ A benchmark of hundreds of episodes must not lose finished ones to an interrupt,
 or a failing writer, so each record is appended (and flushed) the moment it arrives, and a
 rerun with the same log skips the (map, planner) pairs it already holds. The first line is a
 header with the run's settings: records are only reused by a run with the same settings.
-A process killed mid-line leaves a torn last line; it is dropped when the log is reopened.
+A process killed mid-line leaves a torn last line; it is dropped when the log is reopened. A
+record line a resume cannot use (a field missing or of the wrong type, an error record) is
+skipped, so its episode runs again; the run says which line and why (:func:`record_problem`).
 
 One log has one writer: a run holds an exclusive lock on it (``flock``, see :func:`hold`) from
 before it reads the log until its command is done with it, so a second benchmark on the same
@@ -151,6 +153,7 @@ class RecordLog:
         self._file: IO[str] | None = None
         self._hold: Any = None
         self.count = 0
+        self.skipped: list[tuple[int, str]] = []  # (line number, why) of the records open() could not use
 
     def open(self) -> dict[tuple[str, str], dict]:
         """Lock the log (:func:`hold`, until ``close``) and open it for appending; return the
@@ -195,8 +198,16 @@ class RecordLog:
             changed = sorted(k for k in set(self.settings) | set(stored) if stored.get(k) != self.settings.get(k))
             raise ValueError(f"{self.path} holds episodes of a benchmark with other settings ({', '.join(changed)}); "
                              "rerun with the same settings to resume it, or delete it to start afresh")
-        done.update(_records(lines[1:]))
+        done.update(_records(lines[1:], self.skipped))
         return end
+
+    def skipped_notes(self, most: int = 5) -> list[str]:
+        """One line per record ``open`` skipped (at most ``most``, then a count), for stderr."""
+        notes = [f"warning: {self.path} line {n}: {why}; skipped, its episode runs again"
+                 for n, why in self.skipped[:most]]
+        if len(self.skipped) > most:
+            notes.append(f"warning: {self.path}: {len(self.skipped) - most} more record line(s) skipped")
+        return notes
 
     def _not_a_log(self) -> str:
         return (f"{self.path} exists but is not a benchmark record log (it was left as it is); move or delete "
@@ -233,13 +244,75 @@ def _parse(raw: bytes) -> Any:
         return None
 
 
-def _records(lines: list[bytes]) -> dict[tuple[str, str], dict]:
-    """Episode records by (map, planner); a line that does not parse (none should) is skipped."""
-    out = {}
-    for raw in lines:
+# What a resumed record must hold, as the summary and the outputs read it (discrete and
+# continuous records share the first group), and the types of the fields it may hold.
+_COMMON = ("explored", "planning_ms_median")
+_DISCRETE = ("distance", "steps")
+_CONTINUOUS = ("distance_m", "makespan_s", "m2_per_m", "m2_per_s")
+_OPTIONAL_NUMBERS = ("planning_ms_p95", "setup_ms", "rescues", "decisions", "fallback_decisions", "gap_anchors",
+                     "explored_disc", "robot_done_m", "robot_done_s", "explored_m2", "replans", "waypoint_changes",
+                     "guard_fired", "planner_guard_fired", "reroutes", "escapes")
+_OPTIONAL_TEXT = ("end_reason", "loop", "inference")
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _points(value: Any) -> bool:
+    """A list of [number, number] (a coverage curve, a trajectory)."""
+    return isinstance(value, list) and all(isinstance(p, list) and len(p) == 2 and all(map(_number, p))
+                                           for p in value)
+
+
+def record_problem(rec: Any) -> str | None:
+    """Why ``rec`` (one parsed log line) cannot be resumed, or None for a usable episode
+    record. Error records (an episode that could not run) are not usable: they run again."""
+    if not isinstance(rec, dict):
+        return "not a JSON object"
+    for key in ("map", "planner"):
+        if not isinstance(rec.get(key), str):
+            return f"{key!r} is missing or not a string"
+    if is_error(rec):
+        return "an error record"
+    if not isinstance(rec.get("success"), bool):
+        return "'success' is missing or not true/false"
+    needed = _COMMON + (_CONTINUOUS if "makespan_s" in rec else _DISCRETE)
+    for key in needed:
+        if key not in rec:
+            return f"{key!r} is missing"
+    for key in needed + _OPTIONAL_NUMBERS:
+        if key in rec and not (_number(rec[key]) or (rec[key] is None and key in _OPTIONAL_NUMBERS)):
+            return f"{key!r} is {rec[key]!r}, not a number"
+    for key in _OPTIONAL_TEXT:
+        if key in rec and not isinstance(rec[key], str):
+            return f"{key!r} is {rec[key]!r}, not a string"
+    if "makespan_s" in rec and not (isinstance(rec.get("planning_ms"), list) and all(map(_number, rec["planning_ms"]))):
+        return "'planning_ms' is missing or not a list of numbers"
+    for key in ("coverage", "trajectory"):
+        if key in rec and not _points(rec[key]):
+            return f"{key!r} is not a list of [x, y] points"
+    return None
+
+
+def _records(lines: list[bytes], skipped: list[tuple[int, str]] | None = None) -> dict[tuple[str, str], dict]:
+    """Episode records by (map, planner) of ``lines`` (the lines after the header). A line
+    that does not parse, misses a field or holds one of the wrong type is skipped, so its
+    episode runs again, and noted in ``skipped`` as (line number in the file, why); so is an
+    error record, without a note (the run that wrote it said it would run again)."""
+    out, notes = {}, []
+    for number, raw in enumerate(lines, start=2):
+        if not raw.strip():
+            continue
         rec = _parse(raw)
-        if isinstance(rec, dict) and "map" in rec and "planner" in rec:
+        problem = "not JSON" if rec is None else record_problem(rec)
+        if problem is None:
             out[(rec["map"], rec["planner"])] = rec
+        elif problem != "an error record":
+            key = (rec.get("map"), rec.get("planner")) if isinstance(rec, dict) else None
+            notes.append((number, problem, key))
+    if skipped is not None:  # a line whose episode a later line holds (the rerun's) is no news
+        skipped.extend((n, why) for n, why, key in notes if key not in out)
     return out
 
 

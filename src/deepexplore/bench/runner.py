@@ -227,6 +227,8 @@ def run_benchmark(
             for i, spec in enumerate(map_specs) for name in planners]
     log = RecordLog(records, run_settings(config, motion, max_steps, planner_kwargs)) if records else None
     done = log.open() if log else {}
+    for note in log.skipped_notes() if log else []:
+        print(note, file=sys.stderr)
     # A saved record counts unless this run keeps trajectories and the saved one has none.
     need_trajectory = {j.key for j in jobs if j.keep_trajectory}
     done = {k: r for k, r in done.items() if "trajectory" in r or k not in need_trajectory}
