@@ -1,7 +1,8 @@
 """Issue 35 (round 2 of hostile inputs), outputs and sizes: one writer per record log (a second
 benchmark on the same output path is refused at once, the first one's episodes kept), a file that
-is not a record log never truncated, FIFOs refused before they are opened, and the episode count
-and an explore GIF's frames bounded."""
+is not a record log never truncated, FIFOs refused before they are opened, a full disk under the
+log a clean stop with every saved episode kept, and the episode count and an explore GIF's frames
+bounded."""
 
 from __future__ import annotations
 
@@ -328,3 +329,90 @@ def test_every_kind_of_fresh_record_is_one_a_resume_accepts():
     assert [record_problem(json.loads(json.dumps(r))) for r in recs] == [None, None, None]
     assert record_problem({"map": "m", "planner": "p", "success": False, "end_reason": "error: x"}) == "an error record"
 
+
+
+# ------------------------------------------------------------ a full disk
+def _disk_fills(monkeypatch, log: Path, lines: int) -> None:
+    """Writes to ``log`` succeed for ``lines`` lines, then one writes half its bytes, then every
+    write fails with ENOSPC, as on a disk that fills while the benchmark appends to its log."""
+    import errno
+    real, calls = os.write, []
+
+    def write(fd, data):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            target = ""
+        if target != str(log):
+            return real(fd, data)
+        calls.append(len(data))
+        if len(calls) <= lines:
+            return real(fd, data)
+        if len(calls) == lines + 1 and len(data) > 1:
+            return real(fd, bytes(data)[:len(data) // 2])
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "write", write)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc/self/fd to tell the log's writes")
+def test_a_full_disk_while_the_log_is_appended_stops_with_one_line_and_loses_nothing(tmp_path, capsys,
+                                                                                       monkeypatch):
+    """A disk that filled while the benchmark appended to its record log was an OSError traceback.
+    Now the run stops with one line naming the log, the disk and how many episodes it holds (rc 1);
+    the part-written line is cut off, and the rerun resumes from the saved episode."""
+    out = tmp_path / "r.json"
+    log = partial_path(out)
+    args = ["benchmark", "--maps", "generated", "--n", "3", "--planners", "nearest", "--max-steps", "5",
+            "--json", str(out)]
+    _disk_fills(monkeypatch, log, lines=2)  # the header and one episode
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    line = [x for x in err.splitlines() if x.startswith("error:")]
+    assert len(line) == 1, err
+    assert f"could not write the record log {log} (No space left on device: the disk holding {tmp_path}" in line[0]
+    assert "is full); the run stopped with 1 of 3 episodes saved in" in line[0]
+    assert "free some space and rerun the same command to resume" in line[0]
+    assert log.read_bytes().endswith(b"\n") and len(log.read_bytes().splitlines()) == 2  # no torn line
+    assert not out.exists()
+    monkeypatch.undo()
+    assert main(args) == 0
+    assert "resuming: 1 of 3 episodes" in capsys.readouterr().err
+    assert len(json.loads(out.read_text())["episodes"]) == 3 and not log.exists()
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc/self/fd to tell the log's writes")
+def test_a_full_disk_before_the_header_is_written_saves_nothing_and_says_so(tmp_path, capsys, monkeypatch):
+    """The API raises RecordLogWriteError (an OSError naming the log); the CLI says 0 episodes saved."""
+    from deepexplore.bench.records import RecordLogWriteError
+    log = tmp_path / "log.jsonl"
+    _disk_fills(monkeypatch, log, lines=0)
+    no_episodes(monkeypatch)
+    with pytest.raises(RecordLogWriteError, match=f"could not write the record log {log}"):
+        run_benchmark(["nearest"], ["generated:0"], max_steps=5, progress=False, records=log)
+    assert not log.exists() or log.read_bytes() == b""
+    assert main(["benchmark", *FAST, "--records", str(log)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "the run stopped with 0 of 2 episodes saved" in err
+
+
+def test_a_file_size_limit_while_the_log_is_appended_stops_with_one_line(tmp_path):
+    """The same through the kernel: under ``ulimit -f`` the log's writes fail with EFBIG (the
+    buffered log file gave three chained OSError tracebacks and a KeyError from its lock)."""
+    log = tmp_path / "log.jsonl"
+    code = f"""
+        import resource, signal, sys
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        from deepexplore.cli import main
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+        sys.exit(main(["benchmark", "--maps", "generated", "--n", "4", "--planners", "nearest", "--max-steps", "5",
+                       "--records", {str(log)!r}]))
+    """
+    done = run_capped(code)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr
+    line = done.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"error: could not write the record log {log} (File too large); the run stopped with ")
+    assert f"of 4 episodes saved in {log}" in line
+    data = log.read_bytes()
+    assert data.endswith(b"\n") and len(saved_pairs(log)) == len(data.splitlines()) - 1 >= 1

@@ -441,12 +441,25 @@ def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], plann
     return 128 + signum
 
 
+def _log_write_failed(e: OSError, specs: list[str], planners: list[str]) -> int:
+    """The one line said when the record log cannot be written (a full disk); returns 1."""
+    import errno
+
+    from deepexplore.bench.records import saved_pairs
+
+    wanted = {(m, p) for m in specs for p in planners}
+    fix = "free some space" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
+    print(f"error: {e.strerror}; the run stopped with {len(saved_pairs(e.path) & wanted)} of {len(wanted)} "
+          f"episodes saved in {e.path}: {fix} and rerun the same command to resume", file=sys.stderr)
+    return 1
+
+
 def cmd_benchmark(args) -> int:
     from concurrent.futures.process import BrokenProcessPool
 
     from deepexplore.bench import interrupts_raise, run_benchmark
     from deepexplore.bench.cluster import ClusterError
-    from deepexplore.bench.records import hold
+    from deepexplore.bench.records import RecordLogWriteError, hold
     from deepexplore.maps import MapError
 
     if args.address is not None and args.workers is not None:
@@ -483,6 +496,8 @@ def cmd_benchmark(args) -> int:
             return 2
         except KeyboardInterrupt as e:
             return _interrupted(e, log[0], specs, planners)
+        except RecordLogWriteError as e:  # a full disk: stop, keep what the log holds
+            return _log_write_failed(e, specs, planners)
         except BrokenProcessPool as e:
             saved = f"finished episodes are in {log[0]}; rerun the same command to resume" if log[0] else \
                 "nothing was saved (no output file given)"

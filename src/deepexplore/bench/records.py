@@ -7,6 +7,8 @@ header with the run's settings: records are only reused by a run with the same s
 A process killed mid-line leaves a torn last line; it is dropped when the log is reopened. A
 record line a resume cannot use (a field missing or of the wrong type, an error record) is
 skipped, so its episode runs again; the run says which line and why (:func:`record_problem`).
+A write that fails (a full disk) cuts off its part-written line and raises
+:class:`RecordLogWriteError`: the run stops, and the lines before it are kept for the rerun.
 
 One log has one writer: a run holds an exclusive lock on it (``flock``, see :func:`hold`) from
 before it reads the log until its command is done with it, so a second benchmark on the same
@@ -37,6 +39,34 @@ _HEADER_START = json.dumps({"format": FORMAT})[:-1].encode()
 
 class RecordLogBusy(ValueError):
     """The record log is held by another run (another benchmark writing the same outputs)."""
+
+
+class RecordLogWriteError(OSError):
+    """A record could not be written to the log (a full disk, a quota, an I/O error). The
+    log keeps every line written before it (a part-written line is cut off again), so the run
+    stops here and a rerun resumes from the log once the disk has room. The message names the
+    log, the cause and, for a full disk, the file system (its mount point)."""
+
+    def __init__(self, path: Path, error: OSError) -> None:
+        self.path = path
+        cause = error.strerror or str(error)
+        if error.errno in (errno.ENOSPC, errno.EDQUOT):
+            cause += f": the disk holding {path.parent} (mounted at {mount_point(path)}) is full"
+        super().__init__(error.errno, f"could not write the record log {path} ({cause})")
+
+
+def mount_point(path: str | os.PathLike) -> str:
+    """The mount point of the file system holding ``path`` (or its folder)."""
+    p = Path(os.path.realpath(path))
+    if not p.exists():
+        p = p.parent
+    try:
+        dev = p.stat().st_dev
+        while p.parent != p and p.parent.stat().st_dev == dev:
+            p = p.parent
+    except OSError:
+        pass
+    return str(p)
 
 
 def check_regular(path: str | os.PathLike, what: str = "--records") -> None:
@@ -144,13 +174,16 @@ class RecordLog:
 
     ``open()`` reads what an earlier run saved (checking its header against ``settings``),
     drops a torn last line and returns the records by (map, planner); ``append`` writes one
-    record and flushes it to the OS, which survives a kill of this process.
+    record straight to the OS (no buffer in this process), which survives a kill of this process.
+    A write that fails (a full disk) cuts off what it wrote of its line and raises
+    :class:`RecordLogWriteError`; the lines before it are kept.
     """
 
     def __init__(self, path: str | os.PathLike, settings: dict[str, Any]) -> None:
         self.path = Path(path)
         self.settings = normalized(settings)
-        self._file: IO[str] | None = None
+        self._file: IO[bytes] | None = None
+        self._end = 0  # the byte offset after the last complete line
         self._hold: Any = None
         self.count = 0
         self.skipped: list[tuple[int, str]] = []  # (line number, why) of the records open() could not use
@@ -164,7 +197,7 @@ class RecordLog:
         try:
             return self._open()
         except BaseException:
-            self._release()
+            self.close()
             raise
 
     def _open(self) -> dict[tuple[str, str], dict]:
@@ -176,7 +209,8 @@ class RecordLog:
             if good_end < len(data):  # a torn last line (killed mid-write): cut it off before appending
                 with open(self.path, "r+b") as f:
                     f.truncate(good_end)
-        self._file = open(self.path, "a", encoding="utf-8")
+        self._file = open(self.path, "ab", buffering=0)
+        self._end = good_end
         if good_end == 0:
             self._write({"format": FORMAT, "version": VERSION, "settings": self.settings})
         self.count = len(done)
@@ -221,15 +255,28 @@ class RecordLog:
     def _write(self, obj: dict) -> None:
         if self._file is None:
             raise RuntimeError("RecordLog.append before open()")
-        # One write per line: a kill leaves at most the last line torn, which open() drops.
-        self._file.write(json.dumps(obj, default=_plain) + "\n")
-        self._file.flush()
+        # One line at a time, unbuffered: a kill leaves at most the last line torn, which open()
+        # drops; a failed write (a full disk) has what it wrote of the line cut off here.
+        line = (json.dumps(obj, default=_plain) + "\n").encode("utf-8")
+        fd, left = self._file.fileno(), memoryview(line)
+        try:
+            while left:
+                left = left[os.write(fd, left):]
+        except OSError as e:
+            try:
+                os.ftruncate(fd, self._end)
+            except OSError:
+                pass
+            raise RecordLogWriteError(self.path, e) from None
+        self._end += len(line)
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-        self._release()
+        file, self._file = self._file, None
+        try:
+            if file is not None:
+                file.close()
+        finally:  # the lock is let go whatever closing the file said
+            self._release()
 
     def _release(self) -> None:
         held, self._hold = self._hold, None
