@@ -1,10 +1,11 @@
 """Issue 35 (round 2 of hostile inputs), the robot engine: bad poses and stamps give a ``stuck``
 plan (never an exception, never a progress timeout that cannot fire), a free_fraction near 0
-still needs known-free area, and sizes (robot radius, planning cell, planning grid) refused
-from the numbers before anything is allocated."""
+still needs known-free area, sizes (robot radius, planning cell, planning grid) refused from the
+numbers before anything is allocated, and ``plan`` on a tiny or empty map answered by the engine."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import resource
@@ -210,3 +211,61 @@ def test_plan_interrupted_says_one_line_and_exits_130(tmp_path, monkeypatch, cap
     err = capsys.readouterr().err
     assert err.strip().splitlines() == ["interrupted: no plan"]
 
+
+
+def _filled_map(folder, name: str, side: int, value: int, resolution: float = 0.05) -> str:
+    """A ``side`` x ``side`` map_server map of one pixel ``value`` (254 free, 0 occupied, 205
+    unknown in trinary mode); the YAML's path."""
+    (folder / f"{name}.pgm").write_bytes(f"P5\n{side} {side}\n255\n".encode() + bytes([value]) * side * side)
+    (folder / f"{name}.yaml").write_text(f"image: {name}.pgm\nresolution: {resolution}\norigin: [0, 0, 0]\n")
+    return str(folder / f"{name}.yaml")
+
+
+def test_plan_on_a_map_smaller_than_min_side_gives_the_engines_answer(tmp_path, capsys):
+    """plan --map on a 10 x 10 map was refused (rc 2) by the ground-truth loader's 16-cell minimum,
+    which is about simulated maps; a robot's map just begun is that small. Now the engine answers."""
+    from deepexplore.cli import main
+    from deepexplore.maps import MapError
+    from deepexplore.maps.loaders import MIN_SIDE, load_ros_map
+
+    path = _filled_map(tmp_path, "small", 10, 254)
+    assert 10 < MIN_SIDE
+    assert main(["plan", "--map", path, "--pose", "0.2,0.2", "--planner", "nearest", "--json"]) == 0
+    out, err = capsys.readouterr()
+    plan = json.loads(out)
+    assert plan["status"] == "exploring" and plan["waypoint"] is not None, plan
+    assert "error" not in err and "note:" not in err
+    with pytest.raises(MapError, match="at least 16 cells"):  # as ground truth (explore) it is still refused
+        load_ros_map(path)
+
+
+@pytest.mark.parametrize("side", [40, 10])
+@pytest.mark.parametrize("value, what", [(0, "occupied"), (205, "unknown")])
+def test_plan_on_a_map_with_no_free_cell_is_stuck_with_a_note_naming_the_fix(tmp_path, capsys, side, value, what):
+    """plan --map on a map with no free cell was refused (rc 2) by the ground-truth loader. A robot's
+    map before SLAM marked anything reads so; now the engine's own answer (stuck, rc 1, its reason)
+    with one note on stderr saying the map has no free cell and which YAML keys to check."""
+    from deepexplore.cli import main
+
+    path = _filled_map(tmp_path, f"{what}{side}", side, value)
+    assert main(["plan", "--map", path, "--pose", "0.2,0.2", "--planner", "nearest"]) == 1
+    out, err = capsys.readouterr()
+    assert out.startswith("status        stuck") and "no free cell lies within snap_radius" in out, out
+    reason = "in an (inflated) obstacle" if what == "occupied" else "on unknown cells"
+    assert reason in out
+    assert err.strip().splitlines() == [
+        f"note: {path} has no free cell ({side} x {side} cells read as occupied or unknown), so no pose can be "
+        "planned from; if its image does show free space, check negate, free_thresh and mode in the YAML"]
+
+
+def test_plan_still_refuses_a_bad_map_yaml_with_rc_2(tmp_path, capsys):
+    """What the loader refuses for any map still is refused: a YAML key out of range, a missing image."""
+    from deepexplore.cli import main
+
+    _filled_map(tmp_path, "m", 10, 254)
+    (tmp_path / "bad.yaml").write_text("image: m.pgm\nresolution: 0.05\nnegate: 3\n")
+    (tmp_path / "gone.yaml").write_text("image: nothing.pgm\nresolution: 0.05\n")
+    assert main(["plan", "--map", str(tmp_path / "bad.yaml"), "--pose", "0.2,0.2"]) == 2
+    assert "negate = 3 must be 0 or 1" in capsys.readouterr().err
+    assert main(["plan", "--map", str(tmp_path / "gone.yaml"), "--pose", "0.2,0.2"]) == 2
+    assert "which does not exist" in capsys.readouterr().err

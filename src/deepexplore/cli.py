@@ -536,7 +536,20 @@ def _plan(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(plan.to_dict()) if args.json else plan.summary())
+    if plan.status == "stuck":
+        _note_empty_map(args.map, grid)
     return 1 if plan.status == "stuck" else 0
+
+
+def _note_empty_map(path: str, grid) -> None:
+    """On stderr, under a ``stuck`` plan: a map with no free cell at all, and what to check.
+    Such a map is the engine's to answer (a robot's map before SLAM marked anything), not a
+    refusal, but a saved map that reads so is usually a wrong ``negate`` or ``free_thresh``."""
+    free_v, _ = grid.thresholds
+    if not ((grid.data >= 0) & (grid.data <= free_v)).any():
+        print(f"note: {path} has no free cell ({grid.width} x {grid.height} cells read as occupied or unknown), so "
+              "no pose can be planned from; if its image does show free space, check negate, free_thresh and mode "
+              "in the YAML", file=sys.stderr)
 
 
 def cmd_train(args) -> int:

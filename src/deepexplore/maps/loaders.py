@@ -67,11 +67,11 @@ def _check_file(path: Path, what: str) -> None:
         raise MapError(f"{what} {str(path)!r} is not a file; give the path of a map file")
 
 
-def _check_size(path: Path, width: int, height: int) -> None:
-    if width < MIN_SIDE or height < MIN_SIDE:
+def _check_size(path: Path, width: int, height: int, min_side: int = MIN_SIDE) -> None:
+    if width < min_side or height < min_side:
         raise MapError(
             f"map {str(path)!r} is {width} x {height} cells; maps must be at least "
-            f"{MIN_SIDE} cells on each side — is this the right file?"
+            f"{min_side} cells on each side — is this the right file?"
         )
     if width > MAX_SIDE or height > MAX_SIDE or width * height > MAX_CELLS:
         raise MapError(
@@ -80,15 +80,16 @@ def _check_size(path: Path, width: int, height: int) -> None:
         )
 
 
-def _open_image(path: Path, what: str = "map image") -> Image.Image:
-    """Open and fully decode an image, checking its size before the pixels are decoded."""
+def _open_image(path: Path, what: str = "map image", min_side: int = MIN_SIDE) -> Image.Image:
+    """Open and fully decode an image, checking its size before the pixels are decoded (at
+    least ``min_side`` pixels a side, at most the MAX_SIDE and MAX_CELLS bounds)."""
     _check_file(path, what)
     try:
         with warnings.catch_warnings():
             # Our own size limit below replaces PIL's decompression-bomb warning.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             im = Image.open(path)
-            _check_size(path, *im.size)
+            _check_size(path, *im.size, min_side)
             im.load()
     except MapError:
         raise
@@ -369,26 +370,11 @@ def _yaml_resolution(cfg: dict, path: Path) -> float:
     return resolution
 
 
-def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:
-    """Load a ROS map_server map (YAML + PGM/PNG) as ground truth.
-
-    Occupancy follows map_server: with v the mean of the pixel's channels (map_server averages
-    alpha in too in trinary mode, and so do we), p = (255 - v) / 255, or v / 255 when
-    ``negate``; free if p < free_thresh, occupied if p > occupied_thresh, unknown otherwise.
-    Ground truth has no "unknown", so unknown (and, in scale mode, intermediate) cells count as
-    occupied: the robot must not plan through what the map maker did not know was free. In raw
-    mode v itself is the occupancy in percent and free means v < 100 * free_thresh.
-
-    The array stays in image orientation (row 0 = top row of the image); ``origin`` is the
-    world position of the lower-left cell, as in the YAML. Optional keys (negate 0,
-    occupied_thresh 0.65, free_thresh 0.196, origin [0, 0, 0], mode trinary) get map_server's
-    tutorial defaults when absent.
-
-    Start: the ``start`` argument, else a ``start: [x, y]`` key in the YAML (cells, x = column,
-    y = row from the top), else :func:`default_start` (nearest free cell to the map centre in
-    the largest connected free component).
-    """
-    path = Path(yaml_path)
+def read_ros_yaml(path: Path) -> dict[str, Any]:
+    """A map_server YAML's settings, every one checked (the message names the key and the fix):
+    ``data`` (the YAML as read), ``resolution``, ``origin`` (x, y), ``yaw``, ``occupied_thresh``,
+    ``free_thresh``, ``negate``, ``mode`` and ``image`` (the image's path, which exists). Shared
+    by :func:`load_ros_map` and the robot-map reader (:mod:`deepexplore.online.rosmap`)."""
     data = _read_yaml(path)
     cfg = {**ROS_DEFAULTS, **{k: v for k, v in data.items() if v is not None}}
 
@@ -429,6 +415,34 @@ def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = N
             f"map YAML {str(path)!r} refers to image {str(image_path)!r}, which does not exist; "
             "put the image next to the YAML or fix the image key"
         )
+    return {"data": data, "resolution": resolution, "origin": (origin_vals[0], origin_vals[1]), "yaw": yaw,
+            "occupied_thresh": occ_th, "free_thresh": free_th, "negate": negate, "mode": mode, "image": image_path}
+
+
+def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:
+    """Load a ROS map_server map (YAML + PGM/PNG) as ground truth.
+
+    Occupancy follows map_server: with v the mean of the pixel's channels (map_server averages
+    alpha in too in trinary mode, and so do we), p = (255 - v) / 255, or v / 255 when
+    ``negate``; free if p < free_thresh, occupied if p > occupied_thresh, unknown otherwise.
+    Ground truth has no "unknown", so unknown (and, in scale mode, intermediate) cells count as
+    occupied: the robot must not plan through what the map maker did not know was free. In raw
+    mode v itself is the occupancy in percent and free means v < 100 * free_thresh.
+
+    The array stays in image orientation (row 0 = top row of the image); ``origin`` is the
+    world position of the lower-left cell, as in the YAML. Optional keys (negate 0,
+    occupied_thresh 0.65, free_thresh 0.196, origin [0, 0, 0], mode trinary) get map_server's
+    tutorial defaults when absent.
+
+    Start: the ``start`` argument, else a ``start: [x, y]`` key in the YAML (cells, x = column,
+    y = row from the top), else :func:`default_start` (nearest free cell to the map centre in
+    the largest connected free component).
+    """
+    path = Path(yaml_path)
+    settings = read_ros_yaml(path)
+    data, resolution, yaw = settings["data"], settings["resolution"], settings["yaw"]
+    occ_th, free_th, negate, mode = (settings[k] for k in ("occupied_thresh", "free_thresh", "negate", "mode"))
+    image_path, origin_vals = settings["image"], settings["origin"]
     im = _open_image(image_path, what=f"image of map YAML {str(path)!r},")
 
     chans, alpha = _image_channels(im)

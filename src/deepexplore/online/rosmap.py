@@ -7,8 +7,10 @@ channels (alpha included in trinary mode, as the loader does) and ``negate`` app
 p = (255 - v) / 255 is 100 above ``occupied_thresh``, 0 below ``free_thresh``, and in between
 -1 (trinary mode, or a transparent pixel) or 1 + 98 (p - free) / (occupied - free) (scale
 mode); in raw mode v itself is the value (so 255 reads as -1). Rows are flipped to ROS order
-(the image's bottom row is row 0). The YAML is checked by ``load_ros_map`` itself, so both
-readers accept and refuse the same files.
+(the image's bottom row is row 0). The YAML is checked by ``load_ros_map``'s own checks
+(:func:`~deepexplore.maps.loaders.read_ros_yaml`), so both readers refuse the same YAMLs; the
+image too, except that a robot's map may be small (under ``MIN_SIDE`` pixels a side) or hold
+no free cell, where the engine gives its own answer instead of a refusal.
 
 The grid's own thresholds (:func:`grid_thresholds`) keep the YAML's meaning: in scale mode
 the values 1..99 lie *between* the YAML's free and occupied thresholds, so the grid reads only
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepexplore.maps.loaders import _image_channels, _open_image, load_ros_map
+from deepexplore.maps.loaders import _image_channels, _open_image, read_ros_yaml
 from deepexplore.sensing.occupancy import OccupancyGrid
 
 
@@ -34,10 +36,14 @@ def ros_map_values(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tup
 
 
 def _read(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tuple[float, float, float], dict]:
-    """:func:`ros_map_values` and ``load_ros_map``'s meta (mode, thresholds)."""
-    gm = load_ros_map(yaml_path)  # validates the YAML and the image, names the fix on errors
-    meta = gm.meta
-    im = _open_image(Path(meta["image"]))
+    """:func:`ros_map_values` and the YAML's settings (mode, thresholds; ``read_ros_yaml``'s).
+
+    The YAML and the image get ``load_ros_map``'s checks, less two that are about ground truth:
+    a robot's map may be smaller than MIN_SIDE (a map just begun) and may hold no free cell
+    (nothing mapped yet, or a wrong ``negate``); the engine answers those (``stuck``)."""
+    path = Path(yaml_path)
+    meta = read_ros_yaml(path)  # validates the YAML, names the fix on errors
+    im = _open_image(meta["image"], what=f"image of map YAML {str(path)!r},", min_side=1)
     chans, alpha = _image_channels(im)
     mode = meta["mode"]
     if alpha is not None and mode == "trinary":
@@ -59,8 +65,8 @@ def _read(yaml_path: str | os.PathLike) -> tuple[np.ndarray, float, tuple[float,
             values[between] = np.clip(mid[between], 1, 99).astype(np.int8)
         values[p > occ_t] = 100
         values[p < free_t] = 0
-    origin = (float(gm.origin[0]), float(gm.origin[1]), float(meta["yaw"]))
-    return values[::-1].copy(), float(gm.resolution), origin, meta
+    origin = (float(meta["origin"][0]), float(meta["origin"][1]), float(meta["yaw"]))
+    return values[::-1].copy(), float(meta["resolution"]), origin, meta
 
 
 def grid_thresholds(meta: dict) -> dict[str, float]:
