@@ -1,13 +1,17 @@
 """Checkpoint formats: the one module that writes and reads model files.
 
-Deployment (the ``drl`` planner, the CLI) and training both import this module. Two formats,
+Deployment (the ``drl`` planner, the CLI) and training both import this module. Four formats,
 each a plain dict tagged with ``format``:
 
 - ``deepexplore-policy-v1`` (:func:`policy_checkpoint`): a policy network's ``net_config``,
-  its ``policy`` state dict and a ``meta`` dict (lineage, counters, command). The shipped model
-  and ``runs/NAME/policy.pt`` are such files.
+  its ``policy`` state dict and a ``meta`` dict (lineage, counters, command). The shipped models
+  and ``runs/NAME/policy.pt`` are such files; ``net_config["architecture"] == "cnn"`` marks the
+  CNN baseline's network (:func:`build_network`), any other the attention network.
 - ``deepexplore-run-v1`` (:func:`run_checkpoint`): a whole training run (actor, learner,
   optimiser, counters, RNG states, config), for ``deepexplore train --resume``.
+- ``deepexplore-buffer-v1``: a run's SAC replay buffer (``buffer.pt`` beside its checkpoint);
+- ``deepexplore-dagger-shard-v1``: one DAgger iteration's labelled states (``dagger_data/``,
+  written and read by ``rl/imitation.py``).
 
 Files are written atomically (a crash leaves the previous file intact) and read with
 ``torch.load(weights_only=True)``, so a checkpoint can never run code; errors say what to do.
@@ -31,6 +35,8 @@ from deepexplore.policy.network import NetConfig, PolicyNet
 
 POLICY_FORMAT = "deepexplore-policy-v1"
 RUN_FORMAT = "deepexplore-run-v1"
+BUFFER_FORMAT = "deepexplore-buffer-v1"
+SHARD_FORMAT = "deepexplore-dagger-shard-v1"
 
 
 class CheckpointError(ValueError):

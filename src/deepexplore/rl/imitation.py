@@ -33,11 +33,10 @@ import torch.nn.functional as F
 from deepexplore.graph.informative import COORD_BOX, shift_range
 from deepexplore.graph.observation import OBS_KEYS
 from deepexplore.policy.batch import collate, to_device
-from deepexplore.policy.checkpoint import load_checkpoint, save_atomic
+from deepexplore.policy.checkpoint import SHARD_FORMAT, load_checkpoint, save_atomic
 from deepexplore.policy.cnn import collate_images, is_image_record, pack_images, unpack_images
 from deepexplore.rl.buffer import pack_records, unpack_records
 
-SHARD_FORMAT = "deepexplore-dagger-shard-v1"
 BC_LOSSES = ("cross_entropy", "log_mse")
 # log_mse floors the targets' log-probabilities here: below it a slot is "never", and how far
 # below it is not worth fitting (the policy's logits span 2 * tanh_clip = 20 in all).

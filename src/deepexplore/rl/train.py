@@ -66,6 +66,7 @@ from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
 from deepexplore.policy.batch import to_device
 from deepexplore.policy.checkpoint import (
+    BUFFER_FORMAT,
     POLICY_FORMAT,
     RUN_FORMAT,
     CheckpointError,
@@ -444,7 +445,7 @@ class TrainingRun:
                 self._build_learner()
                 self.learner.load_state_dict(ckpt["learner"])
                 if self.buffer_path.exists():
-                    self.buffer.load_state_dict(load_checkpoint(self.buffer_path)["buffer"])
+                    self.buffer.load_state_dict(load_checkpoint(self.buffer_path, BUFFER_FORMAT)["buffer"])
             self.counters = Counters(**ckpt["counters"])
             self.rng.bit_generator.state = json.loads(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
@@ -790,7 +791,7 @@ class TrainingRun:
             rng={"numpy": json.dumps(self.rng.bit_generator.state), "torch": torch.get_rng_state()}, meta=meta)
         save_atomic(state, self.ckpt_path)
         if self.buffer is not None and len(self.buffer):
-            save_atomic({"format": "deepexplore-buffer-v1", "buffer": self.buffer.state_dict()}, self.buffer_path)
+            save_atomic({"format": BUFFER_FORMAT, "buffer": self.buffer.state_dict()}, self.buffer_path)
         policy = policy_checkpoint(self.net_config.to_dict(), weights, meta)
         save_atomic(policy, self.run_dir / "policy.pt")
         if cfg.snapshots:
