@@ -264,10 +264,42 @@ class OpenVINOPolicy:
 
 
 def backend_available(backend: str) -> bool:
-    """Whether ``backend``'s package is installed (torch always is)."""
+    """Whether ``backend``'s packages are installed (torch always is): its runtime and ``onnx``,
+    with which the graph is exported. Found, not imported: a broken install still counts."""
     import importlib.util
 
-    return backend == "torch" or importlib.util.find_spec(_PACKAGES[backend]) is not None
+    if backend == "torch":
+        return True
+    for package in ("onnx", _PACKAGES[backend]):
+        try:
+            if importlib.util.find_spec(package) is None:
+                return False
+        except (ImportError, ValueError):  # a parent package that fails, or a module set to None
+            return False
+    return True
+
+
+#: What to run when a runtime's package is missing or cannot be imported.
+INSTALL_HINT = "pip install 'deepexplore[fast]'"
+
+
+def check_backend_packages(backend: str) -> None:
+    """Import what ``backend`` (``"onnx"`` or ``"openvino"``) needs, ``onnx`` (the exporter) and
+    its runtime; raise ValueError naming the package, why it failed (not installed, or broken:
+    the import's own error) and the install command, instead of the import's traceback."""
+    import importlib
+
+    for package in ("onnx", _PACKAGES[backend]):
+        try:
+            importlib.import_module(package)
+        except Exception as e:  # ImportError, and whatever a broken native extension raises on import
+            missing = isinstance(e, ModuleNotFoundError) and (e.name or "").split(".")[0] == package
+            if missing:
+                raise ValueError(f"DRL planner backend {backend!r} needs the {package} package, which is not "
+                                 f"installed: {INSTALL_HINT}") from None
+            raise ValueError(f"DRL planner backend {backend!r} needs the {package} package, which is installed but "
+                             f"cannot be imported ({type(e).__name__}: {e}); reinstall it: pip install "
+                             f"--force-reinstall 'deepexplore[fast]', or leave the backend at torch") from None
 
 
 def make_runner(policy: nn.Module, backend: str, threads: int = 1):
@@ -283,8 +315,6 @@ def make_runner(policy: nn.Module, backend: str, threads: int = 1):
         forms = ", ".join(f"{b}-{a}" for b in BACKENDS[1:] for a in ATTENTION)
         raise ValueError(f"DRL planner backend must be one of {', '.join(BACKENDS)} (or {forms}), not {backend!r} "
                          "(e.g. drl:backend=onnx)")
-    if not backend_available(name):
-        raise ValueError(f"DRL planner backend {backend!r} needs the {_PACKAGES[name]} package: "
-                         "pip install 'deepexplore[fast]'")
+    check_backend_packages(name)
     runner = OnnxRuntimePolicy if name == "onnx" else OpenVINOPolicy
     return runner(policy, threads=threads, attention=attention or DEFAULT_ATTENTION[name])
