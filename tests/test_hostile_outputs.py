@@ -416,3 +416,48 @@ def test_a_file_size_limit_while_the_log_is_appended_stops_with_one_line(tmp_pat
     assert f"of 4 episodes saved in {log}" in line
     data = log.read_bytes()
     assert data.endswith(b"\n") and len(saved_pairs(log)) == len(data.splitlines()) - 1 >= 1
+
+
+# ------------------------------------------------------------ SIGHUP
+def _group(pgid: int) -> list[int]:
+    """Live (not zombie) processes of a process group, from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            fields = (entry / "stat").read_text().rpartition(")")[2].split() if entry.name.isdigit() else None
+        except OSError:
+            continue
+        if fields and fields[0] != "Z" and int(fields[2]) == pgid:
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_sighup_stops_a_two_worker_benchmark_as_sigterm_does(tmp_path):
+    """SIGHUP (the terminal or ssh session closed) ended the benchmark on the spot: no line said,
+    the workers left to their parent-death signal. Now as SIGTERM: workers stopped, one line with
+    the episodes saved, rc 129."""
+    import signal
+
+    j, log = tmp_path / "r.json", partial_path(tmp_path / "r.json")
+    cmd = [sys.executable, "-m", "deepexplore.cli", "benchmark", "--maps", "generated", "--n", "8",
+           "--planners", "nearest,utility", "--workers", "2", "--json", str(j)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL))
+    deadline = time.time() + 120
+    while not (log.is_file() and log.read_text().count("\n") >= 2):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()
+        time.sleep(0.02)
+    assert len(_group(proc.pid)) >= 2  # really stopped with workers running
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + signal.SIGHUP, err[-2000:]
+    deadline = time.time() + 5
+    while _group(proc.pid) and time.time() < deadline:
+        time.sleep(0.05)
+    assert _group(proc.pid) == []
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("interrupted (SIGHUP): ") and line.endswith(
+        f"of 16 episodes saved to {log}; rerun the same command to resume"), err[-2000:]
+    assert len(saved_pairs(log)) >= 1 and not j.exists()

@@ -42,6 +42,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from deepexplore.bench.jobs import STOP_SIGNALS
 from deepexplore.maps import GridMap, load_map
 from deepexplore.maps.spec import GENERATORS
 from deepexplore.specs import spec_name
@@ -83,7 +84,7 @@ def connect(address: str) -> bool:
                            "(what `ray start --head` prints) or auto")
     check_address(address)
     main = threading.current_thread() is threading.main_thread()
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS} if main else {}
     try:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as e:

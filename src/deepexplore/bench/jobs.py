@@ -4,8 +4,8 @@
 A :class:`Job` names one planner on one map with the run's settings; :func:`run_job` plays it
 through the one entry point of an episode (:func:`deepexplore.online.closedloop.run_episode`)
 and returns its flat record, or an error record (:func:`error_record`) when the map or the
-planner fails, so that one bad map does not end a run. :func:`interrupts_raise` turns SIGINT
-and SIGTERM into :class:`Interrupted` while a run is on.
+planner fails, so that one bad map does not end a run. :func:`interrupts_raise` turns SIGINT,
+SIGTERM and SIGHUP into :class:`Interrupted` while a run is on.
 """
 
 from __future__ import annotations
@@ -51,25 +51,31 @@ class Job:
 
 
 class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM during a benchmark (a KeyboardInterrupt, so ``except Exception`` lets it by)."""
+    """SIGINT, SIGTERM or SIGHUP during a benchmark (a KeyboardInterrupt, so ``except Exception``
+    lets it by)."""
 
     def __init__(self, signum: int = signal.SIGINT) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
 
 
+#: The signals that stop a benchmark cleanly (SIGHUP where the platform has it).
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+
+
 @contextmanager
 def interrupts_raise() -> Iterator[None]:
-    """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.
+    """Within the block, SIGINT, SIGTERM and SIGHUP (:data:`STOP_SIGNALS`) raise
+    :class:`Interrupted` in the main thread.
 
-    SIGTERM's default would end the process on the spot, leaving the workers orphaned and
-    nothing said; raising lets ``run_benchmark`` stop its workers and the caller report what
-    was saved. A second signal while that cleanup runs is ignored, so it cannot cut the
-    cleanup short with a second traceback. The previous handlers come back on exit; a
-    signal ignored on entry stays ignored.
+    SIGTERM's default, and SIGHUP's (the terminal or ssh session closed), would end the process
+    on the spot, leaving the workers orphaned and nothing said; raising lets ``run_benchmark``
+    stop its workers and the caller report what was saved. A second signal while that cleanup
+    runs is ignored, so it cannot cut the cleanup short with a second traceback. The previous
+    handlers come back on exit; a signal ignored on entry stays ignored.
     """
     def handler(signum, frame):
-        for s in (signal.SIGINT, signal.SIGTERM):
+        for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)
         _received[:] = [signum]
         raise Interrupted(signum)
@@ -78,8 +84,7 @@ def interrupts_raise() -> Iterator[None]:
         yield
         return
     # A signal the parent set to be ignored (e.g. SIGINT for a background job) stays ignored.
-    before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)
-              if signal.getsignal(s) is not signal.SIG_IGN}
+    before = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
     _received.clear()
     try:
         yield
