@@ -260,3 +260,44 @@ def test_nearest_fidelity_on_training_maps():
         ours.append(result.distance_cells)
         theirs.append(want)
     assert abs(np.mean(ours) / np.mean(theirs) - 1) < 0.10
+
+
+def test_the_simulator_and_the_robot_engine_both_give_planners_their_view():
+    """PlannerView is what a belief-only planner reads: the simulator's Explorer and the robot
+    engine's belief state both provide every member of it."""
+    from deepexplore.config import PROFILES
+    from deepexplore.maps import load_map
+    from deepexplore.online.closedloop import run_episode
+    from deepexplore.planners.base import PlannerView
+
+    class Recording(NearestFrontierPlanner):
+        seen: list = []
+
+        def plan(self, sim):
+            self.seen.append((type(sim).__name__, isinstance(sim, PlannerView)))
+            return super().plan(sim)
+
+    run_episode(generate_dungeon(4), Recording(), PROFILES["small"], max_steps=3)
+    office = load_map("office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1")
+    run_episode(office, Recording(), PROFILES["large"], "engine", max_steps=3)
+    assert {name for name, _ in Recording.seen} == {"Explorer", "BeliefState"}
+    assert all(ok for _, ok in Recording.seen)
+
+
+def test_belief_only_planners_are_typed_on_the_view_not_the_simulator():
+    """Only the privileged planners (and the rollout teacher's look-ahead) may name the
+    simulator's Explorer; every other planner module reads the PlannerView."""
+    import ast
+    from pathlib import Path
+
+    import deepexplore.planners as pkg
+
+    # base.py names both: its Planner protocol is typed on either view (for type checkers only).
+    privileged = {"oracle.py", "rollout.py", "coverage_model.py", "tour_bound.py", "base.py"}
+    for path in sorted(Path(pkg.__file__).parent.glob("*.py")):
+        if path.name in privileged:
+            continue
+        tree = ast.parse(path.read_text())
+        names = {alias.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+                 and node.module == "deepexplore.sim.explorer" for alias in node.names}
+        assert "Explorer" not in names, path.name

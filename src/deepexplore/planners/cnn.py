@@ -18,10 +18,9 @@ import numpy as np
 import torch
 
 from deepexplore.graph.belief_image import belief_image_observation
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.policy.checkpoint import load_policy
 from deepexplore.policy.cnn import CNNPolicy, collate_images
-from deepexplore.sim.explorer import Explorer
 
 
 @dataclass
@@ -76,19 +75,19 @@ class CNNPlanner:
         self.chooser = chooser
         self._goal_key: int | None = None
 
-    def reset(self, sim: Explorer) -> None:
+    def reset(self, sim: PlannerView) -> None:
         self._goal_key = None
         if self.chooser is not None:
             self.chooser.reset(sim)
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The candidate node the last decision chose, or None."""
         if self._goal_key is None:
             return None
         node = int(sim.graph.index_of_key[self._goal_key])
         return node if node >= 0 else None
 
-    def decide(self, sim: Explorer, dist: np.ndarray) -> CandidateDecision | None:
+    def decide(self, sim: PlannerView, dist: np.ndarray) -> CandidateDecision | None:
         """The network's choice among the frontier nodes reachable on the graph (path lengths
         ``dist`` from the robot), or None when there is none."""
         obs, nodes = belief_image_observation(sim, dist, goal=self.goal_node(sim))
@@ -104,7 +103,7 @@ class CNNPlanner:
             decision.slot = int(self.chooser(sim, decision))
         return decision
 
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         dist, pred = sim.graph.shortest_paths(sim.current)
         decision = self.decide(sim, dist)
         if decision is None:

@@ -19,15 +19,14 @@ import torch
 from deepexplore.graph.informative import shift_range
 from deepexplore.graph.observation import GraphObs
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.policy import native
 from deepexplore.policy.checkpoint import load_policy
 from deepexplore.policy.precision import resolve_precision
-from deepexplore.sim.explorer import Explorer
 
 
-def sparse_observation(sim: Explorer, keep_covered: bool = False) -> tuple[GraphObs, SparseGraph]:
+def sparse_observation(sim: PlannerView, keep_covered: bool = False) -> tuple[GraphObs, SparseGraph]:
     """The rarefied graph around the robot and the policy's observation of it, as the ``drl``
     planner builds them: ``keep_covered=False`` keeps the group centres of the utility nodes only."""
     g, cfg = sim.graph, sim.config
@@ -108,9 +107,9 @@ class Chooser(Protocol):
     """Training's hook: ``chooser(sim, decision) -> slot`` replaces the policy's choice at
     every fresh decision; ``reset(sim)`` is called with the planner's."""
 
-    def reset(self, sim: Explorer) -> None: ...
+    def reset(self, sim: PlannerView) -> None: ...
 
-    def __call__(self, sim: Explorer, decision: Decision) -> int: ...
+    def __call__(self, sim: PlannerView, decision: Decision) -> int: ...
 
 
 class DRLPlanner:
@@ -252,7 +251,7 @@ class DRLPlanner:
         self.name = "drl-dense" if rarefaction is False else "drl"
         self._fallback = NearestFrontierPlanner()
 
-    def reset(self, sim: Explorer) -> None:
+    def reset(self, sim: PlannerView) -> None:
         self.guard_fired = 0
         self._known_when_left: dict[int, int] = {}
         self._rescue_key: int | None = None  # frontier node the fallback is driving to
@@ -265,7 +264,7 @@ class DRLPlanner:
 
     # ------------------------------------------------------------------ acting rules
     @torch.inference_mode()
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         """The next waypoint by the acting rules (class docstring), or None when done."""
         if sim.exhausted and not (sim.graph.visible_frontiers[: sim.graph.n] > 0).any():
             return None
@@ -304,12 +303,12 @@ class DRLPlanner:
         self._goal = None
         self._rescue_key = None
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The dense node the planner is committed to, or None."""
         return None if self._goal is None else int(sim.graph.index_of_key[self._goal[0]])
 
     @staticmethod
-    def _waypoint(sim: Explorer, decision: Decision) -> tuple[int, int]:
+    def _waypoint(sim: PlannerView, decision: Decision) -> tuple[int, int]:
         """(node to hand back, dense node the decision heads for) for a decision."""
         chosen = decision.node()
         sg = decision.sparse
@@ -318,7 +317,7 @@ class DRLPlanner:
         goal = int(sg.nodes[chosen])
         return (goal if sim.far_waypoints else int(sg.dense_path_to(chosen)[1])), goal
 
-    def _continue_rescue(self, sim: Explorer) -> int | None:
+    def _continue_rescue(self, sim: PlannerView) -> int | None:
         """The next fallback step towards the kept frontier node, or None once it is over."""
         g = sim.graph
         idx = int(g.index_of_key[self._rescue_key])
@@ -329,7 +328,7 @@ class DRLPlanner:
         self._rescue_key = None  # arrived, or nothing left to see there: the policy resumes
         return None
 
-    def _start_rescue(self, sim: Explorer) -> int | None:
+    def _start_rescue(self, sim: PlannerView) -> int | None:
         found = self._fallback.target(sim)
         if found is None:
             return None
@@ -337,7 +336,7 @@ class DRLPlanner:
         self._rescue_key = int(sim.graph.keys[target])
         return first_step_towards(pred, sim.current, target)
 
-    def _kept_goal(self, sim: Explorer) -> int | None:
+    def _kept_goal(self, sim: PlannerView) -> int | None:
         """The committed waypoint (or, in the discrete sim, the next step to it), if still wanted."""
         if self._goal is None:
             return None
@@ -357,7 +356,7 @@ class DRLPlanner:
         return first_step_towards(pred, sim.current, idx)
 
     # ------------------------------------------------------------------ the network's part
-    def observe(self, sim: Explorer) -> tuple[GraphObs, SparseGraph | None]:
+    def observe(self, sim: PlannerView) -> tuple[GraphObs, SparseGraph | None]:
         """The policy's observation: the dense graph's, or the rarefied graph's around the robot."""
         if not self.sparse:
             return sim.observation(), None
@@ -378,7 +377,7 @@ class DRLPlanner:
         return logits
 
     @torch.inference_mode()
-    def decide(self, sim: Explorer) -> Decision | None:
+    def decide(self, sim: PlannerView) -> Decision | None:
         """Run the policy on the current state (rule 4); None when "stay" is the only slot."""
         t0 = time.perf_counter()
         obs, sg = self.observe(sim)

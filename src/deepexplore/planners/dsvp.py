@@ -75,7 +75,7 @@ import numba as nb
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.rrt import (
     VALUE_VERTEX,
@@ -87,7 +87,7 @@ from deepexplore.planners.rrt import (
     node_for_point,
     visible_unknown,
 )
-from deepexplore.sim.explorer import Explorer, lattice_spacing
+from deepexplore.sim.explorer import lattice_spacing
 
 
 @nb.njit(cache=True, nogil=True)
@@ -158,7 +158,7 @@ class DSVPlanner:
         self._fallback = NearestFrontierPlanner()
         self.reset(None)
 
-    def reset(self, sim: Explorer | None) -> None:
+    def reset(self, sim: PlannerView | None) -> None:
         self.rng = np.random.default_rng(self.seed)
         self._tree_pts = np.zeros((0, 2))  # the last tree's vertices (the pruned tree's seed)
         self._global: list[tuple[float, float]] = []  # the global graph's vertices, oldest first
@@ -171,11 +171,11 @@ class DSVPlanner:
         self._fallback.reset(sim)
 
     # ------------------------------------------------------------------ lengths
-    def cells_per_metre(self, sim: Explorer) -> float:
+    def cells_per_metre(self, sim: PlannerView) -> float:
         """Cells of this profile per DSVP metre: DSVP's sensor range is the profile's."""
         return float(sim.config.sensor_range) / self.sensor_range
 
-    def _extension(self, sim: Explorer) -> tuple[float, float]:
+    def _extension(self, sim: PlannerView) -> tuple[float, float]:
         """(extension, min extension) in cells: DSVP's, raised to at least one lattice spacing."""
         u = self.cells_per_metre(sim)
         spacing = lattice_spacing(sim.belief.shape, sim.config)
@@ -183,7 +183,7 @@ class DSVPlanner:
         return ext, ext * (self.min_extension / self.extension)
 
     # ------------------------------------------------------------------ exploration stage
-    def _samples(self, sim: Explorer, box, root: np.ndarray, local_pts: np.ndarray, gain_r: float) -> np.ndarray:
+    def _samples(self, sim: PlannerView, box, root: np.ndarray, local_pts: np.ndarray, gain_r: float) -> np.ndarray:
         x0, x1, y0, y1 = box
         n = self.loop_count
         out = np.column_stack([x0 + self.rng.random(n) * (x1 - x0), y0 + self.rng.random(n) * (y1 - y0)])
@@ -204,7 +204,7 @@ class DSVPlanner:
             out[biased] = which + np.column_stack([r * np.cos(a), r * np.sin(a)])
         return out
 
-    def local_tree(self, sim: Explorer) -> Tree | None:
+    def local_tree(self, sim: PlannerView) -> Tree | None:
         """The exploration stage's tree, or None when the local box holds no frontier."""
         u = self.cells_per_metre(sim)
         h, w = sim.belief.shape
@@ -232,7 +232,7 @@ class DSVPlanner:
         return self._off_trajectory(sim, t)
 
     @staticmethod
-    def _off_trajectory(sim: Explorer, t: Tree) -> Tree:
+    def _off_trajectory(sim: PlannerView, t: Tree) -> Tree:
         """``t`` with the best vertex chosen among those off the robot's trajectory: DSVP gives a
         vertex on the trajectory no gain (``DualStateGraph``: ``!isOnTrajectory(state)``); here
         a vertex is on it when its nearest graph node is visited (the guidepost)."""
@@ -241,7 +241,7 @@ class DSVPlanner:
         return t._replace(best=best if best >= 0 and value[best] > 0 else -1)
 
     @staticmethod
-    def _ranked_values(sim: Explorer, t: Tree) -> np.ndarray:
+    def _ranked_values(sim: PlannerView, t: Tree) -> np.ndarray:
         """The vertices' values with those on the robot's trajectory set to 0."""
         g = sim.graph
         if t.n <= 1:
@@ -250,7 +250,7 @@ class DSVPlanner:
         on = g.visited[np.argmin(d2, axis=1)]
         return np.where(on, 0.0, t.value)
 
-    def _explore_goal(self, sim: Explorer, t: Tree, dist: np.ndarray) -> tuple[np.ndarray, int] | None:
+    def _explore_goal(self, sim: PlannerView, t: Tree, dist: np.ndarray) -> tuple[np.ndarray, int] | None:
         """(vertex, graph node) of the exploration goal: the best vertex whose matching node is
         not the robot's and sees at least ``min_gain`` unknown cells itself, or None.
 
@@ -273,7 +273,7 @@ class DSVPlanner:
         return None
 
     # ------------------------------------------------------------------ relocation stage
-    def relocation_point(self, sim: Explorer) -> tuple[np.ndarray, np.ndarray] | None:
+    def relocation_point(self, sim: PlannerView) -> tuple[np.ndarray, np.ndarray] | None:
         """(goal point, frontier point) of the relocation stage, or None (see the module docstring)."""
         if not self._global:
             return None
@@ -301,14 +301,14 @@ class DSVPlanner:
         return verts[best], f
 
     # ------------------------------------------------------------------ decision
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The graph node of the goal being driven to, or None."""
         if self._goal is None:
             return None
         t = int(sim.graph.index_of_key[self._goal["key"]])
         return t if t >= 0 else None
 
-    def _keep(self, sim: Explorer, cand: np.ndarray) -> int | None:
+    def _keep(self, sim: PlannerView, cand: np.ndarray) -> int | None:
         """The kept goal's node while it is worth going on to, else None (the goal is dropped)."""
         goal = self._goal
         if goal is None:
@@ -333,13 +333,13 @@ class DSVPlanner:
             return None
         return t
 
-    def _clean(self, sim: Explorer, frontier) -> None:
+    def _clean(self, sim: PlannerView, frontier) -> None:
         """Take a relocation's frontier off the global frontiers once the robot went for it
         (DSVP's ``cleanFrontierServiceCallback`` / ``updateToCleanFrontier``)."""
         b = sim.frontiers.block
         self._cleaned.add((int(frontier[0]) // b, int(frontier[1]) // b))
 
-    def _set_goal(self, sim: Explorer, stage: str, point, node: int, pred: np.ndarray, frontier=None) -> None:
+    def _set_goal(self, sim: PlannerView, stage: str, point, node: int, pred: np.ndarray, frontier=None) -> None:
         hops, v = 0, int(node)
         while v != sim.current and v >= 0:
             v = int(pred[v])
@@ -347,7 +347,7 @@ class DSVPlanner:
         self._goal = {"stage": stage, "point": (float(point[0]), float(point[1])), "key": int(sim.graph.keys[node]),
                       "budget": 2 * hops + 4, "frontier": frontier}
 
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         g = sim.graph
         dist, pred = dijkstra(g.adjacency(), directed=True, indices=sim.current, return_predecessors=True)
         cand = sim.frontier_candidates(np.isfinite(dist))

@@ -35,10 +35,9 @@ import numba as nb
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.planners.tsp import open_tour
 from deepexplore.sensing.raycast import segment_clear
-from deepexplore.sim.explorer import Explorer
 
 
 @nb.njit(cache=True, nogil=True)
@@ -87,7 +86,7 @@ class HierarchicalPlanner:
         self.max_viewpoints = max_viewpoints
         self.exact_max = exact_max
 
-    def reset(self, sim: Explorer) -> None:
+    def reset(self, sim: PlannerView) -> None:
         self.stats = {"decisions": 0, "replans": 0, "local": 0, "global": 0, "dropped": 0}
         self.last_plan: dict = {}
         self._target_key: int | None = None
@@ -172,14 +171,14 @@ class HierarchicalPlanner:
         return tour
 
     # ------------------------------------------------------------------ decision
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The node the last decision was heading for (its kept target), or None."""
         if self._target_key is None:
             return None
         t = int(sim.graph.index_of_key[self._target_key])
         return t if t >= 0 else None
 
-    def _reachable_candidates(self, sim: Explorer):
+    def _reachable_candidates(self, sim: PlannerView):
         """(graph, adjacency, distances, predecessors, frontier candidates) from the robot's
         node, or None when no candidate is reachable; counts the decision."""
         g = sim.graph
@@ -191,7 +190,7 @@ class HierarchicalPlanner:
         self.stats["decisions"] += 1
         return g, adj, dist, pred, cand
 
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         found = self._reachable_candidates(sim)
         if found is None:
             return None

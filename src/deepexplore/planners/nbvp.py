@@ -59,10 +59,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.planners.nearest import NearestFrontierPlanner
 from deepexplore.planners.rrt import VALUE_BRANCH, Tree, check_positive, grow, node_for_point
-from deepexplore.sim.explorer import Explorer
 
 #: Upper bound of ``max_samples``: a tree of 10**9 vertices never finishes a decision (the
 #: default 4000 is the original's bound; 25x that already takes seconds a decision).
@@ -111,7 +110,7 @@ class NBVPlanner:
         self._fallback = NearestFrontierPlanner()
         self.reset(None)
 
-    def reset(self, sim: Explorer | None) -> None:
+    def reset(self, sim: PlannerView | None) -> None:
         self.rng = np.random.default_rng(self.seed)
         self._branch = np.zeros((0, 2))  # the remembered rest of the best branch (root side first)
         self._goal: tuple[float, float] | None = None
@@ -121,11 +120,11 @@ class NBVPlanner:
         self._fallback.reset(sim)
 
     # ------------------------------------------------------------------ geometry
-    def cells_per_metre(self, sim: Explorer) -> float:
+    def cells_per_metre(self, sim: PlannerView) -> float:
         """Cells of this profile per nbvplanner metre: the gain range is the sensor range."""
         return float(sim.config.sensor_range) / self.gain_range
 
-    def tree(self, sim: Explorer) -> Tree:
+    def tree(self, sim: PlannerView) -> Tree:
         """Grow this decision's RRT from the robot (seeded with the remembered branch)."""
         u = self.cells_per_metre(sim)
         h, w = sim.belief.shape
@@ -140,12 +139,12 @@ class NBVPlanner:
             t = t._replace(best=-1)
         return t
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The graph node standing for the best vertex of the last tree (or the fallback's goal)."""
         return self._goal_node
 
     # ------------------------------------------------------------------ decision
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         g = sim.graph
         dist, pred = dijkstra(g.adjacency(), directed=True, indices=sim.current, return_predecessors=True)
         if len(sim.frontier_candidates(np.isfinite(dist))) == 0:

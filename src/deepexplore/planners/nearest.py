@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepexplore.planners.base import first_step_towards
-from deepexplore.sim.explorer import Explorer
+from deepexplore.planners.base import PlannerView, first_step_towards
 
 
 class NearestFrontierPlanner:
@@ -18,10 +17,10 @@ class NearestFrontierPlanner:
     name = "nearest"
     _goal: int | None = None  # the last decision's target (also for users that never reset)
 
-    def reset(self, sim: Explorer) -> None:
+    def reset(self, sim: PlannerView) -> None:
         self._goal = None
 
-    def target(self, sim: Explorer) -> tuple[int, np.ndarray] | None:
+    def target(self, sim: PlannerView) -> tuple[int, np.ndarray] | None:
         """The nearest candidate node and the shortest-path predecessors, or None."""
         dist, pred = sim.graph.shortest_paths(sim.current)
         cand = sim.frontier_candidates(np.isfinite(dist))
@@ -29,11 +28,11 @@ class NearestFrontierPlanner:
             return None
         return int(cand[np.argmin(dist[cand])]), pred
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The frontier node the last decision headed for, or None."""
         return self._goal
 
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         found = self.target(sim)
         self._goal = None if found is None else found[0]
         if found is None:

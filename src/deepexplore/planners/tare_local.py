@@ -65,11 +65,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from deepexplore.planners.base import first_step_towards
+from deepexplore.planners.base import PlannerView, first_step_towards
 from deepexplore.planners.hierarchical import HierarchicalPlanner, _visibility
 from deepexplore.planners.rrt import check_positive
 from deepexplore.planners.tsp import open_tour, path_length
-from deepexplore.sim.explorer import Explorer
 
 #: Decisions the loop guard looks back over for a repeated move (see the module docstring).
 LOOP_WINDOW = 12
@@ -108,7 +107,7 @@ class TareLocalPlanner(HierarchicalPlanner):
         self.seed = int(seed)
         self.reset(None)
 
-    def reset(self, sim: Explorer | None) -> None:
+    def reset(self, sim: PlannerView | None) -> None:
         super().reset(sim)
         self.rng = np.random.default_rng(self.seed)
         self._goal: int | None = None
@@ -118,7 +117,7 @@ class TareLocalPlanner(HierarchicalPlanner):
         self._hold: list[int] | None = None  # [target key, decisions left] while the loop guard holds
         self.stats["guard"] = 0
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The first viewpoint of the last local tour (or the exit), or None."""
         return self._goal
 
@@ -143,7 +142,7 @@ class TareLocalPlanner(HierarchicalPlanner):
             covered |= vis[pick]
         return chosen
 
-    def local_tour(self, sim: Explorer, dist: np.ndarray, cand_near: np.ndarray, exit_node: int | None,
+    def local_tour(self, sim: PlannerView, dist: np.ndarray, cand_near: np.ndarray, exit_node: int | None,
                    adj) -> list[int]:
         """The shortest of ``iterations`` covering tours of the local frontier, ending at
         ``exit_node`` (free-ended when None); node indices, the exit excluded."""
@@ -199,7 +198,7 @@ class TareLocalPlanner(HierarchicalPlanner):
         self._prev_keys = [int(g.keys[v]) for v in best]
         return best
 
-    def exit_node(self, sim: Explorer, pred: np.ndarray, goal: int | None) -> int | None:
+    def exit_node(self, sim: PlannerView, pred: np.ndarray, goal: int | None) -> int | None:
         """The last node inside the horizon box on the graph's shortest path to ``goal``."""
         if goal is None:
             return None
@@ -218,7 +217,7 @@ class TareLocalPlanner(HierarchicalPlanner):
         return None if last == sim.current else int(last)
 
     # ------------------------------------------------------------------ decision
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         found = self._reachable_candidates(sim)
         if found is None:
             return None

@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 
-from deepexplore.planners.base import first_step_towards
-from deepexplore.sim.explorer import Explorer
+from deepexplore.planners.base import PlannerView, first_step_towards
 
 
 class UtilityFrontierPlanner:
@@ -34,13 +33,13 @@ class UtilityFrontierPlanner:
         self.gain_scale = float(gain_scale)
         self.patience = int(patience)
 
-    def reset(self, sim: Explorer) -> None:
+    def reset(self, sim: PlannerView) -> None:
         self.blacklist: set[int] = set()
         self.goal_key: int | None = None
         self.best_dist = np.inf
         self.stalled = 0
 
-    def ranked_targets(self, sim: Explorer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def ranked_targets(self, sim: PlannerView) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(candidate goal nodes, best first; graph distances and predecessors from the robot)."""
         g = sim.graph
         dist, pred = g.shortest_paths(sim.current)
@@ -51,14 +50,14 @@ class UtilityFrontierPlanner:
         cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
         return cand[np.argsort(cost, kind="stable")], dist, pred
 
-    def goal_node(self, sim: Explorer) -> int | None:
+    def goal_node(self, sim: PlannerView) -> int | None:
         """The goal of the last decision, or None."""
         if self.goal_key is None:
             return None
         t = int(sim.graph.index_of_key[self.goal_key])
         return t if t >= 0 else None
 
-    def plan(self, sim: Explorer) -> int | None:
+    def plan(self, sim: PlannerView) -> int | None:
         g = sim.graph
         ranked, dist, pred = self.ranked_targets(sim)
         if len(ranked) == 0:
