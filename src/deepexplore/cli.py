@@ -553,7 +553,7 @@ def _note_empty_map(path: str, grid) -> None:
 
 
 def cmd_train(args) -> int:
-    from deepexplore.rl.train import main as train_main
+    from deepexplore.rl.command import main as train_main
     return train_main(args)
 
 
@@ -650,11 +650,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_benchmark)
 
     try:
-        from deepexplore.rl.train import add_train_arguments
+        from deepexplore.rl.command import add_train_arguments
     except ImportError:
         add_train_arguments = None
-    t = sub.add_parser("train", help="train the attention policy: a DAgger warm start (imitation), then "
-                                     "optionally SAC (see docs/training.md)")
+    t = sub.add_parser("train", help="train a policy (the attention network, or --architecture cnn): a DAgger "
+                                     "warm start (imitation), then optionally SAC (see docs/training.md)")
     if add_train_arguments is not None:
         add_train_arguments(t)
     t.set_defaults(func=cmd_train)

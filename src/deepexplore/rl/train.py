@@ -17,6 +17,9 @@ One invocation is a :class:`TrainingRun`, whose methods are the phases, in the o
    of each phase; the shortest mean path at (nearly) full success is kept as ``best.pt``;
 5. ``save()``: every ``checkpoint_minutes``, after the imitation phase and at the end.
 
+Beside it: ``rl/evaluation.py`` (the greedy episodes of evaluation and the nearest baseline),
+``rl/stopping.py`` (the signals) and ``rl/command.py`` (the command line).
+
 SIGINT and SIGTERM (:class:`StopSignals`, installed by :func:`train`) stop a run within
 seconds: the handler only records the signal; the loops check it between episodes and between
 updates, and a section that can be dropped without harm (playing episodes, evaluating) is cut
@@ -41,18 +44,13 @@ Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
 import logging
-import signal
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -61,9 +59,7 @@ from tqdm import tqdm
 
 from deepexplore.config import PROFILES
 from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES
-from deepexplore.maps import list_map_specs, load_map
-from deepexplore.online.closedloop import run_episode
-from deepexplore.planners import make_planner
+from deepexplore.maps import list_map_specs
 from deepexplore.policy.batch import to_device
 from deepexplore.policy.checkpoint import (
     BUFFER_FORMAT,
@@ -84,14 +80,14 @@ from deepexplore.policy.cnn import CNN_ARCHITECTURE, CNNConfig, CNNPolicy, is_cn
 from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
-from deepexplore.rl.config import TrainConfig, parse_net_flag
+from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.evaluation import baseline_distances, evaluate
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
-from deepexplore.rl.rollout import RolloutWorker, planner_for
+from deepexplore.rl.rollout import RolloutWorker
 from deepexplore.rl.sac import SAC, SACConfig
+from deepexplore.rl.stopping import StopSignals, TrainingInterrupted
 from deepexplore.runtime import configure_allocator
-from deepexplore.sim.episode import EpisodeResult
-from deepexplore.specs import SpecError, parse_bool
 
 log = logging.getLogger("deepexplore.train")
 
@@ -117,32 +113,6 @@ def git_revision() -> str:
         return "unknown"
 
 
-def _episode(spec: str, profile: str, planner, motion: str | None = None) -> EpisodeResult:
-    """One episode of ``planner`` on ``spec`` as the benchmark plays it (``motion`` default: the
-    profile's, the robot engine on the large profile)."""
-    return run_episode(load_map(spec), planner, PROFILES[profile], motion)
-
-
-def evaluate(actor, specs: list[str], profile: str, motion: str | None = None) -> dict[str, float]:
-    """Greedy episodes of ``actor`` on ``specs`` (the same DRL planner users get) in ``motion``
-    (default: the profile's); distances in metres (pixels on the small maps)."""
-    planner = planner_for(actor)
-    was_training = actor.training
-    actor.eval()
-    res = [_episode(s, profile, planner, motion) for s in specs]
-    actor.train(was_training)
-    return {"distance": float(np.mean([r.distance_m for r in res])),
-            "success": float(np.mean([r.success for r in res])),
-            "explored": float(np.mean([r.explored for r in res])),
-            "steps": float(np.mean([r.decisions for r in res])),
-            "per_map": [r.distance_m for r in res]}
-
-
-def baseline_distances(specs: list[str], profile: str, planner: str = "nearest",
-                       motion: str | None = None) -> list[float]:
-    return [_episode(s, profile, make_planner(planner), motion).distance_m for s in specs]
-
-
 @dataclasses.dataclass
 class Counters:
     dagger_iterations: int = 0
@@ -155,16 +125,7 @@ class Counters:
     evals: int = 0
 
 
-# ---------------------------------------------------------------------------------- stopping
-class StopTraining(KeyboardInterrupt):
-    """Raised by the signal handler inside a section that can be dropped (see StopSignals).
-
-    A KeyboardInterrupt: no ``except Exception`` on the way (a rollout, a planner) takes it for
-    an error of its own, and Ray's blocking calls (``ray.wait`` / ``ray.get``), which run signal
-    handlers while they wait, turn any other exception into a SystemError (and this one into a
-    plain KeyboardInterrupt): catch KeyboardInterrupt and look at ``StopSignals.signal``."""
-
-
+# ---------------------------------------------------------------------------------- divergence
 class TrainingDiverged(Exception):
     """:func:`train` stopped at the first non-finite loss, gradient norm or weight, after saving
     the last finite state; ``message`` says what was saved and what to change."""
@@ -190,71 +151,6 @@ def _copy_into(buffers: list[torch.Tensor] | None, tensors: list[torch.Tensor]) 
 
 def _non_finite_weights(module: torch.nn.Module) -> list[str]:
     return [name for name, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
-
-
-class TrainingInterrupted(Exception):
-    """:func:`train` stopped by a signal after saving; ``message`` says what was saved."""
-
-    def __init__(self, signal_name: str, message: str) -> None:
-        super().__init__(message)
-        self.signal_name = signal_name
-        self.exit_code = 128 + int(signal.Signals[signal_name])  # the shell's code for "killed by it"
-
-
-class StopSignals:
-    """SIGINT / SIGTERM as a flag the training loops check.
-
-    The handler does no work of its own (saving inside a handler could interleave with a
-    half-done update): it records the first signal in ``signal`` and, only while the run is
-    inside :meth:`droppable` (playing episodes, evaluating: nothing there changes what a
-    checkpoint holds), raises :class:`StopTraining` to cut that section short. Everywhere
-    else the loops see the flag at their next check (between updates, between episodes).
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self.signal: str | None = None
-        self._droppable = 0
-        self._installed = False
-
-    def __call__(self, signum: int, frame) -> None:
-        self.signal = self.signal or signal.Signals(signum).name
-        if self._droppable:
-            raise StopTraining(self.signal)
-
-    @contextmanager
-    def droppable(self) -> Iterator[None]:
-        """A section that a signal abandons at once (and that is not entered after one)."""
-        if self.signal:
-            raise StopTraining(self.signal)
-        self._droppable += 1
-        try:
-            yield
-        finally:
-            self._droppable -= 1
-
-    @contextmanager
-    def installed(self) -> Iterator["StopSignals"]:
-        """The handler on SIGINT and SIGTERM for the body (main thread only), then the old ones."""
-        if threading.current_thread() is not threading.main_thread():
-            yield self  # signal.signal works only there; a run in a thread stops as before
-            return
-        previous = {s: signal.signal(s, self) for s in self.SIGNALS}
-        self._installed = True
-        try:
-            yield self
-        finally:
-            self._installed = False
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-
-    def reclaim(self) -> None:
-        """Put the handler back after a library replaced it: ``ray.init`` installs its own
-        SIGTERM handler, which aborts the process (no checkpoint, no worker shutdown)."""
-        if self._installed:
-            for s in self.SIGNALS:
-                signal.signal(s, self)
 
 
 # ---------------------------------------------------------------------------------- the run
@@ -868,50 +764,3 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
     return run.run_dir
 
 
-# ---------------------------------------------------------------------------------- CLI
-def _flag_value(text: str) -> bool:
-    """``parse_bool`` for argparse (its message, as an ArgumentTypeError)."""
-    try:
-        return parse_bool(text)
-    except SpecError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="a config JSON (e.g. a run's config.json); flags override it")
-    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
-    for f in dataclasses.fields(TrainConfig):  # each field's help is its metadata (rl/config.py)
-        flag = "--" + f.name.replace("_", "-")
-        if f.name == "net":
-            p.add_argument(flag, default=None, help=f.metadata["help"])
-            continue
-        kind = {"int": int, "float": float, "str": str, "str | None": str,
-                "float | None": float, "bool": _flag_value}.get(str(f.type), str)
-        default = "unset" if f.default is None else f.default
-        p.add_argument(flag, type=kind, default=None, help=f"{f.metadata['help']} (default: {default})")
-
-
-def config_from_args(args) -> tuple[TrainConfig, set[str]]:
-    """The config from --config and flags, and the names of the flags actually given."""
-    cfg = TrainConfig.load(args.config) if args.config else TrainConfig()
-    given = set()
-    for f in dataclasses.fields(TrainConfig):
-        value = getattr(args, f.name, None)
-        if value is not None:
-            setattr(cfg, f.name, parse_net_flag(value) if f.name == "net" else value)
-            given.add(f.name)
-    return cfg, given
-
-
-def main(args) -> int:
-    command = "deepexplore train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "deepexplore train"
-    try:
-        cfg, given = config_from_args(args)  # a missing --config or bad --net JSON is an error, not a traceback
-        train(cfg, resume=args.resume, command=command, overrides=given)
-    except (TrainingInterrupted, TrainingDiverged) as e:
-        print(f"{'error: ' if isinstance(e, TrainingDiverged) else ''}{e}", file=sys.stderr)
-        return e.exit_code
-    except (ValueError, OSError) as e:  # CheckpointError, MapError, SpecError are ValueErrors
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
