@@ -59,3 +59,17 @@ def test_benchmark_with_a_broken_runtime_is_refused_with_rc_2_before_any_episode
     assert "Traceback" not in err and err.count("\n") == 1
     assert err.startswith("error: DRL planner backend 'onnx' needs the onnxruntime package, which is installed but "
                           "cannot be imported (ImportError: libonnxruntime.so.1")
+
+
+def test_an_exported_backend_runs_fp32_where_auto_would_pick_int8(monkeypatch):
+    """On a CPU with VNNI, precision "auto" means int8 for the torch backend; the exported
+    runtimes run fp32 only, so there "auto" is fp32 and only an explicit int8 is refused."""
+    import deepexplore.planners.drl as drl
+    import deepexplore.policy.export as export
+
+    monkeypatch.setattr(drl, "resolve_precision", lambda p, inference=True: "int8" if p == "auto" else p)
+    monkeypatch.setattr(export, "make_runner", lambda policy, backend, threads=1: policy)
+    assert drl.DRLPlanner(backend="onnx").precision == "fp32"
+    assert drl.DRLPlanner().precision == "int8"
+    with pytest.raises(ValueError, match="runs fp32, not int8"):
+        drl.DRLPlanner(backend="onnx", precision="int8")

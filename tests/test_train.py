@@ -689,3 +689,17 @@ def test_resume_of_a_run_saved_with_nan_weights_is_refused(tmp_path):
     save_atomic(ckpt, run / "checkpoint.pt")
     with pytest.raises(CheckpointError, match=f"checkpoint.pt: weight {name!r} has .* NaN or infinite"):
         train(tiny_config(tmp_path, sac_episodes=1), resume=True)
+
+
+def test_a_closed_terminal_stops_training_as_sigterm_does():
+    """SIGHUP (the terminal that started the run closed) is one of the stop signals: the run
+    saves and exits with the shell's code for it, 128 + 1."""
+    import os
+    import signal
+
+    from deepexplore.rl.stopping import StopSignals, TrainingInterrupted
+
+    with StopSignals().installed() as stop:
+        os.kill(os.getpid(), signal.SIGHUP)
+        assert stop.signal == "SIGHUP"
+    assert TrainingInterrupted("SIGHUP", "stopped").exit_code == 129

@@ -192,6 +192,8 @@ class DRLPlanner:
                                  f"forward pass; this machine has {os.cpu_count()} CPUs), got {threads!r}")
             torch.set_num_threads(int(threads))
         self.policy, self.meta = load_policy(checkpoint)
+        if backend != "torch" and precision == "auto":
+            precision = "fp32"  # the exported runtimes run fp32 only; "auto" must not pick int8 for them
         self._setup(greedy, seed, rarefaction, keep_covered, precision, shifts, None)
         self._set_backend(backend, threads or 1)
 

@@ -1,4 +1,4 @@
-"""Stopping a training run on SIGINT / SIGTERM: the signal as a flag, and what ``train`` raises.
+"""Stopping a training run on SIGINT / SIGTERM / SIGHUP: the signal as a flag, and what ``train`` raises.
 
 The handler only records the signal; the run's loops check it between updates and episodes,
 and a section that can be dropped without harm (playing episodes, evaluating) is cut short at
@@ -34,7 +34,7 @@ class TrainingInterrupted(Exception):
 
 
 class StopSignals:
-    """SIGINT / SIGTERM as a flag the training loops check.
+    """SIGINT / SIGTERM / SIGHUP (a closed terminal) as a flag the training loops check.
 
     The handler does no work of its own (saving inside a handler could interleave with a
     half-done update): it records the first signal in ``signal`` and, only while the run is
@@ -43,7 +43,7 @@ class StopSignals:
     else the loops see the flag at their next check (between updates, between episodes).
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self) -> None:
         self.signal: str | None = None
@@ -68,7 +68,7 @@ class StopSignals:
 
     @contextmanager
     def installed(self) -> Iterator["StopSignals"]:
-        """The handler on SIGINT and SIGTERM for the body (main thread only), then the old ones."""
+        """The handler on ``SIGNALS`` for the body (main thread only), then the old ones."""
         if threading.current_thread() is not threading.main_thread():
             yield self  # signal.signal works only there; a run in a thread stops as before
             return

@@ -20,7 +20,7 @@ One invocation is a :class:`TrainingRun`, whose methods are the phases, in the o
 Beside it: ``rl/evaluation.py`` (the greedy episodes of evaluation and the nearest baseline),
 ``rl/stopping.py`` (the signals) and ``rl/command.py`` (the command line).
 
-SIGINT and SIGTERM (:class:`StopSignals`, installed by :func:`train`) stop a run within
+SIGINT, SIGTERM and SIGHUP (:class:`StopSignals`, installed by :func:`train`) stop a run within
 seconds: the handler only records the signal; the loops check it between episodes and between
 updates, and a section that can be dropped without harm (playing episodes, evaluating) is cut
 short at once. The run then saves as at the end of a phase (``save()``: a resumable
