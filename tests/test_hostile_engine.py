@@ -269,3 +269,45 @@ def test_plan_still_refuses_a_bad_map_yaml_with_rc_2(tmp_path, capsys):
     assert "negate = 3 must be 0 or 1" in capsys.readouterr().err
     assert main(["plan", "--map", str(tmp_path / "gone.yaml"), "--pose", "0.2,0.2"]) == 2
     assert "which does not exist" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------ a robot that does not move
+def test_an_engine_whose_robot_never_moves_is_stuck_not_done():
+    """The same pose, stamps 0..600 s, frontiers left: every goal was blacklisted by the progress
+    timeout because the robot never moved, and the engine said done ("152 blacklisted") after
+    180 s. That is a robot that does not drive, not an explored map: stuck, saying so."""
+    engine = ExplorationEngine()
+    grid = room_grid()
+    statuses = [engine.update(grid, CENTRE, stamp=float(t)) for t in range(601)]
+    assert "done" not in {p.status for p in statuses}
+    last = statuses[-1]
+    assert last.status == "stuck" and last.waypoint is None, last.reason
+    assert "the robot made no progress towards any goal" in last.reason
+    assert "reachable frontier cells are left" in last.reason and engine.stats["blacklisted"] >= 1
+
+
+def test_a_robot_that_stops_after_driving_a_while_is_stuck_too():
+    """It drives to its waypoints for 20 s (the grid never changes, so each goal it reaches is given
+    up after ARRIVED_S), then stands still: the goals it does not drive to are blacklisted and the
+    engine ends stuck, not done."""
+    engine = ExplorationEngine()
+    grid = room_grid()
+    pose, plan = CENTRE, None
+    for t in range(601):
+        plan = engine.update(grid, pose, stamp=float(t))
+        assert plan.status != "done", (t, plan.reason)
+        if t < 20 and plan.waypoint is not None:
+            pose = plan.waypoint
+    assert math.dist(pose, CENTRE) > 0.5
+    assert plan.status == "stuck" and "the robot made no progress towards any goal" in plan.reason
+
+
+def test_done_still_means_no_reachable_frontier():
+    """A closed, fully known room is done at once; a robot that stands still there is not stuck."""
+    data = np.full((60, 60), 100, dtype=np.int8)
+    data[5:55, 5:55] = 0
+    grid = OccupancyGrid(data, 0.05)
+    engine = ExplorationEngine()
+    for t in (0.0, 100.0, 1000.0):
+        plan = engine.update(grid, (1.5, 1.5), stamp=t)
+        assert plan.status == "done" and "no reachable frontier left" in plan.reason, plan.reason

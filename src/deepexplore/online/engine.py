@@ -29,7 +29,9 @@ semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in
    not on the graph are joined to it through their gap (a door off the lattice), as in the
    simulator (:func:`deepexplore.graph.anchors.connect_reachable`). A goal the robot made no progress towards for
    ``progress_timeout`` seconds is blacklisted (explore_lite's rule) and the engine decides
-   again at once.
+   again at once. Where only frontier cells near blacklisted goals are left and the last goal
+   was blacklisted while the robot stood still through its whole timeout, the plan is
+   ``stuck`` (the robot made no progress towards any goal), not ``done``.
 
 Planners see a :class:`BeliefState`: the belief, frontiers, graph and robot node, and nothing
 of the ground truth; the privileged planners (oracle, rollout) are refused.
@@ -401,6 +403,13 @@ class ExplorationEngine:
         self.blacklist_m: list[tuple[float, float]] = []
         self._start_m: tuple[float, float] | None = None
         self._tracks: list[_Track] = []  # progress records of the recently chosen goals
+        # Where the robot stands and since when (it moved less than PROGRESS_M since then), and
+        # why the last goal was blacklisted: "stalled" (the robot stood still through the goal's
+        # whole progress_timeout), "timeout" (it moved, not towards the goal), "arrived" (it
+        # stood at the goal, which its scans did not clear) or "external" (blacklist()).
+        self._still_at: tuple[float, float] | None = None
+        self._still_since = 0.0
+        self._last_cause = ""
         self._planner_stale = True
         self._cell_frontiers: FrontierMap | None = None
         self.stats = {"updates": 0, "rebuild: flip": 0, "rebuild: growth": 0, "rebuild: relocate": 0,
@@ -430,6 +439,8 @@ class ExplorationEngine:
                                               "stamp, or None for the monotonic clock)"), t0, t1, t1)
         if self._start_m is None:
             self._start_m = xy
+        if self._still_at is None or math.hypot(xy[0] - self._still_at[0], xy[1] - self._still_at[1]) > PROGRESS_M:
+            self._still_at, self._still_since = xy, now
         cell, note = self._snap(belief, frame, xy)
         if cell is None:
             return self._finish(Plan("stuck", note), t0, t1, t1)
@@ -697,6 +708,8 @@ class ExplorationEngine:
         for _ in range(4):
             targets, counts = self._frontier_targets(dist)
             if len(targets) == 0:
+                if counts["blacklisted"] and self._last_cause == "stalled":
+                    return self._stalled(now, counts)
                 return self._done(xy, counts)
             choice = self._choose(dist, parent, targets)
             goal_m = self.frame.world_of(*choice.goal)
@@ -782,11 +795,26 @@ class ExplorationEngine:
             tr.arrived = now if tr.arrived is None else tr.arrived
         if d < tr.best - PROGRESS_M:
             tr.best, tr.since = d, now
-        if (now - tr.since >= self.config.progress_timeout
-                or (tr.arrived is not None and now - tr.arrived >= min(ARRIVED_S, self.config.progress_timeout))):
+        arrived = tr.arrived is not None and now - tr.arrived >= min(ARRIVED_S, self.config.progress_timeout)
+        if arrived or now - tr.since >= self.config.progress_timeout:
             self._tracks.remove(tr)
+            self._last_cause = ("arrived" if arrived else "stalled" if self._still_since <= tr.since
+                                else "timeout")
             return False
         return True
+
+    def _stalled(self, now: float, counts: dict[str, int]) -> Plan:
+        """``stuck``: every reachable frontier cell left lies near a blacklisted goal, and the
+        last goal was blacklisted because the robot stood still through its whole progress
+        timeout. That is a robot that does not move (a jammed wheel, a controller that ignores
+        the waypoints), not an explored map: done would end the exploration with frontiers left."""
+        x, y = self._still_at
+        return Plan("stuck", f"the robot made no progress towards any goal: it has stood within {PROGRESS_M:g} m of "
+                             f"({x:.2f}, {y:.2f}) for {now - self._still_since:.0f} s while its goals were "
+                             f"blacklisted by progress_timeout {self.config.progress_timeout:g} s "
+                             f"({len(self.blacklist_m)} goals blacklisted); {counts['blacklisted']} reachable "
+                             f"frontier cells are left, all near a blacklisted goal (is the robot driving to "
+                             f"the waypoints?)")
 
     def _exploring(self, choice: _Choice, xy: tuple[float, float], frontiers: int) -> Plan:
         f = self.frame
@@ -822,6 +850,7 @@ class ExplorationEngine:
             raise ValueError(f"a blacklisted goal must be a finite (x, y) in metres, got {tuple(goal)!r}")
         self.blacklist_m.append((x, y))
         self.stats["blacklisted"] += 1
+        self._last_cause = "external"
         if self.state is not None:
             self._mark_blacklisted()
             self._planner_stale = True  # its committed goal may be the one given up on
