@@ -210,6 +210,7 @@ def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
 def cmd_explore(args) -> int:
     from deepexplore.config import ENGINE_MOTION
     from deepexplore.outputs import atomic_output
+    from deepexplore.sim.explorer import reach_areas
     from deepexplore.viz import save_gif, save_png
 
     try:
@@ -235,7 +236,10 @@ def cmd_explore(args) -> int:
     elif result.continuous:
         print(f"motion        continuous ({config.robot_speed:g} m/s, replanning every {config.replan_period_s:g} s)")
     if result.continuous:
-        print(f"path length   {result.distance_m:.1f} m (at {_coverage_words(config)})")
+        areas = reach_areas(gridmap, config) if result.explored_disc is not None else None
+        closed = areas is not None and areas.closed
+        words = _coverage_words(config) + (" of the planning grid, which closed gaps: see the note" if closed else "")
+        print(f"path length   {result.distance_m:.1f} m (at {words})")
         print(f"makespan      {result.makespan_s:.1f} s (planning {result.think_s:.1f} s)")
         if result.robot_done_m is not None:
             print(f"robot's stop  {result.robot_done_m:.1f} m, {result.robot_done_s:.1f} s (the engine said "
@@ -243,10 +247,22 @@ def cmd_explore(args) -> int:
         guard = (result.guard_fired or 0) + (result.planner_guard_fired or 0)
         print(f"decisions     {result.decisions} ({result.fallback_decisions} not the planner's; "
               f"guards fired {guard} times)")
-        disc = ("" if result.explored_disc is None
-                else f"; {100 * result.explored_disc:.2f} % of what the robot's disc reaches")
-        print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m²{disc} "
-              f"({ending})")
+        if closed:
+            # The planning grid closed gaps the robot's disc passes: a share of its area can read
+            # "100 %" of a near-empty area, so the headline is the disc's share on the map's cells.
+            ratio = config.done_explored_ratio if config.done_explored_ratio is not None else 0.99
+            if result.success and result.explored_disc < ratio:
+                ending = (f"NOT done: {100 * ratio:g} % of the planning grid's area is known, but only "
+                          f"{100 * result.explored_disc:.2f} % of the disc's")
+            print(f"explored      {100 * result.explored_disc:.2f} % of what a {areas.robot_radius:g} m disc reaches "
+                  f"on the map's cells ({areas.disc_m2:.0f} m²); {100 * result.explored:.2f} % of the planning "
+                  f"grid's reachable {areas.planning_m2:.0f} m² ({ending})")
+            print(f"note: {areas.note()}", file=sys.stderr)
+        else:
+            disc = ("" if result.explored_disc is None
+                    else f"; {100 * result.explored_disc:.2f} % of what the robot's disc reaches")
+            print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m²"
+                  f"{disc} ({ending})")
     else:
         metres = f" ({result.distance_m:.1f} m)" if gridmap.resolution != 1.0 else ""
         print(f"path length   {result.distance_cells:.1f} cells{metres}")

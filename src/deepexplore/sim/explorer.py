@@ -158,6 +158,58 @@ def disc_reachable_on(gridmap: GridMap, robot_radius: float) -> np.ndarray:
     return disc_reachable(gridmap.free, gridmap.start, inflation_kernel(robot_radius, float(gridmap.resolution)))
 
 
+#: The planning grid "closes gaps" when its reachable area (the yardstick of the explored share)
+#: holds less than this share of what a disc of ``robot_radius`` reaches on the map's own cells.
+#: A 0.1 m grid on a 0.05 m floor loses a few per cent along walls and corners (a 0.6 m maze
+#: about 9 %); a corridor or door it closes loses everything behind it.
+CLOSED_GAPS_SHARE = 0.9
+
+
+@dataclass(frozen=True)
+class ReachAreas:
+    """The two yardsticks of a metric episode, in m² of the map's own cells: ``planning_m2``, the
+    planning grid's reachable area (``explored``'s; :func:`fit_to_profile`, 4-connected from the
+    start, disc of ``robot_radius``), and ``disc_m2``, what a disc of ``robot_radius`` reaches on
+    the map's cells (``explored_disc``'s). ``closed``: the planning grid closed gaps the disc
+    passes, so that an explored share of its area can read 100 % of a near-empty area."""
+
+    planning_m2: float
+    disc_m2: float
+    planning_cell: float
+    map_cell: float
+    robot_radius: float
+
+    @property
+    def closed(self) -> bool:
+        return self.planning_m2 < CLOSED_GAPS_SHARE * self.disc_m2
+
+    def note(self) -> str:
+        """Why the explored share of the planning grid says little here, and how to plan finer."""
+        c, c0, r = self.planning_cell, self.map_cell, self.robot_radius
+        return (f"the {c:g} m planning grid closes gaps that a {r:g} m disc passes on the map's {c0:g} m cells: "
+                f"its reachable area, which the explored share and the coverage criterion are of, is "
+                f"{self.planning_m2:.1f} m² of the {self.disc_m2:.1f} m² the disc reaches (corridors narrower than "
+                f"2 x {r:g} m + 2 x {c:g} m = {2 * r + 2 * c:g} m may close); the share reported is of the disc's "
+                f"area. Planning on the map's own {c0:g} m cells keeps gaps from {2 * r + 2 * c0:g} m open: "
+                f"planning_cell={c0:g} (deepexplore plan --planning-cell {c0:g}; EngineConfig(planning_cell={c0:g}) "
+                f"on the robot)")
+
+
+def reach_areas(gridmap: GridMap, config: SimConfig) -> ReachAreas | None:
+    """:class:`ReachAreas` of ``gridmap`` on the metric profile ``config`` (None on the pixel
+    profile, which has no disc): the planning grid's reachable area seen on the map's cells
+    (free cells only) beside the disc's."""
+    if not config.metric or gridmap.resolution == 1.0:
+        return None
+    planned = config.for_map(gridmap.resolution)
+    coarse = fit_to_profile(gridmap, planned)
+    plan = on_fine_cells(robot_reachable(coarse, planned), coarse, gridmap) & gridmap.free
+    disc = disc_reachable_on(gridmap, planned.robot_radius)
+    cell2 = float(gridmap.resolution) ** 2
+    return ReachAreas(float(plan.sum() * cell2), float(disc.sum() * cell2), float(planned.resolution),
+                      float(gridmap.resolution), float(planned.robot_radius))
+
+
 def _snap_start(free: np.ndarray, frame, xy: tuple[float, float], cell: tuple[int, int],
                 gridmap: GridMap, config: SimConfig) -> tuple[int, int]:
     """The coarse start: of the free cells within ``START_SNAP_M`` of the start's centre ``xy``
