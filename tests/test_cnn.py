@@ -158,7 +158,9 @@ def test_train_refuses_what_the_cnn_cannot_do(tmp_path, changes, message):
 
 def test_the_shipped_cnn_explores_both_profiles():
     planner = make_planner("cnn")
-    assert planner.meta.get("command", "").startswith("deepexplore train")
+    assert planner.meta.get("command", "").startswith("deepexplore train --architecture cnn")
+    for key in ("data", "training_seconds", "git_revision", "teacher", "selection"):
+        assert key in planner.meta, key
     res = run_episode(generate_dungeon(11), planner, PROFILES["small"])
     assert res.success
     office = load_map("office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1")

@@ -680,7 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--map", required=True, help="ROS map_server YAML (its image beside it)")
     pl.add_argument("--pose", required=True,
                     help="robot pose X,Y[,YAW] in metres in the map frame (--pose=-1.5,2 when X is negative)")
-    pl.add_argument("--planner", default="nearest", help="nearest | utility | hierarchical | drl (default: nearest)")
+    pl.add_argument("--planner", default="nearest",
+                    help="a belief-only planner: nearest, utility, hierarchical, drl, cnn, ... (default: nearest)")
     pl.add_argument("--profile", default="large", choices=sorted(PROFILES),
                     help="planning grid: large (metric, the default: cells chosen from the map and the robot's "
                          "radius, see --planning-cell) or small (the map's own cells)")
