@@ -10,7 +10,7 @@ from deepexplore.bench import run_benchmark
 from deepexplore.config import SMALL
 from deepexplore.maps import load_map
 from deepexplore.policy.checkpoint import POLICY_FORMAT, default_policy_path, load_checkpoint
-from deepexplore.rl.rollout import RolloutWorker
+from deepexplore.rl.workers import RolloutWorker
 
 MAP = "generated:5"
 

@@ -278,7 +278,7 @@ def test_bad_arguments():
 
 
 def test_sparse_teacher_label_is_the_neighbour_furthest_along_the_way():
-    from deepexplore.rl.rollout import sparse_teacher_slot
+    from deepexplore.rl.workers import sparse_teacher_slot
     g, belief = corridor_graph()
     t = _set_single_target(g, (188, 196))
     sg = rarefy(g, belief, 0, radius=40.0, k_sparse=K_SPARSE)

@@ -93,7 +93,7 @@ def test_a_dagger_teacher_labels_afresh_where_the_student_went_its_own_way() -> 
     continue towards the waypoint it chose at the state before."""
     import numpy as np
 
-    from deepexplore.rl.rollout import DaggerChooser
+    from deepexplore.rl.workers import DaggerChooser
 
     start = Explorer(_small(4))
     start.reset()
@@ -136,7 +136,7 @@ def test_the_improved_policy_keeps_near_ties_and_moves_mass_to_clearly_shorter_s
 def test_a_policy_based_rollout_teacher_gives_dagger_soft_targets() -> None:
     import numpy as np
 
-    from deepexplore.rl.rollout import DaggerChooser
+    from deepexplore.rl.workers import DaggerChooser
 
     sim = Explorer(_small(2))
     sim.reset()

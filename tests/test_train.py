@@ -413,7 +413,7 @@ def test_dagger_on_the_sparse_graph_of_the_large_profile(tmp_path):
     from deepexplore.online.closedloop import run_episode
     from deepexplore.policy.network import NetConfig
     from deepexplore.rl.mappool import MapPool
-    from deepexplore.rl.rollout import RolloutWorker
+    from deepexplore.rl.workers import RolloutWorker
     pool = MapPool("office:1003:width_m=50,height_m=40", holdout=0)
     torch.manual_seed(0)  # the untrained policy acts where the teacher gives no label
     worker = RolloutWorker(pool, LARGE, NetConfig(precision="fp32", **TINY_NET).to_dict(), "hierarchical",

@@ -62,7 +62,7 @@ class CNNPlanner:
     @classmethod
     def from_policy(cls, policy: CNNPolicy, greedy: bool = True, seed: int = 0, chooser=None) -> "CNNPlanner":
         """A planner acting with ``policy`` (training's workers and evaluation); ``chooser`` is
-        DAgger's hook (``chooser(sim, decision) -> slot``, see ``rl/rollout.py``)."""
+        DAgger's hook (``chooser(sim, decision) -> slot``, see ``rl/workers.py``)."""
         planner = cls.__new__(cls)
         planner.meta = {}
         planner._setup(policy, greedy, seed, chooser)

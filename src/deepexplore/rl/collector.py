@@ -6,7 +6,7 @@ import logging
 import os
 from typing import Any, Callable
 
-from deepexplore.rl.rollout import RolloutWorker
+from deepexplore.rl.workers import RolloutWorker
 
 log = logging.getLogger(__name__)
 

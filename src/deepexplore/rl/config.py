@@ -136,7 +136,7 @@ class TrainConfig:
     dagger_iterations: int = option(0, "DAgger (imitation) iterations before SAC; 0 = no imitation")
     # A trained policy as teacher ("drl" or "drl:checkpoint=PATH,precision=fp32") makes DAgger a
     # distillation: the student (`net`, from scratch unless init_policy) matches the teacher
-    # network's action probabilities on the states the student visits (rl/rollout.py DaggerChooser).
+    # network's action probabilities on the states the student visits (rl/workers.py DaggerChooser).
     teacher: str = option("oracle", "DAgger teacher: a planner spec (e.g. utility:potential_scale=1.0, "
                                     "rollout) or a policy (drl, drl:checkpoint=PATH)")
     dagger_episodes: int = option(8, "episodes collected per DAgger iteration")

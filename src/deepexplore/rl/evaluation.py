@@ -9,7 +9,7 @@ from deepexplore.config import PROFILES
 from deepexplore.maps import load_map
 from deepexplore.online.closedloop import run_episode
 from deepexplore.planners import make_planner
-from deepexplore.rl.rollout import planner_for
+from deepexplore.rl.workers import planner_for
 from deepexplore.sim.episode import EpisodeResult
 
 

@@ -6,7 +6,7 @@ out the learner's own policy (with probability 1 - beta per step) is what makes 
 where plain behaviour cloning drifts: the learner is taught in the states it actually reaches.
 
 *Distillation* is the same loop with a trained policy as the teacher (``teacher="drl..."``,
-see ``rl/rollout.py``): a sample then also carries the teacher's action probabilities over the
+see ``rl/workers.py``): a sample then also carries the teacher's action probabilities over the
 slots (``(obs, label, probs)`` instead of ``(obs, label)``), and the loss is the cross-entropy
 to those probabilities (the KL divergence from the teacher up to its constant entropy), which
 tells the student how the teacher ranks every slot, not only which one it picks.

@@ -84,9 +84,9 @@ from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.evaluation import baseline_distances, evaluate
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
-from deepexplore.rl.rollout import RolloutWorker
 from deepexplore.rl.sac import SAC, SACConfig
 from deepexplore.rl.stopping import StopSignals, TrainingInterrupted
+from deepexplore.rl.workers import RolloutWorker
 from deepexplore.runtime import configure_allocator
 
 log = logging.getLogger("deepexplore.train")
