@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -703,3 +704,54 @@ def test_a_closed_terminal_stops_training_as_sigterm_does():
         os.kill(os.getpid(), signal.SIGHUP)
         assert stop.signal == "SIGHUP"
     assert TrainingInterrupted("SIGHUP", "stopped").exit_code == 129
+
+
+def test_a_full_disk_while_saving_keeps_the_last_checkpoint_and_copies_the_policy_elsewhere(tmp_path, monkeypatch):
+    """A save that cannot write (ENOSPC) stops the run with one message: the last complete
+    checkpoint is intact (writes are atomic), the current policy is copied outside the run
+    directory, and --resume continues once there is space again."""
+    import errno
+
+    import deepexplore.rl.train as train_module
+    from deepexplore.policy.checkpoint import load_policy
+    from deepexplore.rl.train import TrainingSaveFailed
+
+    run_dir = tmp_path / "run"
+    real_save = train_module.save_atomic
+    saves = {"checkpoint": 0}
+
+    def full_after_first_checkpoint(obj, path):
+        path = Path(path)
+        if path.name == "checkpoint.pt":
+            saves["checkpoint"] += 1
+        if run_dir in path.parents and saves["checkpoint"] > 1:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_save(obj, path)
+
+    monkeypatch.setattr(train_module, "save_atomic", full_after_first_checkpoint)
+    monkeypatch.setattr(train_module.tempfile, "gettempdir", lambda: str(tmp_path / "elsewhere"))
+    cfg = tiny_config(tmp_path, dagger_iterations=3, teacher="nearest", checkpoint_minutes=0)
+    with pytest.raises(TrainingSaveFailed) as failed:
+        train(cfg)
+    message = str(failed.value)
+    assert "no space left on the disk" in message and "DAgger iterations 1" in message and "--resume" in message
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["dagger_iterations"] == 1
+    copy = tmp_path / "elsewhere" / "deepexplore-run-policy.pt"
+    assert str(copy) in message
+    load_policy(copy)
+    monkeypatch.setattr(train_module, "save_atomic", real_save)  # space again
+    train(tiny_config(tmp_path, dagger_iterations=3, teacher="nearest"), resume=True)
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["dagger_iterations"] == 3
+
+
+def test_torch_s_failed_write_reaches_callers_as_an_oserror(tmp_path, monkeypatch):
+    from deepexplore.policy import checkpoint
+
+    def failing(obj, f):
+        raise RuntimeError("[enforce fail at inline_container.cc] . PytorchStreamWriter failed writing file data/0: "
+                           "file write failed")
+
+    monkeypatch.setattr(checkpoint.torch, "save", failing)
+    with pytest.raises(OSError, match="could not write"):
+        checkpoint.save_atomic({"a": 1}, tmp_path / "x.pt")
+    assert list(tmp_path.iterdir()) == []  # no temporary left behind

@@ -20,6 +20,7 @@ Files are written atomically (a crash leaves the previous file intact) and read 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -59,6 +60,14 @@ def remove_stale_temporaries(directory: str | os.PathLike) -> list[Path]:
     return removed
 
 
+def _write_errno(directory: Path) -> int:
+    """ENOSPC where the file system holding ``directory`` has no block left, else EIO."""
+    try:
+        return errno.ENOSPC if os.statvfs(directory).f_bavail == 0 else errno.EIO
+    except OSError:
+        return errno.EIO
+
+
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` to a temporary file beside ``path``, then rename over it.
 
@@ -76,9 +85,13 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, RuntimeError) and "write" in str(e):
+            # torch.save reports a failed write (a full disk, a quota) as its stream writer's
+            # RuntimeError: callers handle it as the OSError it is.
+            raise OSError(_write_errno(path.parent), f"could not write {path}: {e}") from e
         raise
     return path
 

@@ -9,7 +9,7 @@ import sys
 
 from deepexplore.rl.config import TrainConfig, parse_net_flag
 from deepexplore.rl.stopping import TrainingInterrupted
-from deepexplore.rl.train import TrainingDiverged, train
+from deepexplore.rl.train import TrainingDiverged, TrainingSaveFailed, train
 from deepexplore.specs import SpecError, parse_bool
 
 
@@ -52,8 +52,8 @@ def main(args) -> int:
     try:
         cfg, given = config_from_args(args)  # a missing --config or bad --net JSON is an error, not a traceback
         train(cfg, resume=args.resume, command=command, overrides=given)
-    except (TrainingInterrupted, TrainingDiverged) as e:
-        print(f"{'error: ' if isinstance(e, TrainingDiverged) else ''}{e}", file=sys.stderr)
+    except (TrainingInterrupted, TrainingDiverged, TrainingSaveFailed) as e:
+        print(f"{'' if isinstance(e, TrainingInterrupted) else 'error: '}{e}", file=sys.stderr)
         return e.exit_code
     except (ValueError, OSError) as e:  # CheckpointError, MapError, SpecError are ValueErrors
         print(f"error: {e}", file=sys.stderr)

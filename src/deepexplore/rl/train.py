@@ -45,11 +45,13 @@ Every hyper-parameter lives in ``TrainConfig``. The run directory (``--run-dir``
 from __future__ import annotations
 
 import dataclasses
+import errno
 import functools
 import json
 import logging
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -126,6 +128,13 @@ class Counters:
 
 
 # ---------------------------------------------------------------------------------- divergence
+class TrainingSaveFailed(Exception):
+    """:func:`train` could not write the run's files (a full disk, a quota, a lost mount); the
+    message says what is intact, where the current weights went instead, and how to go on."""
+
+    exit_code = 1
+
+
 class TrainingDiverged(Exception):
     """:func:`train` stopped at the first non-finite loss, gradient norm or weight, after saving
     the last finite state; ``message`` says what was saved and what to change."""
@@ -258,6 +267,8 @@ class TrainingRun:
         # The last state whose update gave a finite loss (see _guarded): what a diverged run keeps.
         self._verified: dict | None = None
         self._spare: dict | None = None
+        # The counters of the last save that completed (None: none yet, or only before this invocation).
+        self.saved_at: dict | None = dataclasses.asdict(self.counters) if ckpt is not None else None
 
     # ------------------------------------------------------------ opening
     def _net_config(self, ckpt: dict | None) -> tuple[NetConfig | CNNConfig, dict | None]:
@@ -685,14 +696,38 @@ class TrainingRun:
             bc_optimizer=to_device(self.bc_opt.state_dict(), "cpu"),
             counters={**dataclasses.asdict(counters), "train_seconds": now},
             rng={"numpy": json.dumps(self.rng.bit_generator.state), "torch": torch.get_rng_state()}, meta=meta)
-        save_atomic(state, self.ckpt_path)
-        if self.buffer is not None and len(self.buffer):
-            save_atomic({"format": BUFFER_FORMAT, "buffer": self.buffer.state_dict()}, self.buffer_path)
         policy = policy_checkpoint(self.net_config.to_dict(), weights, meta)
-        save_atomic(policy, self.run_dir / "policy.pt")
-        if cfg.snapshots:
-            updates = counters.bc_updates + counters.sac_updates
-            save_atomic(policy, self.run_dir / "snapshots" / f"policy-{updates:07d}.pt")
+        try:
+            save_atomic(state, self.ckpt_path)
+            if self.buffer is not None and len(self.buffer):
+                save_atomic({"format": BUFFER_FORMAT, "buffer": self.buffer.state_dict()}, self.buffer_path)
+            save_atomic(policy, self.run_dir / "policy.pt")
+            if cfg.snapshots:
+                updates = counters.bc_updates + counters.sac_updates
+                save_atomic(policy, self.run_dir / "snapshots" / f"policy-{updates:07d}.pt")
+        except OSError as e:
+            raise TrainingSaveFailed(self._save_failure(e, policy)) from e
+        self.saved_at = dict(dataclasses.asdict(counters))
+
+    def _save_failure(self, error: OSError, policy: dict) -> str:
+        """The message of a save that failed: what is intact (every write is atomic, so the last
+        complete checkpoint is), and a copy of the current policy outside the run directory."""
+        reason = error.strerror or str(error)
+        if error.errno == errno.ENOSPC:
+            reason = f"no space left on the disk holding {self.run_dir}"
+        fallback = Path(tempfile.gettempdir()) / f"deepexplore-{self.run_dir.resolve().name}-policy.pt"
+        try:
+            save_atomic(policy, fallback)
+            copied = f"the current policy was written to {fallback} instead"
+        except OSError as e2:
+            copied = f"the current policy could not be written elsewhere either ({fallback}: {e2.strerror or e2})"
+        if self.saved_at is not None:
+            intact = (f"the last complete checkpoint ({self.ckpt_path}: DAgger iterations "
+                      f"{self.saved_at['dagger_iterations']}, SAC episodes {self.saved_at['sac_episodes']}) is intact")
+        else:
+            intact = "no checkpoint of this run had been written yet"
+        return (f"could not save the run ({reason}; {error}); {intact}, and {copied}. Free space (or fix the cause) "
+                f"and continue with: deepexplore train --run-dir {self.run_dir} --resume")
 
     def close(self) -> None:
         """Flush TensorBoard and log the totals."""
@@ -753,6 +788,9 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
         except TrainingDiverged:
             run.save()  # the last finite state (_guarded went back to it); no evaluation of NaN
             run.close()
+            _shutdown_ray()
+            raise
+        except TrainingSaveFailed:
             _shutdown_ray()
             raise
         # Further signals only set the flag now: the save below must not be cut short.
