@@ -166,3 +166,24 @@ def test_the_shipped_cnn_explores_both_profiles():
     office = load_map("office:2:width_m=24,height_m=16,corridors_x=2,corridors_y=1")
     res = run_episode(office, make_planner("cnn"), PROFILES["large"])
     assert res.success
+
+
+def test_asked_between_nodes_the_planner_keeps_its_goal():
+    """The continuous simulator replans on a timer, mid-edge; the CNN decides at nodes only,
+    as it was taught, and keeps its goal in between while the goal still sees a frontier."""
+    sim = _explored_sim()
+    planner = CNNPlanner.from_policy(CNNPolicy(CNNConfig(**TINY_CNN)))
+    planner.reset(sim)
+    first = planner.plan(sim)
+    goal = planner.goal_node(sim)
+    sim.at_node = False  # as ContinuousExplorer.at_node reads between nodes
+    sim.far_waypoints = True
+
+    def no_decision(*args):
+        raise AssertionError("decided between nodes")
+
+    planner.decide = no_decision
+    assert planner.plan(sim) == goal and first is not None
+    sim.graph.mark_visited(goal)  # the goal sees nothing any more: decide afresh
+    with pytest.raises(AssertionError, match="decided between nodes"):
+        planner.plan(sim)

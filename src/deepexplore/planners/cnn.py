@@ -3,7 +3,8 @@ network reads images of the belief and picks the next waypoint among candidate f
 
 The observation and the candidates are :mod:`deepexplore.graph.belief_image`'s, the network
 :class:`~deepexplore.policy.cnn.CNNPolicy`. Like the frontier planners it decides afresh at
-every node (the previous goal is one of its inputs, so it can keep to it) and returns the first
+every node (the previous goal is one of its inputs, so it can keep to it; asked between nodes, it
+keeps its goal while the goal still sees a frontier) and returns the first
 step of the graph path to the chosen node, or the node itself where the robot drives to any
 node (``sim.far_waypoints``: the continuous simulator, the robot engine). Where no frontier node
 is reachable it returns None, and the episode core's rescue takes over as for every planner.
@@ -105,6 +106,13 @@ class CNNPlanner:
 
     def plan(self, sim: PlannerView) -> int | None:
         dist, pred = sim.graph.shortest_paths(sim.current)
+        goal = self.goal_node(sim)
+        if goal is not None and not getattr(sim, "at_node", True) and np.isfinite(dist[goal]) and (
+                sim.graph.utility[goal] > 0 or sim.graph.visible_frontiers[goal] > 0):
+            # Asked mid-edge (the continuous simulator replans on a timer): it was taught to
+            # decide at nodes, so it keeps its goal until the next one while the goal still sees
+            # a frontier.
+            return goal if getattr(sim, "far_waypoints", False) else first_step_towards(pred, sim.current, goal)
         decision = self.decide(sim, dist)
         if decision is None:
             self._goal_key = None
