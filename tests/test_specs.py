@@ -220,3 +220,21 @@ def test_map_specs_through_the_grammar():
         load_map("generated:3:=4")
     with pytest.raises(MapError, match="not an integer"):
         load_map("generated:3,clutter=0")
+
+
+@pytest.mark.parametrize(("text", "kind", "sizes", "expected"), [
+    ("320,240", int, (2,), (320, 240)),
+    (" -1 , 5 ", int, (2,), (-1, 5)),
+    ("1.5,2", int, (2,), None),          # a cell is a whole number
+    ("1.5,-2", float, (2,), (1.5, -2.0)),
+    ("1,2,0.5", float, (2, 3), (1.0, 2.0, 0.5)),
+    ("1,2,3", float, (2,), None),
+    ("nan,1", float, (2,), None),
+    ("inf,1", float, (2,), None),
+    ("1", float, (2,), None),
+    ("", float, (2,), None),
+    ("a,b", float, (2,), None),
+])
+def test_one_point_parser_for_every_flag_and_parameter(text, kind, sizes, expected):
+    from deepexplore.specs import parse_point
+    assert parse_point(text, kind, sizes) == expected

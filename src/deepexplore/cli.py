@@ -12,19 +12,18 @@ from pathlib import Path
 
 from deepexplore.config import PROFILES
 from deepexplore.runtime import configure_allocator
-from deepexplore.specs import split_specs
+from deepexplore.specs import parse_point, split_specs
 
 
 def _parse_start(text: str | None) -> tuple[int, int] | None:
     if text is None:
         return None
     from deepexplore.maps import MapError
-    try:
-        x, y = (int(v) for v in text.split(","))
-    except ValueError:
+    point = parse_point(text, int)
+    if point is None:
         # A MapError, so that cmd_explore reports it like every other bad input (exit code 2).
-        raise MapError(f"--start must be X,Y in cells (e.g. --start 320,240), got {text!r}") from None
-    return x, y
+        raise MapError(f"--start must be X,Y in cells (e.g. --start 320,240), got {text!r}")
+    return point
 
 
 def _int_or_none(text: str) -> int | None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ast
 import inspect
+import math
 import re
 import typing
 from dataclasses import dataclass
@@ -188,6 +189,25 @@ def parse_bool(text: str) -> bool:
     if value is None:
         raise SpecError(text, "is not true or false", form=BOOL_FORM)
     return value
+
+
+def parse_point(text: str, kind: type = float, sizes: tuple[int, ...] = (2,)) -> tuple | None:
+    """``"A,B"`` (or as many comma-separated numbers as ``sizes`` allows) -> a tuple of finite
+    numbers of ``kind`` (``int``: whole numbers only), or None where ``text`` is no such point.
+
+    The one parser of the command line's and the parameters' points (``--start X,Y``, ``--pose
+    X,Y[,YAW]``, ``~start``, ``~pad``); each caller words its own error, naming its flag."""
+    if not isinstance(text, str):
+        return None
+    values = []
+    for part in text.split(","):
+        try:
+            values.append(kind(part.strip()))
+        except ValueError:
+            return None
+    if len(values) not in sizes or not all(math.isfinite(v) for v in values):
+        return None
+    return tuple(values)
 
 
 def parse_literal(raw: str) -> Any:

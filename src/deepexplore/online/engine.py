@@ -67,6 +67,7 @@ from deepexplore.sensing.raycast import segment_clear
 from deepexplore.sensing.reach import edge_cells, grid_path, grid_reach, nearest_target
 from deepexplore.sim.explorer import Explorer, lattice_spacing
 from deepexplore.sim.stepper import decide
+from deepexplore.specs import parse_point
 
 #: Planners that read the ground truth (their class says ``privileged = True``): a robot has
 #: none, so the engine refuses them.
@@ -338,11 +339,8 @@ class _Track:
 
 def parse_pose(text: str) -> tuple[float, ...]:
     """``"X,Y[,YAW]"`` (metres, radians) -> a pose tuple; a ValueError names the form."""
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+    values = parse_point(text, float, (2, 3))
+    if values is None:
         raise ValueError(f"pose {text!r} is not X,Y or X,Y,YAW (metres in the map frame, yaw in radians), "
                          f"e.g. --pose 1.5,-2.0")
     return values

@@ -17,7 +17,7 @@ from typing import Any, TypeVar, get_type_hints
 from deepexplore.config import PROFILES
 from deepexplore.online.engine import PRIVILEGED_PLANNERS, EngineConfig
 from deepexplore.planners import PLANNERS, parse_planner_spec
-from deepexplore.specs import BOOL_WORDS
+from deepexplore.specs import BOOL_WORDS, parse_point
 
 Getter = Callable[[str, Any], Any]
 T = TypeVar("T", bound="_Params")
@@ -262,20 +262,17 @@ class BridgeParams(_Params):
     def start_xy(self) -> tuple[float, float] | None:
         if not self.start:
             return None
-        try:
-            x, y = (float(v) for v in self.start.split(","))
-        except ValueError:
-            raise ParamError(f"~start must be X,Y in metres in the map frame (e.g. -1.0,0.5), "
-                             f"got {self.start!r}") from None
-        if not (math.isfinite(x) and math.isfinite(y)):
-            raise ParamError(f"~start must be finite, got {self.start!r}")
-        return x, y
+        point = parse_point(self.start, float)
+        if point is None:
+            raise ParamError(f"~start must be X,Y in metres in the map frame, finite (e.g. -1.0,0.5), "
+                             f"got {self.start!r}")
+        return point
 
     def pad_cells(self) -> tuple[int, int]:
-        try:
-            r, c = (int(v) for v in self.pad.split(","))
-        except ValueError:
-            raise ParamError(f"~pad must be ROWS,COLS (whole cells >= 0, e.g. 5,3), got {self.pad!r}") from None
+        point = parse_point(self.pad, int)
+        if point is None:
+            raise ParamError(f"~pad must be ROWS,COLS (whole cells >= 0, e.g. 5,3), got {self.pad!r}")
+        r, c = point
         if r < 0 or c < 0:
             raise ParamError(f"~pad must be >= 0 cells, got {self.pad!r}")
         return r, c
