@@ -7,15 +7,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import resource
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
 
+from _capped import run_capped
 from deepexplore.online.engine import (
     MAX_PLANNING_CELLS,
     EngineConfig,
@@ -23,15 +19,6 @@ from deepexplore.online.engine import (
 )
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
 from deepexplore.sensing.occupancy import GridError, OccupancyGrid, PlanningFrame, planning_belief, resample
-
-MEMORY_CAP = 4 * 2**30  # as tests/test_hostile_inputs.py: a bound that fails dies here, not the machine
-
-
-def run_capped(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    def cap() -> None:
-        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          timeout=timeout, preexec_fn=cap, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def room_grid(size: int = 200, known: int = 40, resolution: float = 0.05) -> OccupancyGrid:

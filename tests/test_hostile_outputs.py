@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import textwrap
@@ -18,19 +17,12 @@ from pathlib import Path
 import pytest
 
 import deepexplore.bench.runner as runner
+from _capped import run_capped
 from deepexplore.bench import partial_path, run_benchmark
 from deepexplore.bench.records import RecordLog, RecordLogBusy, record_problem, saved_pairs
 from deepexplore.cli import main
 
 FAST = ["--maps", "generated", "--n", "2", "--planners", "nearest", "--max-steps", "5"]
-MEMORY_CAP = 4 * 2**30  # as tests/test_hostile_inputs.py: a bound that fails dies here, not the machine
-
-
-def run_capped(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    def cap() -> None:
-        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          timeout=timeout, preexec_fn=cap, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def no_episodes(monkeypatch):
