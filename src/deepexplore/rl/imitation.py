@@ -180,9 +180,9 @@ class ImitationDataset:
             if n == 0:
                 continue
             obs, labels, probs = source.draw(n, rng)
-            if shift and not is_image_record(obs[0]):
-                obs = [shifted(o, rng) for o in obs]
             images = is_image_record(obs[0])  # the CNN's belief images, else graphs
+            if shift and not images:
+                obs = [shifted(o, rng) for o in obs]
             batch = collate_images(obs) if images else collate(obs, OBS_KEYS)
             label_tensor = torch.tensor(labels, dtype=torch.int64)
             if all(p is None for p in probs):
