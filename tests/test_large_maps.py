@@ -11,7 +11,8 @@ from scipy.sparse.csgraph import breadth_first_order
 
 from deepexplore.config import LARGE, PROFILES, SMALL, SimConfig, profile_names
 from deepexplore.maps import GENERATORS, MapError, list_map_specs, load_map
-from deepexplore.maps.large import _lattice_pairs, generate_forest, generate_office
+from deepexplore.maps.forest import generate_forest
+from deepexplore.maps.office import _lattice_pairs, generate_office
 
 EIGHT = np.ones((3, 3), dtype=bool)
 

@@ -4,7 +4,8 @@ Command lines and configs pass strings, so every way to get a map goes through h
 
 - ``generated:SEED`` / ``generated:SEED:key=value,...`` — :func:`generate_dungeon` with knobs
 - ``office:SEED[:knobs]`` / ``forest:SEED[:knobs]`` — the large-scale generators of
-  :mod:`deepexplore.maps.large` (0.4 m cells; use them with the ``large`` profile)
+  :mod:`deepexplore.maps.office` and :mod:`deepexplore.maps.forest` (0.4 m cells; use them with
+  the ``large`` profile)
 - ``path/to/map.png`` — a Dungeon PNG; ``path/to/map.yaml`` (``.yml``) — a ROS map_server map
 
 Sets (:func:`list_map_specs`): ``generated`` (needs n), ``generated:A-B`` (inclusive range),
@@ -24,11 +25,12 @@ from typing import Any, Callable
 
 import yaml
 
+from deepexplore.maps.forest import generate_forest
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap, MapError
 from deepexplore.maps.knobs import parse_knob
-from deepexplore.maps.large import generate_forest, generate_office
 from deepexplore.maps.loaders import DIRECTORY_HINT, load_dungeon_png, load_ros_map
+from deepexplore.maps.office import generate_office
 from deepexplore.specs import Spec, SpecError, parse_spec, spec_name
 
 # Spec prefix -> generator. A generator is called as ``fn(seed, **knobs)`` and must return a
@@ -36,8 +38,8 @@ from deepexplore.specs import Spec, SpecError, parse_spec, spec_name
 #     GENERATORS["mine"] = generate_mine
 GENERATORS: dict[str, Callable[..., GridMap]] = {
     "generated": generate_dungeon,
-    "office": generate_office,   # large.py: 130 m x 100 m office floor, 0.4 m cells
-    "forest": generate_forest,   # large.py: 150 m x 150 m forest, 0.4 m cells
+    "office": generate_office,   # office.py: 130 m x 100 m office floor, 0.4 m cells
+    "forest": generate_forest,   # forest.py: 150 m x 150 m forest, 0.4 m cells
 }
 
 MAP_SUFFIXES = (".png", ".yaml", ".yml")
