@@ -698,7 +698,8 @@ def test_a_closed_terminal_stops_training_as_sigterm_does():
     import os
     import signal
 
-    from deepexplore.rl.stopping import StopSignals, TrainingInterrupted
+    from deepexplore.rl.train import TrainingInterrupted
+    from deepexplore.signals import StopSignals
 
     with StopSignals().installed() as stop:
         os.kill(os.getpid(), signal.SIGHUP)

@@ -443,6 +443,7 @@ def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], plann
     import signal
 
     from deepexplore.bench.records import saved_pairs
+    from deepexplore.signals import exit_code_of
 
     signum = int(getattr(e, "signum", signal.SIGINT))
     wanted = {(m, p) for m in specs for p in planners}
@@ -453,7 +454,7 @@ def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], plann
     else:
         print(f"interrupted ({name}): {len(saved_pairs(log) & wanted)} of {len(wanted)} episodes saved to {log}; "
               "rerun the same command to resume", file=sys.stderr)
-    return 128 + signum
+    return exit_code_of(signum)
 
 
 def _log_write_failed(e: OSError, specs: list[str], planners: list[str]) -> int:
@@ -472,10 +473,11 @@ def _log_write_failed(e: OSError, specs: list[str], planners: list[str]) -> int:
 def cmd_benchmark(args) -> int:
     from concurrent.futures.process import BrokenProcessPool
 
-    from deepexplore.bench import interrupts_raise, run_benchmark
+    from deepexplore.bench import run_benchmark
     from deepexplore.bench.cluster import ClusterError
     from deepexplore.bench.records import RecordLogWriteError, hold
     from deepexplore.maps import MapError
+    from deepexplore.signals import interrupts_raise
 
     if args.address is not None and args.workers is not None:
         print(f"error: --workers {args.workers} sets local worker processes; with --address the cluster's CPUs "

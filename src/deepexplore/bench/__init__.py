@@ -2,11 +2,9 @@
 
 from deepexplore.bench.records import RecordLog, is_error, partial_path
 from deepexplore.bench.runner import (
-    Interrupted,
     coverage_curves,
     format_coverage_table,
     format_table,
-    interrupts_raise,
     plot,
     plot_coverage,
     run_benchmark,
@@ -15,6 +13,5 @@ from deepexplore.bench.runner import (
     write_json,
 )
 
-__all__ = ["Interrupted", "RecordLog", "coverage_curves", "format_coverage_table", "format_table",
-           "interrupts_raise", "is_error", "partial_path", "plot", "plot_coverage", "run_benchmark", "summarize",
-           "write_csv", "write_json"]
+__all__ = ["RecordLog", "coverage_curves", "format_coverage_table", "format_table", "is_error", "partial_path",
+           "plot", "plot_coverage", "run_benchmark", "summarize", "write_csv", "write_json"]

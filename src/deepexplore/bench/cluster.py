@@ -32,19 +32,17 @@ import copy
 import dataclasses
 import hashlib
 import os
-import signal
 import socket
 import tempfile
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from deepexplore.bench.jobs import STOP_SIGNALS
 from deepexplore.maps import GridMap, load_map
 from deepexplore.maps.spec import GENERATORS
+from deepexplore.signals import Interrupted, handlers_kept, received_signal
 from deepexplore.specs import spec_name
 
 if TYPE_CHECKING:
@@ -83,21 +81,17 @@ def connect(address: str) -> bool:
         raise ClusterError(f"--address {address!r} is not a Ray address; give HOST:PORT of the cluster's head "
                            "(what `ray start --head` prints) or auto")
     check_address(address)
-    main = threading.current_thread() is threading.main_thread()
-    handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS} if main else {}
-    try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    except (ConnectionError, RuntimeError, ValueError) as e:
-        where = "on this machine" if address == "auto" else f"at {address}"
-        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ClusterError(
-            f"could not join a Ray cluster {where} ({why}); where none runs, start one with `ray start --head` "
-            "(and `ray start --address HEAD:PORT` on each other node), then give --address HEAD:PORT, or auto on "
-            "a node of the cluster; every node needs this Ray version and deepexplore (docs/cluster.md)") from None
-    finally:
-        for s, h in handlers.items():
-            if h is not None:  # None: a handler set outside Python, which cannot be put back from here
-                signal.signal(s, h)
+    with handlers_kept():
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            where = "on this machine" if address == "auto" else f"at {address}"
+            why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ClusterError(
+                f"could not join a Ray cluster {where} ({why}); where none runs, start one with `ray start --head` "
+                "(and `ray start --address HEAD:PORT` on each other node), then give --address HEAD:PORT, or auto "
+                "on a node of the cluster; every node needs this Ray version and deepexplore (docs/cluster.md)"
+            ) from None
     return True
 
 
@@ -215,7 +209,7 @@ def ray_episodes(jobs: list[Job], address: str, run_job: Callable[..., dict] | N
     ``bench.jobs.run_job``; tests hand in their own). Closing the generator early cancels every
     task still queued or running.
     """
-    from deepexplore.bench.jobs import Interrupted, error_record, received_signal
+    from deepexplore.bench.jobs import error_record
     from deepexplore.bench.jobs import run_job as _run_job
 
     if not jobs:  # everything resumed from the record log: no need of the cluster

@@ -4,18 +4,14 @@
 A :class:`Job` names one planner on one map with the run's settings; :func:`run_job` plays it
 through the one entry point of an episode (:func:`deepexplore.online.closedloop.run_episode`)
 and returns its flat record, or an error record (:func:`error_record`) when the map or the
-planner fails, so that one bad map does not end a run. :func:`interrupts_raise` turns SIGINT,
-SIGTERM and SIGHUP into :class:`Interrupted` while a run is on.
+planner fails, so that one bad map does not end a run. SIGINT, SIGTERM and SIGHUP while a run
+is on: :func:`deepexplore.signals.interrupts_raise`.
 """
 
 from __future__ import annotations
 
 import os
-import signal
-import threading
 import traceback
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,8 +26,7 @@ from deepexplore.planners import make_planner
 from deepexplore.runtime import configure_allocator
 from deepexplore.sim.episode import make_explorer
 
-__all__ = ["Interrupted", "Job", "error_record", "init_worker", "interrupts_raise", "received_signal",
-           "run_job", "trajectory_on_map"]
+__all__ = ["Job", "error_record", "init_worker", "run_job", "trajectory_on_map"]
 
 
 @dataclass(frozen=True)
@@ -48,59 +43,6 @@ class Job:
     @property
     def key(self) -> tuple[str, str]:
         return self.map_spec, self.planner
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT, SIGTERM or SIGHUP during a benchmark (a KeyboardInterrupt, so ``except Exception``
-    lets it by)."""
-
-    def __init__(self, signum: int = signal.SIGINT) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-#: The signals that stop a benchmark cleanly (SIGHUP where the platform has it).
-STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
-
-
-@contextmanager
-def interrupts_raise() -> Iterator[None]:
-    """Within the block, SIGINT, SIGTERM and SIGHUP (:data:`STOP_SIGNALS`) raise
-    :class:`Interrupted` in the main thread.
-
-    SIGTERM's default, and SIGHUP's (the terminal or ssh session closed), would end the process
-    on the spot, leaving the workers orphaned and nothing said; raising lets ``run_benchmark``
-    stop its workers and the caller report what was saved. A second signal while that cleanup
-    runs is ignored, so it cannot cut the cleanup short with a second traceback. The previous
-    handlers come back on exit; a signal ignored on entry stays ignored.
-    """
-    def handler(signum, frame):
-        for s in STOP_SIGNALS:
-            signal.signal(s, signal.SIG_IGN)
-        _received[:] = [signum]
-        raise Interrupted(signum)
-
-    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
-        yield
-        return
-    # A signal the parent set to be ignored (e.g. SIGINT for a background job) stays ignored.
-    before = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
-    _received.clear()
-    try:
-        yield
-    finally:
-        _received.clear()  # read inside the block only: a later run must not inherit this one's signal
-        for s, h in before.items():
-            signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
-
-
-_received: list[int] = []  # the signal interrupts_raise's handler last turned into Interrupted
-
-
-def received_signal() -> int | None:
-    """The signal that interrupted the benchmark, if one did: what Ray's blocking calls lose when
-    they turn :class:`Interrupted` into a plain KeyboardInterrupt (see ``bench.cluster``)."""
-    return _received[0] if _received else None
 
 
 def init_worker() -> None:

@@ -18,10 +18,8 @@ are written atomically (:mod:`deepexplore.outputs`).
 from __future__ import annotations
 
 import csv
-import ctypes
 import json
 import os
-import signal
 import sys
 import time
 from collections.abc import Iterator
@@ -32,12 +30,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deepexplore.bench.jobs import (  # noqa: F401  (Interrupted, interrupts_raise, received_signal, trajectory_on_map: the harness's API)
-    Interrupted,
+from deepexplore.bench.jobs import (  # noqa: F401  (trajectory_on_map: the harness's API)
     Job,
     error_record,
-    interrupts_raise,
-    received_signal,
     trajectory_on_map,
 )
 from deepexplore.bench.jobs import init_worker as _init_worker
@@ -48,6 +43,7 @@ from deepexplore.maps import load_map
 from deepexplore.online.engine import privileged
 from deepexplore.outputs import atomic_output, write_text_atomic
 from deepexplore.planners import check_planner_motion, make_planner
+from deepexplore.signals import worker_signals
 from deepexplore.sim.explorer import check_profile_fits
 
 # Record keys holding per-step lists: left out of CSV; JSON leaves out the trajectories (tens
@@ -78,25 +74,10 @@ def check_episode_count(maps: int, planners: int, offset: int = 0) -> None:
 
 
 def _init_pool_worker(main_pid: int) -> None:
-    """A worker process: the main process alone handles interrupts, and stops the workers.
-
-    Forked workers inherit the main process's handlers: SIGINT (Ctrl-C reaches the whole
-    process group) is ignored and SIGTERM ends the worker at once. On Linux the worker also
-    gets SIGTERM when the main process dies, even by SIGKILL, so no worker outlives it.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
-        except (OSError, AttributeError):  # no prctl: the main process's shutdown still stops the workers
-            pass
-        if os.getppid() != main_pid:  # the main process died before prctl took effect
-            os._exit(1)
+    """A worker process of the local pool: the main process alone handles interrupts, and stops
+    the workers (:func:`deepexplore.signals.worker_signals`); then one core per worker."""
+    worker_signals(main_pid)
     _init_worker()
-
-
-PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
 
 
 def worker_count(workers: int, jobs: int) -> int:

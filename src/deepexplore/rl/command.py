@@ -8,8 +8,7 @@ import dataclasses
 import sys
 
 from deepexplore.rl.config import TrainConfig, parse_net_flag
-from deepexplore.rl.stopping import TrainingInterrupted
-from deepexplore.rl.train import TrainingDiverged, TrainingSaveFailed, train
+from deepexplore.rl.train import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed, train
 from deepexplore.specs import SpecError, parse_bool
 
 

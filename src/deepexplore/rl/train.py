@@ -18,7 +18,7 @@ One invocation is a :class:`TrainingRun`, whose methods are the phases, in the o
 5. ``save()``: every ``checkpoint_minutes``, after the imitation phase and at the end.
 
 Beside it: ``rl/evaluation.py`` (the greedy episodes of evaluation and the nearest baseline),
-``rl/stopping.py`` (the signals) and ``rl/command.py`` (the command line).
+``rl/command.py`` (the command line); the signals' handler is :mod:`deepexplore.signals`'s.
 
 SIGINT, SIGTERM and SIGHUP (:class:`StopSignals`, installed by :func:`train`) stop a run within
 seconds: the handler only records the signal; the loops check it between episodes and between
@@ -87,9 +87,9 @@ from deepexplore.rl.evaluation import baseline_distances, evaluate
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
 from deepexplore.rl.sac import SAC, SACConfig
-from deepexplore.rl.stopping import StopSignals, TrainingInterrupted
 from deepexplore.rl.workers import RolloutWorker
 from deepexplore.runtime import configure_allocator
+from deepexplore.signals import StopSignals, exit_code_of
 
 log = logging.getLogger("deepexplore.train")
 
@@ -127,7 +127,16 @@ class Counters:
     evals: int = 0
 
 
-# ---------------------------------------------------------------------------------- divergence
+# ---------------------------------------------------------------------------------- outcomes
+class TrainingInterrupted(Exception):
+    """:func:`train` stopped by a signal after saving; ``message`` says what was saved."""
+
+    def __init__(self, signal_name: str, message: str) -> None:
+        super().__init__(message)
+        self.signal_name = signal_name
+        self.exit_code = exit_code_of(signal_name)  # the shell's code for "killed by it"
+
+
 class TrainingSaveFailed(Exception):
     """:func:`train` could not write the run's files (a full disk, a quota, a lost mount); the
     message says what is intact, where the current weights went instead, and how to go on."""
