@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             first_done = watch.first_done
             waypoints = watch.waypoints
             mission_s = watch.now()
-        flaps = sum(1 for a, b in zip(states, states[1:]) if a[1] == "done" and b[1] != "done")
+        flaps = sum(1 for a, b in zip(states, states[1:], strict=False) if a[1] == "done" and b[1] != "done")
         record = {"map": args.map, "planner": args.planner, "speed": args.speed, "extra": extra, "end": end,
                   "first_done": first_done, "explored_end": bridge.get("explored"),
                   "distance_end_m": bridge.get("distance_m"), "flaps": flaps, "transitions": states,

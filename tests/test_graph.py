@@ -520,6 +520,43 @@ def test_path_distance_caps_unreachable_nodes():
     g.rebuild_all(belief, FrontierMap(belief, 4))
     dist, _ = g.shortest_paths(int(g.index_of_key[g.extra_key]))
     from deepexplore.graph.informative import node_features
-    f = node_features(g.coords[: g.n], g.utility[: g.n], g.visited, dist, g.config)[:, 4]
+    feats = node_features(g.coords[: g.n], g.utility[: g.n], g.visited, dist, g.config, np.full(g.n, np.inf))
+    f = feats[:, 4]
     assert np.isinf(dist).any() and (f[np.isinf(dist)] == PATH_DISTANCE_CAP).all()
     assert (f[np.isfinite(dist)] < PATH_DISTANCE_CAP).all()
+    # No reachable frontier candidate: every node's cost-to-go is the cap.
+    assert (feats[:, 5] == PATH_DISTANCE_CAP).all()
+
+
+def test_frontier_cost_to_go_feature_is_the_utility_planners_objective():
+    """The sixth feature: each node's least path length to a reachable frontier candidate minus
+    the candidate's frontier length over COST_PER_FRONTIER_CELL, over coord_scale. From the
+    robot's node it is utility's objective: its best target's cost, and the next step the utility
+    planner takes is a neighbour with the least edge + cost-to-go."""
+    from deepexplore.graph.informative import COST_PER_FRONTIER_CELL, frontier_gain
+    from deepexplore.planners.utility import UtilityFrontierPlanner
+
+    sim = Explorer(generate_dungeon(4))
+    random_walk(sim, np.random.default_rng(4), 25)
+    g, cfg = sim.graph, sim.config
+    obs = sim.observation()
+    f = obs["node_features"][:, NODE_FEATURES.index("frontier_cost_to_go")].astype(np.float64)
+    dist, _ = g.shortest_paths(sim.current)
+    cand = sim.frontier_candidates(np.isfinite(dist))
+    assert len(cand) > 3
+    offset = -frontier_gain(g, cand) * sim.frontiers.block / COST_PER_FRONTIER_CELL
+    # The brute-force minimum over candidates, from every node.
+    from scipy.sparse.csgraph import dijkstra
+    d = dijkstra(g.adjacency(), directed=True, indices=cand)  # (C, n)
+    want = np.clip((d + offset[:, None]).min(axis=0) / cfg.coord_scale, -PATH_DISTANCE_CAP, PATH_DISTANCE_CAP)
+    np.testing.assert_allclose(f, want, rtol=1e-5, atol=1e-6)
+    # The utility planner's best target costs potential_scale x the robot's cost-to-go.
+    planner = UtilityFrontierPlanner()
+    planner.reset(sim)
+    ranked, dist, _ = planner.ranked_targets(sim)
+    best = int(ranked[0])
+    best_cost = dist[best] - frontier_gain(g, np.array([best]))[0] * sim.frontiers.block / COST_PER_FRONTIER_CELL
+    robot_ctg = (d[:, sim.current] + offset).min()
+    assert best_cost == pytest.approx(robot_ctg)
+    # The features of the frontier candidates themselves never exceed their own offset.
+    assert (f[cand] <= offset / cfg.coord_scale + 1e-6).all()

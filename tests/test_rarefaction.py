@@ -11,6 +11,7 @@ import torch
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph import InformativeGraph
+from deepexplore.graph.informative import NODE_FEATURES
 from deepexplore.graph.observation import to_tensors
 from deepexplore.graph.rarefaction import SparseGraph, rarefy
 from deepexplore.maps import generate_dungeon
@@ -264,7 +265,8 @@ def test_no_utility_gives_robot_only():
     assert isinstance(sg, SparseGraph) and sg.nodes.tolist() == [0] and sg.current == 0
     assert sg.neighbor_mask.sum() == 1 and sg.edges().shape == (0, 2)
     obs = sg.observation(g)
-    assert obs["node_features"].shape == (1, 5) and obs["node_features"][0, 4] == 0  # its own path length
+    assert obs["node_features"].shape == (1, len(NODE_FEATURES))
+    assert obs["node_features"][0, 4] == 0  # its own path length
 
 
 def test_bad_arguments():

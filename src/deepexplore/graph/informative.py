@@ -10,15 +10,31 @@ from deepexplore.graph.lattice import Box, LatticeGraph
 from deepexplore.sensing.frontiers import FrontierMap
 
 #: Columns of a policy observation's ``node_features``. The first four are the paper's node
-#: (x, y, utility u, guidepost g); the fifth, the graph path length from the robot's node, is
-#: ours. A network reads the first ``NetConfig.input_dim`` of them, so models trained on the
-#: paper's four features run unchanged. Why the fifth: the teacher planners rank frontier nodes
-#: by path length, which a 6-layer neighbour-attention encoder can only estimate from the
-#: coordinates; behaviour cloning disagreed with its teacher on 12-15 % of the states.
-NODE_FEATURES: tuple[str, ...] = ("x", "y", "utility", "guidepost", "path_distance")
+#: (x, y, utility u, guidepost g); the fifth and sixth are ours. A network reads the first
+#: ``NetConfig.input_dim`` of them, so models trained on fewer features run unchanged.
+#:
+#: - ``path_distance``, the graph path length from the robot's node. The teacher planners
+#:   rank frontier nodes by path length, which a 6-layer neighbour-attention encoder can only
+#:   estimate from the coordinates; behaviour cloning disagreed with its teacher on 12-15 % of
+#:   the states without it.
+#: - ``frontier_cost_to_go``, each node's least cost to a frontier candidate under the
+#:   cost-utility trade-off of explore_lite (:data:`COST_PER_FRONTIER_CELL`): path length
+#:   to the candidate minus the candidate's visible frontier length over that trade-off. A
+#:   policy chooses among the robot's neighbours; which neighbour leads to the best frontier
+#:   of the whole graph is a global question that neighbour attention over the rarefied graph
+#:   answered for only 88-93 % of the states of a utility teacher (and 25-53 % of a
+#:   hierarchical one). With the field, the next step towards that frontier is the neighbour
+#:   with the least edge + cost-to-go; the policy still weighs it against everything else it
+#:   reads.
+NODE_FEATURES: tuple[str, ...] = ("x", "y", "utility", "guidepost", "path_distance", "frontier_cost_to_go")
 #: Path lengths are divided by ``coord_scale`` like the coordinates and capped here (4 map
-#: widths); nodes the robot cannot reach get the cap.
+#: widths); nodes the robot cannot reach get the cap. The cost-to-go is clipped to
+#: [-cap, cap], and is the cap where no candidate is reachable.
 PATH_DISTANCE_CAP = 4.0
+#: Path length (in cells or pixels) that one cell of visible frontier is worth in the
+#: cost-to-go feature: explore_lite's default potential_scale 3 against gain_scale 1, the
+#: ``utility`` planner's.
+COST_PER_FRONTIER_CELL = 3.0
 #: The coordinate box of the small profile's 640 x 480 maps in feature units (x / 640,
 #: y / 640). The large profile's 130 m x 100 m floors (325 x 250 cells / 400) fit inside it.
 COORD_BOX: tuple[float, float] = (1.0, 0.75)
@@ -36,14 +52,49 @@ def shift_range(xy: np.ndarray, box: tuple[float, float] = COORD_BOX) -> tuple[n
     return -np.maximum(lo, 0.0), np.maximum(np.asarray(box, dtype=np.float64) - hi, 0.0)
 
 
+def frontier_candidates(graph: InformativeGraph, current: int, reachable: np.ndarray | None = None) -> np.ndarray:
+    """Nodes worth going to: utility > 0, else (to finish off) any node still seeing a frontier.
+
+    The fallback matters only at the very end, when the last few unknown pockets are seen by
+    fewer frontier blocks than the utility threshold but the done criterion is not yet met.
+    ``reachable`` (a node mask) restricts both tiers, so that unreachable utility never hides
+    reachable frontiers. The robot's own node (``current``) is never a candidate.
+    """
+    ok = np.ones(graph.n, dtype=bool) if reachable is None else np.asarray(reachable, dtype=bool).copy()
+    ok[current] = False
+    cand = ok & (graph.utility[: graph.n] > 0)
+    if not cand.any():
+        cand = ok & (graph.visible_frontiers[: graph.n] > 0)
+    return np.nonzero(cand)[0]
+
+
+def frontier_gain(graph: InformativeGraph, nodes: np.ndarray) -> np.ndarray:
+    """Frontier blocks that ``nodes`` see: their utility, or where that is 0 (the finishing
+    tier of :func:`frontier_candidates`) every visible frontier block."""
+    u = graph.utility[nodes]
+    return np.where(u > 0, u, graph.visible_frontiers[nodes])
+
+
+def frontier_cost_to_go(graph: InformativeGraph, current: int, reachable: np.ndarray) -> np.ndarray:
+    """(n,) every node's least ``d(node, c) - gain_c * frontier_block / COST_PER_FRONTIER_CELL``
+    over the frontier candidates c that the robot at ``current`` can reach (``reachable``);
+    inf where there is none. Lengths in cells (pixels on the small profile)."""
+    cand = frontier_candidates(graph, current, reachable)
+    start = np.full(graph.n, np.inf)
+    start[cand] = -frontier_gain(graph, cand).astype(np.float64) * graph.config.frontier_block / COST_PER_FRONTIER_CELL
+    return graph.cost_to_go(start)
+
+
 def node_features(coords: np.ndarray, utility: np.ndarray, visited: np.ndarray, path_length: np.ndarray,
-                  config: SimConfig) -> np.ndarray:
-    """(N, 5) float32 policy features of N nodes (see :data:`NODE_FEATURES`), normalised."""
+                  config: SimConfig, cost_to_go: np.ndarray) -> np.ndarray:
+    """(N, 6) float32 policy features of N nodes (see :data:`NODE_FEATURES`), normalised."""
     feats = np.empty((len(coords), len(NODE_FEATURES)), dtype=np.float32)
     feats[:, :2] = coords / config.coord_scale
     feats[:, 2] = utility / config.utility_scale
     feats[:, 3] = visited
     feats[:, 4] = np.minimum(np.asarray(path_length, dtype=np.float64) / config.coord_scale, PATH_DISTANCE_CAP)
+    feats[:, 5] = np.clip(np.asarray(cost_to_go, dtype=np.float64) / config.coord_scale, -PATH_DISTANCE_CAP,
+                          PATH_DISTANCE_CAP)  # inf (nothing reachable) -> the cap
     return feats
 
 

@@ -271,6 +271,35 @@ def path_lengths(indptr, indices, lengths, source):
 
 
 @nb.njit(cache=True, nogil=True)
+def path_lengths_from(indptr, indices, lengths, start):
+    """Multi-source Dijkstra: for every node, the least ``start[s] + d(s, node)`` over the
+    sources s (the nodes whose ``start`` is finite; it may be negative), over a CSR
+    edge-length matrix; inf where no source reaches. On the symmetric graphs of this package
+    ``d(s, node) = d(node, s)``, so this is each node's cost-to-go to its best source."""
+    n = indptr.shape[0] - 1
+    dist = start.copy()
+    done = np.zeros(n, dtype=np.bool_)
+    heap_d = np.empty(indices.shape[0] + n + 1, dtype=np.float64)
+    heap_v = np.empty(indices.shape[0] + n + 1, dtype=np.int32)
+    size = 0
+    for s in range(n):
+        if np.isfinite(start[s]):
+            size = _heap_push(heap_d, heap_v, size, start[s], s)
+    while size > 0:
+        d, u, size = _heap_pop(heap_d, heap_v, size)
+        if done[u]:
+            continue
+        done[u] = True
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            nd = d + lengths[e]
+            if nd < dist[v]:
+                dist[v] = nd
+                size = _heap_push(heap_d, heap_v, size, nd, v)
+    return dist
+
+
+@nb.njit(cache=True, nogil=True)
 def _bucket_grid(coords, n, in_pool, bucket):
     """Square buckets of ``bucket`` cells over the pool's bounding box, by counting sort:
     (x_lo, y_lo, nbx, nby, start, items), bucket b holding ``items[start[b]:start[b + 1]]``

@@ -299,6 +299,12 @@ class LatticeGraph:
         indptr, indices, lengths = kernels.edge_csr(self.knn, self.edge_ok, self.coords, self.n, self._back)
         return kernels.path_lengths(indptr, indices, lengths, source)
 
+    def cost_to_go(self, start: np.ndarray) -> np.ndarray:
+        """(n,) each node's least ``start[s] + d(node, s)`` over the nodes s with a finite
+        ``start`` (``kernels.path_lengths_from``); inf where none is reachable."""
+        indptr, indices, lengths = kernels.edge_csr(self.knn, self.edge_ok, self.coords, self.n, self._back)
+        return kernels.path_lengths_from(indptr, indices, lengths, np.asarray(start, dtype=np.float64))
+
     def out_neighbours(self, i: int) -> np.ndarray:
         """Nodes that node ``i`` has an edge to (itself included: "stay"), in slot order, then
         the anchors whose reverse edges start at ``i``."""

@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from deepexplore.config import SimConfig
-from deepexplore.graph.informative import InformativeGraph, node_features
+from deepexplore.graph.informative import InformativeGraph, frontier_cost_to_go, node_features
 from deepexplore.graph.observation import GraphObs
 from deepexplore.sensing.raycast import segment_clear, segments_clear
 
@@ -337,13 +337,14 @@ class SparseGraph:
         """The same observation as ``Explorer.observation()``, over the sparse nodes.
 
         Features come from the dense graph the sparse one was built from: coordinates,
-        utility, guidepost and dense-graph path length of the kept nodes, normalised as in the
-        dense observation.
+        utility, guidepost, dense-graph path length and frontier cost-to-go of the kept nodes,
+        normalised as in the dense observation.
         """
         cfg = config if config is not None else graph.config
         idx = self.nodes
+        cost_to_go = frontier_cost_to_go(graph, self.dense_current, np.isfinite(self.dense_dist))
         feats = node_features(graph.coords[idx], graph.utility[idx], graph.visited_keys[graph.keys[idx]],
-                              self.dense_dist[idx], cfg)
+                              self.dense_dist[idx], cfg, cost_to_go[idx])
         return GraphObs(node_features=feats, neighbors=self.neighbors, neighbor_mask=self.neighbor_mask,
                         current=self.current)
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from deepexplore.graph.informative import frontier_gain
 from deepexplore.planners.base import PlannerView, first_step_towards
 
 
@@ -46,7 +47,7 @@ class UtilityFrontierPlanner:
         # Unreachable goals are skipped, not blacklisted: the graph may connect them later.
         allowed = np.isfinite(dist) & ~np.isin(g.keys[: g.n], list(self.blacklist))
         cand = sim.frontier_candidates(allowed)
-        gain = np.where(g.utility[cand] > 0, g.utility[cand], g.visible_frontiers[cand])
+        gain = frontier_gain(g, cand)
         cost = self.potential_scale * dist[cand] - self.gain_scale * gain * sim.frontiers.block
         return cand[np.argsort(cost, kind="stable")], dist, pred
 

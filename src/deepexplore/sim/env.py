@@ -93,10 +93,11 @@ class ExplorationEnv(gym.Env):
         # Utility can count at most every frontier block in the utility disc.
         max_util = np.pi * (config.utility_range / config.frontier_block + 1) ** 2 / config.utility_scale
         high = np.array([shape[1] / config.coord_scale, shape[0] / config.coord_scale, max_util, 1.0,
-                         PATH_DISTANCE_CAP], dtype=np.float32)
-        f = len(NODE_FEATURES)
+                         PATH_DISTANCE_CAP, PATH_DISTANCE_CAP], dtype=np.float32)
+        low = np.zeros(len(NODE_FEATURES), np.float32)
+        low[NODE_FEATURES.index("frontier_cost_to_go")] = -PATH_DISTANCE_CAP
         self.observation_space = spaces.Dict({
-            "node_features": spaces.Box(np.zeros((n, f), np.float32), np.tile(high, (n, 1)), dtype=np.float32),
+            "node_features": spaces.Box(np.tile(low, (n, 1)), np.tile(high, (n, 1)), dtype=np.float32),
             "node_mask": spaces.MultiBinary(n),
             "neighbors": spaces.Box(0, n - 1, shape=(n, k), dtype=np.int64),
             "neighbor_mask": spaces.MultiBinary([n, k]),

@@ -24,7 +24,7 @@ from scipy import ndimage
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.anchors import anchor_frontier, connect_reachable
 from deepexplore.graph.ground_truth import GroundTruthGraph
-from deepexplore.graph.informative import InformativeGraph, node_features
+from deepexplore.graph.informative import InformativeGraph, frontier_candidates, frontier_cost_to_go, node_features
 from deepexplore.graph.lattice import first_step_towards
 from deepexplore.graph.observation import GraphObs
 from deepexplore.maps.gridmap import GridMap, MapError
@@ -474,20 +474,10 @@ class Explorer:
         return self.config.resolution if self.config.resolution != 1.0 else float(self.map.resolution)
 
     def frontier_candidates(self, reachable: np.ndarray | None = None) -> np.ndarray:
-        """Nodes worth going to: utility > 0, else (to finish off) any node still seeing a frontier.
-
-        The fallback matters only at the very end, when the last few unknown pockets are seen by
-        fewer frontier blocks than the utility threshold but the done criterion is not yet met.
-        ``reachable`` (a node mask) restricts both tiers, so that unreachable utility never hides
-        reachable frontiers. The robot's own node is never a candidate.
-        """
-        g = self.graph
-        ok = np.ones(g.n, dtype=bool) if reachable is None else reachable.copy()
-        ok[self.current] = False
-        cand = ok & (g.utility[: g.n] > 0)
-        if not cand.any():
-            cand = ok & (g.visible_frontiers[: g.n] > 0)
-        return np.nonzero(cand)[0]
+        """Nodes worth going to (:func:`deepexplore.graph.informative.frontier_candidates`):
+        utility > 0, else any node still seeing a frontier; among ``reachable``, never the
+        robot's own node."""
+        return frontier_candidates(self.graph, self.current, reachable)
 
     def anchor_frontier(self) -> int | None:
         """The rescue when the planners find nothing on the graph: add anchor nodes up to the
@@ -520,7 +510,8 @@ class Explorer:
         cfg = self.config
         neighbors, mask = g.neighbour_arrays()
         path_length = g.path_lengths(self.current)
-        feats = node_features(g.coords[:n], g.utility[:n], g.visited, path_length, cfg)
+        cost_to_go = frontier_cost_to_go(g, self.current, np.isfinite(path_length))
+        feats = node_features(g.coords[:n], g.utility[:n], g.visited, path_length, cfg, cost_to_go)
         return GraphObs(node_features=feats, neighbors=neighbors, neighbor_mask=mask, current=self.current)
 
     @property
