@@ -4,7 +4,8 @@
 :meth:`~ExplorationEngine.update` takes the robot's own SLAM grid (ROS OccupancyGrid
 semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in metres, and
 
-1. **resamples** the grid conservatively onto the profile's planning grid (a wall never
+1. **resamples** the grid (its float32 resolution read as the decimal it was sent as, see
+   :meth:`~ExplorationEngine._exact`) conservatively onto the profile's planning grid (a wall never
    opens; the planning cell chosen from the grid's resolution and ``robot_radius``) and blocks
    the planning cells that hold no place where a disc of ``robot_radius`` fits, judged on the
    grid's own cells (:func:`~deepexplore.sensing.occupancy.planning_belief`); the result is
@@ -29,9 +30,10 @@ semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in
    not on the graph are joined to it through their gap (a door off the lattice), as in the
    simulator (:func:`deepexplore.graph.anchors.connect_reachable`). A goal the robot made no progress towards for
    ``progress_timeout`` seconds is blacklisted (explore_lite's rule) and the engine decides
-   again at once. Where only frontier cells near blacklisted goals are left and the last goal
-   was blacklisted while the robot stood still through its whole timeout, the plan is
-   ``stuck`` (the robot made no progress towards any goal), not ``done``.
+   again at once; so is a goal the robot reached that is still a frontier ``ARRIVED_S`` later,
+   chosen again or not (its scans from there could not clear it). Where only frontier cells
+   near blacklisted goals are left and the last goal was blacklisted while the robot stood
+   still through its whole timeout, the plan is ``stuck`` (the robot made no progress towards any goal), not ``done``.
 
 Planners see a :class:`BeliefState`: the belief, frontiers, graph and robot node, and nothing
 of the ground truth; the privileged planners (oracle, rollout) are refused.
@@ -140,7 +142,8 @@ class EngineConfig:
       ``PROGRESS_M``) for this long is blacklisted (explore_lite's ``progress_timeout``;
       path length, not straight-line distance, so that a detour around a rack is progress),
       and so is a goal the robot has stood at for ``ARRIVED_S`` (10 s, twice gmapping's map
-      interval) that is still chosen (its scans from there do not clear it); None never
+      interval) that is still chosen, or that it reached and left that long ago and is still
+      a frontier (its scans from there do not clear it); None never
       blacklists. Each goal chosen in the last ``TRACK_DECISIONS`` decisions keeps its own
       record, so a planner that alternates between goals does not restart the timeout.
       Time is the ``stamp`` passed to ``update`` (else the monotonic clock).
@@ -364,6 +367,28 @@ def _path_length(xy: tuple[float, float], path: list[tuple[float, float]]) -> fl
     return float(np.hypot(*np.diff(pts, axis=0).T).sum())
 
 
+def _sent_decimal(value: float) -> float:
+    """``value``, or where it is exactly a float32 (a ROS message's ``float32`` field: the
+    OccupancyGrid's resolution), the shortest decimal that float32 stands for (0.03 for
+    0.029999999329447746); a float64 that is no float32 (0.03 itself) is kept as it is."""
+    single = np.float32(value)
+    if not np.isfinite(single) or float(single) != value:
+        return value
+    return float(str(single))  # numpy prints a float32 as its shortest round-tripping decimal
+
+
+#: How far (in the grid's cells) an origin may lie off the first grid's cell lattice and still
+#: be taken as on it: float rounding of origins computed in float32, not a shifted map.
+LATTICE_TOLERANCE = 1e-4
+
+
+def _on_lattice(value: float, anchor: float, cell: float) -> float:
+    """``value`` moved onto ``anchor + k * cell`` when it lies within LATTICE_TOLERANCE cells of it."""
+    k = (value - anchor) / cell
+    n = round(k)
+    return anchor + n * cell if abs(k - n) <= LATTICE_TOLERANCE and k != n else value
+
+
 def _pose_xy(pose: Sequence[float]) -> tuple[float, float] | None:
     values = [float(v) for v in pose]
     if len(values) not in (2, 3):
@@ -427,6 +452,7 @@ class ExplorationEngine:
         self.stats["updates"] += 1
         xy = _pose_xy(pose)
         now = time.monotonic() if stamp is None else _stamp_seconds(stamp)
+        grid = self._exact(grid)
         frame = self._frame_for(grid)
         belief = planning_belief(grid, frame, float(self.config.free_fraction), self.config.robot_radius)
         t1 = time.perf_counter()
@@ -460,6 +486,26 @@ class ExplorationEngine:
         return plan
 
     # ------------------------------------------------------------------ steps 1-3
+    def _exact(self, grid: OccupancyGrid) -> OccupancyGrid:
+        """``grid`` with its resolution as the decimal it was sent as, and its origin on the lattice
+        of the first grid's cells where it lies within rounding of it.
+
+        ``nav_msgs/OccupancyGrid`` carries the resolution as a float32: a 0.03 m map arrives as
+        0.029999999329447746 m. Planning cells of three such cells, laid from the first grid's
+        origin, then drift from the fine cells by 2e-8 of a cell per cell: 15 m from the origin
+        every fine cell overlaps its neighbouring planning cell by a sliver, so walls grow by a
+        planning cell (the conservative rule: any occupied share blocks), and the planning frame
+        gains a row of unknown slivers beyond the map's edge whose free neighbours are frontiers
+        no scan can clear (the warehouse map's bottom edge: 161 of them, and the robot drove
+        between them for ever)."""
+        r = _sent_decimal(grid.resolution)
+        origin = grid.origin
+        if self._anchor is not None:
+            origin = tuple(_on_lattice(v, a, r) for v, a in zip(origin[:2], self._anchor, strict=True)) + origin[2:]
+        if r == grid.resolution and origin == grid.origin:
+            return grid
+        return OccupancyGrid(grid.data, r, origin, grid.free_thresh, grid.occupied_thresh)
+
     def _frame_for(self, grid: OccupancyGrid) -> PlanningFrame:
         if self._anchor is None:
             self._anchor = (grid.origin[0], grid.origin[1])
@@ -700,6 +746,8 @@ class ExplorationEngine:
         st = self.state
         dist, parent = grid_reach(st.belief, cell[0], cell[1])
         st.known_reachable = int((dist >= 0).sum())
+        if self.config.progress_timeout is not None:
+            self._blacklist_reached(dist, xy, now)
         if self._planner_stale:
             self.planner.reset(st)
             self._planner_stale = False
@@ -782,11 +830,12 @@ class ExplorationEngine:
         if self.config.progress_timeout is None:
             return True
         decision = self.stats["updates"]
-        self._tracks = [t for t in self._tracks if decision - t.last <= TRACK_DECISIONS]
+        # A goal reached is kept until it is cleared or blacklisted (_blacklist_reached), chosen or not.
+        self._tracks = [t for t in self._tracks if decision - t.last <= TRACK_DECISIONS or t.arrived is not None]
         tr = next((t for t in self._tracks
                    if math.hypot(goal[0] - t.goal[0], goal[1] - t.goal[1]) <= self.frame.resolution + 1e-9), None)
         if tr is None:
-            self._tracks.append(_Track(goal, d, now, decision))
+            self._tracks.append(_Track(goal, d, now, decision, now if d <= self.frame.resolution else None))
             return True
         tr.last = decision
         if d <= self.frame.resolution:
@@ -800,6 +849,41 @@ class ExplorationEngine:
                                 else "timeout")
             return False
         return True
+
+    def _blacklist_reached(self, dist: np.ndarray, xy: tuple[float, float], now: float) -> bool:
+        """Blacklist each goal the robot reached ``ARRIVED_S`` ago that is still a frontier target,
+        whether or not the planner still chooses it; forget those that were cleared. Its scans
+        from the goal itself, in the maps of those seconds, did not clear it: no scan will (the
+        map's edge, a sliver of unknown behind a wall). Without this, a planner that moves on
+        from each such goal to the next (the nearest frontier along a row of them) drives
+        along them for ever: the arrival rule of ``_progress_ok`` only fires while the goal
+        is still chosen. True when a goal was blacklisted."""
+        R = self.frame.resolution
+        for t in self._tracks:  # reached between two decisions, and left for the next goal at once
+            if t.arrived is None and math.hypot(xy[0] - t.goal[0], xy[1] - t.goal[1]) <= R + 1e-9:
+                t.arrived = now
+        wait = min(ARRIVED_S, self.config.progress_timeout)
+        due = [t for t in self._tracks if t.arrived is not None and now - t.arrived >= wait]
+        if not due:
+            return False
+        targets, _ = self._frontier_targets(dist)
+        cells = self.frame.world_of_cells(targets) if len(targets) else np.zeros((0, 2))
+        added = False
+        decision = self.stats["updates"]
+        for t in due:
+            if len(cells) and (np.hypot(cells[:, 0] - t.goal[0], cells[:, 1] - t.goal[1]) <= R + 1e-9).any():
+                self._tracks.remove(t)
+                self.blacklist_m.append(t.goal)
+                self.stats["blacklisted"] += 1
+                self._last_cause = "arrived"
+                added = True
+            elif decision - t.last > TRACK_DECISIONS:  # cleared and left: forget it
+                self._tracks.remove(t)
+            # (still chosen and no frontier cell: _progress_ok's own arrival rule judges it)
+        if added:
+            self._mark_blacklisted()
+            self._planner_stale = True
+        return added
 
     def _stalled(self, now: float, counts: dict[str, int]) -> Plan:
         """``stuck``: every reachable frontier cell left lies near a blacklisted goal, and the
