@@ -18,8 +18,8 @@ time). Done, as in every loop, is the coverage criterion (:meth:`SimConfig.cover
 the reachable area on the large profile): ``distance_m`` and ``makespan_s`` are where it first
 held. The robot cannot know it and drives on until the engine says done on its belief (no
 frontier left that it can reach): ``robot_done_m`` and ``robot_done_s``. ``explored`` is of
-the planning grid's reachable area (:func:`planning_reachable`), ``explored_disc`` of what a
-disc of ``robot_radius`` can reach on the map's own cells.
+the planning grid's reachable area (:func:`deepexplore.sim.explorer.planning_reachable`),
+``explored_disc`` of what a disc of ``robot_radius`` can reach on the map's own cells.
 """
 
 from __future__ import annotations
@@ -40,18 +40,7 @@ from deepexplore.planners.base import Planner
 from deepexplore.sensing.belief import FREE
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sim.episode import CoverageCurve, EpisodeResult, make_explorer, play_episode
-from deepexplore.sim.explorer import Explorer, check_sealed_start, fit_to_profile, on_fine_cells, robot_reachable
-
-
-def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
-    """The cells of ``gridmap`` that lie in the robot-reachable area at the profile's planning
-    resolution: the simulator's own (the map resampled conservatively, 4-connected free
-    cells from the start; :func:`deepexplore.sim.explorer.fit_to_profile`), seen at the map's
-    cells. Planning on 0.4 m cells gives up gaps that a finer grid would keep (a 0.5 m gap
-    between desks holds no whole 0.4 m cell at most offsets), so this is smaller than what a
-    disc could reach on the fine map; the episode reports both."""
-    coarse = fit_to_profile(gridmap, config)
-    return on_fine_cells(robot_reachable(coarse, config.for_map(gridmap.resolution)), coarse, gridmap)
+from deepexplore.sim.explorer import Explorer, check_sealed_start, planning_reachable
 
 
 @dataclass

@@ -1,10 +1,17 @@
-"""Where a disc robot can drive on a belief: 4-connected known free cells.
+"""Reachability on a grid: which free cells a robot reaches from a start cell.
 
-A planning cell is free only if a robot centred there clears every obstacle (the caller
-inflates obstacles by the robot's radius first), so 4-connected free cells are the places a
-disc robot can reach; a diagonal step between two corner-touching obstacle cells is a gap of
-zero width. The engine decides ``done`` with it, and the simulator finds the frontier that its
-graph misses with it (:mod:`deepexplore.graph.anchors`).
+The one home of the idea. A planning cell is free only if a robot centred there clears every
+obstacle (the caller inflates obstacles by the robot's radius first), so 4-connected free cells
+are the places a disc robot can reach; a diagonal step between two corner-touching obstacle
+cells is a gap of zero width. Two shapes of the same answer:
+
+- :func:`grid_reach` (a compiled BFS on a belief: steps and parents, for paths), with
+  :func:`grid_path`, :func:`nearest_target` and :func:`edge_cells`: the engine decides ``done``
+  with it, and the simulator finds the frontier that its graph misses with it
+  (:mod:`deepexplore.graph.anchors`).
+- :func:`disc_reachable` (a mask on a ground truth: the area a disc covers from a start, or a
+  point robot's connected free cells) and :func:`free_components` (the labels it is built on):
+  what an episode must map (``sim.explorer.robot_reachable``, ``online.simrobot.SimRobot``).
 """
 
 from __future__ import annotations
@@ -14,6 +21,17 @@ import numpy as np
 from scipy import ndimage
 
 from deepexplore.sensing.belief import FREE, UNKNOWN
+
+#: Neighbourhoods of :func:`free_components`: 4 (edges) is a disc robot's, 8 (edges and corners)
+#: the pixel profile's point robot, which the paper's Dungeon maps count diagonal steps for.
+_STRUCTURES = {4: ndimage.generate_binary_structure(2, 1), 8: np.ones((3, 3), dtype=bool)}
+
+
+def free_components(free: np.ndarray, connectivity: int = 4) -> np.ndarray:
+    """``scipy.ndimage.label`` of ``free`` with ``connectivity`` 4 or 8 (0 on blocked cells)."""
+    if connectivity not in _STRUCTURES:
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
+    return ndimage.label(free, structure=_STRUCTURES[connectivity])[0]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -80,11 +98,17 @@ def edge_cells(belief: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return np.stack([xs, ys], axis=1).astype(np.int64)
 
 
-def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray | None) -> np.ndarray:
-    """The free cells a disc robot starting at ``start`` ((x, y)) can cover: the centres it
-    can reach (free cells whose disc, ``kernel`` of :func:`deepexplore.sensing.occupancy.inflation_kernel`, is all free,
-    4-connected to the start) swept by the disc. ``kernel`` None: a robot no wider than a
-    cell, the 4-connected free cells themselves."""
+def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray | None,
+                   connectivity: int = 4) -> np.ndarray:
+    """The free cells a robot starting at ``start`` ((x, y)) can cover: the centres it can
+    reach (free cells whose disc, ``kernel`` of :func:`deepexplore.sensing.occupancy.inflation_kernel`,
+    is all free, ``connectivity``-connected to the start) swept by the disc. ``kernel`` None: a
+    robot no wider than a cell, the connected free cells themselves. A start that is no centre
+    moves to the nearest centre first.
+
+    ``connectivity`` is 4 for a disc robot (a diagonal step between corner-touching walls is a
+    gap of zero width) and 8 only for the pixel profile's point robot (``kernel`` None), whose
+    reachable set the paper's Dungeon episodes count diagonally connected."""
     centres = free if kernel is None else ndimage.binary_erosion(free, structure=kernel, border_value=0)
     x, y = start
     if not centres[y, x]:
@@ -93,6 +117,6 @@ def disc_reachable(free: np.ndarray, start: tuple[int, int], kernel: np.ndarray 
             raise ValueError(f"no free cell clears a disc of this radius on the {free.shape[1]} x {free.shape[0]} map")
         i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
         x, y = int(xs[i]), int(ys[i])
-    labels, _ = ndimage.label(centres, structure=ndimage.generate_binary_structure(2, 1))
+    labels = free_components(centres, connectivity)
     reach = labels == labels[y, x]
     return reach if kernel is None else ndimage.binary_dilation(reach, structure=kernel) & free

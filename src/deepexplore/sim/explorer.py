@@ -19,7 +19,6 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.anchors import anchor_frontier, connect_reachable
@@ -32,7 +31,7 @@ from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN, new_belief
 from deepexplore.sensing.frontiers import FrontierMap
 from deepexplore.sensing.lidar import scan, scan_bounds
 from deepexplore.sensing.occupancy import OccupancyGrid, frame_covering, inflation_kernel, resample
-from deepexplore.sensing.reach import disc_reachable
+from deepexplore.sensing.reach import disc_reachable, free_components
 
 
 class InvalidMoveError(ValueError):
@@ -47,9 +46,6 @@ class MoveResult:
     done: bool
 
 
-_EIGHT = np.ones((3, 3), dtype=bool)
-
-
 def reachable_free(gridmap: GridMap, connectivity: int = 8) -> np.ndarray:
     """Free cells connected to the start: what the robot can ever reach and must map.
 
@@ -58,11 +54,7 @@ def reachable_free(gridmap: GridMap, connectivity: int = 8) -> np.ndarray:
     walls is a gap of zero width (:mod:`deepexplore.sensing.reach`). ``Explorer`` uses 4 on
     metric profiles (``resolution`` set), so that explored % counts the area the robot can
     drive to."""
-    if connectivity not in (4, 8):
-        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
-    structure = _EIGHT if connectivity == 8 else ndimage.generate_binary_structure(2, 1)
-    labels, _ = ndimage.label(gridmap.free, structure=structure)
-    return labels == labels[gridmap.start[1], gridmap.start[0]]
+    return disc_reachable(gridmap.free, gridmap.start, None, connectivity)
 
 
 def robot_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
@@ -72,10 +64,7 @@ def robot_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
     profile the 8-connected free cells (the paper's point robot)."""
     if not config.metric:
         return reachable_free(gridmap, 8)
-    kernel = inflation_kernel(config.robot_radius, config.resolution)
-    if kernel is None:
-        return reachable_free(gridmap, 4)
-    return disc_reachable(gridmap.free, gridmap.start, kernel)
+    return disc_reachable(gridmap.free, gridmap.start, inflation_kernel(config.robot_radius, config.resolution))
 
 
 def lattice_spacing(shape: tuple[int, int], config: SimConfig) -> float:
@@ -152,6 +141,17 @@ def on_fine_cells(coarse_values: np.ndarray, coarse: GridMap, fine: GridMap) -> 
     return out
 
 
+def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
+    """The cells of ``gridmap`` that lie in the robot-reachable area at the profile's planning
+    resolution: the simulator's own (the map resampled conservatively, 4-connected free
+    cells from the start; :func:`fit_to_profile`), seen at the map's cells. Planning on 0.4 m
+    cells gives up gaps that a finer grid would keep (a 0.5 m gap between desks holds no whole
+    0.4 m cell at most offsets), so this is smaller than what a disc could reach on the fine
+    map (:func:`disc_reachable_on`); episodes report both."""
+    coarse = fit_to_profile(gridmap, config)
+    return on_fine_cells(robot_reachable(coarse, config.for_map(gridmap.resolution)), coarse, gridmap)
+
+
 def disc_reachable_on(gridmap: GridMap, robot_radius: float) -> np.ndarray:
     """What a disc of ``robot_radius`` metres can cover from the start on ``gridmap``'s own cells
     (the yardstick of ``explored_disc``: it does not depend on the planning cell)."""
@@ -202,8 +202,7 @@ def reach_areas(gridmap: GridMap, config: SimConfig) -> ReachAreas | None:
     if not config.metric or gridmap.resolution == 1.0:
         return None
     planned = config.for_map(gridmap.resolution)
-    coarse = fit_to_profile(gridmap, planned)
-    plan = on_fine_cells(robot_reachable(coarse, planned), coarse, gridmap) & gridmap.free
+    plan = planning_reachable(gridmap, planned) & gridmap.free
     disc = disc_reachable_on(gridmap, planned.robot_radius)
     cell2 = float(gridmap.resolution) ** 2
     return ReachAreas(float(plan.sum() * cell2), float(disc.sum() * cell2), float(planned.resolution),
@@ -234,7 +233,7 @@ def _snap_start(free: np.ndarray, frame, xy: tuple[float, float], cell: tuple[in
             f"{R:g} m cell within {START_SNAP_M:g} m once the {gridmap.resolution:g} m map is resampled to the "
             f"{config.name!r} profile's {R:g} m cells (a wall never opens, so narrow free space "
             f"closes); choose a start in open space with --start X,Y (cells of the original map)")
-    labels, _ = ndimage.label(free, structure=ndimage.generate_binary_structure(2, 1))
+    labels = free_components(free, 4)  # 4: the areas a disc robot drives in (sensing.reach)
     size = np.bincount(labels.ravel())[labels[rows, cols]]
     order = np.lexsort((d, -size))  # largest area first, then nearest
     i = int(order[near[order]][0])
@@ -287,7 +286,8 @@ def check_sealed_start(gridmap: GridMap, num_reachable: int) -> None:
     """Raise :class:`MapError` when a larger free area of ``gridmap`` lies out of reach of its
     start than the ``num_reachable`` cells the robot can reach; for a first scan that already
     met the done criterion (:func:`check_start_not_sealed`; the engine's loop asks the same)."""
-    labels, n = ndimage.label(gridmap.free, structure=_EIGHT)
+    labels = free_components(gridmap.free, 8)  # 8, the loosest rule: sealed off for every robot
+    n = int(labels.max())
     if n < 2:
         return
     x, y = gridmap.start
