@@ -22,6 +22,7 @@ from deepexplore.specs import (
     parse_value,
     spec_name,
     split_specs,
+    typed_settings,
 )
 
 # ------------------------------------------------------------------------------------------
@@ -194,6 +195,21 @@ def test_planner_typed_settings_accepted():
     assert make_planner("utility:patience=3,potential_scale=1").patience == 3
     assert make_planner("hierarchical:commit=false,lam=None").commit is False
     assert make_planner("rollout:max_rollout_steps=None").max_rollout_steps is None
+
+
+def test_one_typing_rule_for_planner_settings():
+    # parse_planner_spec and make_planner both read settings with typed_settings: without a
+    # signature as literals, with one as each parameter's kind says.
+    def ctor(patience: int = 3, greedy: bool = False, precision: str = "auto"):
+        pass
+
+    params = inspect.signature(ctor).parameters
+    spec = parse_spec("p:patience=4,greedy=yes,precision=fp32,other=1.5")
+    assert typed_settings(spec) == {"patience": 4, "greedy": "yes", "precision": "fp32", "other": 1.5}
+    assert typed_settings(spec, params) == {"patience": 4, "greedy": True, "precision": "fp32", "other": 1.5}
+    with pytest.raises(SpecError, match="'patience=1.5' is not a whole number") as exc:
+        typed_settings(parse_spec("p:patience=1.5"), params, what="planner spec")
+    assert str(exc.value).startswith("planner spec 'p:patience=1.5': ")
 
 
 # ------------------------------------------------------------------------------------------

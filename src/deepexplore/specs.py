@@ -14,7 +14,8 @@ matching close, so Python literals such as ``lams=(None,5.0)`` or ``checkpoint='
 contain the separators (an unclosed one is an error). :func:`parse_spec` keeps values as text;
 what a value means is up to its reader: :func:`parse_value` (a Python literal checked against
 a kind: bool, int or float), :func:`parse_bool`, or a domain's own reader
-(:func:`deepexplore.maps.knobs.parse_knob`).
+(:func:`deepexplore.maps.knobs.parse_knob`). :func:`typed_settings` is the one rule for a
+spec's settings against a signature (planner specs).
 
 Errors are :class:`SpecError`, a ``ValueError`` whose message names the bad item, the whole
 spec and the form that would have been accepted.
@@ -27,6 +28,7 @@ import inspect
 import math
 import re
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -309,5 +311,21 @@ def param_kind(param: inspect.Parameter) -> tuple[type | None, bool]:
     return kind, optional
 
 
+def typed_settings(spec: Spec, params: Mapping[str, inspect.Parameter] | None = None, *,
+                   what: str = "spec") -> dict[str, Any]:
+    """The one typing rule of a spec's settings: each ``KEY=VALUE`` of ``spec`` read by
+    :func:`parse_value` as the parameter ``params[KEY]`` says (:func:`param_kind`: its
+    annotation, else its default's type), and as any Python literal where ``params`` is None
+    or has no such parameter. Errors name the item and the whole spec (``what``, e.g.
+    "planner spec"). ``planners.parse_planner_spec`` (no parameters) and ``make_planner``
+    (the constructor's) both read settings with it."""
+    out: dict[str, Any] = {}
+    for key, raw in spec.settings.items():
+        param = None if params is None else params.get(key)
+        kind, optional = (None, False) if param is None else param_kind(param)
+        out[key] = parse_value(raw, kind, key, optional=optional, spec=spec.text, what=what)
+    return out
+
+
 __all__ = ["BOOL_FORM", "BOOL_WORDS", "Spec", "SpecError", "param_kind", "parse_bool",
-           "parse_literal", "parse_spec", "parse_value", "spec_name", "split_specs"]
+           "parse_literal", "parse_spec", "parse_value", "spec_name", "split_specs", "typed_settings"]

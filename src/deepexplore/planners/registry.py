@@ -17,7 +17,7 @@ from functools import cache, partial
 from typing import TYPE_CHECKING
 
 from deepexplore.config import ENGINE_MOTION
-from deepexplore.specs import Spec, SpecError, param_kind, parse_literal, parse_spec, parse_value
+from deepexplore.specs import Spec, SpecError, parse_spec, typed_settings
 
 if TYPE_CHECKING:
     from deepexplore.planners.base import Planner
@@ -126,11 +126,12 @@ def parse_planner_spec(spec: str) -> tuple[str, dict]:
     A spec is a planner name optionally followed by ``key=value`` settings of its constructor,
     separated by ``:`` or ``,`` (the grammar of :mod:`deepexplore.specs`), so that e.g. a DAgger
     teacher can be tuned from the command line. Values are Python literals (numbers,
-    True/False, quoted strings; anything else is kept as a string); :func:`make_planner`
-    also checks them against the constructor.
+    True/False, quoted strings; anything else is kept as a string): the rule of
+    :func:`deepexplore.specs.typed_settings` without a signature; :func:`make_planner` reads
+    them with the same rule against the constructor.
     """
     parsed = _planner_spec(spec)
-    return parsed.name, {key: parse_literal(raw) for key, raw in parsed.settings.items()}
+    return parsed.name, typed_settings(parsed, what="planner spec")
 
 
 def _constructor_params(factory: Callable[..., Planner]) -> dict[str, inspect.Parameter]:
@@ -141,9 +142,9 @@ def make_planner(name: str, **kwargs) -> Planner:
     """Build a planner by name or spec (see ``parse_planner_spec``); unknown names or settings
     are reported with the available ones.
 
-    A spec's settings are read as the constructor's annotation or default says (see
-    :func:`deepexplore.specs.param_kind`): a bool setting takes true/false (``7`` is refused,
-    not taken as true), an int one a whole number, a float one any number; others any
+    A spec's settings are read as the constructor's annotation or default says (the rule of
+    :func:`deepexplore.specs.typed_settings`): a bool setting takes true/false (``7`` is
+    refused, not taken as true), an int one a whole number, a float one any number; others any
     literal. Keyword arguments are passed as they are and override the spec's settings.
     """
     spec = _planner_spec(name)
@@ -160,10 +161,6 @@ def make_planner(name: str, **kwargs) -> Planner:
     if unknown:
         raise ValueError(f"planner {spec.name!r} has no setting {', '.join(unknown)}; "
                          f"its settings are: {', '.join(params) or '(none)'}")
-    settings = {}
-    for key, raw in spec.settings.items():
-        kind, optional = param_kind(params[key])
-        settings[key] = parse_value(raw, kind, key, optional=optional, spec=name,
-                                    what="planner spec")
+    settings = typed_settings(spec, params, what="planner spec")
     settings.update(kwargs)
     return factory(**settings)
