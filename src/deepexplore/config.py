@@ -1,5 +1,8 @@
 """Simulator and graph settings: the paper's small-scale profile (the defaults) and the
-large-scale profile of its §V-B, both in cells of their own grid."""
+large-scale profile of its §V-B, both in cells of their own grid.
+
+What an episode runs with (``SimConfig``, its profiles, motions, planning cell); a training
+run's hyper-parameters are :mod:`deepexplore.rl.config` (``TrainConfig``, which names a profile)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""Every hyper-parameter of a training run, named once, saved with the run, logged."""
+"""Every hyper-parameter of a training run, named once, saved with the run, logged.
+
+What a training run runs with (``TrainConfig``: data, DAgger, SAC, network, evaluation); the
+episode's own settings (``SimConfig``, profiles, motion) are :mod:`deepexplore.config`."""
 
 from __future__ import annotations
 
