@@ -33,7 +33,8 @@ semantics, any resolution; :mod:`deepexplore.sensing.occupancy`) and its pose in
    again at once; so is a goal the robot reached that is still a frontier ``ARRIVED_S`` later,
    chosen again or not (its scans from there could not clear it). Where only frontier cells
    near blacklisted goals are left and the last goal was blacklisted while the robot stood
-   still through its whole timeout, the plan is ``stuck`` (the robot made no progress towards any goal), not ``done``.
+   still through its whole timeout, the plan is ``stuck`` (the robot made no progress towards
+   any goal), not ``done``.
 
 Planners see a :class:`BeliefState`: the belief, frontiers, graph and robot node, and nothing
 of the ground truth; the privileged planners (oracle, rollout) are refused.
