@@ -3,7 +3,7 @@
     python benchmarks/bench_sizes.py [--maps 4] [--sac-reps 2] [--batch 64]
 
 For each candidate (layers, width d, heads; feed-forward 4d as in the paper) and the shipped
-model (``src/deepexplore/checkpoints/drl_small.pt``, loaded with its weights; the others have
+model (``src/deepexplore/checkpoints/drl.pt``, loaded with its weights; the others have
 random weights, which do not change the cost):
 
 - **params**: the policy network's parameters.

@@ -69,7 +69,8 @@ def test_an_exported_backend_runs_fp32_where_auto_would_pick_int8(monkeypatch):
 
     monkeypatch.setattr(drl, "resolve_precision", lambda p, inference=True: "int8" if p == "auto" else p)
     monkeypatch.setattr(export, "make_runner", lambda policy, backend, threads=1: policy)
-    assert drl.DRLPlanner(backend="onnx").precision == "fp32"
-    assert drl.DRLPlanner().precision == "int8"
+    assert drl.DRLPlanner(backend="onnx", precision="auto").precision == "fp32"
+    assert drl.DRLPlanner(precision="auto").precision == "int8"
+    assert drl.DRLPlanner().precision == "fp32"  # the default: int8 blurs the cost-to-go feature
     with pytest.raises(ValueError, match="runs fp32, not int8"):
         drl.DRLPlanner(backend="onnx", precision="int8")

@@ -193,7 +193,7 @@ def test_a_map_resolution_in_millimetres_is_refused_before_the_grid_is_built(tmp
 
 
 def test_size_bounds_keep_the_shipped_models():
-    for name in ("drl_small.pt", "drl_compact.pt"):
+    for name in ("drl.pt", "drl_compact.pt"):
         ckpt = load_checkpoint(resolve_policy_path(None).with_name(name))
         load_policy(resolve_policy_path(None).with_name(name))
         assert json.dumps(ckpt["net_config"])

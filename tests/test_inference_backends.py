@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from deepexplore.graph.informative import NODE_FEATURES
 from deepexplore.maps import generate_dungeon
 from deepexplore.planners.drl import DRLPlanner
 from deepexplore.planners.nearest import NearestFrontierPlanner
@@ -50,8 +51,9 @@ def states():
     rng = np.random.default_rng(7)
     for n in (3, 17, 90, 240):
         obs = random_observation(rng, n, 20, n_max=n + 5)  # padded nodes at the end
-        feats = np.zeros((obs.node_features.shape[0], 5), np.float32)
+        feats = np.zeros((obs.node_features.shape[0], len(NODE_FEATURES)), np.float32)
         feats[:, :4] = obs.node_features
+        feats[:, 5] = rng.uniform(-1.0, 1.0, len(feats))  # a frontier cost-to-go field
         obs.node_features = feats
         if n > 3:
             isolated = (int(obs.current) + 1) % n

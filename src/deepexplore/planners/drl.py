@@ -161,9 +161,11 @@ class DRLPlanner:
     **Precision.** ``precision="int8"`` runs each encoder layer's q/k/v projections and
     feed-forward block in int8 (:mod:`deepexplore.policy.int8`, per-row dynamic activation
     scales; logits within ~1 % of fp32, the same greedy action at ~99 % of states);
-    ``"auto"`` (the default) is :func:`~deepexplore.policy.precision.resolve_precision`'s
-    choice for inference on this CPU; ``"fp32"`` forces the exact path. ``from_policy``
-    defaults to fp32: it wraps a network that training keeps using.
+    ``"auto"`` is :func:`~deepexplore.policy.precision.resolve_precision`'s choice for
+    inference on this CPU (int8 where it has VNNI); ``"fp32"``, the default, is the exact path.
+    The default is fp32 because the frontier cost-to-go feature ranks neighbours by small
+    differences that int8's per-row scales blur: with the default model, int8 drove 3 % more
+    on the validation offices at a 1.2x faster forward pass. ``from_policy`` is fp32 too.
 
     **Backend.** ``backend="torch"`` (the default) runs the network's packed path at that
     precision; ``"onnx"`` / ``"openvino"`` run an fp32 export of the same network on ONNX
@@ -182,7 +184,7 @@ class DRLPlanner:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, greedy: bool = True, seed: int = 0,
                  threads: int | None = 1, rarefaction: bool | None = None, keep_covered: bool = False,
-                 precision: str = "auto", shifts: int = 1, backend: str = "torch"):
+                 precision: str = "fp32", shifts: int = 1, backend: str = "torch"):
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
                 raise ValueError(f"threads must be a whole number >= 1 (or None: leave torch's setting), "

@@ -145,7 +145,7 @@ def _unsafe_reason(message: str) -> str:
 
 def default_policy_path() -> Path:
     """The model shipped inside the package."""
-    return Path(__file__).resolve().parents[1] / "checkpoints" / "drl_small.pt"
+    return Path(__file__).resolve().parents[1] / "checkpoints" / "drl.pt"
 
 
 #: Other models shipped inside the package, by the name ``--checkpoint`` / ``drl:checkpoint=``
