@@ -3,9 +3,9 @@
 A graph observation is what the simulator hands a network: the informative graph (or the
 rarefied graph, or the critic's ground-truth graph) as arrays.
 
-- ``node_features`` float32 (N, F): x, y, utility, guidepost, path length from the robot
-  (:data:`deepexplore.graph.informative.NODE_FEATURES`; a network reads the first
-  ``input_dim``). The ground-truth graph has its own four.
+- ``node_features`` float32 (N, F): x, y, utility, guidepost, path length from the robot,
+  frontier cost-to-go (:data:`deepexplore.graph.informative.NODE_FEATURES`; a network reads
+  the first ``input_dim``). The ground-truth graph has its own four.
 - ``node_mask`` bool (N,): True for real nodes; real nodes come first, the rest is padding.
   None in a compact record (every node is real).
 - ``neighbors`` int (N, K): each node's graph neighbours (itself included), padded with 0.

@@ -24,7 +24,7 @@ class NetConfig:
     """Sizes of the networks; defaults are the paper's (ARiADNE's) values."""
 
     # Node features read: 4 = the paper's (x, y, utility, guidepost); 5 adds the graph path
-    # length from the robot (deepexplore.graph.informative.NODE_FEATURES).
+    # length from the robot, 6 the frontier cost-to-go (deepexplore.graph.informative.NODE_FEATURES).
     input_dim: int = 4
     embed_dim: int = 128
     n_heads: int = 8
