@@ -248,26 +248,9 @@ def path_lengths(indptr, indices, lengths, source):
     keeps scipy's for them). Unreachable nodes get inf. Used by the observation, where
     scipy's input checks cost ~5x the search itself on a 240-node graph.
     """
-    n = indptr.shape[0] - 1
-    dist = np.full(n, np.inf)
-    done = np.zeros(n, dtype=np.bool_)
-    # lazy deletion: a node is pushed at every improvement, its stale entries skipped when popped
-    heap_d = np.empty(indices.shape[0] + 1, dtype=np.float64)
-    heap_v = np.empty(indices.shape[0] + 1, dtype=np.int32)
-    dist[source] = 0.0
-    size = _heap_push(heap_d, heap_v, 0, 0.0, source)
-    while size > 0:
-        d, u, size = _heap_pop(heap_d, heap_v, size)
-        if done[u]:
-            continue
-        done[u] = True
-        for e in range(indptr[u], indptr[u + 1]):
-            v = indices[e]
-            nd = d + lengths[e]
-            if nd < dist[v]:
-                dist[v] = nd
-                size = _heap_push(heap_d, heap_v, size, nd, v)
-    return dist
+    start = np.full(indptr.shape[0] - 1, np.inf)
+    start[source] = 0.0
+    return path_lengths_from(indptr, indices, lengths, start)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -279,6 +262,8 @@ def path_lengths_from(indptr, indices, lengths, start):
     n = indptr.shape[0] - 1
     dist = start.copy()
     done = np.zeros(n, dtype=np.bool_)
+    # lazy deletion: a node is pushed once per source and at every improvement, its stale
+    # entries skipped when popped
     heap_d = np.empty(indices.shape[0] + n + 1, dtype=np.float64)
     heap_v = np.empty(indices.shape[0] + n + 1, dtype=np.int32)
     size = 0
