@@ -73,3 +73,7 @@ def test_sac_rollout_acts_by_the_planners_rules(shipped):
         cur = int(obs["current"])
         assert obs["neighbor_mask"][cur, slot] and obs["neighbors"][cur, slot] != cur
     assert np.isfinite(episode["return"])
+    # Its decisions are the benchmark's decision path's, counted as the records count them:
+    # one per move, and the last that found nothing when the episode ended that way.
+    moves = len(episode["transitions"])
+    assert moves <= episode["decisions"] <= moves + 1 and 0 <= episode["fallback_decisions"] <= moves

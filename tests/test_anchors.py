@@ -120,6 +120,30 @@ def test_anchors_keep_every_edge_and_every_edge_is_clear_its_own_way():
         assert g.is_neighbour(int(i), int(j))
 
 
+def test_every_edge_of_a_graph_with_anchors_is_a_neighbour_slot():
+    """A lattice node reaches an anchor only by the anchor's reverse edge; the neighbour slots
+    that a policy chooses among hold those edges too (past k where the row is full), so the
+    door anchor the rescue lays is a choice from the lattice node beside it."""
+    sim = make_explorer(load_map(FLOOR), LARGE, motion="discrete")
+    play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
+    g = sim.graph
+    assert len(g._back) > 0
+    neighbors, mask = g.neighbour_arrays()
+    assert neighbors.shape == mask.shape and neighbors.shape[0] == g.n and neighbors.shape[1] >= g.k
+    for i in range(g.n):
+        slots = neighbors[i][mask[i]]
+        assert len(set(slots.tolist())) == len(slots), "a neighbour appears in one slot"
+        assert set(slots.tolist()) == set(g.out_neighbours(i).tolist())
+    reverse_only = {(j, a) for j, a in g._back.tolist() if not g.edge_ok[j, :g.knn_count[j]][
+        g.knn[j, :g.knn_count[j]] == a].any()}
+    assert reverse_only, "the floor should have lattice nodes that reach an anchor by its reverse edge alone"
+    # Without anchors the slots are the k-NN slots alone, k wide.
+    m = two_rooms()
+    bare = InformativeGraph(m.shape, m.start, LARGE)
+    bare.rebuild(ground_truth_belief(m.free))
+    assert bare.neighbour_arrays()[0].shape == (bare.n, bare.k)
+
+
 def test_incremental_graph_with_anchors_equals_a_rebuild():
     sim = make_explorer(load_map(FLOOR), LARGE, motion="discrete")
     result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))

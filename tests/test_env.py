@@ -242,8 +242,8 @@ def test_other_map_size_and_config():
     obs, _ = env.reset(seed=0)
     assert obs["neighbors"].shape[1] == 8
     assert env.action_space.n == 8
-    # 400 / 12 by 304 / 12, plus the start
-    assert obs["node_features"].shape[0] == env.unwrapped.max_nodes == 33 * 25 + 1
+    # 400 / 12 by 304 / 12 lattice points, as many anchors, plus the start
+    assert obs["node_features"].shape[0] == env.unwrapped.max_nodes == 2 * 33 * 25 + 1
     # A map of another size than the space was built for is refused with a clear message.
     env2 = gymnasium.make(ENV_ID)
     with pytest.raises(ValueError, match="map_shape"):

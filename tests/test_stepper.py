@@ -112,6 +112,36 @@ def test_env_truncates_at_the_budget_by_the_same_rule():
     assert truncated and not terminated and env.sim.steps == 3
 
 
+def test_env_decides_by_the_benchmarks_decision_path_and_every_rescue_move_is_a_slot():
+    """``ExplorationEnv.decide`` (SAC's rollouts) takes the stepper's decisions: with a planner
+    that never plans, every move is the rescue's, through anchors past the lattice's slots, and
+    the episode is the discrete benchmark's to the cell."""
+    config = LARGE.with_(connect_gaps=False)
+    env = ExplorationEnv(gridmap=two_rooms(), config=config, critic_info=True)
+    _, info = env.reset(seed=0)
+    terminated = truncated = False
+    past_k = 0
+    while not (terminated or truncated):
+        nodes = env.sim.graph.n
+        slot = env.decide(NeverPlans())
+        assert slot is not None
+        if env.sim.graph.n != nodes:
+            _, info = env.observe()
+        obs = info["compact_observation"]
+        assert obs["neighbor_mask"][obs["current"], slot]
+        assert info["critic_observation"]["action_mask"][slot]
+        past_k += slot >= config.k_neighbors
+        _, _, terminated, truncated, info = env.step(slot)
+    assert terminated and env.sim.done
+    assert past_k > 0, "the two rooms should need a slot past k"
+    decisions, fallbacks = env.decisions
+    sim = Explorer(two_rooms(), config)
+    stepper = Stepper(sim, NeverPlans())
+    assert stepper.run() == "done"
+    assert (decisions, fallbacks) == (stepper.decisions, stepper.fallback_decisions) == (sim.steps, sim.steps)
+    assert env.sim.travel_distance == pytest.approx(sim.travel_distance, abs=1e-9)
+
+
 def test_coverage_criterion_is_the_configs():
     assert SMALL.covered(1000, 1250) and not SMALL.covered(999, 1250)
     assert LARGE.covered(99, 100) and not LARGE.covered(98, 100)

@@ -224,11 +224,33 @@ class LatticeGraph:
 
     # ------------------------------------------------------------------ queries
     def neighbour_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N, K) neighbour indices (collision-free slots first, distance order) and mask."""
+        """(N, W) neighbour indices and mask, W >= k: the collision-free k-NN slots first, in
+        distance order, then the anchors that a node reaches only by an anchor's reverse edge.
+
+        Lattice nodes never choose anchors as k-NN (see ``_knn_rows``), so without the second
+        part a policy at a lattice node could not pick the anchor in a door the lattice misses,
+        which may be the one way through it. Such an anchor takes the row's first free slot;
+        where the row's k slots are taken, the arrays grow columns past k (masked in every
+        other row), so that every edge of the graph is a slot. Without anchors W = k and the
+        arrays are the k-NN slots alone."""
         n = self.n
         out = np.zeros((n, self.k), dtype=np.int64)
         mask = np.zeros((n, self.k), dtype=np.bool_)
         kernels.compact_neighbours(self.knn, self.knn_count, self.edge_ok, n, out, mask)
+        if not len(self._back):
+            return out, mask
+        filled = mask.sum(axis=1)
+        extra: list[tuple[int, int, int]] = []  # (row, slot, anchor)
+        for j, a in self._back.tolist():  # sorted by j, then a
+            if not (out[j, : min(filled[j], self.k)] == a).any():
+                extra.append((j, int(filled[j]), a))
+                filled[j] += 1
+        width = max(self.k, int(filled.max()))
+        if width > self.k:
+            out = np.concatenate([out, np.zeros((n, width - self.k), np.int64)], axis=1)
+            mask = np.concatenate([mask, np.zeros((n, width - self.k), np.bool_)], axis=1)
+        for j, slot, a in extra:
+            out[j, slot], mask[j, slot] = a, True
         return out, mask
 
     def _edge_endpoints(self) -> tuple[np.ndarray, np.ndarray]:

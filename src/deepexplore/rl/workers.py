@@ -208,8 +208,9 @@ class RolloutWorker:
 
     def sac_episode(self, critic: str) -> dict[str, Any]:
         """One SAC episode: the ``drl`` planner with this worker's policy, sampling its slots,
-        steps the env (every acting rule applies; the transition's action is the slot of the
-        node the planner moved to); transitions carry the critic's view."""
+        steps the env through the benchmark's decision path (``env.decide``: every acting rule
+        of the planner, then the rescue; the transition's action is the slot of the node moved
+        to, in the observation it was taken in); transitions carry the critic's view."""
         t0 = time.perf_counter()
         gridmap = self.pool.sample(self.rng, self.specs)
         env = ExplorationEnv(gridmap=gridmap, config=self.config, max_steps=self.max_steps,
@@ -223,10 +224,14 @@ class RolloutWorker:
         transitions, ret = [], 0.0
         terminated = truncated = False
         while not (terminated or truncated):
-            node = planner.plan(env.sim)
-            if node is None:  # the planner sees nothing left: the episode ends here
+            nodes_before = env.sim.graph.n
+            slot = env.decide(planner)  # the benchmark's decision path: the planner, then the rescue
+            if slot is None:  # nothing the robot can reach is left: the episode ends here
                 break
-            slot = slot_of(obs, node)
+            if env.sim.graph.n != nodes_before:  # the rescue laid anchors: the state acted in
+                _, info = env.observe()
+                obs = info["compact_observation"]
+                cobs = info["critic_observation"] if critic == "ground_truth" else belief_critic_observation(obs)
             _, reward, terminated, truncated, info = env.step(slot)
             nobs = info["compact_observation"]
             ncobs = info["critic_observation"] if critic == "ground_truth" else belief_critic_observation(nobs)
@@ -236,6 +241,8 @@ class RolloutWorker:
             ret += reward
             obs, cobs = nobs, ncobs
         sim = env.sim
+        decisions, fallback_decisions = env.decisions
         return {"transitions": transitions, "return": ret, "distance": sim.travel_distance,
-                "steps": sim.steps, "explored": sim.explored_ratio, "success": sim.done,
+                "steps": sim.steps, "decisions": decisions, "fallback_decisions": fallback_decisions,
+                "explored": sim.explored_ratio, "success": sim.done,
                 "seconds": time.perf_counter() - t0, "version": self.version}

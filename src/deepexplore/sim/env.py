@@ -29,7 +29,10 @@ class ExplorationEnv(gym.Env):
 
     Observation: the informative graph as fixed-size padded arrays (see ``observation_space``).
     Action: ``Discrete(K)``, an index into ``neighbors[current]``; slots with
-    ``neighbor_mask[current] == False`` are invalid and raise ``InvalidActionError``.
+    ``neighbor_mask[current] == False`` are invalid and raise ``InvalidActionError``. Where
+    anchor nodes were laid (large profile), a node's reverse anchor edges can take slots past
+    K: ``info["compact_observation"]`` holds every slot and ``step`` accepts them, and
+    :meth:`decide` gives the action that the benchmark's decision path takes.
     Reward (paper §IV-C): ``-distance * a + observed_frontiers * b``, plus ``r_f`` when the
     coverage criterion is met. ``terminated`` follows the episode core's end rule
     (:class:`~deepexplore.sim.stepper.Stepper`, as the benchmark's episodes): covered, or
@@ -86,9 +89,10 @@ class ExplorationEnv(gym.Env):
         self.sim: Explorer | None = None
         self._episode_over = False
         k = config.k_neighbors
-        # Upper bound on nodes: the whole lattice plus the start node.
+        # Room for the whole lattice, the start node and as many anchor nodes as lattice points
+        # (the rescue and the gap joiner lay a few to a door or a missed frontier).
         xs, ys = lattice_axes(shape, config)
-        self.max_nodes = len(xs) * len(ys) + 1
+        self.max_nodes = 2 * len(xs) * len(ys) + 1
         n = self.max_nodes
         # Utility can count at most every frontier block in the utility disc.
         max_util = np.pi * (config.utility_range / config.frontier_block + 1) ** 2 / config.utility_scale
@@ -105,7 +109,8 @@ class ExplorationEnv(gym.Env):
         })
         self.action_space = spaces.Discrete(k)
 
-    def _observe(self) -> tuple[dict, dict]:
+    def observe(self) -> tuple[dict, dict]:
+        """``(observation, info)`` of the state as it stands (what ``reset`` and ``step`` return)."""
         sim = self.sim
         compact = sim.observation()
         info: dict[str, Any] = {
@@ -119,6 +124,10 @@ class ExplorationEnv(gym.Env):
         if self.critic_info:
             info["critic_observation"] = sim.critic_observation(compact)
         obs = compact.pad(self.max_nodes).as_dict()
+        k = self.action_space.n
+        # The graph's rows grow past k slots only for reverse anchor edges (LatticeGraph.
+        # neighbour_arrays); the fixed-size space holds the first k, the compact one them all.
+        obs["neighbors"], obs["neighbor_mask"] = obs["neighbors"][:, :k], obs["neighbor_mask"][:, :k]
         obs["node_mask"] = obs["node_mask"].astype(np.int8)  # the gym space's MultiBinary dtype
         obs["neighbor_mask"] = obs["neighbor_mask"].astype(np.int8)
         return obs, info
@@ -140,7 +149,13 @@ class ExplorationEnv(gym.Env):
                     f"observation space was sized for {w} x {h}; pass map_shape=(height, width)")
             self.sim = Explorer(gridmap, self.config)
         self._stepper = Stepper(self.sim, max_steps=self.max_steps)
-        return self._observe()
+        return self.observe()
+
+    @property
+    def decisions(self) -> tuple[int, int]:
+        """(decisions, fallback decisions) that :meth:`decide` made this episode: as the
+        benchmark's records count them (the rescue's are fallbacks)."""
+        return self._stepper.decisions, self._stepper.fallback_decisions
 
     def step(self, action):
         if self.sim is None:
@@ -162,8 +177,29 @@ class ExplorationEnv(gym.Env):
             reward += self.reward_finish
         truncated = not terminated and self._stepper.end_reason() == "max_steps"
         self._episode_over = terminated or truncated
-        obs, info = self._observe()
+        obs, info = self.observe()
         return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def decide(self, planner) -> int | None:
+        """The action that ``planner`` takes here by the episode core's decision path
+        (:meth:`~deepexplore.sim.stepper.Stepper.choose`, as in every benchmark episode: the
+        planner, then the rescue's anchors), or None when nothing the robot can reach is left
+        (the episode is then over as ``"no_target"``). A rescue adds anchor nodes, so the
+        observation from before the call may lack the action's slot: call :meth:`observe` again
+        when ``sim.graph.n`` grew."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before decide()")
+        self._stepper.planner = planner
+        node = self._stepper.choose()
+        if node is None:  # the end rule's "no_target"
+            self._episode_over = True
+            return None
+        neighbors, mask = self.sim.graph.neighbour_arrays()
+        slots = np.flatnonzero(mask[self.sim.current] & (neighbors[self.sim.current] == node))
+        if not len(slots):  # only a row with more reverse anchor edges than slots
+            raise InvalidActionError(f"the decision path moves to node {node}, which holds no neighbour slot of "
+                                     f"node {self.sim.current}")
+        return int(slots[0])
 
     def render(self):
         if self.render_mode != "rgb_array" or self.sim is None:
