@@ -94,6 +94,17 @@ def test_lattice_misses_the_door_and_the_rescue_goes_through():
     assert result.record()["fallback_decisions"] == result.fallback_decisions == 0
 
 
+def test_in_continuous_motion_the_rescue_anchors_the_door_and_the_planner_chooses_again():
+    """The continuous loop decides by the same path (sim.stepper.decide): at a node where the
+    planner finds nothing, the rescue lays the door's anchors and the planner is asked again,
+    so the decisions stay the planner's."""
+    sim = make_explorer(two_rooms(), LARGE.with_(connect_gaps=False), motion="continuous")
+    result = play_episode(sim, make_planner("nearest"), fallback=make_planner("nearest"))
+    assert result.end_reason == "done" and result.explored >= 0.99
+    assert result.rescues >= 1 and sim.graph.num_anchors >= 1
+    assert result.fallback_decisions == 0
+
+
 def test_the_door_becomes_graph_nodes_that_the_planner_chooses():
     """With ``connect_gaps`` (the large profile's default) the door off the lattice is joined by
     anchors as soon as the room behind it is seen: the planner drives through it itself."""

@@ -33,7 +33,7 @@ from deepexplore.graph.lattice import lattice_axes
 from deepexplore.maps.gridmap import GridMap
 from deepexplore.sim.continuous import ContinuousExplorer
 from deepexplore.sim.explorer import Explorer
-from deepexplore.sim.stepper import Stepper
+from deepexplore.sim.stepper import Stepper, decide
 
 __all__ = ["CoverageCurve", "EpisodeResult", "GoalPlanner", "OscillationGuard", "make_explorer", "play_episode",
            "run_continuous_episode", "run_discrete_episode"]
@@ -346,15 +346,25 @@ def _edge_seconds(config: SimConfig, shape: tuple[int, int]) -> float:
 def _choose_target(sim: ContinuousExplorer, planner, guard: OscillationGuard,
                    decision: int) -> tuple[int | None, bool]:
     """(node to drive to now, whether the planner chose it): the guard's held fallback, else
-    the planner's (guarded) waypoint, else the fallback's goal when the planner has none."""
+    the episode core's decision path (:func:`~deepexplore.sim.stepper.decide`: the planner;
+    at a node, the rescue's anchors and the planner again, then the anchored node), the
+    planner's waypoint passing the guard; between nodes, where no anchor is laid, the
+    fallback's goal when the planner has none."""
     target = guard.held_target(sim)
     if target is not None:
         return target, False
-    w = planner.plan(sim)
-    if w is None:
+
+    def rescue() -> int | None:
+        node = sim.anchor_frontier() if sim.at_node else None
+        return None if node is None or node == sim.current else node
+
+    choice, source = decide(lambda: planner.plan(sim), rescue)
+    if source == "rescue":
+        return int(choice), False
+    if source == "none":
         return guard.fallback_target(sim), False
     fired = guard.fired
-    target = guard.filter(sim, int(w), decision)
+    target = guard.filter(sim, int(choice), decision)
     return target, guard.fired == fired
 
 

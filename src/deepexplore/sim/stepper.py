@@ -19,8 +19,9 @@ What they share:
   (``Explorer.done``), which the engine's loop (``online/closedloop.py``) applies to its own
   robot as well.
 
-The continuous loop (``sim/episode.py``) keeps its own tick, since the robot is between nodes
-when it replans, but it ends by the same coverage criterion.
+The continuous loop (``sim/episode.py``) decides through :func:`decide` as well (the rescue
+where the robot is at a node), and keeps its own tick, since the robot drives a replanning
+period at a time and is between nodes when it replans; it ends by the same coverage criterion.
 """
 
 from __future__ import annotations
