@@ -398,3 +398,42 @@ def test_pgm_of_any_maxval_is_scaled(tmp_path, maxval, plain):
     assert gm.free.sum() == 37 * 60 - 20 and gm.meta["occupied_cells"] == 3 * 60 and gm.meta["unknown_cells"] == 20
     values = load_occupancy_grid(y).data[::-1]
     assert (values[:3] == 100).all() and (values[20, 10:30] == -1).all() and (values[3:20] == 0).all()
+
+
+# ---------------------------------------------------------------------------- units
+def test_a_ros_map_at_one_metre_cells_is_metric_and_gets_the_metric_profile(tmp_path):
+    """A map's units come from what it is, not from its resolution: a ROS map at 1 m/cell is a
+    metric map (the large profile plans on its 1 m cells), a Dungeon PNG is in pixels."""
+    from deepexplore.config import LARGE, profile_for_map
+    from deepexplore.sim.explorer import fit_to_profile
+
+    free = np.zeros((40, 60), dtype=bool)
+    free[2:38, 2:58] = True
+    metres = GridMap(free, (10, 10), resolution=1.0, units="metres", name="one-metre")
+    assert metres.metric and profile_for_map(metres.metric) == "large"
+    back = load_map(save_ros_map(metres, tmp_path / "one_metre.yaml"))
+    assert back.metric and back.units == "metres" and back.resolution == 1.0
+    assert LARGE.for_map(back.resolution, back.metric).resolution == pytest.approx(1.0)
+    assert fit_to_profile(back, LARGE) is back  # planned on its own cells, not refused as pixels
+    # A map in pixels keeps its units through a YAML written by deepexplore (a "units" key).
+    pixels = generate_dungeon(3)
+    assert not pixels.metric and profile_for_map(pixels.metric) == "small"
+    again = load_map(save_ros_map(pixels, tmp_path / "dungeon.yaml"))
+    assert again.units == "pixels" and again == pixels
+    with pytest.raises(MapError, match="in pixels"):
+        fit_to_profile(pixels, LARGE)
+
+
+def test_units_that_contradict_the_resolution_are_refused():
+    from deepexplore.config import SMALL, SimConfig
+
+    free = np.ones((8, 8), dtype=bool)
+    with pytest.raises(MapError, match="resolution 1"):
+        GridMap(free, (1, 1), resolution=0.05, units="pixels")
+    with pytest.raises(MapError, match="units must be one of"):
+        GridMap(free, (1, 1), units="feet")
+    with pytest.raises(ValueError, match="units='metres'"):
+        SMALL.with_(resolution=0.4)
+    with pytest.raises(ValueError, match="units must be one of"):
+        SimConfig(units="inches")
+    assert GridMap(free, (1, 1), resolution=0.05).units == "metres" and GridMap(free, (1, 1)).units == "pixels"

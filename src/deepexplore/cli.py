@@ -143,7 +143,7 @@ def _explore_setup(args):
     """(map, planner, profile, motion, simulator or None, picture scale) of ``explore``; bad
     input raises a ValueError (MapError, SpecError, CheckpointError, OutputPathError) or
     FileNotFoundError. The engine's episodes have no simulator (``online.closedloop``)."""
-    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
+    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_map
     from deepexplore.maps import load_map
     from deepexplore.online.engine import privileged
     from deepexplore.planners import make_planner
@@ -152,7 +152,7 @@ def _explore_setup(args):
 
     _check_picture_outputs(args)
     gridmap = load_map(args.map, start=_parse_start(args.start))
-    config = PROFILES[args.profile or profile_for_resolution(gridmap.resolution)]
+    config = PROFILES[args.profile or profile_for_map(gridmap.metric)]
     planner_name = args.planner or _default_planner()
     motion = args.motion or default_motion(config)
     if motion == ENGINE_MOTION and privileged([planner_name]):
@@ -223,7 +223,7 @@ def cmd_explore(args) -> int:
         print("interrupted: the episode did not finish; nothing written", file=sys.stderr)
         return 130
     print(f"map           {gridmap.name} ({gridmap.width} x {gridmap.height} cells)")
-    planned = config.for_map(gridmap.resolution)
+    planned = config.for_map(gridmap.resolution, gridmap.metric)
     if planned.metric and abs(planned.resolution - gridmap.resolution) > 1e-9:
         print(f"planning on   {planned.resolution:g} m cells (the map's {gridmap.resolution:g} m resampled; "
               f"robot radius {planned.robot_radius:g} m)")
@@ -263,7 +263,7 @@ def cmd_explore(args) -> int:
             print(f"explored      {100 * result.explored:.2f} % of reachable free space, {result.explored_m2:.0f} m²"
                   f"{disc} ({ending})")
     else:
-        metres = f" ({result.distance_m:.1f} m)" if gridmap.resolution != 1.0 else ""
+        metres = f" ({result.distance_m:.1f} m)" if gridmap.metric else ""
         print(f"path length   {result.distance_cells:.1f} cells{metres}")
         print(f"steps         {result.steps}")
         print(f"explored      {100 * result.explored:.2f} % of reachable free space ({ending})")
@@ -344,14 +344,14 @@ def _benchmark_inputs(args):
 
 
 def _benchmark_profile_and_motion(args, planners: list[str], first_spec: str) -> None:
-    """Fill in ``args.profile`` (from the first map's resolution) and ``args.motion`` (the
+    """Fill in ``args.profile`` (from the first map's units) and ``args.motion`` (the
     profile's default) where they were not given."""
-    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_resolution
+    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_map
     from deepexplore.maps import load_map
     from deepexplore.online.engine import privileged
 
     if args.profile is None:
-        args.profile = profile_for_resolution(load_map(first_spec).resolution)
+        args.profile = profile_for_map(load_map(first_spec).metric)
     if args.motion is None:
         args.motion = default_motion(PROFILES[args.profile])
         refused = privileged(planners)

@@ -92,7 +92,10 @@ class SimConfig:
 
     # Profile name, for reports and checkpoints.
     name: str = "small"
-    # Metres per cell: 1.0 in the small profile (its units are pixels), 0.4 in the large one.
+    # What the profile's lengths count: "cells" of whatever map it runs on (the small profile:
+    # pixels of a Dungeon PNG) or "metres" on cells of ``resolution`` m (the large profile).
+    units: str = "cells"
+    # Metres per cell on a metric profile (0.4 in the large one); 1 where the units are cells.
     resolution: float = 1.0
     sensor_range: float = 80.0
     num_rays: int = 720
@@ -152,6 +155,11 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         check_motion(self.motion)
+        if self.units not in PROFILE_UNITS:
+            raise ValueError(f"units must be one of {', '.join(PROFILE_UNITS)}, got {self.units!r}")
+        if self.units == "cells" and self.resolution != 1.0:
+            raise ValueError(f"a profile in cells has resolution 1 (its lengths are cells of the map), got "
+                             f"{self.resolution!r}; set units='metres' for a profile in metres")
         c = self.planning_cell
         if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
             raise ValueError(f"planning_cell must be a finite length > 0 metres (or None: chosen from each map), "
@@ -175,9 +183,9 @@ class SimConfig:
 
     @property
     def metric(self) -> bool:
-        """Whether the profile's lengths are metres on cells of ``resolution`` m (the small
-        profile's 1.0 means it counts in cells of whatever map it runs on: pixels)."""
-        return self.resolution != 1.0
+        """Whether the profile's lengths are metres on cells of ``resolution`` m (``units``);
+        the small profile counts in cells of whatever map it runs on (pixels)."""
+        return self.units == "metres"
 
     def covered(self, known: int, reachable: int) -> bool:
         """The coverage criterion, the one test of done and of success in every loop: ``known``
@@ -215,10 +223,11 @@ class SimConfig:
         changes["num_rays"] = max(self.num_rays, int(math.ceil(self.num_rays * f)))
         return replace(self, **changes)
 
-    def for_map(self, map_resolution: float) -> "SimConfig":
+    def for_map(self, map_resolution: float, map_metric: bool = True) -> "SimConfig":
         """The profile as it runs on a map of ``map_resolution`` m cells: metric profiles plan
-        on :func:`planning_cell` of the map and the robot's radius; the small one as it is."""
-        if not self.metric or map_resolution == 1.0:
+        on :func:`planning_cell` of the map and the robot's radius; the small one, or any
+        profile on a map in pixels (``map_metric`` False: ``GridMap.metric``), as it is."""
+        if not self.metric or not map_metric:
             return self
         if self.planning_cell is not None:
             return self.at_cell(self.planning_cell)
@@ -238,6 +247,9 @@ class SimConfig:
             ) from None
         return base.with_(**changes) if changes else base
 
+
+#: What a profile's lengths count (``SimConfig.units``).
+PROFILE_UNITS = ("cells", "metres")
 
 #: SimConfig fields counted in cells of the profile's grid (``SimConfig.at_cell`` rescales them).
 CELL_LENGTHS = ("sensor_range", "max_wall_cells", "node_spacing", "sparse_radius", "utility_margin",
@@ -267,6 +279,7 @@ SMALL = SimConfig()
 # the values the paper does not give (frontier block, utility margin/threshold, scales).
 LARGE = SimConfig(
     name="large",
+    units="metres",
     resolution=0.4,
     sensor_range=50.0,        # 20 m
     node_spacing=5.0,         # 2 m
@@ -291,11 +304,12 @@ LARGE = SimConfig(
 PROFILES: dict[str, SimConfig] = {"small": SMALL, "large": LARGE}
 
 
-def profile_for_resolution(resolution: float) -> str:
+def profile_for_map(metric: bool) -> str:
     """The profile a map gets by default: ``small`` (the paper's pixel setting) for maps in
-    pixels (resolution 1: Dungeon PNGs, ``generated:SEED``), ``large`` (metric, lengths in
-    metres, the planning cell chosen from the map) for every metric map at any resolution."""
-    return "small" if resolution == 1.0 else "large"
+    pixels (``GridMap.metric`` False: Dungeon PNGs, ``generated:SEED``), ``large`` (metric,
+    lengths in metres, the planning cell chosen from the map) for every metric map at any
+    resolution, 1 m cells included."""
+    return "large" if metric else "small"
 
 
 def default_motion(config: SimConfig) -> str:

@@ -143,4 +143,4 @@ def generate_forest(
         },
     }
     return GridMap(free=free, start=start, resolution=res, origin=(0.0, 0.0),
-                   name=f"forest:{seed}", meta=meta)
+                   name=f"forest:{seed}", meta=meta, units="metres")

@@ -226,4 +226,4 @@ def generate_dungeon(
         },
     }
     return GridMap(free=free, start=start, resolution=1.0, origin=(0.0, 0.0),
-                   name=f"generated:{seed}", meta=meta)
+                   name=f"generated:{seed}", meta=meta, units="pixels")

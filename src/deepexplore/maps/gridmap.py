@@ -11,6 +11,10 @@ class MapError(ValueError):
     """A map file or map specification that cannot be used; the message names the fix."""
 
 
+#: What a map's cells are (``GridMap.units``).
+MAP_UNITS = ("metres", "pixels")
+
+
 @dataclass(frozen=True, eq=False)
 class GridMap:
     """A 2-D ground-truth occupancy grid.
@@ -19,6 +23,10 @@ class GridMap:
     ``[row, column]``; every public coordinate in deepexplore is ``(x, y) = (column, row)`` in
     cells. ``resolution`` (metres per cell) and ``origin`` (world position of the lower-left
     corner, as in ROS map_server) matter only for reporting metres and for saving maps.
+    ``units`` says whether the cells have a size: ``"metres"`` (ROS maps, ``office:``,
+    ``forest:``; a 1 m cell included) or ``"pixels"`` (Dungeon PNGs, ``generated:``, whose
+    ``resolution`` is 1 and means nothing). Left out, a resolution of 1 reads as pixels and
+    any other as metres.
     """
 
     free: np.ndarray
@@ -27,8 +35,16 @@ class GridMap:
     origin: tuple[float, float] = (0.0, 0.0)
     name: str = ""
     meta: dict = field(default_factory=dict, compare=False)
+    units: str | None = None
 
     def __post_init__(self) -> None:
+        if self.units is None:
+            object.__setattr__(self, "units", "pixels" if self.resolution == 1.0 else "metres")
+        elif self.units not in MAP_UNITS:
+            raise MapError(f"map {self.name!r}: units must be one of {', '.join(MAP_UNITS)}, got {self.units!r}")
+        if self.units == "pixels" and self.resolution != 1.0:
+            raise MapError(f"map {self.name!r}: a map in pixels has resolution 1, got {self.resolution!r}; "
+                           "give units='metres' for cells of a size")
         free = np.ascontiguousarray(self.free, dtype=bool)
         if free.ndim != 2:
             raise MapError(f"map {self.name!r}: occupancy must be a 2-D array, got shape {free.shape}")
@@ -49,11 +65,16 @@ class GridMap:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, GridMap):
             return NotImplemented
-        return (self.start == other.start and self.resolution == other.resolution
+        return (self.start == other.start and self.resolution == other.resolution and self.units == other.units
                 and tuple(self.origin) == tuple(other.origin) and self.free.shape == other.free.shape
                 and bool(np.array_equal(self.free, other.free)))
 
     __hash__ = None  # mutable numpy payload: not hashable
+
+    @property
+    def metric(self) -> bool:
+        """Whether the cells have a size in metres (``units``)."""
+        return self.units == "metres"
 
     @property
     def height(self) -> int:

@@ -302,7 +302,7 @@ def load_dungeon_png(
             f"map {str(path)!r} has no yellow start marker (16 x 16, RGB about 255,216,0); "
             "pass the start explicitly with --start X,Y (x = column, y = row, in pixels)"
         )
-    return _make_gridmap(path, free, chosen, resolution=1.0, origin=(0.0, 0.0), meta=meta)
+    return _make_gridmap(path, free, chosen, resolution=1.0, origin=(0.0, 0.0), meta=meta, units="pixels")
 
 
 # --------------------------------------------------------------------------------------------
@@ -485,9 +485,15 @@ def load_ros_map(yaml_path: str | os.PathLike, start: tuple[int, int] | None = N
         "occupied_cells": int(occupied.sum()),
         "start_source": start_source,
     }
+    # A ROS map's cells have a size, 1 m included; only a map deepexplore wrote from a map
+    # in pixels says otherwise (``units: pixels``, see save_ros_map).
+    units = data.get("units", "metres")
+    if units not in ("metres", "pixels") or (units == "pixels" and resolution != 1.0):
+        raise MapError(f"map YAML {str(path)!r}: units {units!r} must be metres, or pixels with resolution 1; "
+                       "drop the units key for a map in metres")
     return _make_gridmap(
         path, free, chosen, resolution=resolution,
-        origin=(origin_vals[0], origin_vals[1]), meta=meta,
+        origin=(origin_vals[0], origin_vals[1]), meta=meta, units=units,
     )
 
 
@@ -516,6 +522,8 @@ def save_ros_map(gridmap: GridMap, yaml_path: str | os.PathLike) -> Path:
         "mode": "trinary",
         "start": [int(gridmap.start[0]), int(gridmap.start[1])],
     }
+    if not gridmap.metric:  # so that it loads back in pixels, not as 1 m cells
+        doc["units"] = "pixels"
     try:
         with open(pgm_path, "wb") as f:
             f.write(b"P5\n%d %d\n255\n" % (w, h))

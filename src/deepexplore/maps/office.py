@@ -646,4 +646,4 @@ def generate_office(
         },
     }
     return GridMap(free=free, start=start, resolution=res, origin=(0.0, 0.0),
-                   name=f"office:{seed}", meta=meta)
+                   name=f"office:{seed}", meta=meta, units="metres")

@@ -106,7 +106,7 @@ def _generate(spec: Spec) -> GridMap:
     # A map with knobs is named by its whole spec, so results tell it from the default map.
     if ":".join(spec.items[1:]).strip():
         m = GridMap(free=m.free, start=m.start, resolution=m.resolution, origin=m.origin,
-                    name=s, meta=m.meta)
+                    name=s, meta=m.meta, units=m.units)
     return m
 
 
@@ -114,7 +114,7 @@ def _with_start(m: GridMap, start: tuple[int, int] | None) -> GridMap:
     if start is None:
         return m
     return GridMap(free=m.free, start=start, resolution=m.resolution, origin=m.origin,
-                   name=m.name, meta={**m.meta, "generated_start": m.start})
+                   name=m.name, meta={**m.meta, "generated_start": m.start}, units=m.units)
 
 
 def load_map(spec: str | os.PathLike, start: tuple[int, int] | None = None) -> GridMap:

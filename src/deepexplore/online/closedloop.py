@@ -72,8 +72,8 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     (``config.robot_radius``), ``max_decisions`` to ``4 * config.max_steps``. ``on_step``,
     if given, sees the episode after every plan and once more at its end (pictures)."""
     robot_radius = float(config.robot_radius if robot_radius is None else robot_radius)
-    res = float(gridmap.resolution) if gridmap.resolution != 1.0 else 1.0
-    sensor_m = config.metres(config.sensor_range) if config.resolution != 1.0 else config.sensor_range * res
+    res = float(gridmap.resolution)
+    sensor_m = config.metres(config.sensor_range) if config.metric else config.sensor_range * res
     # Rays no further apart than half a cell at the sensor's range, as the profile's own lidar
     # (720 rays at 50 cells): a 0.05 m map needs thousands, or far cells fall between rays.
     num_rays = max(config.num_rays, int(math.ceil(2 * math.pi * sensor_m / res / 0.5)))

@@ -81,7 +81,7 @@ START_SNAP_M = 1.0  # how far (metres) a start may move to the nearest free cell
 def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     """``gridmap`` at the profile's planning cell for it (``config.for_map``: a metric profile
     plans on a cell chosen from the map's resolution and the robot's radius): the same object
-    when it already is (or when the profile counts in cells, ``config.resolution == 1``, as the
+    when it already is (or when the profile counts in cells, ``config.units``, as the
     small profile does), else its ground truth resampled onto that cell, the lattice of cells
     starting at the map's origin (lower-left corner).
 
@@ -93,15 +93,14 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     4-connected free area among them and nearest first (``_snap_start``; usually the cell
     holding the centre); with none, :class:`MapError`.
     ``meta["resampled_from"]`` of the result is the original resolution. A map in pixels
-    (``resolution == 1``, the package's unit for Dungeon maps) has no metric size and is
-    refused.
+    (``GridMap.units``: Dungeon maps) has no metric size and is refused.
     """
-    config = config.for_map(gridmap.resolution)
+    config = config.for_map(gridmap.resolution, gridmap.metric)
     R = float(config.resolution)
     r = float(gridmap.resolution)
-    if R == 1.0 or abs(r - R) <= 1e-6 * R:
+    if not config.metric or (gridmap.metric and abs(r - R) <= 1e-6 * R):
         return gridmap
-    if r == 1.0:  # the package's unit for maps in pixels (Dungeon PNGs, GridMap's default)
+    if not gridmap.metric:
         raise MapError(
             f"map {gridmap.name!r} is in pixels (resolution 1), but the {config.name!r} profile is set "
             f"for {R:g} m cells; use a map with a metric resolution (office:SEED, forest:SEED, or a ROS "
@@ -119,7 +118,8 @@ def fit_to_profile(gridmap: GridMap, config: SimConfig) -> GridMap:
     col, row = _snap_start(free, frame, (x, y), (col, row), gridmap, config)
     meta = dict(gridmap.meta)
     meta["resampled_from"] = r
-    return GridMap(free=free, start=(col, row), resolution=R, origin=frame.corner, name=gridmap.name, meta=meta)
+    return GridMap(free=free, start=(col, row), resolution=R, origin=frame.corner, name=gridmap.name, meta=meta,
+                   units="metres")
 
 
 def on_fine_cells(coarse_values: np.ndarray, coarse: GridMap, fine: GridMap) -> np.ndarray:
@@ -149,7 +149,8 @@ def planning_reachable(gridmap: GridMap, config: SimConfig) -> np.ndarray:
     0.4 m cell at most offsets), so this is smaller than what a disc could reach on the fine
     map (:func:`disc_reachable_on`); episodes report both."""
     coarse = fit_to_profile(gridmap, config)
-    return on_fine_cells(robot_reachable(coarse, config.for_map(gridmap.resolution)), coarse, gridmap)
+    return on_fine_cells(robot_reachable(coarse, config.for_map(gridmap.resolution, gridmap.metric)), coarse,
+                         gridmap)
 
 
 def disc_reachable_on(gridmap: GridMap, robot_radius: float) -> np.ndarray:
@@ -199,9 +200,9 @@ def reach_areas(gridmap: GridMap, config: SimConfig) -> ReachAreas | None:
     """:class:`ReachAreas` of ``gridmap`` on the metric profile ``config`` (None on the pixel
     profile, which has no disc): the planning grid's reachable area seen on the map's cells
     (free cells only) beside the disc's."""
-    if not config.metric or gridmap.resolution == 1.0:
+    if not config.metric or not gridmap.metric:
         return None
-    planned = config.for_map(gridmap.resolution)
+    planned = config.for_map(gridmap.resolution, gridmap.metric)
     plan = planning_reachable(gridmap, planned) & gridmap.free
     disc = disc_reachable_on(gridmap, planned.robot_radius)
     cell2 = float(gridmap.resolution) ** 2
@@ -246,12 +247,12 @@ def check_profile_fits(gridmap: GridMap, config: SimConfig) -> None:
     - Cell size: a profile's lengths are in cells of its own grid; a map at another
       resolution is resampled (:func:`fit_to_profile`) and checked as resampled, which
       fails when its start has no free cell nearby. The small profile is in pixels
-      (``resolution == 1``) and takes maps of any cell size, as the paper's training does.
+      (``units == "cells"``) and takes maps of any cell size, as the paper's training does.
     - Map size: the small profile's lattice is a fixed 30 x 30 points spread over the whole
       map, so on a big map its nodes lie further apart than the sensor reaches; the first
       scan then holds no node to move to and the episode ends at once (``no_target``).
     """
-    config = config.for_map(gridmap.resolution)
+    config = config.for_map(gridmap.resolution, gridmap.metric)
     gridmap = fit_to_profile(gridmap, config)
     spacing = lattice_spacing(gridmap.shape, config)
     if spacing > config.sensor_range:
@@ -352,7 +353,7 @@ class Explorer:
     def __init__(self, gridmap: GridMap, config: SimConfig = SMALL) -> None:
         # A metric profile plans on the cell that the map and the robot's radius call for
         # (config.planning_cell); ``self.config`` is the profile at that cell.
-        config = config.for_map(gridmap.resolution)
+        config = config.for_map(gridmap.resolution, gridmap.metric)
         self.source_map = gridmap  # as given, before resampling (explored_disc reads its cells)
         self._disc_reach: np.ndarray | None = None
         gridmap = fit_to_profile(gridmap, config)
@@ -471,7 +472,7 @@ class Explorer:
     def cell_size_m(self) -> float:
         """Metres per cell: the metric profile's, or the map's own in the small profile (which
         counts in cells of any map; 1 for Dungeon PNGs and generated maps, i.e. pixels)."""
-        return self.config.resolution if self.config.resolution != 1.0 else float(self.map.resolution)
+        return self.config.resolution if self.config.metric else float(self.map.resolution)
 
     def frontier_candidates(self, reachable: np.ndarray | None = None) -> np.ndarray:
         """Nodes worth going to (:func:`deepexplore.graph.informative.frontier_candidates`):
