@@ -314,3 +314,17 @@ def test_core_pause_resume_and_move_base_goals():
     core.map.set_map(grid_msg(OccupancyGrid.from_belief(known, r.resolution, r.origin)))
     done = core.step((*r.pose, 0.0), 4.0)
     assert done.state == "done" and done.cancel and done.waypoint is None
+
+
+def test_parameters_are_typed_by_the_specs_one_rule():
+    """A ROS parameter and a planner spec's setting are read by the same rule
+    (``specs.typed_value``): text or a parameter server's value, the same answer."""
+    from deepexplore.specs import parse_value, typed_value
+
+    p = PlannerParams.read(lambda n, d: {"planner_frequency": "3", "return_to_init": "yes"}.get(n, d))
+    assert p.planner_frequency == 3.0 and isinstance(p.planner_frequency, float) and p.return_to_init is True
+    for text, value, kind in (("2", 2, int), ("yes", True, bool), ("1.5", 1.5, float)):
+        assert typed_value(text, kind) == typed_value(value, kind) == parse_value(text, kind, "k")
+    assert typed_value("1.5", int) is None and typed_value(1.5, int) is None and typed_value("maybe", bool) is None
+    with pytest.raises(ParamError, match="~planner_frequency must be a finite number"):
+        PlannerParams.read(lambda n, d: "inf" if n == "planner_frequency" else d)

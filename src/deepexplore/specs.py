@@ -251,6 +251,18 @@ _READERS = {
 }
 
 
+def typed_value(value: Any, kind: type) -> Any:
+    """``value`` as ``kind`` (bool, int or float) by the one typing rule of every setting, or
+    None where it does not fit. ``value`` is text (a spec's ``KEY=VALUE``, read as a literal
+    first) or a Python value as a parameter server holds it (a ROS parameter): ``"2"`` and
+    ``2`` are the same int, ``"yes"`` and ``True`` the same bool, ``1.5`` no int."""
+    raw = value if isinstance(value, str) else str(value)
+    literal = parse_literal(value) if isinstance(value, str) else value
+    if kind not in _READERS:
+        raise TypeError(f"typed_value: kind must be bool, int or float, not {kind!r}")
+    return _READERS[kind][0](literal, raw)
+
+
 def parse_value(raw: str, kind: type | None, name: str, *, optional: bool = False,
                 spec: str | None = None, what: str = "spec") -> Any:
     """Read the setting ``name=raw`` as ``kind``; errors name the item, ``spec`` and the form.
@@ -270,8 +282,8 @@ def parse_value(raw: str, kind: type | None, name: str, *, optional: bool = Fals
         return raw.strip()
     if kind not in _READERS:
         raise TypeError(f"parse_value: kind must be None, str, bool, int or float, not {kind!r}")
-    reader, problem, form = _READERS[kind]
-    out = reader(value, raw)
+    _, problem, form = _READERS[kind]
+    out = typed_value(raw, kind)
     if out is None:
         raise SpecError(f"{name}={raw}", problem, spec, form.format(name), what)
     return out
@@ -328,4 +340,4 @@ def typed_settings(spec: Spec, params: Mapping[str, inspect.Parameter] | None = 
 
 
 __all__ = ["BOOL_FORM", "BOOL_WORDS", "Spec", "SpecError", "param_kind", "parse_bool",
-           "parse_literal", "parse_spec", "parse_value", "spec_name", "split_specs", "typed_settings"]
+           "parse_literal", "parse_spec", "parse_value", "spec_name", "split_specs", "typed_settings", "typed_value"]

@@ -17,7 +17,7 @@ from typing import Any, TypeVar, get_type_hints
 from deepexplore.config import PROFILES
 from deepexplore.online.engine import PRIVILEGED_PLANNERS, EngineConfig
 from deepexplore.planners import PLANNERS, parse_planner_spec
-from deepexplore.specs import BOOL_WORDS, parse_point
+from deepexplore.specs import parse_point, typed_value
 
 Getter = Callable[[str, Any], Any]
 T = TypeVar("T", bound="_Params")
@@ -34,30 +34,25 @@ class ParamError(ValueError):
     """A ROS parameter that cannot be used; the message names ``~param`` and the fix."""
 
 
+_MUST_BE = {bool: "true or false", int: "a whole number", float: "a number"}
+
+
 def _coerce(name: str, kind: Any, value: Any) -> Any:
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.strip().lower() in BOOL_WORDS:
-            return BOOL_WORDS[value.strip().lower()]
-        raise ParamError(f"~{name} must be true or false, got {value!r}")
+    """``value`` typed as field ``name``'s ``kind`` by the specs' one rule (``typed_value``),
+    numbers as floats where the field is one and finite (a rate or a length of inf is no
+    setting)."""
+    if kind is str:
+        if not isinstance(value, str):
+            raise ParamError(f"~{name} must be a string, got {value!r}")
+        return value.strip()
+    out = typed_value(value, kind)
+    if out is None:
+        raise ParamError(f"~{name} must be {_MUST_BE[kind]}, got {value!r}")
     if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            raise ParamError(f"~{name} must be a number, got {value!r}")
-        try:
-            v = float(value)
-        except ValueError:
-            raise ParamError(f"~{name} must be a number, got {value!r}") from None
-        if not math.isfinite(v):
+        out = float(out)
+        if not math.isfinite(out):
             raise ParamError(f"~{name} must be a finite number, got {value!r}")
-        return v
-    if kind is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
-            raise ParamError(f"~{name} must be a whole number, got {value!r}")
-        return int(value)
-    if not isinstance(value, str):
-        raise ParamError(f"~{name} must be a string, got {value!r}")
-    return value.strip()
+    return out
 
 
 class _Params:
