@@ -161,3 +161,44 @@ def test_one_entry_point_plays_every_motion_and_refuses_the_ground_truth_on_the_
         run_episode(room, make_planner("oracle"), LARGE, "engine")
     with pytest.raises(ValueError, match="motion must be one of"):
         run_episode(room, make_planner("nearest"), LARGE, "teleport")
+
+
+def test_an_engine_episode_does_not_depend_on_how_fast_the_machine_plans(monkeypatch):
+    """The engine's timeouts read the loop's simulated clock (driving and the planner's timer),
+    not the measured planning time: on a machine whose every decision takes a minute the
+    engine sees the same stamps and the robot drives the same path, to the centimetre; only
+    the timings report the slower thinking."""
+    import time
+
+    from deepexplore.maps import load_map
+    from deepexplore.online import ExplorationEngine
+    from deepexplore.online.closedloop import run_engine_episode
+
+    floor = "office:3:width_m=24,height_m=16,corridors_x=1,corridors_y=1"
+    update = ExplorationEngine.update
+
+    def play(step_s: float):
+        stamps: list[float] = []
+
+        def spy(engine, grid, pose, stamp=None):
+            stamps.append(stamp)
+            return update(engine, grid, pose, stamp=stamp)
+
+        clock = [0.0]
+
+        def machine_clock() -> float:
+            clock[0] += step_s
+            return clock[0]
+
+        with monkeypatch.context() as m:
+            m.setattr(ExplorationEngine, "update", spy)
+            if step_s:
+                m.setattr(time, "perf_counter", machine_clock)
+            return run_engine_episode(load_map(floor), "nearest", LARGE), stamps
+
+    fast, fast_stamps = play(0.0)
+    slow, slow_stamps = play(20.0)
+    assert fast.end_reason == slow.end_reason == "done"
+    assert slow_stamps == fast_stamps and len(fast_stamps) == fast.decisions > 1
+    assert slow.robot_done_m == fast.robot_done_m and slow.trajectory == fast.trajectory
+    assert slow.think_s > 10 * fast.think_s

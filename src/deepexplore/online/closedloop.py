@@ -33,7 +33,8 @@ import numpy as np
 from deepexplore.config import ENGINE_MOTION, SimConfig, check_motion, default_motion
 from deepexplore.graph.informative import InformativeGraph
 from deepexplore.maps.gridmap import GridMap
-from deepexplore.online.engine import EngineConfig, ExplorationEngine
+from deepexplore.online.engine import ExplorationEngine
+from deepexplore.online.engine_config import EngineConfig
 from deepexplore.online.simrobot import SimRobot
 from deepexplore.planners import make_planner
 from deepexplore.planners.base import Planner
@@ -105,8 +106,11 @@ def run_engine_episode(gridmap: GridMap, planner: str | Planner, config: SimConf
     for _ in range(cap):
         # (No scan here: the one above and _drive's, at every point the robot reaches, are all.)
         # The stamp is simulated time, which the engine's progress timeout reads: a robot that
-        # stands still (it is at its waypoint) waits one planning period for the next plan.
-        plan = engine.update(robot.grid(), robot.pose, stamp=drive_s + idle_s + sum(planning))
+        # stands still (it is at its waypoint) waits one planning period for the next plan. It
+        # is the planner's timer (driving and waiting), not the measured planning time, which
+        # runs inside the cycle: the engine's timeouts, and so the path, must not depend on how
+        # fast the machine that plays the episode is.
+        plan = engine.update(robot.grid(), robot.pose, stamp=drive_s + idle_s)
         planning.append(plan.total_s)
         if plan.status != "exploring":
             reason = "done" if plan.status == "done" else f"stuck: {plan.reason}"
