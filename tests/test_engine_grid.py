@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepexplore.online.engine import EngineConfig, ExplorationEngine, _on_lattice, _sent_decimal
+from deepexplore.online.engine import EngineConfig, ExplorationEngine
+from deepexplore.online.grid_sync import _on_lattice, _sent_decimal
 from deepexplore.sensing.occupancy import OccupancyGrid
 
 FREE, OCC = 0, 100

@@ -12,11 +12,8 @@ import numpy as np
 import pytest
 
 from _capped import run_capped
-from deepexplore.online.engine import (
-    MAX_PLANNING_CELLS,
-    EngineConfig,
-    ExplorationEngine,
-)
+from deepexplore.online.engine import EngineConfig, ExplorationEngine
+from deepexplore.online.grid_sync import MAX_PLANNING_CELLS
 from deepexplore.sensing.belief import FREE, OCCUPIED, UNKNOWN
 from deepexplore.sensing.occupancy import GridError, OccupancyGrid, PlanningFrame, planning_belief, resample
 

@@ -40,7 +40,7 @@ from deepexplore.bench.jobs import run_job as _run_job  # looked up here at each
 from deepexplore.bench.records import RecordLog, is_error
 from deepexplore.config import ENGINE_MOTION, SMALL, SimConfig, check_motion, default_motion
 from deepexplore.maps import load_map
-from deepexplore.online.engine import privileged
+from deepexplore.online.engine_config import privileged
 from deepexplore.outputs import atomic_output, write_text_atomic
 from deepexplore.planners import check_planner_motion, make_planner
 from deepexplore.signals import worker_signals

@@ -4,14 +4,9 @@
 :mod:`deepexplore.online.engine` and docs/robot.md.
 """
 
-from deepexplore.online.engine import (
-    PRIVILEGED_PLANNERS,
-    BeliefState,
-    EngineConfig,
-    ExplorationEngine,
-    Plan,
-    parse_pose,
-)
+from deepexplore.online.belief_state import BeliefState
+from deepexplore.online.engine import ExplorationEngine
+from deepexplore.online.engine_config import PRIVILEGED_PLANNERS, EngineConfig, Plan, parse_pose
 from deepexplore.online.rosmap import load_occupancy_grid, ros_map_values
 from deepexplore.online.simrobot import SimRobot
 from deepexplore.sensing.occupancy import (

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from deepexplore.online.engine import ExplorationEngine, Plan
+from deepexplore.online.engine import ExplorationEngine
+from deepexplore.online.engine_config import Plan
 from deepexplore.ros import import_ros_module, reconfigure
 from deepexplore.ros.convert import MapState, map_change_m2, plan_status, pose2d, quaternion_of_yaw, yaw_of_quaternion
 from deepexplore.ros.node import run_node
