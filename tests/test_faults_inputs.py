@@ -33,7 +33,8 @@ from deepexplore.policy.checkpoint import (
 )
 from deepexplore.policy.network import NetConfig, PolicyNet
 from deepexplore.rl.config import TrainConfig
-from deepexplore.rl.train import TrainingInterrupted, train
+from deepexplore.rl.outcomes import TrainingInterrupted
+from deepexplore.rl.train import train
 from deepexplore.sim import ExplorationEnv, Explorer, InvalidActionError
 from deepexplore.sim.explorer import check_profile_fits
 from deepexplore.specs import SpecError

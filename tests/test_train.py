@@ -593,8 +593,8 @@ def _same_tensors(a, b, where=""):
 def test_a_sac_update_that_breaks_a_weight_goes_back_to_the_state_before_it(tmp_path, monkeypatch):
     """The kept state is exactly a clean run's after the same updates: networks, targets,
     temperature and every optimiser's moments."""
+    from deepexplore.rl.outcomes import TrainingDiverged
     from deepexplore.rl.sac import SAC
-    from deepexplore.rl.train import TrainingDiverged
     clean = load_checkpoint(train(tiny_config(tmp_path / "clean", sac_episodes=2)) / "checkpoint.pt")
     real, calls = SAC.update, []
 
@@ -620,7 +620,7 @@ def test_a_non_finite_bc_loss_goes_back_to_the_last_update_whose_loss_was_finite
     """A NaN loss at update 3 means the weights it was computed on (after update 2) are broken:
     the run keeps the state after update 1, exactly as a clean run of one update left it."""
     import deepexplore.rl.train as train_module
-    from deepexplore.rl.train import TrainingDiverged
+    from deepexplore.rl.outcomes import TrainingDiverged
     clean = load_checkpoint(train(tiny_config(tmp_path / "clean", dagger_iterations=1, teacher="nearest",
                                               dagger_updates=1)) / "checkpoint.pt")
     real, calls = train_module.bc_update, []
@@ -698,7 +698,7 @@ def test_a_closed_terminal_stops_training_as_sigterm_does():
     import os
     import signal
 
-    from deepexplore.rl.train import TrainingInterrupted
+    from deepexplore.rl.outcomes import TrainingInterrupted
     from deepexplore.signals import StopSignals
 
     with StopSignals().installed() as stop:
@@ -715,7 +715,7 @@ def test_a_full_disk_while_saving_keeps_the_last_checkpoint_and_copies_the_polic
 
     import deepexplore.rl.train as train_module
     from deepexplore.policy.checkpoint import load_policy
-    from deepexplore.rl.train import TrainingSaveFailed
+    from deepexplore.rl.outcomes import TrainingSaveFailed
 
     run_dir = tmp_path / "run"
     real_save = train_module.save_atomic

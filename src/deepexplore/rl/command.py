@@ -8,7 +8,8 @@ import dataclasses
 import sys
 
 from deepexplore.rl.config import TrainConfig, parse_net_flag
-from deepexplore.rl.train import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed, train
+from deepexplore.rl.outcomes import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed
+from deepexplore.rl.train import train
 from deepexplore.specs import SpecError, parse_bool
 
 

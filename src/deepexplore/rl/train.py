@@ -17,8 +17,10 @@ One invocation is a :class:`TrainingRun`, whose methods are the phases, in the o
    of each phase; the shortest mean path at (nearly) full success is kept as ``best.pt``;
 5. ``save()``: every ``checkpoint_minutes``, after the imitation phase and at the end.
 
-Beside it: ``rl/evaluation.py`` (the greedy episodes of evaluation and the nearest baseline),
-``rl/command.py`` (the command line); the signals' handler is :mod:`deepexplore.signals`'s.
+Beside it: ``rl/resume.py`` (the resumed config and the actor's shape), ``rl/divergence.py`` (the
+guard every update runs through), ``rl/outcomes.py`` (the exceptions a run ends with),
+``rl/evaluation.py`` (the greedy episodes of evaluation and the nearest baseline), ``rl/command.py``
+(the command line); the signals' handler is :mod:`deepexplore.signals`'s.
 
 SIGINT, SIGTERM and SIGHUP (:class:`StopSignals`, installed by :func:`train`) stop a run within
 seconds: the handler only records the signal; the loops check it between episodes and between
@@ -65,12 +67,10 @@ from deepexplore.maps import list_map_specs
 from deepexplore.policy.batch import to_device
 from deepexplore.policy.checkpoint import (
     BUFFER_FORMAT,
-    POLICY_FORMAT,
     RUN_FORMAT,
     CheckpointError,
     build_network,
     check_finite,
-    checked_net_config,
     load_checkpoint,
     load_weights,
     policy_checkpoint,
@@ -78,18 +78,21 @@ from deepexplore.policy.checkpoint import (
     run_checkpoint,
     save_atomic,
 )
-from deepexplore.policy.cnn import CNN_ARCHITECTURE, CNNConfig, CNNPolicy, is_cnn_config
-from deepexplore.policy.network import NetConfig, PolicyNet, widen_input
+from deepexplore.policy.cnn import CNNPolicy
+from deepexplore.policy.network import PolicyNet
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
 from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.divergence import DivergenceGuard
 from deepexplore.rl.evaluation import baseline_distances, evaluate
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
 from deepexplore.rl.mappool import MapPool
+from deepexplore.rl.outcomes import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed
+from deepexplore.rl.resume import actor_net_config, resumed_config
 from deepexplore.rl.sac import SAC, SACConfig
 from deepexplore.rl.workers import RolloutWorker
 from deepexplore.runtime import configure_allocator
-from deepexplore.signals import StopSignals, exit_code_of
+from deepexplore.signals import StopSignals
 
 log = logging.getLogger("deepexplore.train")
 
@@ -127,88 +130,7 @@ class Counters:
     evals: int = 0
 
 
-# ---------------------------------------------------------------------------------- outcomes
-class TrainingInterrupted(Exception):
-    """:func:`train` stopped by a signal after saving; ``message`` says what was saved."""
-
-    def __init__(self, signal_name: str, message: str) -> None:
-        super().__init__(message)
-        self.signal_name = signal_name
-        self.exit_code = exit_code_of(signal_name)  # the shell's code for "killed by it"
-
-
-class TrainingSaveFailed(Exception):
-    """:func:`train` could not write the run's files (a full disk, a quota, a lost mount); the
-    message says what is intact, where the current weights went instead, and how to go on."""
-
-    exit_code = 1
-
-
-class TrainingDiverged(Exception):
-    """:func:`train` stopped at the first non-finite loss, gradient norm or weight, after saving
-    the last finite state; ``message`` says what was saved and what to change."""
-
-    exit_code = 1
-
-
-def _non_finite(stats: dict[str, float]) -> list[str]:
-    """The diagnostics of one update that are NaN or infinite (losses, gradient norms)."""
-    return [f"{k}={v}" for k, v in stats.items() if isinstance(v, float) and not np.isfinite(v)]
-
-
-def _copy_into(buffers: list[torch.Tensor] | None, tensors: list[torch.Tensor]) -> list[torch.Tensor]:
-    """``tensors`` copied into ``buffers`` where those fit them one for one, else fresh clones."""
-    if buffers is None or len(buffers) != len(tensors) or any(
-            (b.shape, b.dtype, b.device) != (t.shape, t.dtype, t.device)
-            for b, t in zip(buffers, tensors, strict=True)):
-        return [t.detach().clone() for t in tensors]
-    for b, t in zip(buffers, tensors, strict=True):
-        b.copy_(t)
-    return buffers
-
-
-def _non_finite_weights(module: torch.nn.Module) -> list[str]:
-    return [name for name, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
-
-
 # ---------------------------------------------------------------------------------- the run
-RESUME_OVERRIDABLE = ("max_hours", "workers", "address", "device", "dagger_iterations", "sac_episodes", "eval_minutes",
-                      "checkpoint_minutes", "learner_threads", "eval_spec", "eval_maps", "snapshots")
-
-
-def _resumed_config(cfg: TrainConfig, saved: dict, overrides: set[str] | None, path: Path) -> TrainConfig:
-    """The run's saved config, with the ``RESUME_OVERRIDABLE`` fields named in ``overrides``
-    (default: all of them) taken from ``cfg``. A flag in ``overrides`` that resume cannot
-    honour (any other field) is refused when its value differs from the saved one, instead of
-    being ignored; a saved config with keys TrainConfig lacks is a CheckpointError."""
-    if not isinstance(saved, dict):
-        raise CheckpointError(f"checkpoint {path}: its config is a {type(saved).__name__}, not a dict; the file "
-                              "is damaged: resume from a copy of the run")
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(str(k) for k in set(saved) - known)
-    if unknown:
-        raise CheckpointError(f"checkpoint {path}: its config has keys this deepexplore does not know: "
-                              f"{', '.join(unknown)} (written by another version, or damaged); resume it with "
-                              "the version that wrote it, or start a new run with --init-policy RUN/policy.pt")
-    try:
-        resumed = TrainConfig(**saved)
-    except TypeError as e:
-        raise CheckpointError(f"checkpoint {path}: its config cannot be read ({e}); the file is damaged") from e
-    fixed = sorted(n for n in (overrides or ()) if n not in RESUME_OVERRIDABLE and n in known
-                   and getattr(cfg, n) != getattr(resumed, n))
-    if fixed:
-        flags = ", ".join(f"--{n.replace('_', '-')} (saved: {getattr(resumed, n)!r}, given: {getattr(cfg, n)!r})"
-                          for n in fixed)
-        raise ValueError(f"--resume keeps the run's saved settings, and these flags would change them: {flags}. "
-                         f"Only {', '.join('--' + n.replace('_', '-') for n in RESUME_OVERRIDABLE)} may change on "
-                         "resume; drop the others, or start a new run (--init-policy RUN/policy.pt to keep the "
-                         "weights)")
-    names = RESUME_OVERRIDABLE if overrides is None else [n for n in RESUME_OVERRIDABLE if n in overrides]
-    for name in names:
-        setattr(resumed, name, getattr(cfg, name))
-    return resumed
-
-
 def _summary_writer(log_dir: Path):
     # Imported here, not at the top: the CLI imports this module to build every command's parser
     # (`deepexplore --help`, `explore`, `benchmark`), and tensorboard adds about half a second.
@@ -230,7 +152,7 @@ class TrainingRun:
         self.stop = stop or StopSignals()  # never fires unless train() installed it
         ckpt = load_checkpoint(self.ckpt_path, RUN_FORMAT) if resume else None
         if ckpt is not None:
-            cfg = _resumed_config(cfg, ckpt.get("config"), overrides, self.ckpt_path)
+            cfg = resumed_config(cfg, ckpt.get("config"), overrides, self.ckpt_path)
             for tmp in remove_stale_temporaries(run) + remove_stale_temporaries(run / "snapshots"):
                 log.info("removed %s, left by a save that was killed", tmp)
         elif self.ckpt_path.exists():
@@ -246,7 +168,7 @@ class TrainingRun:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
 
-        self.net_config, init = self._net_config(ckpt)
+        self.net_config, init = actor_net_config(cfg, ckpt, self.ckpt_path)
         self.device = torch.device(cfg.device)
         self.actor = build_network(self.net_config.to_dict())
         self.lineage = self._start_from(init)
@@ -273,59 +195,11 @@ class TrainingRun:
         self.deadline = self.started + cfg.max_hours * 3600
         self.last_ckpt = self.last_eval = time.time()
         self.version = 0  # of the weights last broadcast to the workers
-        # The last state whose update gave a finite loss (see _guarded): what a diverged run keeps.
-        self._verified: dict | None = None
-        self._spare: dict | None = None
+        self.guard = DivergenceGuard(self)  # what a diverged run goes back to and saves
         # The counters of the last save that completed (None: none yet, or only before this invocation).
         self.saved_at: dict | None = dataclasses.asdict(self.counters) if ckpt is not None else None
 
     # ------------------------------------------------------------ opening
-    def _net_config(self, ckpt: dict | None) -> tuple[NetConfig | CNNConfig, dict | None]:
-        """The actor's shape, and the --init-policy checkpoint it starts from (if any)."""
-        cfg = self.cfg
-        if ckpt is not None:
-            # The shape the run was built with (from its --init-policy, possibly widened), not the
-            # flags': a run started from a 5-feature model has no "net" settings of its own.
-            return _net_config_of(ckpt, self.ckpt_path, precision=cfg.precision), None
-        if cfg.architecture == CNN_ARCHITECTURE:
-            return self._cnn_config()
-        net_config = NetConfig(precision=cfg.precision, **cfg.net)  # checks --net even if replaced below
-        if not cfg.init_policy:
-            return net_config, None
-        init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
-        # The network's shape comes from the checkpoint; only the run's precision is kept, and
-        # --net '{"input_dim": 5}' may widen its input (new features start with zero weight).
-        saved = _net_config_of(init, cfg.init_policy)
-        init_dim = saved.input_dim
-        clash = {k: v for k, v in cfg.net.items() if k not in ("input_dim", "precision")
-                 and getattr(saved, k) != v}
-        if clash:
-            raise ValueError(f"--net {json.dumps(clash)} conflicts with --init-policy {cfg.init_policy}: the "
-                             f"network's shape comes from that checkpoint ({saved.to_dict()}), and only "
-                             "--net '{\"input_dim\": N}' (widening its input) applies; drop the other --net "
-                             "keys, or train that shape from scratch without --init-policy")
-        input_dim = int(cfg.net.get("input_dim", init_dim))
-        net_config = saved.with_(precision=cfg.precision, input_dim=input_dim)
-        if input_dim != init_dim:
-            init["policy"] = widen_input(init["policy"], input_dim)  # narrowing is refused there
-            log.info("node embedding widened from %d to %d input features", init_dim, input_dim)
-        return net_config, init
-
-    def _cnn_config(self) -> tuple[CNNConfig, dict | None]:
-        """The CNN's shape: from --net, or from its --init-policy checkpoint (which must be a CNN)."""
-        cfg = self.cfg
-        if not cfg.init_policy:
-            return CNNConfig(**cfg.net), None
-        init = load_checkpoint(cfg.init_policy, POLICY_FORMAT)
-        saved = checked_net_config(init, cfg.init_policy)
-        if not is_cnn_config(saved):
-            raise ValueError(f"--init-policy {cfg.init_policy} holds the attention network, and --architecture cnn "
-                             "trains the CNN: start from a CNN checkpoint, or drop --architecture")
-        if cfg.net and any(saved.get(k) != v for k, v in cfg.net.items()):
-            raise ValueError(f"--net {json.dumps(cfg.net)} conflicts with --init-policy {cfg.init_policy} "
-                             f"({saved}): the network's shape comes from that checkpoint; drop --net")
-        return CNNConfig(**saved), init
-
     def _start_from(self, init: dict | None) -> dict | None:
         """Load ``init`` (an --init-policy checkpoint) into the actor; the run's lineage."""
         init_file = self.run_dir / "init_policy.json"
@@ -434,84 +308,6 @@ class TrainingRun:
         for k, v in stats.items():
             self.writer.add_scalar(k, float(np.mean(v)), step)
 
-    # ------------------------------------------------------------ divergence
-    def _updated(self, kind: str) -> tuple[list[torch.nn.Module], list[torch.optim.Optimizer], list[torch.Tensor]]:
-        """What one update of ``kind`` changes: networks, optimisers and other tensors."""
-        if kind == "bc":
-            return [self.actor], [self.bc_opt], []
-        sac = self.learner
-        return ([sac.actor, sac.critic1, sac.critic2, sac.target1, sac.target2],
-                [sac.actor_opt, sac.critic1_opt, sac.critic2_opt, sac.alpha_opt], [sac.log_alpha])
-
-    def _live(self, kind: str) -> tuple[list[torch.Tensor], list[list[torch.Tensor]]]:
-        """The tensors of :meth:`_updated`: the networks' (and log_alpha), and each optimiser's state."""
-        nets, opts, extra = self._updated(kind)
-        fixed = [t for net in nets for t in net.state_dict(keep_vars=True).values()] + extra
-        states = [[v for group in opt.param_groups for p in group["params"] for v in opt.state.get(p, {}).values()
-                   if isinstance(v, torch.Tensor)] for opt in opts]
-        return fixed, states
-
-    def _state(self, kind: str) -> dict:
-        """A copy of what one update of ``kind`` changes (weights, optimiser states, counters),
-        written into the spare copy's tensors where their shapes still fit (no allocation: a SAC
-        learner is five networks and four optimisers)."""
-        fixed, states = self._live(kind)
-        spare = self._spare if self._spare is not None and self._spare["kind"] == kind else None
-        with torch.no_grad():
-            copy_fixed = _copy_into(spare["fixed"] if spare else None, fixed)
-            copy_states = [_copy_into(spare["states"][i] if spare else None, live) for i, live in enumerate(states)]
-        return {"kind": kind, "fixed": copy_fixed, "states": copy_states,
-                "updates": self.counters.bc_updates if kind == "bc" else self.counters.sac_updates,
-                "learner_updates": self.learner.updates if kind == "sac" else None}
-
-    def _load_state(self, state: dict) -> None:
-        kind = state["kind"]
-        fixed, states = self._live(kind)
-        _, opts, _ = self._updated(kind)
-        with torch.no_grad():
-            for dst, src in zip(fixed, state["fixed"], strict=True):
-                dst.copy_(src)
-            for opt, live, saved in zip(opts, states, state["states"], strict=True):
-                if not saved:  # copied before this optimiser's first step: it starts afresh
-                    opt.state.clear()
-                    continue
-                for dst, src in zip(live, saved, strict=True):
-                    dst.copy_(src)
-        if kind == "bc":
-            self.counters.bc_updates = state["updates"]
-        else:
-            self.counters.sac_updates = state["updates"]
-            self.learner.updates = state["learner_updates"]
-
-    def _guarded(self, kind: str, update) -> dict[str, float]:
-        """``update()`` (one BC or SAC update), stopped at the first non-finite loss, gradient norm or
-        weight: the run goes back to the last state whose own update gave finite numbers (the
-        state before this update if the numbers were finite and only the step broke a weight) and
-        :class:`TrainingDiverged` is raised, so that no NaN network is evaluated, saved or shipped."""
-        before = self._state(kind)
-        stats = update()
-        bad = _non_finite(stats)
-        nets = [self.actor] if kind == "bc" else [self.learner.actor, self.learner.critic1, self.learner.critic2]
-        weights = [name for net in nets for name in _non_finite_weights(net)]
-        if bad or weights:
-            # Non-finite numbers mean the weights they came from are already broken: go back one
-            # more update, to the last state whose loss was finite (never to another phase's).
-            verified = self._verified if self._verified and self._verified["kind"] == kind else None
-            keep = verified if bad and verified is not None else before
-            self._load_state(keep)
-            more = ", ..." if len(weights) > 3 else ""
-            what = (f"non-finite {', '.join(bad)}" if bad else
-                    f"non-finite weights after the step ({', '.join(weights[:3])}{more})")
-            lrs = "--bc-lr or --bc-grad-clip" if kind == "bc" else "--actor-lr, --critic-lr or --grad-clip"
-            label = "behaviour-cloning" if kind == "bc" else "SAC"
-            raise TrainingDiverged(
-                f"training diverged at {label} update {before['updates'] + 1} ({what}); stopped at the last "
-                f"finite state ({label} update {keep['updates']}), saved in "
-                f"{self.ckpt_path} and {self.run_dir / 'policy.pt'}. Lower {lrs} and start a new run from it "
-                f"with --init-policy {self.run_dir / 'policy.pt'}")
-        self._spare, self._verified = self._verified, before  # the older copy's tensors are reused next
-        return stats
-
     def _finite_weights(self) -> dict[str, torch.Tensor]:
         """The actor's CPU weights, refused if any is NaN or infinite (never written to a file)."""
         weights = self._actor_weights()
@@ -565,8 +361,8 @@ class TrainingRun:
                 # stays undone, so a resume collects it again and makes all its updates.
                 return
             parts = dataset.sample(cfg.bc_batch, self.rng, rehearsal, cfg.rehearsal_fraction, shift=cfg.augment_shift)
-            update = self._guarded("bc", functools.partial(bc_update, self.actor, self.bc_opt, parts,
-                                                           cfg.bc_grad_clip, cfg.bc_loss))
+            update = self.guard.guarded("bc", functools.partial(bc_update, self.actor, self.bc_opt, parts,
+                                                                cfg.bc_grad_clip, cfg.bc_loss))
             for k, v in update.items():
                 stats.setdefault(k, []).append(v)
             counters.bc_updates += 1
@@ -646,8 +442,8 @@ class TrainingRun:
                 break  # sac_updates counts the updates made, so the saved state is consistent
             freeze_actor = counters.sac_updates < cfg.critic_warmup_updates
             batch = self.buffer.sample(cfg.batch_size, self.rng)
-            update = self._guarded("sac", functools.partial(self.learner.update, batch,
-                                                            update_actor=not freeze_actor))
+            update = self.guard.guarded("sac", functools.partial(self.learner.update, batch,
+                                                                 update_actor=not freeze_actor))
             for k, v in update.items():
                 stats.setdefault(k, []).append(v)
             counters.sac_updates += 1
@@ -745,17 +541,6 @@ class TrainingRun:
                  {k: v for k, v in dataclasses.asdict(self.counters).items() if k != "train_seconds"})
 
 
-def _net_config_of(ckpt: dict, path, **changes) -> NetConfig | CNNConfig:
-    """The checkpoint's network shape, or a CheckpointError naming what is wrong with it."""
-    raw = checked_net_config(ckpt, path)
-    try:
-        if is_cnn_config(raw):
-            return CNNConfig(**raw)
-        return NetConfig(**{**raw, **changes})
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"checkpoint {path}: net_config {raw} does not describe a network ({e})") from e
-
-
 def _stopped(run: TrainingRun) -> str:
     """The one line printed when a signal stopped the run: what was saved, how to go on."""
     c = run.counters
@@ -795,7 +580,7 @@ def train(cfg: TrainConfig, resume: bool = False, command: str = "", overrides: 
                 raise
             # left a droppable section; the state is that of the last finished step
         except TrainingDiverged:
-            run.save()  # the last finite state (_guarded went back to it); no evaluation of NaN
+            run.save()  # the last finite state (the guard went back to it); no evaluation of NaN
             run.close()
             _shutdown_ray()
             raise
