@@ -34,8 +34,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from deepexplore.policy.batch import belief_critic_observation, collate, random_observation  # noqa: E402
-from deepexplore.rl.config import check_device  # noqa: E402
 from deepexplore.rl.sac import SAC, SACConfig  # noqa: E402
+from deepexplore.rl.train_config import check_device  # noqa: E402
 from deepexplore.runtime import configure_allocator  # noqa: E402
 
 K = 20

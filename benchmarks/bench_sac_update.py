@@ -31,9 +31,9 @@ from deepexplore.graph.ground_truth import GROUND_TRUTH_FEATURES  # noqa: E402
 from deepexplore.planners.drl import load_policy  # noqa: E402
 from deepexplore.policy.network import NetConfig, PolicyNet  # noqa: E402
 from deepexplore.rl.buffer import ReplayBuffer  # noqa: E402
-from deepexplore.rl.config import TrainConfig  # noqa: E402
 from deepexplore.rl.sac import SAC, SACConfig  # noqa: E402
 from deepexplore.rl.train import _make_worker  # noqa: E402
+from deepexplore.rl.train_config import TrainConfig  # noqa: E402
 
 SIZES = {"compact": NetConfig(embed_dim=64, n_heads=4, n_layers=3, ff_dim=256), "paper": NetConfig()}
 

@@ -16,8 +16,8 @@ import tempfile
 import time
 
 from deepexplore.policy.checkpoint import load_checkpoint
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig
 
 
 def main() -> None:

@@ -27,9 +27,9 @@ from deepexplore.policy.checkpoint import (
     save_atomic,
 )
 from deepexplore.policy.cnn import CNNConfig, CNNPolicy, collate_images
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.imitation import read_shard
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig
 from deepexplore.rl.workers import DaggerChooser
 from deepexplore.sensing.belief import FREE, OCCUPIED
 from deepexplore.sim import Explorer

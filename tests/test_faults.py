@@ -39,9 +39,9 @@ from deepexplore.bench import partial_path
 from deepexplore.cli import main as cli_main
 from deepexplore.policy.checkpoint import POLICY_FORMAT, RUN_FORMAT, CheckpointError, load_checkpoint
 from deepexplore.rl.collector import RayCollector
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.imitation import SHARD_FORMAT
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig
 from deepexplore.viz import MAX_GIF_FRAMES
 
 pytestmark = [pytest.mark.faults,

@@ -32,9 +32,9 @@ from deepexplore.policy.checkpoint import (
     save_atomic,
 )
 from deepexplore.policy.network import NetConfig, PolicyNet
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.outcomes import TrainingInterrupted
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig
 from deepexplore.sim import ExplorationEnv, Explorer, InvalidActionError
 from deepexplore.sim.explorer import check_profile_fits
 from deepexplore.specs import SpecError

@@ -16,8 +16,8 @@ from deepexplore.maps import generate_dungeon
 from deepexplore.planners import make_planner
 from deepexplore.policy.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from deepexplore.rl.command import add_train_arguments
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig
 from deepexplore.sim import Explorer
 from deepexplore.sim.episode import run_discrete_episode
 

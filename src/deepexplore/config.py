@@ -2,7 +2,7 @@
 large-scale profile of its §V-B, both in cells of their own grid.
 
 What an episode runs with (``SimConfig``, its profiles, motions, planning cell); a training
-run's hyper-parameters are :mod:`deepexplore.rl.config` (``TrainConfig``, which names a profile)."""
+run's hyper-parameters are :mod:`deepexplore.rl.train_config` (``TrainConfig``, which names a profile)."""
 
 from __future__ import annotations
 

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deepexplore.maps import GridMap, load_map
-from deepexplore.maps.spec import GENERATORS
+from deepexplore.maps.catalog import GENERATORS
 from deepexplore.signals import Interrupted, handlers_kept, received_signal
 from deepexplore.specs import spec_name
 

@@ -1,6 +1,6 @@
 """Generator knobs: how a map generator's settings are written, read and checked.
 
-A knob is a keyword argument of a generator in :data:`deepexplore.maps.spec.GENERATORS`
+A knob is a keyword argument of a generator in :data:`deepexplore.maps.catalog.GENERATORS`
 (``generate_dungeon(7, room_count=(5, 7))``). A map spec writes knobs as ``key=value`` after
 the seed, in the grammar of :mod:`deepexplore.specs`:
 ``generated:7:room_count=5-7,loop_prob=0.5``, ``office:3:area_scale=16``.

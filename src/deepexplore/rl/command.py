@@ -7,9 +7,9 @@ import argparse
 import dataclasses
 import sys
 
-from deepexplore.rl.config import TrainConfig, parse_net_flag
 from deepexplore.rl.outcomes import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed
 from deepexplore.rl.train import train
+from deepexplore.rl.train_config import TrainConfig, parse_net_flag
 from deepexplore.specs import SpecError, parse_bool
 
 
@@ -24,7 +24,7 @@ def _flag_value(text: str) -> bool:
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="a config JSON (e.g. a run's config.json); flags override it")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
-    for f in dataclasses.fields(TrainConfig):  # each field's help is its metadata (rl/config.py)
+    for f in dataclasses.fields(TrainConfig):  # each field's help is its metadata (rl/train_config.py)
         flag = "--" + f.name.replace("_", "-")
         if f.name == "net":
             p.add_argument(flag, default=None, help=f.metadata["help"])

@@ -14,7 +14,7 @@ from pathlib import Path
 from deepexplore.policy.checkpoint import POLICY_FORMAT, CheckpointError, checked_net_config, load_checkpoint
 from deepexplore.policy.cnn import CNN_ARCHITECTURE, CNNConfig, is_cnn_config
 from deepexplore.policy.network import NetConfig, widen_input
-from deepexplore.rl.config import TrainConfig
+from deepexplore.rl.train_config import TrainConfig
 
 log = logging.getLogger("deepexplore.train")
 

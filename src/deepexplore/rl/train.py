@@ -82,7 +82,6 @@ from deepexplore.policy.cnn import CNNPolicy
 from deepexplore.policy.network import PolicyNet
 from deepexplore.rl.buffer import ReplayBuffer
 from deepexplore.rl.collector import LocalCollector, RayCollector
-from deepexplore.rl.config import TrainConfig
 from deepexplore.rl.divergence import DivergenceGuard
 from deepexplore.rl.evaluation import baseline_distances, evaluate
 from deepexplore.rl.imitation import ImitationDataset, bc_update, load_shards
@@ -90,6 +89,7 @@ from deepexplore.rl.mappool import MapPool
 from deepexplore.rl.outcomes import TrainingDiverged, TrainingInterrupted, TrainingSaveFailed
 from deepexplore.rl.resume import actor_net_config, resumed_config
 from deepexplore.rl.sac import SAC, SACConfig
+from deepexplore.rl.train_config import TrainConfig
 from deepexplore.rl.workers import RolloutWorker
 from deepexplore.runtime import configure_allocator
 from deepexplore.signals import StopSignals

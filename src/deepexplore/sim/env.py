@@ -12,9 +12,9 @@ from gymnasium import spaces
 from deepexplore.config import SMALL, SimConfig
 from deepexplore.graph.informative import NODE_FEATURES, PATH_DISTANCE_CAP
 from deepexplore.graph.lattice import lattice_axes
+from deepexplore.maps.catalog import load_map
 from deepexplore.maps.generator import generate_dungeon
 from deepexplore.maps.gridmap import GridMap
-from deepexplore.maps.spec import load_map
 from deepexplore.sim.explorer import Explorer
 from deepexplore.sim.stepper import Stepper
 from deepexplore.viz import render_frame
@@ -43,7 +43,7 @@ class ExplorationEnv(gym.Env):
     Maps: ``map_sampler(rng) -> GridMap`` draws a map per episode, or ``gridmap`` fixes one;
     by default generated Dungeon maps with seeds drawn from the env's RNG.
     ``reset(options={"gridmap": ...})`` plays one episode on a given map: a ``GridMap`` or a
-    map spec (``"generated:3"``, a file path; see :func:`~deepexplore.maps.spec.load_map`).
+    map spec (``"generated:3"``, a file path; see :func:`~deepexplore.maps.catalog.load_map`).
 
     Actions are whole numbers (Python or numpy integers); floats, strings and bools are
     refused with ``InvalidActionError`` rather than truncated to a slot (``0.9`` would be
