@@ -19,6 +19,7 @@ import pytest
 from PIL import Image
 
 import deepexplore.bench
+import deepexplore.bench.pool as bench_pool
 import deepexplore.bench.runner as runner
 import deepexplore.cli as cli
 from deepexplore.bench import partial_path, run_benchmark
@@ -35,7 +36,7 @@ def no_episodes(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("an episode ran before the inputs were checked")
     monkeypatch.setattr(deepexplore.bench, "run_benchmark", boom)
-    monkeypatch.setattr(runner, "_run_job", boom)
+    monkeypatch.setattr(bench_pool, "_run_job", boom)
 
 
 def keys(records):
@@ -141,7 +142,7 @@ def test_failing_csv_does_not_cost_the_json(tmp_path, capsys, monkeypatch):
     ("nearest,nearest", "listed more than once"),
 ])
 def test_bad_planner_lists_fail_before_any_episode(planners, fragment, capsys, monkeypatch):
-    monkeypatch.setattr(runner, "_run_job", lambda job: pytest.fail("an episode ran"))
+    monkeypatch.setattr(bench_pool, "_run_job", lambda job: pytest.fail("an episode ran"))
     assert main(["benchmark", "--maps", "generated", "--n", "1", "--planners", planners]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and fragment in err and "Traceback" not in err
@@ -181,12 +182,12 @@ def test_offset_past_the_set_is_refused(capsys, tmp_path):
 
 def test_workers_never_outnumber_episodes_and_warn_beyond_cpus(capsys, monkeypatch):
     started = []
-    real = runner.ProcessPoolExecutor
+    real = bench_pool.ProcessPoolExecutor
 
     def pool(max_workers, **kwargs):
         started.append(max_workers)
         return real(max_workers=max_workers, **kwargs)
-    monkeypatch.setattr(runner, "ProcessPoolExecutor", pool)
+    monkeypatch.setattr(bench_pool, "ProcessPoolExecutor", pool)
     monkeypatch.setattr(cli, "_available_cpus", lambda: 2)
     assert main(["benchmark", "--maps", "generated", "--n", "1", "--planners", "nearest", "--max-steps", "5",
                  "--workers", "8"]) == 0
@@ -217,12 +218,12 @@ def test_record_log_resumes_exactly_once(tmp_path, monkeypatch):
     assert drop_timing(first) == drop_timing(run_benchmark(planners, maps, max_steps=5, progress=False))
 
     ran = []
-    real = runner._run_job
+    real = bench_pool._run_job
 
     def counting(job):
         ran.append(job.key)
         return real(job)
-    monkeypatch.setattr(runner, "_run_job", counting)
+    monkeypatch.setattr(bench_pool, "_run_job", counting)
     assert run_benchmark(planners, maps, max_steps=5, progress=False, records=log) == first and ran == []
 
     # A run killed mid-write: two records saved, the third torn halfway through its line.
@@ -308,12 +309,12 @@ def dies_on_map_1(job):
     return REAL_RUN_JOB(job)
 
 
-REAL_RUN_JOB = runner._run_job
+REAL_RUN_JOB = bench_pool._run_job
 
 
 def test_a_dead_worker_stops_the_run_and_keeps_what_finished(tmp_path, capsys, monkeypatch):
     j = tmp_path / "r.json"
-    monkeypatch.setattr(runner, "_run_job", dies_on_map_1)  # forked workers see it too
+    monkeypatch.setattr(bench_pool, "_run_job", dies_on_map_1)  # forked workers see it too
     argv = ["benchmark", *FAST, "--workers", "2", "--json", str(j)]
     assert main(argv) == 1
     err = capsys.readouterr().err

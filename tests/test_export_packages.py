@@ -48,11 +48,11 @@ def test_openvino_without_onnx_is_named_too(monkeypatch):
 
 
 def test_benchmark_with_a_broken_runtime_is_refused_with_rc_2_before_any_episode(monkeypatch, tmp_path, capsys):
-    import deepexplore.bench.runner as runner
+    import deepexplore.bench.pool as bench_pool
     from deepexplore.cli import main
 
     _broken(monkeypatch, tmp_path, "onnxruntime")
-    monkeypatch.setattr(runner, "_run_job", lambda job: pytest.fail("an episode ran"))
+    monkeypatch.setattr(bench_pool, "_run_job", lambda job: pytest.fail("an episode ran"))
     assert main(["benchmark", "--maps", "generated", "--n", "1", "--planners", "drl:backend=onnx,precision=fp32",
                  "--max-steps", "3"]) == 2
     err = capsys.readouterr().err

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-import deepexplore.bench.runner as runner
+import deepexplore.bench.pool as bench_pool
 from _capped import run_capped
 from deepexplore.bench import partial_path, run_benchmark
 from deepexplore.bench.records import RecordLog, RecordLogBusy, record_problem, saved_pairs
@@ -28,7 +28,7 @@ FAST = ["--maps", "generated", "--n", "2", "--planners", "nearest", "--max-steps
 def no_episodes(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("an episode ran before the inputs were checked")
-    monkeypatch.setattr(runner, "_run_job", boom)
+    monkeypatch.setattr(bench_pool, "_run_job", boom)
 
 
 class Holder:
@@ -70,7 +70,7 @@ def test_a_second_benchmark_on_the_same_output_is_refused_and_loses_nothing(tmp_
     first = Holder(log)
     try:
         before = log.read_bytes()
-        monkeypatch.setattr(runner, "_run_job", lambda job: pytest.fail("the second run played an episode"))
+        monkeypatch.setattr(bench_pool, "_run_job", lambda job: pytest.fail("the second run played an episode"))
         t0 = time.monotonic()
         assert main(["benchmark", *FAST, "--json", str(out)]) == 2
         err = capsys.readouterr().err

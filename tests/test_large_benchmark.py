@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from deepexplore.bench import summarize
-from deepexplore.bench.runner import format_table
+from deepexplore.bench.tables import format_table
 from deepexplore.cli import main
 from deepexplore.config import PROFILES
 from deepexplore.maps import MapError, load_map
@@ -349,7 +349,7 @@ def test_metric_maps_default_to_the_large_profile_and_the_robot_engine(tmp_path,
 def test_trajectories_are_drawn_on_the_map_as_given():
     """A path played on resampled cells (the simulator) or in metres (the engine) comes back in
     the cells of the map as loaded, so the figure draws it at its size, where it was."""
-    from deepexplore.bench.runner import trajectory_on_map
+    from deepexplore.bench.jobs import trajectory_on_map
     from deepexplore.config import LARGE
     from deepexplore.sim.episode import make_explorer
     fine = load_map(FINE)

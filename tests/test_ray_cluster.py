@@ -229,7 +229,7 @@ def test_both_nodes_play_and_a_worker_dying_twice_costs_one_episode(cluster):
     import ray
 
     from deepexplore.bench.cluster import ray_episodes
-    from deepexplore.bench.runner import Job
+    from deepexplore.bench.jobs import Job
     from deepexplore.config import SMALL as SMALL_CONFIG
 
     starts = Path(cluster.root / "starts")
