@@ -1,4 +1,4 @@
-"""One benchmark episode as a job: what the local pool (``bench.runner``) and a Ray cluster
+"""One benchmark episode as a job: what the local pool (``bench.pool``) and a Ray cluster
 (``bench.cluster``) both run, so that their records are the same.
 
 A :class:`Job` names one planner on one map with the run's settings; :func:`run_job` plays it
