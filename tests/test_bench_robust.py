@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-import deepexplore.bench
 import deepexplore.bench.pool as bench_pool
 import deepexplore.bench.runner as runner
 import deepexplore.cli as cli
@@ -35,7 +34,7 @@ def no_episodes(monkeypatch):
     """Make any episode (or the whole run) fail the test: what is checked must be checked first."""
     def boom(*args, **kwargs):
         raise AssertionError("an episode ran before the inputs were checked")
-    monkeypatch.setattr(deepexplore.bench, "run_benchmark", boom)
+    monkeypatch.setattr(cli, "run_benchmark", boom)  # the command's own reference
     monkeypatch.setattr(bench_pool, "_run_job", boom)
 
 
@@ -115,7 +114,7 @@ def test_failing_csv_does_not_cost_the_json(tmp_path, capsys, monkeypatch):
 
     def full_disk(records, path):
         raise OSError(28, "No space left on device")
-    monkeypatch.setattr(deepexplore.bench, "write_csv", full_disk)
+    monkeypatch.setattr(cli, "write_csv", full_disk)
     assert main(["benchmark", *FAST, "--csv", str(c), "--json", str(j)]) == 1
     err = capsys.readouterr().err
     assert f"error: could not write --csv {c}: " in err and "No space left" in err

@@ -4,21 +4,55 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
+import json
 import math
 import os
+import signal
 import sys
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from deepexplore.config import PROFILES
+from matplotlib.backend_bases import FigureCanvasBase
+from PIL import Image
+
+from deepexplore.bench import (
+    format_coverage_table,
+    format_table,
+    plot,
+    plot_coverage,
+    run_benchmark,
+    summarize,
+    write_csv,
+    write_json,
+)
+from deepexplore.bench.cluster import ClusterError
+from deepexplore.bench.records import RecordLogWriteError, check_regular, hold, is_error, partial_path, saved_pairs
+from deepexplore.bench.runner import check_episode_count
+from deepexplore.config import ENGINE_MOTION, PROFILES, default_motion, profile_for_map
+from deepexplore.maps import MapError, list_map_specs, load_map
+from deepexplore.online import EngineConfig, ExplorationEngine, load_occupancy_grid, parse_pose
+from deepexplore.online.closedloop import run_episode
+from deepexplore.online.engine import privileged
+from deepexplore.outputs import OutputPathError, atomic_output, check_output_path
+from deepexplore.planners import make_planner, parse_planner_spec
+from deepexplore.planners.drl import MAX_SHIFTS
+from deepexplore.policy.checkpoint import default_policy_path
+from deepexplore.rl.command import add_train_arguments
+from deepexplore.rl.command import main as train_main
 from deepexplore.runtime import configure_allocator
+from deepexplore.sensing.occupancy import GridError
+from deepexplore.signals import exit_code_of, interrupts_raise
+from deepexplore.sim.episode import make_explorer
+from deepexplore.sim.explorer import fit_to_profile, reach_areas
 from deepexplore.specs import parse_point, split_specs
+from deepexplore.viz import GifFrames, plot_trajectories, render_frame, save_gif, save_png
 
 
 def _parse_start(text: str | None) -> tuple[int, int] | None:
     if text is None:
         return None
-    from deepexplore.maps import MapError
     point = parse_point(text, int)
     if point is None:
         # A MapError, so that cmd_explore reports it like every other bad input (exit code 2).
@@ -35,8 +69,6 @@ def _int_or_none(text: str) -> int | None:
 
 
 def _shift_count(text: str) -> int:
-    # Only parsed when the flag is given, so `deepexplore --help` still does not load torch.
-    from deepexplore.planners.drl import MAX_SHIFTS
     value = _int_or_none(text)
     if value is None or not 1 <= value <= MAX_SHIFTS:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1 and at most {MAX_SHIFTS} (1: the policy "
@@ -84,7 +116,6 @@ def _planner_kwargs(args, planners: list[str]) -> dict[str, dict]:
     """--checkpoint and --policy-shifts for every drl-family spec among ``planners``
     (``drl``, ``drl-dense``, with or without settings, e.g. ``drl:precision=fp32``); a setting
     the spec gives itself wins, and a clash is refused rather than silently dropped."""
-    from deepexplore.planners import parse_planner_spec
 
     flags = {"checkpoint": getattr(args, "checkpoint", None), "shifts": getattr(args, "policy_shifts", None)}
     kwargs: dict[str, dict] = {}
@@ -104,7 +135,6 @@ def _planner_kwargs(args, planners: list[str]) -> dict[str, dict]:
 
 
 def _default_planner() -> str:
-    from deepexplore.policy.checkpoint import default_policy_path
     return "drl" if default_policy_path().is_file() else "nearest"
 
 
@@ -128,9 +158,7 @@ def _picture_scale(scale: int | None, width: int, height: int) -> int:
 
 def _check_picture_outputs(args) -> None:
     """--png and --gif can be written, checked before the episode runs (not after it)."""
-    from PIL import Image
 
-    from deepexplore.outputs import check_output_path
 
     Image.init()
     writable = {ext.lstrip(".") for ext, fmt in Image.registered_extensions().items() if fmt in Image.SAVE}
@@ -143,12 +171,6 @@ def _explore_setup(args):
     """(map, planner, profile, motion, simulator or None, picture scale) of ``explore``; bad
     input raises a ValueError (MapError, SpecError, CheckpointError, OutputPathError) or
     FileNotFoundError. The engine's episodes have no simulator (``online.closedloop``)."""
-    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_map
-    from deepexplore.maps import load_map
-    from deepexplore.online.engine import privileged
-    from deepexplore.planners import make_planner
-    from deepexplore.sim.episode import make_explorer
-    from deepexplore.sim.explorer import fit_to_profile
 
     _check_picture_outputs(args)
     gridmap = load_map(args.map, start=_parse_start(args.start))
@@ -180,9 +202,6 @@ def _coverage_words(config) -> str:
 def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
     """(result, frames, final frame or None) of ``explore``'s episode, played by the one entry
     point of an episode (``online.closedloop.run_episode``), as the benchmark plays it."""
-    from deepexplore.config import ENGINE_MOTION
-    from deepexplore.online.closedloop import run_episode
-    from deepexplore.viz import GifFrames, render_frame
 
     frames = GifFrames()  # bounded: a long episode keeps every k-th frame (MAX_GIF_FRAMES)
     if motion == ENGINE_MOTION:
@@ -207,10 +226,6 @@ def _explore_episode(args, gridmap, planner, config, motion, sim, scale):
 
 
 def cmd_explore(args) -> int:
-    from deepexplore.config import ENGINE_MOTION
-    from deepexplore.outputs import atomic_output
-    from deepexplore.sim.explorer import reach_areas
-    from deepexplore.viz import save_gif, save_png
 
     try:
         gridmap, planner, config, motion, sim, scale = _explore_setup(args)
@@ -288,7 +303,6 @@ MAX_WORKERS_PER_CPU = 4  # beyond this, more workers only add memory (~450 MB ea
 
 def _benchmark_outputs(args) -> dict[str, Path]:
     """The output files asked for, each checked before any episode runs, by flag."""
-    from deepexplore.outputs import OutputPathError, check_output_path
 
     outputs: dict[str, Path] = {}
     for flag in BENCH_OUTPUTS + ("--records",):
@@ -297,7 +311,6 @@ def _benchmark_outputs(args) -> dict[str, Path]:
             continue
         suffixes = None
         if flag in FIGURE_OUTPUTS:
-            from matplotlib.backend_bases import FigureCanvasBase
             suffixes = FigureCanvasBase.get_supported_filetypes()
         outputs[flag] = check_output_path(path, flag, suffixes)
     seen: dict[str, str] = {}
@@ -311,8 +324,6 @@ def _benchmark_outputs(args) -> dict[str, Path]:
 def _records_path(outputs: dict[str, Path]) -> tuple[Path | None, bool]:
     """The record log and whether it was asked for: ``--records``, else beside the first output
     (kept only until every output is written), else none (nothing to resume into)."""
-    from deepexplore.bench.records import check_regular, partial_path
-    from deepexplore.outputs import check_output_path
 
     if "--records" in outputs:
         check_regular(outputs["--records"])  # a FIFO would block the run; a device is no log
@@ -327,8 +338,6 @@ def _records_path(outputs: dict[str, Path]) -> tuple[Path | None, bool]:
 
 def _benchmark_inputs(args):
     """Planners, map specs, outputs and record log, every one checked: nothing has run yet."""
-    from deepexplore.bench.runner import check_episode_count
-    from deepexplore.maps import list_map_specs
 
     planners = split_specs(args.planners)
     if not planners:
@@ -346,9 +355,6 @@ def _benchmark_inputs(args):
 def _benchmark_profile_and_motion(args, planners: list[str], first_spec: str) -> None:
     """Fill in ``args.profile`` (from the first map's units) and ``args.motion`` (the
     profile's default) where they were not given."""
-    from deepexplore.config import ENGINE_MOTION, default_motion, profile_for_map
-    from deepexplore.maps import load_map
-    from deepexplore.online.engine import privileged
 
     if args.profile is None:
         args.profile = profile_for_map(load_map(first_spec).metric)
@@ -362,10 +368,6 @@ def _benchmark_profile_and_motion(args, planners: list[str], first_spec: str) ->
 
 
 def _write_trajectories(records: list[dict], spec: str, path: Path, profile: str) -> None:
-    from deepexplore.bench.records import is_error
-    from deepexplore.maps import load_map
-    from deepexplore.outputs import atomic_output
-    from deepexplore.viz import plot_trajectories
 
     first = [r for r in records if r["map"] == spec and not is_error(r)]
     if not first:
@@ -378,7 +380,6 @@ def _write_benchmark_outputs(args, records: list[dict], rows: list[dict], specs:
                              outputs: dict[str, Path]) -> int:
     """Write each output asked for, each on its own: one failing does not stop the others.
     Returns how many failed."""
-    from deepexplore.bench import plot, plot_coverage, write_csv, write_json
 
     writers = {
         "--json": lambda p: write_json(records, rows, p, per_step=args.json_steps, coverage="--coverage" in outputs),
@@ -403,7 +404,6 @@ def _write_benchmark_outputs(args, records: list[dict], rows: list[dict], specs:
 
 def _report_errors(records: list[dict]) -> int:
     """One stderr line per map whose episodes could not run; returns how many episodes."""
-    from deepexplore.bench.records import is_error
 
     by_map: dict[tuple[str, str], list[str]] = {}
     for r in records:
@@ -415,7 +415,6 @@ def _report_errors(records: list[dict]) -> int:
 
 
 def _benchmark_report(args, records, planners, specs, outputs, log, t0, where: str) -> int:
-    from deepexplore.bench import format_coverage_table, format_table, summarize
 
     baseline = "nearest" if "nearest" in planners else None
     rows = summarize(records, baseline=baseline)
@@ -440,10 +439,7 @@ def _benchmark_report(args, records, planners, specs, outputs, log, t0, where: s
 
 def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], planners: list[str]) -> int:
     """The one line said on SIGINT / SIGTERM; returns the shell's code for the signal (128 + n)."""
-    import signal
 
-    from deepexplore.bench.records import saved_pairs
-    from deepexplore.signals import exit_code_of
 
     signum = int(getattr(e, "signum", signal.SIGINT))
     wanted = {(m, p) for m in specs for p in planners}
@@ -459,9 +455,7 @@ def _interrupted(e: KeyboardInterrupt, log: Path | None, specs: list[str], plann
 
 def _log_write_failed(e: OSError, specs: list[str], planners: list[str]) -> int:
     """The one line said when the record log cannot be written (a full disk); returns 1."""
-    import errno
 
-    from deepexplore.bench.records import saved_pairs
 
     wanted = {(m, p) for m in specs for p in planners}
     fix = "free some space" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
@@ -471,13 +465,7 @@ def _log_write_failed(e: OSError, specs: list[str], planners: list[str]) -> int:
 
 
 def cmd_benchmark(args) -> int:
-    from concurrent.futures.process import BrokenProcessPool
 
-    from deepexplore.bench import run_benchmark
-    from deepexplore.bench.cluster import ClusterError
-    from deepexplore.bench.records import RecordLogWriteError, hold
-    from deepexplore.maps import MapError
-    from deepexplore.signals import interrupts_raise
 
     if args.address is not None and args.workers is not None:
         print(f"error: --workers {args.workers} sets local worker processes; with --address the cluster's CPUs "
@@ -534,10 +522,7 @@ def cmd_plan(args) -> int:
 
 
 def _plan(args) -> int:
-    import json
 
-    from deepexplore.online import EngineConfig, ExplorationEngine, load_occupancy_grid, parse_pose
-    from deepexplore.sensing.occupancy import GridError
 
     try:
         pose = parse_pose(args.pose)
@@ -570,7 +555,6 @@ def _note_empty_map(path: str, grid) -> None:
 
 
 def cmd_train(args) -> int:
-    from deepexplore.rl.command import main as train_main
     return train_main(args)
 
 
@@ -666,14 +650,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "atomically, the JSON first")
     b.set_defaults(func=cmd_benchmark)
 
-    try:
-        from deepexplore.rl.command import add_train_arguments
-    except ImportError:
-        add_train_arguments = None
     t = sub.add_parser("train", help="train a policy (the attention network, or --architecture cnn): a DAgger "
                                      "warm start (imitation), then optionally SAC (see docs/training.md)")
-    if add_train_arguments is not None:
-        add_train_arguments(t)
+    add_train_arguments(t)
     t.set_defaults(func=cmd_train)
 
     pl = sub.add_parser("plan", help="the next waypoint on a saved ROS map (YAML + PGM) from a pose, as a robot "
