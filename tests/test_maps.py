@@ -437,3 +437,14 @@ def test_units_that_contradict_the_resolution_are_refused():
     with pytest.raises(ValueError, match="units must be one of"):
         SimConfig(units="inches")
     assert GridMap(free, (1, 1), resolution=0.05).units == "metres" and GridMap(free, (1, 1)).units == "pixels"
+
+
+def test_a_yaml_whose_units_key_is_not_metres_or_pixels_is_refused_with_the_fix(tmp_path):
+    free = np.ones((20, 20), dtype=bool)
+    path = save_ros_map(GridMap(free, (5, 5), resolution=0.05, name="m"), tmp_path / "m.yaml")
+    for units, resolution in (("feet", 0.05), ("pixels", 0.05)):
+        text = path.read_text().replace("resolution: 0.05", f"resolution: {resolution}")
+        path.write_text(text.rstrip("\n") + f"\nunits: {units}\n")
+        with pytest.raises(MapError, match="drop the units key for a map in metres"):
+            load_map(path)
+        path.write_text(text)

@@ -239,18 +239,17 @@ class LatticeGraph:
         kernels.compact_neighbours(self.knn, self.knn_count, self.edge_ok, n, out, mask)
         if not len(self._back):
             return out, mask
-        filled = mask.sum(axis=1)
-        extra: list[tuple[int, int, int]] = []  # (row, slot, anchor)
-        for j, a in self._back.tolist():  # sorted by j, then a
-            if not (out[j, : min(filled[j], self.k)] == a).any():
-                extra.append((j, int(filled[j]), a))
-                filled[j] += 1
-        width = max(self.k, int(filled.max()))
+        rows, anchors = self._back[:, 0], self._back[:, 1]  # sorted by row, then anchor
+        fresh = ~((out[rows] == anchors[:, None]) & mask[rows]).any(axis=1)
+        rows, anchors = rows[fresh], anchors[fresh]
+        # Each row's new anchors take the slots after its own, in order.
+        first = np.searchsorted(rows, rows)  # where each row's run starts
+        slots = mask.sum(axis=1)[rows] + np.arange(len(rows)) - first
+        width = max(self.k, int(slots.max()) + 1 if len(slots) else 0)
         if width > self.k:
             out = np.concatenate([out, np.zeros((n, width - self.k), np.int64)], axis=1)
             mask = np.concatenate([mask, np.zeros((n, width - self.k), np.bool_)], axis=1)
-        for j, slot, a in extra:
-            out[j, slot], mask[j, slot] = a, True
+        out[rows, slots], mask[rows, slots] = anchors, True
         return out, mask
 
     def _edge_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
